@@ -1,0 +1,42 @@
+#!/usr/bin/env bash
+# Cross-builds istnet for ARM boards with Debian's Rust toolchain, and
+# optionally runs the test suite under qemu-user. See docs/CROSS.md.
+#
+#   cross/build.sh                    release build for aarch64 and armv7
+#   cross/build.sh aarch64            one target
+#   cross/build.sh --test aarch64     also run `cargo test --release` under qemu
+#
+# Binaries land in target/cross/<triple>/release/istnet.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+run_tests=0
+targets=()
+for arg in "$@"; do
+    case "$arg" in
+        --test) run_tests=1 ;;
+        aarch64) targets+=(aarch64-unknown-linux-gnu) ;;
+        armv7) targets+=(armv7-unknown-linux-gnueabihf) ;;
+        *) echo "cross/build.sh: unknown argument '$arg' (aarch64, armv7, --test)" >&2; exit 2 ;;
+    esac
+done
+[ ${#targets[@]} -gt 0 ] || targets=(aarch64-unknown-linux-gnu armv7-unknown-linux-gnueabihf)
+
+bash cross/install.sh
+
+# Debian's cargo and rustc, by full path: rustup's come first on PATH.
+cargo_cross() {
+    RUSTC=/usr/bin/rustc RUSTDOC=/usr/bin/rustdoc /usr/bin/cargo "$@" --config cross/config.toml --target-dir target/cross
+}
+
+for t in "${targets[@]}"; do
+    echo "== build $t"
+    cargo_cross build --release --locked --target "$t"
+    file "target/cross/$t/release/istnet" 2>/dev/null || ls -l "target/cross/$t/release/istnet"
+    if [ "$run_tests" -eq 1 ]; then
+        echo "== test $t (under qemu)"
+        start=$(date +%s)
+        cargo_cross test --release --locked --target "$t"
+        echo "== $t test suite under qemu: $(( $(date +%s) - start )) s"
+    fi
+done

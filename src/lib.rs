@@ -1,0 +1,32 @@
+//! istnet-edge: category-level 6D object pose estimation (IST-Net) for robot
+//! CPUs, from a depth camera to a serial line.
+//!
+//! Read top to bottom, the modules follow the data path:
+//!
+//! - [`math`], [`pose`]: vectors, rotations, poses and the six NOCS
+//!   categories with their symmetry rules (no_std).
+//! - [`frame`]: the RGB-D [`Frame`](frame::Frame) and its intrinsics.
+//! - [`annotation`]: ground truth that can travel with a frame (mask, NOCS
+//!   map, instance labels).
+//! - [`sim`]: the simulator that renders tabletop scenes with ground truth.
+//! - [`recording`]: NOCS-layout recordings on disk, writer and reader.
+//! - [`camera`]: the [`Source`](camera::Source) trait and its sources
+//!   (simulator, replay of a recording).
+//! - [`inspect`]: recording summaries and overlay pictures for people.
+#![cfg_attr(not(feature = "std"), no_std)]
+
+pub mod math;
+pub mod pose;
+
+#[cfg(feature = "std")]
+pub mod annotation;
+#[cfg(feature = "std")]
+pub mod camera;
+#[cfg(feature = "std")]
+pub mod frame;
+#[cfg(feature = "std")]
+pub mod inspect;
+#[cfg(feature = "std")]
+pub mod recording;
+#[cfg(feature = "std")]
+pub mod sim;

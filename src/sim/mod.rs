@@ -1,0 +1,423 @@
+//! The simulator: tabletop RGB-D scenes of the six NOCS categories with full
+//! ground truth, the stand-in for CAMERA25/REAL275 that cannot be
+//! downloaded here.
+//!
+//! Data path: [`scene::layout`] (seeded scene) → triangles into the camera
+//! frame → [`raster::Raster`] (z-buffer) → deferred shading, mask and NOCS
+//! map per pixel → [`sensor::SensorModel`] (depth noise and holes). The whole
+//! chain is deterministic for a seed on every architecture.
+
+pub mod mesh;
+pub mod raster;
+pub mod rng;
+pub mod scene;
+pub mod sensor;
+pub mod shapes;
+
+use crate::annotation::{encode_nocs, Annotation, InstanceLabel, BACKGROUND};
+use crate::frame::{Frame, Intrinsics};
+use crate::math::{floor_i64, round_clamped, Vec3};
+use crate::pose::Category;
+use raster::{surface_point, CameraTriangle, Raster, NO_TRIANGLE};
+use rng::{derive, mix64, GaussTable};
+use scene::{Scene, TableTexture};
+use sensor::{SensorInput, SensorModel};
+use shapes::{Split, MUG_HANDLE_PART};
+
+/// Version of the generator, recorded in every recording's provenance.
+/// Bump it whenever a change alters the rendered pixels for a seed.
+pub const GENERATOR_VERSION: u32 = 1;
+
+/// Mug handles with at least this many visible pixels count as visible.
+pub const HANDLE_VISIBLE_PIXELS: u32 = 10;
+
+/// What to render.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SimConfig {
+    pub intrinsics: Intrinsics,
+    pub split: Split,
+    pub sensor: SensorModel,
+    /// Standard deviation of the colour noise, in 8-bit levels.
+    pub rgb_noise: f64,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        SimConfig {
+            intrinsics: Intrinsics::REAL275,
+            split: Split::Train,
+            sensor: SensorModel::default(),
+            rgb_noise: 1.5,
+        }
+    }
+}
+
+/// A rendered frame with its ground truth and the exact depth the sensor
+/// model started from.
+#[derive(Clone, Debug)]
+pub struct Rendered {
+    pub frame: Frame,
+    pub annotation: Annotation,
+    /// Exact camera-frame depth in metres before noise; `INFINITY` where the
+    /// ray leaves the room.
+    pub clean_depth_m: Vec<f32>,
+}
+
+impl Rendered {
+    pub fn new(intrinsics: Intrinsics) -> Rendered {
+        Rendered {
+            frame: Frame::new(intrinsics),
+            annotation: Annotation::default(),
+            clean_depth_m: Vec::new(),
+        }
+    }
+}
+
+/// Renders scenes into caller-owned buffers; keeps its scratch space.
+pub struct Simulator {
+    pub config: SimConfig,
+    triangles: Vec<CameraTriangle>,
+    raster: Raster,
+    gauss: GaussTable,
+    cos_view: Vec<f32>,
+    luminance: Vec<f32>,
+    shadow: Vec<bool>,
+}
+
+/// Smoothly interpolated lattice noise in [0, 1).
+fn value_noise(x: f64, y: f64, seed: u64) -> f64 {
+    let (fx, fy) = (floor_i64(x), floor_i64(y));
+    let (tx, ty) = (x - fx as f64, y - fy as f64);
+    let (ix, iy) = (fx as u64, fy as u64);
+    let h = |a: u64, b: u64| {
+        let v = mix64(seed ^ a.wrapping_mul(0x9E37_79B9) ^ b.wrapping_mul(0x85EB_CA6B_0000_0001));
+        (v >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
+    };
+    let s = |t: f64| t * t * (3.0 - 2.0 * t);
+    let (sx, sy) = (s(tx), s(ty));
+    let top = h(ix, iy) + (h(ix.wrapping_add(1), iy) - h(ix, iy)) * sx;
+    let bottom = h(ix, iy.wrapping_add(1))
+        + (h(ix.wrapping_add(1), iy.wrapping_add(1)) - h(ix, iy.wrapping_add(1))) * sx;
+    top + (bottom - top) * sy
+}
+
+fn lerp(a: Vec3, b: Vec3, t: f64) -> Vec3 {
+    a + (b - a) * t
+}
+
+fn pow_int(mut x: f64, mut n: u32) -> f64 {
+    let mut r = 1.0;
+    while n > 0 {
+        if n & 1 == 1 {
+            r *= x;
+        }
+        x *= x;
+        n >>= 1;
+    }
+    r
+}
+
+fn luminance(c: Vec3) -> f64 {
+    0.2126 * c.x + 0.7152 * c.y + 0.0722 * c.z
+}
+
+/// Background surface hit by a camera ray: (depth, camera-frame normal,
+/// albedo, specular).
+fn background(scene: &Scene, ray_cam: Vec3) -> (f64, Vec3, Vec3, f64) {
+    let r_t = scene.cam_rotation.transpose();
+    let dir = r_t * ray_cam;
+    let c = scene.cam_position;
+    let table = &scene.table;
+    if dir.y < 0.0 {
+        let t = -c.y / dir.y;
+        let p = c + dir * t;
+        let (lx, lz) = (p.x - table.centre.x, p.z - table.centre.z);
+        if lx.abs() <= table.half_x && lz.abs() <= table.half_z {
+            let f = match table.texture {
+                TableTexture::Wood { freq, warp } => {
+                    let n = value_noise(lx * 4.0, lz * 30.0, table.seed);
+                    0.5 + 0.5 * libm::sin(lz * freq + n * warp * 6.0)
+                }
+                TableTexture::Tiles { size, .. } => {
+                    let (a, b) = (floor_i64(lx / size), floor_i64(lz / size));
+                    let parity = (a + b).rem_euclid(2) as f64;
+                    0.15 + 0.7 * parity + 0.15 * value_noise(lx * 80.0, lz * 80.0, table.seed)
+                }
+                TableTexture::Speckle { scale } => value_noise(lx * scale, lz * scale, table.seed),
+                TableTexture::Cloth { freq } => {
+                    let a = libm::sin(lx * freq) * libm::sin(lz * freq);
+                    0.5 + 0.35 * a + 0.15 * value_noise(lx * 20.0, lz * 20.0, table.seed)
+                }
+            };
+            let mut albedo = lerp(table.color_a, table.color_b, f);
+            if let TableTexture::Tiles { size, grout } = table.texture {
+                let g = 0.06 * size;
+                let (mx, mz) = (lx.rem_euclid(size), lz.rem_euclid(size));
+                if mx < g || mz < g {
+                    albedo = grout;
+                }
+            }
+            let normal = scene.cam_rotation.col(1);
+            return (t, normal, albedo, 0.15);
+        }
+    }
+    // Inside the room box: the first face the ray leaves through.
+    let room = &scene.room;
+    let ceiling = 2.2;
+    let mut best = (f64::INFINITY, Vec3::ZERO);
+    let mut consider = |t: f64, n: Vec3| {
+        if t > 0.0 && t < best.0 {
+            best = (t, n);
+        }
+    };
+    if dir.x != 0.0 {
+        let bound = if dir.x > 0.0 { room.half } else { -room.half };
+        consider((bound - c.x) / dir.x, Vec3::new(-bound.signum(), 0.0, 0.0));
+    }
+    if dir.z != 0.0 {
+        let bound = if dir.z > 0.0 { room.half } else { -room.half };
+        consider((bound - c.z) / dir.z, Vec3::new(0.0, 0.0, -bound.signum()));
+    }
+    if dir.y != 0.0 {
+        let bound = if dir.y > 0.0 { ceiling } else { room.floor_y };
+        consider((bound - c.y) / dir.y, Vec3::new(0.0, -dir.y.signum(), 0.0));
+    }
+    let (t, n_world) = best;
+    let p = c + dir * t;
+    let (albedo, spec) = if n_world.y > 0.5 {
+        let n = value_noise(p.x * 6.0, p.z * 6.0, scene.seed);
+        (room.floor_color * (0.8 + 0.4 * n), 0.05)
+    } else {
+        let n = value_noise(p.x * 2.0 + p.z * 2.0, p.y * 2.0, scene.seed ^ 1);
+        (room.wall_color * (0.9 + 0.2 * n), 0.02)
+    };
+    (t, scene.cam_rotation * n_world, albedo, spec)
+}
+
+impl Simulator {
+    pub fn new(config: SimConfig) -> Simulator {
+        Simulator {
+            config,
+            triangles: Vec::new(),
+            raster: Raster::default(),
+            gauss: GaussTable::new(),
+            cos_view: Vec::new(),
+            luminance: Vec::new(),
+            shadow: Vec::new(),
+        }
+    }
+
+    /// Lays out and renders the scene of `seed` into `out`.
+    pub fn render_seed(&mut self, seed: u64, out: &mut Rendered) {
+        let scene = scene::layout(seed, self.config.split);
+        self.render(&scene, out);
+    }
+
+    /// Renders `scene` into `out` (frame sequence and timestamp untouched).
+    pub fn render(&mut self, scene: &Scene, out: &mut Rendered) {
+        self.render_into(
+            scene,
+            &mut out.frame,
+            &mut out.annotation,
+            &mut out.clean_depth_m,
+        );
+    }
+
+    /// Renders `scene` into caller-owned buffers: the frame's pixels, the
+    /// ground truth, and the exact depth before the sensor model.
+    pub fn render_into(
+        &mut self,
+        scene: &Scene,
+        frame: &mut Frame,
+        ann: &mut Annotation,
+        clean_depth_m: &mut Vec<f32>,
+    ) {
+        let k = self.config.intrinsics;
+        let (w, h) = (k.width as usize, k.height as usize);
+        let n = w * h;
+        frame.reshape(k);
+        ann.mask.clear();
+        ann.mask.resize(n, BACKGROUND);
+        ann.coord.clear();
+        ann.coord.resize(n * 3, 0);
+        ann.instances.clear();
+        clean_depth_m.clear();
+        clean_depth_m.resize(n, f32::INFINITY);
+        self.cos_view.clear();
+        self.cos_view.resize(n, 1.0);
+        self.luminance.clear();
+        self.luminance.resize(n, 1.0);
+
+        self.triangles.clear();
+        for (oi, obj) in scene.objects.iter().enumerate() {
+            let m = &obj.instance.mesh;
+            let s = obj.instance.scale;
+            for (t, &part) in m.triangles.iter().zip(&m.parts) {
+                let idx = t.map(|i| i as usize);
+                self.triangles.push(CameraTriangle {
+                    object: oi as u16,
+                    part,
+                    vertices: idx.map(|i| obj.rotation * (m.positions[i] * s) + obj.translation),
+                    normals: idx.map(|i| obj.rotation * m.normals[i]),
+                    nocs: idx.map(|i| m.positions[i]),
+                });
+            }
+        }
+        self.raster.clear(w, h);
+        for (id, tri) in self.triangles.iter().enumerate() {
+            self.raster.draw(&k, id as u32, tri);
+        }
+
+        let n_obj = scene.objects.len();
+        let mut visible = vec![0u32; n_obj];
+        let mut handle = vec![0u32; n_obj];
+        let mut bbox = vec![[u32::MAX, u32::MAX, 0u32, 0u32]; n_obj];
+        let light = scene.light;
+        let rgb_stream = derive(scene.seed, 0x0C01_0EE5);
+        for y in 0..h {
+            for x in 0..w {
+                let i = y * w + x;
+                let ray = Vec3::new((x as f64 - k.cx) / k.fx, (y as f64 - k.cy) / k.fy, 1.0);
+                let (z, mut normal, albedo, specular, shininess) = match self.raster.triangle[i] {
+                    NO_TRIANGLE => {
+                        let (z, n, a, s) = background(scene, ray);
+                        (z, n, a, s, 16)
+                    }
+                    t => {
+                        let tri = &self.triangles[t as usize];
+                        let obj = &scene.objects[tri.object as usize];
+                        let (p, wts) = surface_point(&k, tri, x as f64, y as f64);
+                        let nocs =
+                            tri.nocs[0] * wts[0] + tri.nocs[1] * wts[1] + tri.nocs[2] * wts[2];
+                        let normal = (tri.normals[0] * wts[0]
+                            + tri.normals[1] * wts[1]
+                            + tri.normals[2] * wts[2])
+                            .normalized();
+                        let mat = &obj.instance.materials[tri.part as usize];
+                        let oi = tri.object as usize;
+                        ann.mask[i] = (oi + 1) as u8;
+                        visible[oi] += 1;
+                        let b = &mut bbox[oi];
+                        *b = [
+                            b[0].min(x as u32),
+                            b[1].min(y as u32),
+                            b[2].max(x as u32),
+                            b[3].max(y as u32),
+                        ];
+                        if let Some(c) = obj.instance.category {
+                            ann.coord[i * 3..i * 3 + 3].copy_from_slice(&encode_nocs(nocs));
+                            if c == Category::Mug && tri.part == MUG_HANDLE_PART {
+                                handle[oi] += 1;
+                            }
+                        }
+                        let albedo = mat.albedo(nocs, obj.instance.nocs_extent);
+                        (p.z, normal, albedo, mat.specular, mat.shininess as u32)
+                    }
+                };
+                let view = (-ray).normalized();
+                if normal.dot(view) < 0.0 {
+                    normal = -normal;
+                }
+                let cos = normal.dot(view);
+                let diffuse = normal.dot(light.direction).max(0.0);
+                let half = (light.direction + view).normalized();
+                let spec = if diffuse > 0.0 {
+                    specular * light.intensity * pow_int(normal.dot(half).max(0.0), shininess)
+                } else {
+                    0.0
+                };
+                let lit = albedo.mul_elem(light.tint) * (light.ambient + light.intensity * diffuse);
+                let bits = mix64(rgb_stream ^ i as u64);
+                for (ch, v) in [lit.x, lit.y, lit.z].into_iter().enumerate() {
+                    let noise = self.config.rgb_noise * self.gauss.sample(bits >> (ch * 13)) as f64;
+                    frame.rgb[i * 3 + ch] = round_clamped((v + spec) * 255.0 + noise, 255.0) as u8;
+                }
+                clean_depth_m[i] = z as f32;
+                self.cos_view[i] = cos as f32;
+                self.luminance[i] = luminance(albedo) as f32;
+            }
+        }
+
+        let input = SensorInput {
+            width: w,
+            height: h,
+            fx: k.fx,
+            depth_m: clean_depth_m,
+            cos_view: &self.cos_view,
+            luminance: &self.luminance,
+        };
+        self.config.sensor.measure(
+            &input,
+            scene.seed,
+            &self.gauss,
+            &mut self.shadow,
+            &mut frame.depth_mm,
+        );
+
+        for (oi, obj) in scene.objects.iter().enumerate() {
+            if visible[oi] == 0 {
+                continue;
+            }
+            let c = obj.instance.category;
+            ann.instances.push(InstanceLabel {
+                id: (oi + 1) as u8,
+                category: c,
+                model: obj.instance.model.clone(),
+                rotation: obj.rotation.m,
+                translation: obj.translation.to_array(),
+                size: obj.instance.size().to_array(),
+                scale: obj.instance.scale,
+                bbox: bbox[oi],
+                visible_pixels: visible[oi],
+                handle_visible: (c == Some(Category::Mug))
+                    .then_some(handle[oi] >= HANDLE_VISIBLE_PIXELS),
+            });
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn value_noise_is_continuous_and_bounded() {
+        for i in 0..1000 {
+            let x = i as f64 * 0.0137 - 3.0;
+            let a = value_noise(x, 0.5 * x, 9);
+            let b = value_noise(x + 1e-6, 0.5 * x, 9);
+            assert!((0.0..1.0).contains(&a));
+            assert!((a - b).abs() < 1e-4);
+        }
+    }
+
+    #[test]
+    fn pow_int_matches_repeated_multiplication() {
+        assert_eq!(pow_int(0.9, 0), 1.0);
+        assert!((pow_int(0.9, 5) - 0.9 * 0.9 * 0.9 * 0.9 * 0.9).abs() < 1e-15);
+    }
+
+    #[test]
+    fn frame_has_objects_table_and_valid_depth() {
+        let mut sim = Simulator::new(SimConfig::default());
+        let mut out = Rendered::new(sim.config.intrinsics);
+        sim.render_seed(5, &mut out);
+        let n = out.annotation.instances.len();
+        assert!(n >= 2, "{n} instances visible");
+        let validity = out.frame.depth_validity();
+        assert!(
+            validity > 0.6 && validity < 1.0,
+            "depth validity {validity}"
+        );
+        // Every instance's mask pixel count equals its label.
+        for inst in &out.annotation.instances {
+            let count = out
+                .annotation
+                .mask
+                .iter()
+                .filter(|&&m| m == inst.id)
+                .count();
+            assert_eq!(count as u32, inst.visible_pixels);
+        }
+    }
+}
