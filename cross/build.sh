@@ -36,7 +36,12 @@ for t in "${targets[@]}"; do
     if [ "$run_tests" -eq 1 ]; then
         echo "== test $t (under qemu)"
         start=$(date +%s)
-        cargo_cross test --release --locked --target "$t"
+        # tests/cli.rs runs the foreign istnet binary through this.
+        case "$t" in
+            aarch64-*) runner="qemu-aarch64 -L /usr/aarch64-linux-gnu -E LD_LIBRARY_PATH=/usr/aarch64-linux-gnu/lib" ;;
+            armv7-*) runner="qemu-arm -L /usr/arm-linux-gnueabihf -E LD_LIBRARY_PATH=/usr/arm-linux-gnueabihf/lib" ;;
+        esac
+        ISTNET_CLI_RUNNER="$runner" cargo_cross test --release --locked --target "$t"
         echo "== $t test suite under qemu: $(( $(date +%s) - start )) s"
     fi
 done

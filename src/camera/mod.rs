@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 use crate::annotation::Annotation;
 use crate::frame::{Frame, Intrinsics};
 
-pub use replay::ReplaySource;
+pub use replay::{ReplayRate, ReplaySource};
 pub use sim::SimSource;
 
 /// Why a source could not deliver a frame.
