@@ -18,10 +18,14 @@ pub fn floor_i64(x: f64) -> i64 {
     }
 }
 
-/// `x` rounded half up and clamped to `0..=max` (`max` < 2⁶³), as an
-/// integer; NaN gives 0. The hot-path replacement for `round().clamp()`.
-pub fn round_clamped(x: f64, max: f64) -> u64 {
-    (x + 0.5).clamp(0.0, max + 0.25) as u64
+/// `x` rounded half up and clamped to `0..=max` (`max` < 2³¹), as an
+/// integer; NaN gives 0. The hot-path replacement for `round().clamp()`:
+/// comparisons and a 32-bit truncating cast, no library call.
+pub fn round_clamped(x: f64, max: f64) -> u32 {
+    let y = x + 0.5;
+    let y = if y > 0.0 { y } else { 0.0 };
+    let y = if y < max + 0.25 { y } else { max };
+    y as i32 as u32
 }
 
 /// A 3-vector.

@@ -16,7 +16,7 @@ pub mod shapes;
 
 use crate::annotation::{encode_nocs, Annotation, InstanceLabel, BACKGROUND};
 use crate::frame::{Frame, Intrinsics};
-use crate::math::{floor_i64, round_clamped, Vec3};
+use crate::math::{floor_i64, round_clamped, Mat3, Vec3};
 use crate::pose::Category;
 use raster::{surface_point, CameraTriangle, Raster, NO_TRIANGLE};
 use rng::{derive, mix64, GaussTable};
@@ -82,23 +82,81 @@ pub struct Simulator {
     cos_view: Vec<f32>,
     luminance: Vec<f32>,
     shadow: Vec<bool>,
+    rays: RayTable,
 }
 
-/// Smoothly interpolated lattice noise in [0, 1).
+/// Per-intrinsics constants of the pixel rays, computed once: the ray of
+/// pixel `(u, v)` is `(col[u], row[v], 1)` and `inv_norm` its inverse length.
+#[derive(Default)]
+struct RayTable {
+    intrinsics: Option<Intrinsics>,
+    col: Vec<f64>,
+    row: Vec<f64>,
+    inv_norm: Vec<f64>,
+}
+
+impl RayTable {
+    fn prepare(&mut self, k: &Intrinsics) {
+        if self.intrinsics.as_ref() == Some(k) {
+            return;
+        }
+        self.col = (0..k.width).map(|u| (u as f64 - k.cx) / k.fx).collect();
+        self.row = (0..k.height).map(|v| (v as f64 - k.cy) / k.fy).collect();
+        self.inv_norm = self
+            .row
+            .iter()
+            .flat_map(|&y| {
+                self.col
+                    .iter()
+                    .map(move |&x| 1.0 / Vec3::new(x, y, 1.0).norm())
+            })
+            .collect();
+        self.intrinsics = Some(*k);
+    }
+}
+
+/// Side of the square lattice of random values behind [`value_noise`].
+const LATTICE: usize = 256;
+
+/// The lattice: fixed random values in [0, 1), made once.
+fn lattice() -> &'static [f32] {
+    static VALUES: std::sync::OnceLock<Vec<f32>> = std::sync::OnceLock::new();
+    VALUES.get_or_init(|| {
+        let mut rng = rng::Rng::new(0x1A77_1CE5);
+        (0..LATTICE * LATTICE).map(|_| rng.unit() as f32).collect()
+    })
+}
+
+/// Smoothly interpolated lattice noise in [0, 1); `seed` shifts the
+/// lattice so different surfaces get different patterns.
 fn value_noise(x: f64, y: f64, seed: u64) -> f64 {
     let (fx, fy) = (floor_i64(x), floor_i64(y));
     let (tx, ty) = (x - fx as f64, y - fy as f64);
-    let (ix, iy) = (fx as u64, fy as u64);
-    let h = |a: u64, b: u64| {
-        let v = mix64(seed ^ a.wrapping_mul(0x9E37_79B9) ^ b.wrapping_mul(0x85EB_CA6B_0000_0001));
-        (v >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
-    };
+    let m = LATTICE as i64 - 1;
+    let (ix, iy) = (
+        fx.wrapping_add(seed as i64),
+        fy.wrapping_add((seed >> 16) as i64),
+    );
+    let values = lattice();
+    let h = |a: i64, b: i64| values[((b & m) * LATTICE as i64 + (a & m)) as usize] as f64;
     let s = |t: f64| t * t * (3.0 - 2.0 * t);
     let (sx, sy) = (s(tx), s(ty));
-    let top = h(ix, iy) + (h(ix.wrapping_add(1), iy) - h(ix, iy)) * sx;
-    let bottom = h(ix, iy.wrapping_add(1))
-        + (h(ix.wrapping_add(1), iy.wrapping_add(1)) - h(ix, iy.wrapping_add(1))) * sx;
+    let (a, b, c, d) = (h(ix, iy), h(ix + 1, iy), h(ix, iy + 1), h(ix + 1, iy + 1));
+    let top = a + (b - a) * sx;
+    let bottom = c + (d - c) * sx;
     top + (bottom - top) * sy
+}
+
+/// A sine-like wave of period 2π in [−1, 1] (two parabolic arcs, smooth
+/// at the zero crossings), for textures: far cheaper than `sin`.
+fn wave(x: f64) -> f64 {
+    let t = x * (1.0 / core::f64::consts::TAU);
+    let f = t - floor_i64(t) as f64;
+    if f < 0.5 {
+        16.0 * f * (0.5 - f)
+    } else {
+        -16.0 * (f - 0.5) * (1.0 - f)
+    }
 }
 
 fn lerp(a: Vec3, b: Vec3, t: f64) -> Vec3 {
@@ -123,9 +181,9 @@ fn luminance(c: Vec3) -> f64 {
 
 /// Background surface hit by a camera ray: (depth, camera-frame normal,
 /// albedo, specular).
-fn background(scene: &Scene, ray_cam: Vec3) -> (f64, Vec3, Vec3, f64) {
-    let r_t = scene.cam_rotation.transpose();
-    let dir = r_t * ray_cam;
+/// `cam_to_world` is the transpose of `scene.cam_rotation`.
+fn background(scene: &Scene, cam_to_world: &Mat3, ray_cam: Vec3) -> (f64, Vec3, Vec3, f64) {
+    let dir = *cam_to_world * ray_cam;
     let c = scene.cam_position;
     let table = &scene.table;
     if dir.y < 0.0 {
@@ -136,7 +194,7 @@ fn background(scene: &Scene, ray_cam: Vec3) -> (f64, Vec3, Vec3, f64) {
             let f = match table.texture {
                 TableTexture::Wood { freq, warp } => {
                     let n = value_noise(lx * 4.0, lz * 30.0, table.seed);
-                    0.5 + 0.5 * libm::sin(lz * freq + n * warp * 6.0)
+                    0.5 + 0.5 * wave(lz * freq + n * warp * 6.0)
                 }
                 TableTexture::Tiles { size, .. } => {
                     let (a, b) = (floor_i64(lx / size), floor_i64(lz / size));
@@ -145,7 +203,7 @@ fn background(scene: &Scene, ray_cam: Vec3) -> (f64, Vec3, Vec3, f64) {
                 }
                 TableTexture::Speckle { scale } => value_noise(lx * scale, lz * scale, table.seed),
                 TableTexture::Cloth { freq } => {
-                    let a = libm::sin(lx * freq) * libm::sin(lz * freq);
+                    let a = wave(lx * freq) * wave(lz * freq);
                     0.5 + 0.35 * a + 0.15 * value_noise(lx * 20.0, lz * 20.0, table.seed)
                 }
             };
@@ -204,6 +262,7 @@ impl Simulator {
             cos_view: Vec::new(),
             luminance: Vec::new(),
             shadow: Vec::new(),
+            rays: RayTable::default(),
         }
     }
 
@@ -274,13 +333,15 @@ impl Simulator {
         let mut bbox = vec![[u32::MAX, u32::MAX, 0u32, 0u32]; n_obj];
         let light = scene.light;
         let rgb_stream = derive(scene.seed, 0x0C01_0EE5);
+        self.rays.prepare(&k);
+        let cam_to_world = scene.cam_rotation.transpose();
         for y in 0..h {
             for x in 0..w {
                 let i = y * w + x;
-                let ray = Vec3::new((x as f64 - k.cx) / k.fx, (y as f64 - k.cy) / k.fy, 1.0);
+                let ray = Vec3::new(self.rays.col[x], self.rays.row[y], 1.0);
                 let (z, mut normal, albedo, specular, shininess) = match self.raster.triangle[i] {
                     NO_TRIANGLE => {
-                        let (z, n, a, s) = background(scene, ray);
+                        let (z, n, a, s) = background(scene, &cam_to_world, ray);
                         (z, n, a, s, 16)
                     }
                     t => {
@@ -314,7 +375,7 @@ impl Simulator {
                         (p.z, normal, albedo, mat.specular, mat.shininess as u32)
                     }
                 };
-                let view = (-ray).normalized();
+                let view = (-ray) * self.rays.inv_norm[i];
                 if normal.dot(view) < 0.0 {
                     normal = -normal;
                 }
@@ -388,6 +449,14 @@ mod tests {
             let b = value_noise(x + 1e-6, 0.5 * x, 9);
             assert!((0.0..1.0).contains(&a));
             assert!((a - b).abs() < 1e-4);
+        }
+    }
+
+    #[test]
+    fn wave_follows_sine_closely() {
+        for i in -200..200 {
+            let x = i as f64 * 0.05;
+            assert!((wave(x) - libm::sin(x)).abs() < 0.06, "{x}");
         }
     }
 

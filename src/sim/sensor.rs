@@ -70,9 +70,9 @@ pub struct SensorInput<'a> {
     pub luminance: &'a [f32],
 }
 
-/// Uniform in [0, 1) from 52 high bits.
-fn unit(bits: u64) -> f64 {
-    (bits >> 12) as f64 * (1.0 / (1u64 << 52) as f64)
+/// Uniform in [0, 1) from the 26 bits of `bits` starting at bit `shift`.
+fn unit26(bits: u64, shift: u32) -> f64 {
+    ((bits >> shift) & ((1 << 26) - 1)) as f64 * (1.0 / (1u64 << 26) as f64)
 }
 
 impl SensorModel {
@@ -114,8 +114,9 @@ impl SensorModel {
             for x in 0..w {
                 let i = y * w + x;
                 let z = input.depth_m[i] as f64;
+                // One hash a pixel: bits 0..12 pick the Gaussian sample,
+                // 12..38 and 38..64 are two independent uniforms.
                 let bits = mix64(stream ^ i as u64);
-                let bits2 = mix64(bits);
                 if !(z >= self.min_range_m && z <= self.max_range_m) || shadow[i] {
                     out[i] = 0;
                     continue;
@@ -133,7 +134,7 @@ impl SensorModel {
                 if y + 1 < h {
                     jump = jump.max((input.depth_m[i + w] as f64 - z).abs());
                 }
-                let u1 = unit(bits2);
+                let u1 = unit26(bits, 12);
                 let edge = jump > 0.01 + 0.03 * z;
                 let cos = input.cos_view[i] as f64;
                 let lum = input.luminance[i] as f64;
@@ -141,7 +142,7 @@ impl SensorModel {
                     || (cos < self.grazing_cos && u1 < self.grazing_hole_probability)
                     || (lum < self.dark_luminance
                         && u1 < self.dark_hole_probability * (1.0 - lum / self.dark_luminance))
-                    || unit(mix64(bits2)) < self.speckle_probability;
+                    || unit26(bits, 38) < self.speckle_probability;
                 if hole {
                     out[i] = 0;
                     continue;
