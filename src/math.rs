@@ -6,26 +6,30 @@
 
 use core::ops::{Add, Mul, Neg, Sub};
 
-/// `floor(x)` as an integer, for |x| < 2⁶². A cast and a compare: one
-/// instruction on every target, where `f64::floor` is a library call on
-/// baseline x86_64 (no SSE4.1) and needs std.
-pub fn floor_i64(x: f64) -> i64 {
-    let i = x as i64;
-    if (i as f64) > x {
-        i - 1
-    } else {
-        i
-    }
+/// 1.5 · 2⁵²: adding it to |x| < 2⁵¹ leaves `x` rounded to the nearest
+/// integer (ties to even) in the low mantissa bits.
+const ROUNDING_MAGIC: f64 = 6_755_399_441_055_744.0;
+
+/// `x` rounded to the nearest integer, ties to even, for |x| < 2⁵¹. Pure
+/// IEEE addition and bit moves: no library call and no saturating-cast
+/// checks, the same result on every target.
+pub fn round_i64(x: f64) -> i64 {
+    ((x + ROUNDING_MAGIC).to_bits() as i64).wrapping_sub(ROUNDING_MAGIC.to_bits() as i64)
 }
 
-/// `x` rounded half up and clamped to `0..=max` (`max` < 2³¹), as an
-/// integer; NaN gives 0. The hot-path replacement for `round().clamp()`:
-/// comparisons and a 32-bit truncating cast, no library call.
+/// `floor(x)` as an integer, for |x| < 2⁵¹ (see [`round_i64`]).
+pub fn floor_i64(x: f64) -> i64 {
+    let r = round_i64(x);
+    r - ((r as f64) > x) as i64
+}
+
+/// `x` clamped to `0..=max` (`max` < 2³¹) and rounded to the nearest
+/// integer, ties to even; NaN gives 0. The hot-path replacement for
+/// `round().clamp()`.
 pub fn round_clamped(x: f64, max: f64) -> u32 {
-    let y = x + 0.5;
-    let y = if y > 0.0 { y } else { 0.0 };
-    let y = if y < max + 0.25 { y } else { max };
-    y as i32 as u32
+    let y = if x > 0.0 { x } else { 0.0 };
+    let y = if y < max { y } else { max };
+    round_i64(y) as u32
 }
 
 /// A 3-vector.
@@ -227,14 +231,31 @@ mod tests {
 
     #[test]
     fn integer_rounding_helpers() {
-        for (x, f) in [(2.5, 2), (-2.5, -3), (-3.0, -3), (0.0, 0), (-0.1, -1)] {
+        for (x, f) in [
+            (2.5, 2),
+            (-2.5, -3),
+            (-3.0, -3),
+            (0.0, 0),
+            (-0.1, -1),
+            (7.9, 7),
+        ] {
             assert_eq!(floor_i64(x), f, "floor {x}");
         }
-        assert_eq!(round_clamped(2.5, 255.0), 3);
-        assert_eq!(round_clamped(2.49, 255.0), 2);
+        for (x, r) in [
+            (2.5, 2),
+            (3.5, 4),
+            (-2.5, -2),
+            (-2.6, -3),
+            (1e12 + 0.4, 1_000_000_000_000),
+        ] {
+            assert_eq!(round_i64(x), r, "round {x}");
+        }
+        assert_eq!(round_clamped(2.5, 255.0), 2);
+        assert_eq!(round_clamped(2.51, 255.0), 3);
         assert_eq!(round_clamped(-7.0, 255.0), 0);
         assert_eq!(round_clamped(300.0, 255.0), 255);
         assert_eq!(round_clamped(f64::NAN, 255.0), 0);
+        assert_eq!(round_clamped(70000.0, 65535.0), 65535);
     }
 
     #[test]

@@ -115,15 +115,21 @@ impl RayTable {
     }
 }
 
-/// Side of the square lattice of random values behind [`value_noise`].
+/// Side of the square lattice of random values behind [`value_noise`]
+/// (a power of two: indices are masked and shifted).
 const LATTICE: usize = 256;
 
-/// The lattice: fixed random values in [0, 1), made once.
-fn lattice() -> &'static [f32] {
-    static VALUES: std::sync::OnceLock<Vec<f32>> = std::sync::OnceLock::new();
+/// The lattice: fixed random values in [0, 1), made once. A fixed-size
+/// array, so masked indices need no bounds checks.
+fn lattice() -> &'static [f32; LATTICE * LATTICE] {
+    static VALUES: std::sync::OnceLock<Box<[f32; LATTICE * LATTICE]>> = std::sync::OnceLock::new();
     VALUES.get_or_init(|| {
         let mut rng = rng::Rng::new(0x1A77_1CE5);
-        (0..LATTICE * LATTICE).map(|_| rng.unit() as f32).collect()
+        let mut values = Box::new([0.0f32; LATTICE * LATTICE]);
+        for v in values.iter_mut() {
+            *v = rng.unit() as f32;
+        }
+        values
     })
 }
 
@@ -138,7 +144,7 @@ fn value_noise(x: f64, y: f64, seed: u64) -> f64 {
         fy.wrapping_add((seed >> 16) as i64),
     );
     let values = lattice();
-    let h = |a: i64, b: i64| values[((b & m) * LATTICE as i64 + (a & m)) as usize] as f64;
+    let h = |a: i64, b: i64| values[(((b & m) << 8) | (a & m)) as usize] as f64;
     let s = |t: f64| t * t * (3.0 - 2.0 * t);
     let (sx, sy) = (s(tx), s(ty));
     let (a, b, c, d) = (h(ix, iy), h(ix + 1, iy), h(ix, iy + 1), h(ix + 1, iy + 1));
@@ -336,10 +342,20 @@ impl Simulator {
         self.rays.prepare(&k);
         let cam_to_world = scene.cam_rotation.transpose();
         for y in 0..h {
-            for x in 0..w {
-                let i = y * w + x;
-                let ray = Vec3::new(self.rays.col[x], self.rays.row[y], 1.0);
-                let (z, mut normal, albedo, specular, shininess) = match self.raster.triangle[i] {
+            // Row slices: bounds are checked once a row, not per access.
+            let row = y * w;
+            let triangles_row = &self.raster.triangle[row..row + w];
+            let inv_norm_row = &self.rays.inv_norm[row..row + w];
+            let mask_row = &mut ann.mask[row..row + w];
+            let depth_row = &mut clean_depth_m[row..row + w];
+            let cos_row = &mut self.cos_view[row..row + w];
+            let lum_row = &mut self.luminance[row..row + w];
+            let rgb_px = frame.rgb[row * 3..(row + w) * 3].chunks_exact_mut(3);
+            let coord_px = ann.coord[row * 3..(row + w) * 3].chunks_exact_mut(3);
+            let ray_y = self.rays.row[y];
+            for (x, (rgb, coord)) in rgb_px.zip(coord_px).enumerate() {
+                let ray = Vec3::new(self.rays.col[x], ray_y, 1.0);
+                let (z, mut normal, albedo, specular, shininess) = match triangles_row[x] {
                     NO_TRIANGLE => {
                         let (z, n, a, s) = background(scene, &cam_to_world, ray);
                         (z, n, a, s, 16)
@@ -356,7 +372,7 @@ impl Simulator {
                             .normalized();
                         let mat = &obj.instance.materials[tri.part as usize];
                         let oi = tri.object as usize;
-                        ann.mask[i] = (oi + 1) as u8;
+                        mask_row[x] = (oi + 1) as u8;
                         visible[oi] += 1;
                         let b = &mut bbox[oi];
                         *b = [
@@ -366,7 +382,7 @@ impl Simulator {
                             b[3].max(y as u32),
                         ];
                         if let Some(c) = obj.instance.category {
-                            ann.coord[i * 3..i * 3 + 3].copy_from_slice(&encode_nocs(nocs));
+                            coord.copy_from_slice(&encode_nocs(nocs));
                             if c == Category::Mug && tri.part == MUG_HANDLE_PART {
                                 handle[oi] += 1;
                             }
@@ -375,11 +391,12 @@ impl Simulator {
                         (p.z, normal, albedo, mat.specular, mat.shininess as u32)
                     }
                 };
-                let view = (-ray) * self.rays.inv_norm[i];
-                if normal.dot(view) < 0.0 {
+                let view = (-ray) * inv_norm_row[x];
+                let mut cos = normal.dot(view);
+                if cos < 0.0 {
                     normal = -normal;
+                    cos = -cos;
                 }
-                let cos = normal.dot(view);
                 let diffuse = normal.dot(light.direction).max(0.0);
                 let half = (light.direction + view).normalized();
                 let spec = if diffuse > 0.0 {
@@ -388,14 +405,14 @@ impl Simulator {
                     0.0
                 };
                 let lit = albedo.mul_elem(light.tint) * (light.ambient + light.intensity * diffuse);
-                let bits = mix64(rgb_stream ^ i as u64);
-                for (ch, v) in [lit.x, lit.y, lit.z].into_iter().enumerate() {
+                let bits = mix64(rgb_stream ^ (row + x) as u64);
+                for (ch, (v, out)) in [lit.x, lit.y, lit.z].into_iter().zip(rgb).enumerate() {
                     let noise = self.config.rgb_noise * self.gauss.sample(bits >> (ch * 13)) as f64;
-                    frame.rgb[i * 3 + ch] = round_clamped((v + spec) * 255.0 + noise, 255.0) as u8;
+                    *out = round_clamped((v + spec) * 255.0 + noise, 255.0) as u8;
                 }
-                clean_depth_m[i] = z as f32;
-                self.cos_view[i] = cos as f32;
-                self.luminance[i] = luminance(albedo) as f32;
+                depth_row[x] = z as f32;
+                cos_row[x] = cos as f32;
+                lum_row[x] = luminance(albedo) as f32;
             }
         }
 

@@ -88,10 +88,28 @@ impl Raster {
         let e0 = edge(s[1], s[2]);
         let e1 = edge(s[2], s[0]);
         let e2 = edge(s[0], s[1]);
+        let edges = [e0, e1, e2];
         for y in y0..=y1 {
             let fy = y as f64;
+            // The span of x where every edge function can be >= 0, widened
+            // by a pixel against rounding; the exact test below decides.
+            let (mut lo, mut hi) = (x0 as f64, x1 as f64);
+            for &(a, b, c) in &edges {
+                let rest = b * fy + c;
+                if a > 0.0 {
+                    lo = lo.max(-rest / a - 1.0);
+                } else if a < 0.0 {
+                    hi = hi.min(-rest / a + 1.0);
+                } else if rest < 0.0 {
+                    hi = lo - 1.0;
+                }
+            }
+            if lo > hi {
+                continue;
+            }
+            let (xa, xb) = (lo.ceil() as usize, (hi.floor() as usize).min(x1));
             let row = y * self.width;
-            for x in x0..=x1 {
+            for x in xa.max(x0)..=xb {
                 let fx = x as f64;
                 let w0 = e0.0 * fx + e0.1 * fy + e0.2;
                 let w1 = e1.0 * fx + e1.1 * fy + e1.2;

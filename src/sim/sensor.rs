@@ -110,46 +110,48 @@ impl SensorModel {
             }
         }
         let stream = mix64(seed ^ 0xDE97_4000);
+        let d = input.depth_m;
         for y in 0..h {
+            // Row slices (bounds checked once a row); a missing neighbour
+            // row at the border is the row itself, which never differs.
+            let row = y * w;
+            let up = if y > 0 { row - w } else { row };
+            let down = if y + 1 < h { row + w } else { row };
+            let (here, above, below) = (&d[row..row + w], &d[up..up + w], &d[down..down + w]);
+            let cos_row = &input.cos_view[row..row + w];
+            let lum_row = &input.luminance[row..row + w];
+            let shadow_row = &shadow[row..row + w];
+            let out_row = &mut out[row..row + w];
             for x in 0..w {
-                let i = y * w + x;
-                let z = input.depth_m[i] as f64;
-                // One hash a pixel: bits 0..12 pick the Gaussian sample,
-                // 12..38 and 38..64 are two independent uniforms.
-                let bits = mix64(stream ^ i as u64);
-                if !(z >= self.min_range_m && z <= self.max_range_m) || shadow[i] {
-                    out[i] = 0;
+                let z = here[x] as f64;
+                if !(z >= self.min_range_m && z <= self.max_range_m) || shadow_row[x] {
+                    out_row[x] = 0;
                     continue;
                 }
-                let mut jump: f64 = 0.0;
-                if x > 0 {
-                    jump = jump.max((input.depth_m[i - 1] as f64 - z).abs());
-                }
-                if x + 1 < w {
-                    jump = jump.max((input.depth_m[i + 1] as f64 - z).abs());
-                }
-                if y > 0 {
-                    jump = jump.max((input.depth_m[i - w] as f64 - z).abs());
-                }
-                if y + 1 < h {
-                    jump = jump.max((input.depth_m[i + w] as f64 - z).abs());
-                }
+                // One hash a pixel: bits 0..12 pick the Gaussian sample,
+                // 12..38 and 38..64 are two independent uniforms.
+                let bits = mix64(stream ^ (row + x) as u64);
+                let threshold = 0.01 + 0.03 * z;
+                let jumps = |n: f32| (n as f64 - z).abs() > threshold;
+                let edge = jumps(here[x.saturating_sub(1)])
+                    || jumps(here[(x + 1).min(w - 1)])
+                    || jumps(above[x])
+                    || jumps(below[x]);
                 let u1 = unit26(bits, 12);
-                let edge = jump > 0.01 + 0.03 * z;
-                let cos = input.cos_view[i] as f64;
-                let lum = input.luminance[i] as f64;
+                let cos = cos_row[x] as f64;
+                let lum = lum_row[x] as f64;
                 let hole = (edge && u1 < self.edge_hole_probability)
                     || (cos < self.grazing_cos && u1 < self.grazing_hole_probability)
                     || (lum < self.dark_luminance
                         && u1 < self.dark_hole_probability * (1.0 - lum / self.dark_luminance))
                     || unit26(bits, 38) < self.speckle_probability;
                 if hole {
-                    out[i] = 0;
+                    out_row[x] = 0;
                     continue;
                 }
                 let sigma = self.noise_base_m + self.noise_quadratic * z * z;
                 let noisy = z + sigma * gauss.sample(bits) as f64;
-                out[i] = round_clamped(noisy * 1000.0, 65535.0).max(1) as u16;
+                out_row[x] = round_clamped(noisy * 1000.0, 65535.0).max(1) as u16;
             }
         }
     }
