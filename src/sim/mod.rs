@@ -197,30 +197,32 @@ fn background(scene: &Scene, cam_to_world: &Mat3, ray_cam: Vec3) -> (f64, Vec3, 
         let p = c + dir * t;
         let (lx, lz) = (p.x - table.centre.x, p.z - table.centre.z);
         if lx.abs() <= table.half_x && lz.abs() <= table.half_z {
-            let f = match table.texture {
+            let mix = |f: f64| lerp(table.color_a, table.color_b, f);
+            let albedo = match table.texture {
                 TableTexture::Wood { freq, warp } => {
                     let n = value_noise(lx * 4.0, lz * 30.0, table.seed);
-                    0.5 + 0.5 * wave(lz * freq + n * warp * 6.0)
+                    mix(0.5 + 0.5 * wave(lz * freq + n * warp * 6.0))
                 }
-                TableTexture::Tiles { size, .. } => {
+                TableTexture::Tiles { size, grout } => {
                     let (a, b) = (floor_i64(lx / size), floor_i64(lz / size));
-                    let parity = (a + b).rem_euclid(2) as f64;
-                    0.15 + 0.7 * parity + 0.15 * value_noise(lx * 80.0, lz * 80.0, table.seed)
+                    // Position inside the tile, for the grout lines.
+                    let (mx, mz) = (lx - a as f64 * size, lz - b as f64 * size);
+                    if mx < 0.06 * size || mz < 0.06 * size {
+                        grout
+                    } else {
+                        let parity = (a + b).rem_euclid(2) as f64;
+                        let n = value_noise(lx * 80.0, lz * 80.0, table.seed);
+                        mix(0.15 + 0.7 * parity + 0.15 * n)
+                    }
                 }
-                TableTexture::Speckle { scale } => value_noise(lx * scale, lz * scale, table.seed),
+                TableTexture::Speckle { scale } => {
+                    mix(value_noise(lx * scale, lz * scale, table.seed))
+                }
                 TableTexture::Cloth { freq } => {
                     let a = wave(lx * freq) * wave(lz * freq);
-                    0.5 + 0.35 * a + 0.15 * value_noise(lx * 20.0, lz * 20.0, table.seed)
+                    mix(0.5 + 0.35 * a + 0.15 * value_noise(lx * 20.0, lz * 20.0, table.seed))
                 }
             };
-            let mut albedo = lerp(table.color_a, table.color_b, f);
-            if let TableTexture::Tiles { size, grout } = table.texture {
-                let g = 0.06 * size;
-                let (mx, mz) = (lx.rem_euclid(size), lz.rem_euclid(size));
-                if mx < g || mz < g {
-                    albedo = grout;
-                }
-            }
             let normal = scene.cam_rotation.col(1);
             return (t, normal, albedo, 0.15);
         }
@@ -398,8 +400,8 @@ impl Simulator {
                     cos = -cos;
                 }
                 let diffuse = normal.dot(light.direction).max(0.0);
-                let half = (light.direction + view).normalized();
                 let spec = if diffuse > 0.0 {
+                    let half = (light.direction + view).normalized();
                     specular * light.intensity * pow_int(normal.dot(half).max(0.0), shininess)
                 } else {
                     0.0
