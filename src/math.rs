@@ -93,10 +93,6 @@ impl Vec3 {
     pub fn max_elem(self, o: Vec3) -> Vec3 {
         Vec3::new(self.x.max(o.x), self.y.max(o.y), self.z.max(o.z))
     }
-
-    pub fn is_finite(self) -> bool {
-        self.x.is_finite() && self.y.is_finite() && self.z.is_finite()
-    }
 }
 
 impl Add for Vec3 {
@@ -198,10 +194,6 @@ impl Mat3 {
             }
         }
         worst
-    }
-
-    pub fn is_finite(&self) -> bool {
-        self.m.iter().flatten().all(|v| v.is_finite())
     }
 }
 

@@ -100,13 +100,6 @@ impl RecordingError {
             what: what.into(),
         }
     }
-
-    /// The file the error is about.
-    pub fn path(&self) -> &Path {
-        match self {
-            RecordingError::Io { path, .. } | RecordingError::Format { path, .. } => path,
-        }
-    }
 }
 
 /// The file of `kind` (`color`, `depth`, ...) for frame `index`.

@@ -41,15 +41,6 @@ impl RecordingWriter {
         })
     }
 
-    pub fn dir(&self) -> &Path {
-        &self.dir
-    }
-
-    /// Frames written so far.
-    pub fn frames(&self) -> u32 {
-        self.info.frames
-    }
-
     /// Appends a frame; the annotation's files are written when it is known.
     pub fn write(&mut self, frame: &Frame, annotation: &Annotation) -> Result<(), RecordingError> {
         let k = self.info.intrinsics;
