@@ -13,10 +13,15 @@
 //! - [`camera`]: the [`Source`](camera::Source) trait and its sources
 //!   (simulator, replay of a recording).
 //! - [`inspect`]: recording summaries and overlay pictures for people.
+//! - [`protocol`]: the serial pose stream's wire format, encoder and
+//!   streaming decoder (no_std, no allocation; docs/PROTOCOL.md).
+//! - [`sink`]: pose outputs; [`PoseStream`](sink::PoseStream) frames a
+//!   frame's poses for the wire.
 #![cfg_attr(not(feature = "std"), no_std)]
 
 pub mod math;
 pub mod pose;
+pub mod protocol;
 
 #[cfg(feature = "std")]
 pub mod annotation;
@@ -30,3 +35,5 @@ pub mod inspect;
 pub mod recording;
 #[cfg(feature = "std")]
 pub mod sim;
+#[cfg(feature = "std")]
+pub mod sink;

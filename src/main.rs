@@ -1,6 +1,7 @@
 //! `istnet`: the command-line front end. Thin: parses arguments, calls the
 //! library, reports errors with context.
 
+use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
@@ -9,13 +10,15 @@ use clap::{Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use istnet_edge::annotation::Annotation;
-use istnet_edge::camera::{Rate, SimSource, Source};
+use istnet_edge::camera::{Rate, ReplayRate, ReplaySource, SimSource, Source};
 use istnet_edge::frame::{Frame, Intrinsics};
 use istnet_edge::inspect;
+use istnet_edge::protocol::flags;
 use istnet_edge::recording::{Provenance, RecordingWriter};
 use istnet_edge::sim::sensor::SensorModel;
 use istnet_edge::sim::shapes::Split;
 use istnet_edge::sim::{SimConfig, GENERATOR_VERSION};
+use istnet_edge::sink::{Counters, PoseStream, ReportedPose};
 
 #[derive(Parser)]
 #[command(
@@ -66,6 +69,23 @@ enum Command {
         /// Simulate IR-projector shadows (emitter 5 cm to the right).
         #[arg(long)]
         ir_shadow: bool,
+    },
+    /// Stream a recording's ground-truth poses in the serial protocol
+    /// (docs/PROTOCOL.md): a known stream for bringing up a controller
+    /// without a camera.
+    ReplayPoses {
+        /// `replay:DIR`, a recording with labels.
+        #[arg(long)]
+        source: String,
+        /// `file:PATH` (a file, FIFO or tty device) or `-` for stdout.
+        #[arg(long, default_value = "-")]
+        output: String,
+        /// Send at the recording's frame rate instead of as fast as possible.
+        #[arg(long)]
+        realtime: bool,
+        /// Start over at the end, forever.
+        #[arg(long = "loop")]
+        looping: bool,
     },
     /// Summarise a recording (frames, instances per category, depth
     /// validity) and write an overlay PNG of one frame: masks tinted by
@@ -155,6 +175,55 @@ fn run_sim(
     Ok(())
 }
 
+fn run_replay_poses(source: &str, output: &str, realtime: bool, looping: bool) -> Result<()> {
+    let Some(dir) = source.strip_prefix("replay:") else {
+        bail!("--source {source}: expected replay:DIR");
+    };
+    let rate = if realtime {
+        ReplayRate::Recorded
+    } else {
+        ReplayRate::Unlimited
+    };
+    let mut src = ReplaySource::open(Path::new(dir), rate, looping)?;
+    let mut out: Box<dyn Write> = match output {
+        "-" => Box::new(std::io::stdout().lock()),
+        o => match o.strip_prefix("file:") {
+            Some(path) => {
+                Box::new(std::fs::File::create(path).with_context(|| format!("--output {o}"))?)
+            }
+            None => bail!("--output {o}: expected file:PATH or -"),
+        },
+    };
+    let mut frame = Frame::new(src.intrinsics());
+    let mut ann = Annotation::default();
+    let mut stream = PoseStream::new();
+    let mut poses = Vec::new();
+    let mut counters = Counters::default();
+    while src.next_frame(&mut frame, &mut ann)? {
+        poses.clear();
+        poses.extend(ann.instances.iter().filter_map(|label| {
+            let pose = label.pose()?;
+            let symmetric = if label.is_symmetric() {
+                flags::SYMMETRIC
+            } else {
+                0
+            };
+            Some(ReportedPose {
+                object_id: label.id as u16,
+                pose,
+                confidence: 1.0,
+                flags: flags::GROUND_TRUTH | symmetric,
+            })
+        }));
+        counters.frames += 1;
+        let bytes = stream.frame(frame.sequence, frame.timestamp_us, &poses, &counters);
+        out.write_all(bytes)
+            .and_then(|()| out.flush())
+            .with_context(|| format!("writing to {output}"))?;
+    }
+    Ok(())
+}
+
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Sim {
@@ -174,6 +243,12 @@ fn run(cli: Cli) -> Result<()> {
             frame_rate,
             ir_shadow,
         ),
+        Command::ReplayPoses {
+            source,
+            output,
+            realtime,
+            looping,
+        } => run_replay_poses(&source, &output, realtime, looping),
         Command::Inspect {
             dir,
             frame,

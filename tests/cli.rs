@@ -102,3 +102,65 @@ fn help_explains_each_command() {
     assert!(ok);
     assert!(stdout.contains("--split") && stdout.contains("--intrinsics"));
 }
+
+#[test]
+fn replay_poses_streams_every_ground_truth_pose_in_order() {
+    use istnet_edge::annotation::Annotation;
+    use istnet_edge::frame::Frame;
+    use istnet_edge::protocol::{flags, Decoder, Message};
+    use istnet_edge::recording::Recording;
+
+    let fixture = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/sim_test_8");
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join("stream.bin");
+    let output = format!("file:{}", path.to_str().expect("utf-8"));
+    let source = format!("replay:{fixture}");
+    let (ok, _, stderr) = istnet(&["replay-poses", "--source", &source, "--output", &output]);
+    assert!(ok, "{stderr}");
+    let bytes = std::fs::read(&path).expect("stream written");
+    let mut decoder = Decoder::new();
+    let messages: Vec<Message> = bytes
+        .iter()
+        .filter_map(|&b| decoder.push(b))
+        .map(|r| r.expect("no bad frames"))
+        .collect();
+
+    // Expected: for each frame its labelled category objects, then the end.
+    let mut rec = Recording::open(std::path::Path::new(fixture)).expect("fixture");
+    let (mut f, mut a) = (Frame::new(rec.info.intrinsics), Annotation::default());
+    let mut it = messages
+        .iter()
+        .filter(|m| !matches!(m, Message::Status(..)));
+    for i in 0..rec.len() {
+        rec.read_frame(i, &mut f, &mut a).expect("read");
+        let labels: Vec<_> = a
+            .instances
+            .iter()
+            .filter(|l| l.category.is_some())
+            .collect();
+        for label in &labels {
+            let Some(Message::Pose(h, p)) = it.next() else {
+                panic!("frame {i}: expected a pose for instance {}", label.id)
+            };
+            assert_eq!(h.timestamp_us, f.timestamp_us);
+            assert_eq!(p.object_id, label.id as u16);
+            assert_ne!(p.flags & flags::GROUND_TRUTH, 0);
+            assert_eq!(p.flags & flags::SYMMETRIC != 0, label.is_symmetric());
+            let got = p.to_pose().expect("category");
+            let want = label.pose().expect("pose");
+            assert_eq!(got.category, want.category);
+            // Stated quantisation: 0.5 µm, 0.05 mm per axis; rotation 0.01°.
+            assert!((got.translation - want.translation).norm() < 1e-6);
+            assert!((got.size - want.size).norm() < 1e-4);
+            let d = got.rotation.transpose() * want.rotation;
+            let cos = ((d.m[0][0] + d.m[1][1] + d.m[2][2] - 1.0) / 2.0).clamp(-1.0, 1.0);
+            assert!(cos.acos().to_degrees() < 0.01);
+        }
+        let Some(Message::EndOfFrame(_, e)) = it.next() else {
+            panic!("frame {i}: expected its end of frame")
+        };
+        assert_eq!((e.frame_sequence, e.objects as usize), (i, labels.len()));
+    }
+    assert!(it.next().is_none());
+    assert!(messages.iter().any(|m| matches!(m, Message::Status(..))));
+}
