@@ -1,7 +1,7 @@
 //! `istnet`: the command-line front end. Thin: parses arguments, calls the
 //! library, reports errors with context.
 
-use std::io::Write;
+use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
@@ -13,11 +13,15 @@ use istnet_edge::annotation::Annotation;
 use istnet_edge::camera::{Rate, ReplayRate, ReplaySource, SimSource, Source};
 use istnet_edge::frame::{Frame, Intrinsics};
 use istnet_edge::inspect;
-use istnet_edge::protocol::flags;
+use istnet_edge::pose::Category;
+use istnet_edge::protocol::{
+    flags, Decoder, Message, QUATERNION_SCALE, SIZE_UNIT_M, TRANSLATION_UNIT_M,
+};
 use istnet_edge::recording::{Provenance, RecordingWriter};
 use istnet_edge::sim::sensor::SensorModel;
 use istnet_edge::sim::shapes::Split;
 use istnet_edge::sim::{SimConfig, GENERATOR_VERSION};
+use istnet_edge::sink::serial::{SerialConfig, SerialSink};
 use istnet_edge::sink::{Counters, PoseStream, ReportedPose};
 
 #[derive(Parser)]
@@ -77,7 +81,8 @@ enum Command {
         /// `replay:DIR`, a recording with labels.
         #[arg(long)]
         source: String,
-        /// `file:PATH` (a file, FIFO or tty device) or `-` for stdout.
+        /// `serial:PORT[@BAUD]` (default 921600 baud, 8N1), `file:PATH`, or
+        /// `-` for stdout.
         #[arg(long, default_value = "-")]
         output: String,
         /// Send at the recording's frame rate instead of as fast as possible.
@@ -86,6 +91,13 @@ enum Command {
         /// Start over at the end, forever.
         #[arg(long = "loop")]
         looping: bool,
+    },
+    /// Decode a pose stream from a serial port (or a captured file) and
+    /// print one JSON line per message, for bringing up a controller.
+    Listen {
+        /// `PORT[@BAUD]` (default 921600), e.g. /dev/ttyUSB0@115200, or a
+        /// file holding a captured stream.
+        port: String,
     },
     /// Summarise a recording (frames, instances per category, depth
     /// validity) and write an overlay PNG of one frame: masks tinted by
@@ -185,15 +197,7 @@ fn run_replay_poses(source: &str, output: &str, realtime: bool, looping: bool) -
         ReplayRate::Unlimited
     };
     let mut src = ReplaySource::open(Path::new(dir), rate, looping)?;
-    let mut out: Box<dyn Write> = match output {
-        "-" => Box::new(std::io::stdout().lock()),
-        o => match o.strip_prefix("file:") {
-            Some(path) => {
-                Box::new(std::fs::File::create(path).with_context(|| format!("--output {o}"))?)
-            }
-            None => bail!("--output {o}: expected file:PATH or -"),
-        },
-    };
+    let mut out = PoseOutput::open(output)?;
     let mut frame = Frame::new(src.intrinsics());
     let mut ann = Annotation::default();
     let mut stream = PoseStream::new();
@@ -216,11 +220,128 @@ fn run_replay_poses(source: &str, output: &str, realtime: bool, looping: bool) -
             })
         }));
         counters.frames += 1;
+        if let PoseOutput::Serial(sink) = &out {
+            counters.dropped_messages = sink.stats().dropped() as u32;
+        }
         let bytes = stream.frame(frame.sequence, frame.timestamp_us, &poses, &counters);
-        out.write_all(bytes)
-            .and_then(|()| out.flush())
+        out.send(bytes)
             .with_context(|| format!("writing to {output}"))?;
     }
+    if let PoseOutput::Serial(sink) = out {
+        let s = sink.close();
+        eprintln!(
+            "{output}: {} frames written, {} replaced (latest wins), {} lost, {} reconnects",
+            s.written, s.replaced, s.lost, s.reconnects
+        );
+    }
+    Ok(())
+}
+
+/// Where `replay-poses` sends its bytes.
+enum PoseOutput {
+    Serial(SerialSink),
+    Writer(Box<dyn Write>),
+}
+
+impl PoseOutput {
+    fn open(spec: &str) -> Result<PoseOutput> {
+        if spec == "-" {
+            return Ok(PoseOutput::Writer(Box::new(std::io::stdout().lock())));
+        }
+        if let Some(path) = spec.strip_prefix("file:") {
+            let f = std::fs::File::create(path).with_context(|| format!("--output {spec}"))?;
+            return Ok(PoseOutput::Writer(Box::new(f)));
+        }
+        if spec.starts_with("serial:") {
+            let config = SerialConfig::parse(spec).map_err(anyhow::Error::msg)?;
+            return Ok(PoseOutput::Serial(SerialSink::start(config)));
+        }
+        bail!("--output {spec}: expected serial:PORT[@BAUD], file:PATH or -")
+    }
+
+    fn send(&mut self, bytes: &[u8]) -> std::io::Result<()> {
+        match self {
+            PoseOutput::Serial(sink) => {
+                sink.send(bytes);
+                Ok(())
+            }
+            PoseOutput::Writer(w) => w.write_all(bytes).and_then(|()| w.flush()),
+        }
+    }
+}
+
+fn message_json(m: &Message) -> serde_json::Value {
+    use serde_json::json;
+    match m {
+        Message::Pose(h, p) => json!({
+            "type": "pose", "sequence": h.sequence, "timestamp_us": h.timestamp_us,
+            "object_id": p.object_id,
+            "category": Category::from_index(p.category as usize).map(Category::name),
+            "flags": p.flags,
+            "quaternion_wxyz": p.quaternion.map(|v| v as f64 / QUATERNION_SCALE),
+            "translation_m": p.translation_um.map(|v| v as f64 * TRANSLATION_UNIT_M),
+            "size_m": p.size_100um.map(|v| v as f64 * SIZE_UNIT_M),
+            "confidence": p.confidence(),
+        }),
+        Message::EndOfFrame(h, e) => json!({
+            "type": "end_of_frame", "sequence": h.sequence, "timestamp_us": h.timestamp_us,
+            "frame_sequence": e.frame_sequence, "objects": e.objects,
+        }),
+        Message::Status(h, s) => json!({
+            "type": "status", "sequence": h.sequence, "timestamp_us": h.timestamp_us,
+            "uptime_ms": s.uptime_ms, "frames": s.frames, "dropped_frames": s.dropped_frames,
+            "dropped_messages": s.dropped_messages, "errors": s.errors,
+        }),
+        Message::Unknown {
+            header,
+            type_byte,
+            body_len,
+        } => json!({
+            "type": "unknown", "type_byte": type_byte, "body_len": body_len,
+            "sequence": header.sequence, "timestamp_us": header.timestamp_us,
+        }),
+    }
+}
+
+fn run_listen(port: &str) -> Result<()> {
+    let mut input: Box<dyn Read> = if Path::new(port).is_file() {
+        Box::new(std::fs::File::open(port).with_context(|| format!("opening {port}"))?)
+    } else {
+        let c = SerialConfig::parse(port).map_err(anyhow::Error::msg)?;
+        let p = serialport::new(&c.path, c.baud_rate)
+            .timeout(std::time::Duration::from_secs(3600))
+            .open()
+            .with_context(|| format!("opening serial port {}", c.path))?;
+        Box::new(p)
+    };
+    let mut decoder = Decoder::new();
+    let mut buf = [0u8; 4096];
+    let (mut good, mut bad) = (0u64, 0u64);
+    let stdout = std::io::stdout();
+    let mut out = stdout.lock();
+    loop {
+        let n = match input.read(&mut buf) {
+            Ok(0) => break,
+            Ok(n) => n,
+            Err(e) if e.kind() == std::io::ErrorKind::TimedOut => continue,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+            Err(e) => return Err(e).with_context(|| format!("reading {port}")),
+        };
+        for &b in &buf[..n] {
+            match decoder.push(b) {
+                Some(Ok(m)) => {
+                    good += 1;
+                    writeln!(out, "{}", message_json(&m)).context("writing to stdout")?;
+                }
+                Some(Err(e)) => {
+                    bad += 1;
+                    eprintln!("{port}: dropped a frame: {e:?}");
+                }
+                None => {}
+            }
+        }
+    }
+    eprintln!("{port}: {good} messages, {bad} bad frames");
     Ok(())
 }
 
@@ -249,6 +370,7 @@ fn run(cli: Cli) -> Result<()> {
             realtime,
             looping,
         } => run_replay_poses(&source, &output, realtime, looping),
+        Command::Listen { port } => run_listen(&port),
         Command::Inspect {
             dir,
             frame,

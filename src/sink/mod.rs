@@ -3,6 +3,8 @@
 //! heartbeat at least once a second), reusing one byte buffer; sinks write
 //! those bytes somewhere.
 
+pub mod serial;
+
 use crate::pose::Pose;
 use crate::protocol::{self, EndOfFrame, Header, Message, PoseMessage, Status, MAX_FRAME};
 
