@@ -1,24 +1,10 @@
 //! The `istnet` binary end to end: `sim` writes a recording that `inspect`
 //! summarises and draws; bad arguments give a named error and exit 1.
-//!
-//! For a cross build, `ISTNET_CLI_RUNNER` (set by cross/build.sh) holds the
-//! qemu command line that runs the foreign binary.
 
-use std::process::Command;
+mod common;
 
 fn istnet(args: &[&str]) -> (bool, String, String) {
-    let bin = env!("CARGO_BIN_EXE_istnet");
-    let runner = std::env::var("ISTNET_CLI_RUNNER").unwrap_or_default();
-    let mut words = runner.split_whitespace();
-    let mut cmd = match words.next() {
-        Some(program) => {
-            let mut c = Command::new(program);
-            c.args(words).arg(bin);
-            c
-        }
-        None => Command::new(bin),
-    };
-    let out = cmd.args(args).output().expect("run istnet");
+    let out = common::istnet().args(args).output().expect("run istnet");
     (
         out.status.success(),
         String::from_utf8_lossy(&out.stdout).into_owned(),

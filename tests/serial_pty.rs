@@ -1,6 +1,8 @@
 //! The serial sink on real pseudo-terminal pairs: the sink opens the slave
 //! end as its serial port, the test reads the master end.
 
+mod common;
+
 use std::fs::File;
 use std::io::Read;
 use std::os::fd::{FromRawFd, OwnedFd};
@@ -297,26 +299,12 @@ fn a_slow_reader_never_stalls_the_sender_and_drops_are_counted() {
     );
 }
 
-fn istnet() -> std::process::Command {
-    let bin = env!("CARGO_BIN_EXE_istnet");
-    let runner = std::env::var("ISTNET_CLI_RUNNER").unwrap_or_default();
-    let mut words = runner.split_whitespace();
-    match words.next() {
-        Some(program) => {
-            let mut c = std::process::Command::new(program);
-            c.args(words).arg(bin);
-            c
-        }
-        None => std::process::Command::new(bin),
-    }
-}
-
 #[test]
 fn replay_poses_streams_a_recording_over_a_serial_port() {
     let pty = open_pty();
     let rx = reader(pty.master);
     let fixture = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/sim_test_8");
-    let out = istnet()
+    let out = common::istnet()
         .args(["replay-poses", "--realtime", "--source"])
         .arg(format!("replay:{fixture}"))
         .arg("--output")
@@ -341,7 +329,7 @@ fn replay_poses_streams_a_recording_over_a_serial_port() {
 fn listen_prints_one_json_line_per_message() {
     use std::io::{BufRead, BufReader, Write};
     let mut pty = open_pty();
-    let mut child = istnet()
+    let mut child = common::istnet()
         .arg("listen")
         .arg(format!("{}@115200", pty.slave_path.display()))
         .stdout(std::process::Stdio::piped())

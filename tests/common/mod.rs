@@ -1,0 +1,20 @@
+//! Helpers shared by the integration tests.
+
+use std::process::Command;
+
+/// A command that runs the `istnet` binary of this build. For a cross
+/// build, `ISTNET_CLI_RUNNER` (set by cross/build.sh) holds the qemu
+/// command line that runs the foreign binary.
+pub fn istnet() -> Command {
+    let bin = env!("CARGO_BIN_EXE_istnet");
+    let runner = std::env::var("ISTNET_CLI_RUNNER").unwrap_or_default();
+    let mut words = runner.split_whitespace();
+    match words.next() {
+        Some(program) => {
+            let mut c = Command::new(program);
+            c.args(words).arg(bin);
+            c
+        }
+        None => Command::new(bin),
+    }
+}
