@@ -81,8 +81,8 @@ enum Command {
         /// `replay:DIR`, a recording with labels.
         #[arg(long)]
         source: String,
-        /// `serial:PORT[@BAUD]` (default 921600 baud, 8N1), `file:PATH`, or
-        /// `-` for stdout.
+        /// `serial:PORT[@BAUD][,even|odd][,rtscts|xonxoff]` (default 921600
+        /// baud, 8N1, no flow control), `file:PATH`, or `-` for stdout.
         #[arg(long, default_value = "-")]
         output: String,
         /// Send at the recording's frame rate instead of as fast as possible.
@@ -95,8 +95,8 @@ enum Command {
     /// Decode a pose stream from a serial port (or a captured file) and
     /// print one JSON line per message, for bringing up a controller.
     Listen {
-        /// `PORT[@BAUD]` (default 921600), e.g. /dev/ttyUSB0@115200, or a
-        /// file holding a captured stream.
+        /// `PORT[@BAUD][,even|odd][,rtscts|xonxoff]` (default 921600 8N1),
+        /// e.g. /dev/ttyUSB0@115200, or a file holding a captured stream.
         port: String,
     },
     /// Summarise a recording (frames, instances per category, depth
@@ -309,6 +309,8 @@ fn run_listen(port: &str) -> Result<()> {
     } else {
         let c = SerialConfig::parse(port).map_err(anyhow::Error::msg)?;
         let p = serialport::new(&c.path, c.baud_rate)
+            .parity(c.parity)
+            .flow_control(c.flow_control)
             .timeout(std::time::Duration::from_secs(3600))
             .open()
             .with_context(|| format!("opening serial port {}", c.path))?;

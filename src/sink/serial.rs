@@ -41,10 +41,14 @@ impl SerialConfig {
         }
     }
 
-    /// Parses `serial:PATH[@BAUD]` (the `serial:` prefix is optional).
+    /// Parses `serial:PATH[@BAUD][,OPTION...]` (the `serial:` prefix is
+    /// optional); options: `none`, `even`, `odd` (parity), `rtscts` or
+    /// `xonxoff` (flow control).
     pub fn parse(spec: &str) -> Result<SerialConfig, String> {
         let s = spec.strip_prefix("serial:").unwrap_or(spec);
-        let (path, baud) = match s.rsplit_once('@') {
+        let mut parts = s.split(',');
+        let port = parts.next().unwrap_or_default();
+        let (path, baud) = match port.rsplit_once('@') {
             Some((p, b)) => {
                 let baud =
                     b.parse::<u32>().ok().filter(|&b| b > 0).ok_or_else(|| {
@@ -52,12 +56,27 @@ impl SerialConfig {
                     })?;
                 (p, baud)
             }
-            None => (s, Self::DEFAULT_BAUD),
+            None => (port, Self::DEFAULT_BAUD),
         };
         if path.is_empty() {
             return Err(format!("{spec}: no port path"));
         }
-        Ok(SerialConfig::new(path, baud))
+        let mut config = SerialConfig::new(path, baud);
+        for option in parts {
+            match option {
+                "none" => config.parity = serialport::Parity::None,
+                "even" => config.parity = serialport::Parity::Even,
+                "odd" => config.parity = serialport::Parity::Odd,
+                "rtscts" => config.flow_control = serialport::FlowControl::Hardware,
+                "xonxoff" => config.flow_control = serialport::FlowControl::Software,
+                other => {
+                    return Err(format!(
+                        "{spec}: unknown option `{other}` (none, even, odd, rtscts, xonxoff)"
+                    ))
+                }
+            }
+        }
+        Ok(config)
     }
 }
 
@@ -263,6 +282,11 @@ mod tests {
         let e = SerialConfig::parse("serial:/dev/ttyS0@fast").expect_err("bad baud");
         assert!(e.contains("fast"), "{e}");
         assert!(SerialConfig::parse("serial:").is_err());
+        let c = SerialConfig::parse("serial:/dev/ttyAMA0@57600,even,rtscts").expect("valid");
+        assert_eq!(c.parity, serialport::Parity::Even);
+        assert_eq!(c.flow_control, serialport::FlowControl::Hardware);
+        let e = SerialConfig::parse("serial:/dev/ttyAMA0,mark").expect_err("bad option");
+        assert!(e.contains("mark"), "{e}");
     }
 
     #[test]
