@@ -41,7 +41,9 @@ for t in "${targets[@]}"; do
             aarch64-*) runner="qemu-aarch64 -L /usr/aarch64-linux-gnu -E LD_LIBRARY_PATH=/usr/aarch64-linux-gnu/lib" ;;
             armv7-*) runner="qemu-arm -L /usr/arm-linux-gnueabihf -E LD_LIBRARY_PATH=/usr/arm-linux-gnueabihf/lib" ;;
         esac
-        ISTNET_CLI_RUNNER="$runner" cargo_cross test --release --locked --target "$t"
+        # pty_* tests open pseudo-terminals through serialport, whose
+        # TCSETS2 ioctl qemu-user does not emulate (ENOSYS): native only.
+        ISTNET_CLI_RUNNER="$runner" cargo_cross test --release --locked --target "$t" -- --skip pty_
         echo "== $t test suite under qemu: $(( $(date +%s) - start )) s"
     fi
 done

@@ -1,5 +1,9 @@
 //! The serial sink on real pseudo-terminal pairs: the sink opens the slave
 //! end as its serial port, the test reads the master end.
+//!
+//! Every test here is named `pty_*`: qemu-user does not emulate the
+//! termios2 ioctl (TCSETS2) that serialport sets the baud rate with, so
+//! cross/build.sh skips them under emulation; they run natively.
 
 mod common;
 
@@ -132,7 +136,7 @@ fn fixture_frames() -> Vec<(u64, u64, Vec<ReportedPose>)> {
 }
 
 #[test]
-fn every_pose_of_every_frame_arrives_in_order() {
+fn pty_every_pose_of_every_frame_arrives_in_order() {
     let pty = open_pty();
     let rx = reader(pty.master);
     let sink = SerialSink::start(config(&pty.slave_path));
@@ -178,7 +182,7 @@ fn every_pose_of_every_frame_arrives_in_order() {
 }
 
 #[test]
-fn garbage_and_corrupted_frames_on_the_line_are_dropped_exactly() {
+fn pty_garbage_and_corrupted_frames_are_dropped_exactly() {
     let pty = open_pty();
     let rx = reader(pty.master);
     let sink = SerialSink::start(config(&pty.slave_path));
@@ -207,7 +211,7 @@ fn garbage_and_corrupted_frames_on_the_line_are_dropped_exactly() {
 }
 
 #[test]
-fn the_sink_reconnects_when_its_port_returns() {
+fn pty_the_sink_reconnects_when_its_port_returns() {
     let dir = tempfile::tempdir().expect("tempdir");
     let link = dir.path().join("ttyISTNET");
     let mut first = open_pty();
@@ -258,7 +262,7 @@ fn the_sink_reconnects_when_its_port_returns() {
 }
 
 #[test]
-fn a_slow_reader_never_stalls_the_sender_and_drops_are_counted() {
+fn pty_a_slow_reader_never_stalls_the_sender() {
     let pty = open_pty();
     let mut master = pty.master;
     let sink = SerialSink::start(config(&pty.slave_path));
@@ -300,7 +304,7 @@ fn a_slow_reader_never_stalls_the_sender_and_drops_are_counted() {
 }
 
 #[test]
-fn replay_poses_streams_a_recording_over_a_serial_port() {
+fn pty_replay_poses_streams_a_recording_over_a_serial_port() {
     let pty = open_pty();
     let rx = reader(pty.master);
     let fixture = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/sim_test_8");
@@ -326,7 +330,7 @@ fn replay_poses_streams_a_recording_over_a_serial_port() {
 }
 
 #[test]
-fn listen_prints_one_json_line_per_message() {
+fn pty_listen_prints_one_json_line_per_message() {
     use std::io::{BufRead, BufReader, Write};
     let mut pty = open_pty();
     let mut child = common::istnet()
