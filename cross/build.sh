@@ -26,7 +26,12 @@ bash cross/install.sh
 
 # Debian's cargo and rustc, by full path: rustup's come first on PATH.
 cargo_cross() {
-    RUSTC=/usr/bin/rustc RUSTDOC=/usr/bin/rustdoc /usr/bin/cargo "$@" --config cross/config.toml --target-dir target/cross
+    # The subcommand first, our options next, the caller's (which may end
+    # with `-- test-binary args`) last.
+    local sub="$1"
+    shift
+    RUSTC=/usr/bin/rustc RUSTDOC=/usr/bin/rustdoc /usr/bin/cargo "$sub" \
+        --config cross/config.toml --target-dir target/cross "$@"
 }
 
 for t in "${targets[@]}"; do
