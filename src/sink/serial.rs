@@ -103,6 +103,11 @@ impl SinkStats {
     }
 }
 
+/// Bytes reserved for each of the two frame buffers (pending and being
+/// written), which swap: a frame of 255 poses is 12.3 kB, so sending never
+/// allocates in steady state.
+const FRAME_CAPACITY: usize = 16 * 1024;
+
 #[derive(Default)]
 struct Slot {
     pending: Vec<u8>,
@@ -135,7 +140,10 @@ impl SerialSink {
     /// whenever it fails), so a missing port is not an error here.
     pub fn start(config: SerialConfig) -> SerialSink {
         let shared = Arc::new(Shared {
-            slot: Mutex::new(Slot::default()),
+            slot: Mutex::new(Slot {
+                pending: Vec::with_capacity(FRAME_CAPACITY),
+                ..Slot::default()
+            }),
             wake: Condvar::new(),
         });
         let s = Arc::clone(&shared);
@@ -199,7 +207,7 @@ fn writer_loop(config: &SerialConfig, shared: &Shared) {
     let mut ever_opened = false;
     let mut backoff = config.backoff_min;
     let mut next_attempt = Instant::now();
-    let mut frame = Vec::new();
+    let mut frame = Vec::with_capacity(FRAME_CAPACITY);
     loop {
         // Keep the port open whenever we can, frame or not.
         if port.is_none() && Instant::now() >= next_attempt {
