@@ -87,7 +87,6 @@ fn output_path_allocates_nothing_in_steady_state() {
         run(i);
     }
     let during = allocations() - before;
-    drop(run);
     sink.close();
     assert_eq!(during, 0, "{during} allocations in 500 steady-state frames");
 }
