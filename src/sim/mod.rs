@@ -308,11 +308,9 @@ impl Simulator {
         ann.coord.clear();
         ann.coord.resize(n * 3, 0);
         ann.instances.clear();
-        clean_depth_m.clear();
+        // Every pixel of these is written below: size them, don't clear.
         clean_depth_m.resize(n, f32::INFINITY);
-        self.cos_view.clear();
         self.cos_view.resize(n, 1.0);
-        self.luminance.clear();
         self.luminance.resize(n, 1.0);
 
         self.triangles.clear();
