@@ -5,20 +5,25 @@
 #   cross/build.sh                    release build for aarch64 and armv7
 #   cross/build.sh aarch64            one target
 #   cross/build.sh --test aarch64     also run `cargo test --release` under qemu
+#   cross/build.sh armv7 --run -- ARGS  also run `istnet ARGS` under qemu
 #
 # Binaries land in target/cross/<triple>/release/istnet.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 run_tests=0
+run_args=()
 targets=()
-for arg in "$@"; do
-    case "$arg" in
+while [ $# -gt 0 ]; do
+    case "$1" in
         --test) run_tests=1 ;;
+        --run) ;;
+        --) shift; run_args=("$@"); break ;;
         aarch64) targets+=(aarch64-unknown-linux-gnu) ;;
         armv7) targets+=(armv7-unknown-linux-gnueabihf) ;;
-        *) echo "cross/build.sh: unknown argument '$arg' (aarch64, armv7, --test)" >&2; exit 2 ;;
+        *) echo "cross/build.sh: unknown argument '$1' (aarch64, armv7, --test, --run -- ARGS)" >&2; exit 2 ;;
     esac
+    shift
 done
 [ ${#targets[@]} -gt 0 ] || targets=(aarch64-unknown-linux-gnu armv7-unknown-linux-gnueabihf)
 
@@ -41,14 +46,15 @@ for t in "${targets[@]}"; do
     if [ "$run_tests" -eq 1 ]; then
         echo "== test $t (under qemu)"
         start=$(date +%s)
-        # tests/cli.rs runs the foreign istnet binary through this.
-        case "$t" in
-            aarch64-*) runner="qemu-aarch64 -L /usr/aarch64-linux-gnu -E LD_LIBRARY_PATH=/usr/aarch64-linux-gnu/lib" ;;
-            armv7-*) runner="qemu-arm -L /usr/arm-linux-gnueabihf -E LD_LIBRARY_PATH=/usr/arm-linux-gnueabihf/lib" ;;
-        esac
+        # tests/common runs the foreign istnet binary through the same
+        # qemu runner cargo uses (cross/config.toml is its one source).
+        runner=$(sed -n "/^\[target.$t\]/,/^\[/s/^runner = \"\(.*\)\"/\1/p" cross/config.toml)
         # pty_* tests open pseudo-terminals through serialport, whose
         # TCSETS2 ioctl qemu-user does not emulate (ENOSYS): native only.
         ISTNET_CLI_RUNNER="$runner" cargo_cross test --release --locked --target "$t" -- --skip pty_
         echo "== $t test suite under qemu: $(( $(date +%s) - start )) s"
+    fi
+    if [ ${#run_args[@]} -gt 0 ]; then
+        cargo_cross run --release --locked --quiet --target "$t" -- "${run_args[@]}"
     fi
 done

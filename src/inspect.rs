@@ -101,13 +101,13 @@ pub fn summarize(dir: &Path) -> Result<Summary, RecordingError> {
                 s.mug_handles_visible += 1;
             }
         }
+        let mut is_object = [false; 256];
+        for inst in ann.instances.iter().filter(|i| i.category.is_some()) {
+            is_object[inst.id as usize] = true;
+        }
+        is_object[BACKGROUND as usize] = false;
         for (&m, &d) in ann.mask.iter().zip(&frame.depth_mm) {
-            let is_object = m != BACKGROUND
-                && ann
-                    .instances
-                    .iter()
-                    .any(|inst| inst.id == m && inst.category.is_some());
-            if is_object {
+            if is_object[m as usize] {
                 obj_total += 1;
                 obj_valid += (d > 0) as u64;
             }

@@ -14,9 +14,7 @@ use istnet_edge::camera::{Rate, ReplayRate, ReplaySource, SimSource, Source};
 use istnet_edge::frame::{Frame, Intrinsics};
 use istnet_edge::inspect;
 use istnet_edge::pose::Category;
-use istnet_edge::protocol::{
-    flags, Decoder, Message, QUATERNION_SCALE, SIZE_UNIT_M, TRANSLATION_UNIT_M,
-};
+use istnet_edge::protocol::{Decoder, Message, QUATERNION_SCALE, SIZE_UNIT_M, TRANSLATION_UNIT_M};
 use istnet_edge::recording::{Provenance, RecordingWriter};
 use istnet_edge::sim::sensor::SensorModel;
 use istnet_edge::sim::shapes::Split;
@@ -205,20 +203,7 @@ fn run_replay_poses(source: &str, output: &str, realtime: bool, looping: bool) -
     let mut counters = Counters::default();
     while src.next_frame(&mut frame, &mut ann)? {
         poses.clear();
-        poses.extend(ann.instances.iter().filter_map(|label| {
-            let pose = label.pose()?;
-            let symmetric = if label.is_symmetric() {
-                flags::SYMMETRIC
-            } else {
-                0
-            };
-            Some(ReportedPose {
-                object_id: label.id as u16,
-                pose,
-                confidence: 1.0,
-                flags: flags::GROUND_TRUTH | symmetric,
-            })
-        }));
+        poses.extend(ann.instances.iter().filter_map(ReportedPose::ground_truth));
         counters.frames += 1;
         if let PoseOutput::Serial(sink) = &out {
             counters.dropped_messages = sink.stats().dropped() as u32;

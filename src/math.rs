@@ -179,6 +179,14 @@ impl Mat3 {
         Mat3::from_rows([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     }
 
+    /// The angle in radians of the rotation taking `self` to `other`
+    /// (both rotations): `acos((trace(selfᵀ·other) − 1) / 2)`.
+    pub fn angle_to(&self, other: &Mat3) -> f64 {
+        let d = self.transpose() * *other;
+        let cos = (d.m[0][0] + d.m[1][1] + d.m[2][2] - 1.0) / 2.0;
+        libm::acos(cos.clamp(-1.0, 1.0))
+    }
+
     pub fn det(&self) -> f64 {
         self.row(0).dot(self.row(1).cross(self.row(2)))
     }
@@ -266,6 +274,9 @@ mod tests {
         let r = Mat3::rot_x(0.3) * Mat3::rot_y(-1.1) * Mat3::rot_z(2.0);
         assert!(r.orthonormality_error() < 1e-12);
         assert!((r.det() - 1.0).abs() < 1e-12);
+        let turned = r * Mat3::rot_z(0.25);
+        assert!((r.angle_to(&turned) - 0.25).abs() < 1e-9);
+        assert!(r.angle_to(&r) < 1e-6);
         let skew = Mat3::from_rows([[1.0, 0.1, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]);
         assert!(skew.orthonormality_error() > 0.05);
     }

@@ -138,9 +138,7 @@ fn replay_poses_streams_every_ground_truth_pose_in_order() {
             // Stated quantisation: 0.5 µm, 0.05 mm per axis; rotation 0.01°.
             assert!((got.translation - want.translation).norm() < 1e-6);
             assert!((got.size - want.size).norm() < 1e-4);
-            let d = got.rotation.transpose() * want.rotation;
-            let cos = ((d.m[0][0] + d.m[1][1] + d.m[2][2] - 1.0) / 2.0).clamp(-1.0, 1.0);
-            assert!(cos.acos().to_degrees() < 0.01);
+            assert!(got.rotation.angle_to(&want.rotation).to_degrees() < 0.01);
         }
         let Some(Message::EndOfFrame(_, e)) = it.next() else {
             panic!("frame {i}: expected its end of frame")

@@ -229,13 +229,8 @@ fn poses_survive_quantisation_within_the_stated_bounds() {
         let back = msg.to_pose().expect("valid category");
         assert_eq!(back.category, Category::Laptop);
         // Rotation: angle of R_back^T R below 0.01 degrees.
-        let d = back.rotation.transpose() * r;
-        let cos = ((d.m[0][0] + d.m[1][1] + d.m[2][2] - 1.0) / 2.0).clamp(-1.0, 1.0);
-        assert!(
-            cos.acos().to_degrees() < 0.01,
-            "{}",
-            cos.acos().to_degrees()
-        );
+        let angle = back.rotation.angle_to(&r).to_degrees();
+        assert!(angle < 0.01, "{angle}");
         assert!((back.translation - pose.translation).norm() <= 0.5e-6 * 3f64.sqrt() + 1e-12);
         assert!((back.size - pose.size).norm() <= 0.5e-4 * 3f64.sqrt() + 1e-12);
         assert!((msg.confidence() - 0.5).abs() <= 1.0 / 65535.0);

@@ -17,7 +17,7 @@ use std::time::{Duration, Instant};
 use istnet_edge::annotation::Annotation;
 use istnet_edge::camera::{ReplayRate, ReplaySource, Source};
 use istnet_edge::frame::Frame;
-use istnet_edge::protocol::{flags, DecodeError, Decoder, Message};
+use istnet_edge::protocol::{DecodeError, Decoder, Message};
 use istnet_edge::sink::serial::{SerialConfig, SerialSink, SinkStats};
 use istnet_edge::sink::{Counters, PoseStream, ReportedPose};
 
@@ -121,25 +121,23 @@ fn fixture_frames() -> Vec<(u64, u64, Vec<ReportedPose>)> {
         let poses = a
             .instances
             .iter()
-            .filter_map(|l| {
-                Some(ReportedPose {
-                    object_id: l.id as u16,
-                    pose: l.pose()?,
-                    confidence: 1.0,
-                    flags: flags::GROUND_TRUTH,
-                })
-            })
+            .filter_map(ReportedPose::ground_truth)
             .collect();
         out.push((f.sequence, f.timestamp_us, poses));
     }
     out
 }
 
-#[test]
-fn pty_every_pose_of_every_frame_arrives_in_order() {
+/// A sink writing to a fresh pty, and the decoded outcomes read from it.
+fn sink_on_pty() -> (SerialSink, mpsc::Receiver<Result<Message, DecodeError>>) {
     let pty = open_pty();
     let rx = reader(pty.master);
-    let sink = SerialSink::start(config(&pty.slave_path));
+    (SerialSink::start(config(&pty.slave_path)), rx)
+}
+
+#[test]
+fn pty_every_pose_of_every_frame_arrives_in_order() {
+    let (sink, rx) = sink_on_pty();
     let frames = fixture_frames();
     let mut stream = PoseStream::new();
     for (i, (seq, t, poses)) in frames.iter().enumerate() {
@@ -183,9 +181,7 @@ fn pty_every_pose_of_every_frame_arrives_in_order() {
 
 #[test]
 fn pty_garbage_and_corrupted_frames_are_dropped_exactly() {
-    let pty = open_pty();
-    let rx = reader(pty.master);
-    let sink = SerialSink::start(config(&pty.slave_path));
+    let (sink, rx) = sink_on_pty();
     let frames = fixture_frames();
     let mut stream = PoseStream::new();
     let (seq, t, poses) = &frames[0];

@@ -83,6 +83,24 @@ pub struct Simulator {
     luminance: Vec<f32>,
     shadow: Vec<bool>,
     rays: RayTable,
+    tallies: Vec<Tally>,
+}
+
+/// What the shading pass counts per object, for its label.
+#[derive(Clone, Copy)]
+struct Tally {
+    visible: u32,
+    handle: u32,
+    /// `[x_min, y_min, x_max, y_max]`.
+    bbox: [u32; 4],
+}
+
+impl Tally {
+    const EMPTY: Tally = Tally {
+        visible: 0,
+        handle: 0,
+        bbox: [u32::MAX, u32::MAX, 0, 0],
+    };
 }
 
 /// Per-intrinsics constants of the pixel rays, computed once: the ray of
@@ -271,6 +289,7 @@ impl Simulator {
             luminance: Vec::new(),
             shadow: Vec::new(),
             rays: RayTable::default(),
+            tallies: Vec::new(),
         }
     }
 
@@ -333,10 +352,8 @@ impl Simulator {
             self.raster.draw(&k, id as u32, tri);
         }
 
-        let n_obj = scene.objects.len();
-        let mut visible = vec![0u32; n_obj];
-        let mut handle = vec![0u32; n_obj];
-        let mut bbox = vec![[u32::MAX, u32::MAX, 0u32, 0u32]; n_obj];
+        self.tallies.clear();
+        self.tallies.resize(scene.objects.len(), Tally::EMPTY);
         let light = scene.light;
         let rgb_stream = derive(scene.seed, 0x0C01_0EE5);
         self.rays.prepare(&k);
@@ -373,8 +390,9 @@ impl Simulator {
                         let mat = &obj.instance.materials[tri.part as usize];
                         let oi = tri.object as usize;
                         mask_row[x] = (oi + 1) as u8;
-                        visible[oi] += 1;
-                        let b = &mut bbox[oi];
+                        let tally = &mut self.tallies[oi];
+                        tally.visible += 1;
+                        let b = &mut tally.bbox;
                         *b = [
                             b[0].min(x as u32),
                             b[1].min(y as u32),
@@ -384,7 +402,7 @@ impl Simulator {
                         if let Some(c) = obj.instance.category {
                             coord.copy_from_slice(&encode_nocs(nocs));
                             if c == Category::Mug && tri.part == MUG_HANDLE_PART {
-                                handle[oi] += 1;
+                                tally.handle += 1;
                             }
                         }
                         let albedo = mat.albedo(nocs, obj.instance.nocs_extent);
@@ -432,8 +450,8 @@ impl Simulator {
             &mut frame.depth_mm,
         );
 
-        for (oi, obj) in scene.objects.iter().enumerate() {
-            if visible[oi] == 0 {
+        for (oi, (obj, tally)) in scene.objects.iter().zip(&self.tallies).enumerate() {
+            if tally.visible == 0 {
                 continue;
             }
             let c = obj.instance.category;
@@ -445,10 +463,10 @@ impl Simulator {
                 translation: obj.translation.to_array(),
                 size: obj.instance.size().to_array(),
                 scale: obj.instance.scale,
-                bbox: bbox[oi],
-                visible_pixels: visible[oi],
+                bbox: tally.bbox,
+                visible_pixels: tally.visible,
                 handle_visible: (c == Some(Category::Mug))
-                    .then_some(handle[oi] >= HANDLE_VISIBLE_PIXELS),
+                    .then_some(tally.handle >= HANDLE_VISIBLE_PIXELS),
             });
         }
     }

@@ -5,8 +5,9 @@
 
 pub mod serial;
 
+use crate::annotation::InstanceLabel;
 use crate::pose::Pose;
-use crate::protocol::{self, EndOfFrame, Header, Message, PoseMessage, Status, MAX_FRAME};
+use crate::protocol::{self, flags, EndOfFrame, Header, Message, PoseMessage, Status, MAX_FRAME};
 
 /// One object of a frame as it goes out.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -16,6 +17,24 @@ pub struct ReportedPose {
     pub confidence: f64,
     /// [`protocol::flags`] bits.
     pub flags: u8,
+}
+
+impl ReportedPose {
+    /// A labelled instance as a ground-truth pose (flag GROUND_TRUTH, and
+    /// SYMMETRIC when the label is); `None` for a distractor.
+    pub fn ground_truth(label: &InstanceLabel) -> Option<ReportedPose> {
+        let symmetric = if label.is_symmetric() {
+            flags::SYMMETRIC
+        } else {
+            0
+        };
+        Some(ReportedPose {
+            object_id: label.id as u16,
+            pose: label.pose()?,
+            confidence: 1.0,
+            flags: flags::GROUND_TRUTH | symmetric,
+        })
+    }
 }
 
 /// The pipeline counters a status message reports.
