@@ -17,6 +17,8 @@
 //!   streaming decoder (no_std, no allocation; docs/PROTOCOL.md).
 //! - [`sink`]: pose outputs; [`PoseStream`](sink::PoseStream) frames a
 //!   frame's poses for the wire.
+//! - [`eval`]: the REAL275 evaluation protocol (3D IoU in the published,
+//!   corrected and exact forms, pose errors, AP grids) and its reports.
 #![cfg_attr(not(feature = "std"), no_std)]
 
 pub mod math;
@@ -27,6 +29,8 @@ pub mod protocol;
 pub mod annotation;
 #[cfg(feature = "std")]
 pub mod camera;
+#[cfg(feature = "std")]
+pub mod eval;
 #[cfg(feature = "std")]
 pub mod frame;
 #[cfg(feature = "std")]

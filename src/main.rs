@@ -11,6 +11,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use istnet_edge::annotation::Annotation;
 use istnet_edge::camera::{Rate, ReplayRate, ReplaySource, SimSource, Source};
+use istnet_edge::eval::{self, IouMode};
 use istnet_edge::frame::{Frame, Intrinsics};
 use istnet_edge::inspect;
 use istnet_edge::pose::Category;
@@ -110,6 +111,98 @@ enum Command {
         #[arg(long, default_value = "overlay.png")]
         overlay: PathBuf,
     },
+    /// Score pose predictions with the REAL275 protocol (docs/EVALUATION.md)
+    /// and print the paper's table (3D25 ... 10°10cm, per category and
+    /// mean) as Markdown.
+    Eval {
+        /// Predictions: JSON lines `{"image", "predictions"}` when --gt is
+        /// given; otherwise one JSON list of `{"image", "gt", "pred"}`.
+        #[arg(long)]
+        results: PathBuf,
+        /// Recording whose labels are the ground truth.
+        #[arg(long)]
+        gt: Option<PathBuf>,
+        /// 3D IoU definition(s), comma-separated: `legacy` (the published
+        /// computation, comparable with papers), `aabb` (corrected),
+        /// `exact` (oriented boxes). One table each.
+        #[arg(long, value_enum, value_delimiter = ',', default_value = "legacy")]
+        iou: Vec<IouArg>,
+        /// Write every AP curve (full threshold grids) as JSON.
+        #[arg(long)]
+        json: Option<PathBuf>,
+        /// Write PNG plots of AP against IoU, rotation and translation
+        /// thresholds into this directory.
+        #[arg(long)]
+        plots: Option<PathBuf>,
+    },
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum IouArg {
+    Legacy,
+    Aabb,
+    Exact,
+}
+
+impl From<IouArg> for IouMode {
+    fn from(a: IouArg) -> IouMode {
+        match a {
+            IouArg::Legacy => IouMode::Legacy,
+            IouArg::Aabb => IouMode::Aabb,
+            IouArg::Exact => IouMode::Exact,
+        }
+    }
+}
+
+/// Writes `text` and a newline to stdout; a closed pipe (`| head`) ends
+/// quietly instead of panicking.
+fn print_stdout(text: &str) -> Result<()> {
+    let mut out = std::io::stdout().lock();
+    match writeln!(out, "{text}").and_then(|()| out.flush()) {
+        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => Err(e.into()),
+        _ => Ok(()),
+    }
+}
+
+fn run_eval(
+    results: &Path,
+    gt: Option<&Path>,
+    modes: &[IouArg],
+    json: Option<&Path>,
+    plots: Option<&Path>,
+) -> Result<()> {
+    let loaded = match gt {
+        Some(dir) => eval::input::load_recording_and_results(dir, results)?,
+        None => eval::input::load_combined(results)?,
+    };
+    for w in &loaded.warnings {
+        eprintln!("istnet: warning: {w}");
+    }
+    let grids = eval::Grids::published();
+    let mut reports = Vec::new();
+    for &mode in modes {
+        let evaluation = eval::evaluate(&loaded.images, mode.into(), &grids);
+        for c in evaluation.classes.iter().filter(|c| c.ground_truth == 0) {
+            eprintln!(
+                "istnet: warning: no ground truth of class {}: its AP is undefined and left out \
+                 of the mean",
+                c.category.name()
+            );
+        }
+        print_stdout(&evaluation.markdown())?;
+        if let Some(dir) = plots {
+            for path in eval::plot::write_plots(&evaluation, dir)? {
+                eprintln!("plot written to {}", path.display());
+            }
+        }
+        reports.push(evaluation.to_json());
+    }
+    if let Some(path) = json {
+        let text = serde_json::to_string_pretty(&serde_json::json!({ "evaluations": reports }))?;
+        std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))?;
+        eprintln!("AP curves written to {}", path.display());
+    }
+    Ok(())
 }
 
 fn parse_intrinsics(s: &str) -> Result<Intrinsics> {
@@ -376,6 +469,19 @@ fn run(cli: Cli) -> Result<()> {
             println!("overlay of frame {frame} written to {}", overlay.display());
             Ok(())
         }
+        Command::Eval {
+            results,
+            gt,
+            iou,
+            json,
+            plots,
+        } => run_eval(
+            &results,
+            gt.as_deref(),
+            &iou,
+            json.as_deref(),
+            plots.as_deref(),
+        ),
     }
 }
 

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use super::png_io::{read_png, PixelKind};
 use super::{
-    frame_file, parse_meta, FrameLabel, RecordingError, RecordingInfo, FORMAT_VERSION,
+    frame_file, parse_meta, FrameLabel, MetaLine, RecordingError, RecordingInfo, FORMAT_VERSION,
     RECORDING_FILE,
 };
 use crate::annotation::{Annotation, BACKGROUND};
@@ -155,9 +155,7 @@ impl Recording {
             )?;
         }
         let meta_path = file("meta", "txt");
-        let text =
-            std::fs::read_to_string(&meta_path).map_err(|e| RecordingError::io(&meta_path, e))?;
-        let meta = parse_meta(&meta_path, &text)?;
+        let meta = read_meta(&meta_path)?;
         let mut listed = [false; 256];
         for m in &meta {
             listed[m.instance as usize] = true;
@@ -178,54 +176,83 @@ impl Recording {
                 ),
             ));
         }
-
-        let label_path = file("label", "json");
-        if !label_path.is_file() {
+        let Some(label) = read_label(&file("label", "json"), &meta_path, &meta)? else {
             return Ok(());
-        }
-        let text =
-            std::fs::read_to_string(&label_path).map_err(|e| RecordingError::io(&label_path, e))?;
-        let label: FrameLabel = serde_json::from_str(&text).map_err(|e| {
-            RecordingError::format(&label_path, format!("malformed label JSON: {e}"))
-        })?;
-        for inst in &label.instances {
-            let bad = |what: String| {
-                RecordingError::format(&label_path, format!("instance {}: {what}", inst.id))
-            };
-            let m = meta
-                .iter()
-                .find(|m| m.instance == inst.id)
-                .ok_or_else(|| bad(format!("not listed in {}", meta_path.display())))?;
-            if m.class_id != inst.class_id() {
-                return Err(bad(format!(
-                    "class id {} but {} says {}",
-                    inst.class_id(),
-                    meta_path.display(),
-                    m.class_id
-                )));
-            }
-            let numbers = inst
-                .rotation
-                .iter()
-                .flatten()
-                .chain(&inst.translation)
-                .chain(&inst.size)
-                .chain(std::iter::once(&inst.scale));
-            if numbers.clone().any(|v| !v.is_finite()) {
-                return Err(bad("non-finite rotation, translation, size or scale".into()));
-            }
-            let err = Mat3::from_rows(inst.rotation).orthonormality_error();
-            if err > 1e-6 {
-                return Err(bad(format!(
-                    "rotation is not orthonormal (error {err:.2e})"
-                )));
-            }
-            if inst.size.iter().any(|&s| s <= 0.0) {
-                return Err(bad(format!("size {:?} is not positive", inst.size)));
-            }
-        }
+        };
         frame.timestamp_us = label.timestamp_us;
         annotation.instances = label.instances;
         Ok(())
     }
+
+    /// Reads and validates the instance labels of frame `index` (its
+    /// `NNNN_label.json` checked against `NNNN_meta.txt`), without decoding
+    /// any image; `None` when the frame has no labels.
+    pub fn read_label(&self, index: u32) -> Result<Option<FrameLabel>, RecordingError> {
+        let label_path = frame_file(&self.dir, index, "label", "json");
+        if !label_path.is_file() {
+            return Ok(None);
+        }
+        let meta_path = frame_file(&self.dir, index, "meta", "txt");
+        let meta = read_meta(&meta_path)?;
+        read_label(&label_path, &meta_path, &meta)
+    }
+}
+
+fn read_meta(meta_path: &Path) -> Result<Vec<MetaLine>, RecordingError> {
+    let text = std::fs::read_to_string(meta_path).map_err(|e| RecordingError::io(meta_path, e))?;
+    parse_meta(meta_path, &text)
+}
+
+/// Reads `label_path` if it exists and checks every instance against the
+/// frame's meta lines: listed, same class, finite numbers, orthonormal
+/// rotation, positive size.
+fn read_label(
+    label_path: &Path,
+    meta_path: &Path,
+    meta: &[MetaLine],
+) -> Result<Option<FrameLabel>, RecordingError> {
+    if !label_path.is_file() {
+        return Ok(None);
+    }
+    let text =
+        std::fs::read_to_string(label_path).map_err(|e| RecordingError::io(label_path, e))?;
+    let label: FrameLabel = serde_json::from_str(&text)
+        .map_err(|e| RecordingError::format(label_path, format!("malformed label JSON: {e}")))?;
+    for inst in &label.instances {
+        let bad = |what: String| {
+            RecordingError::format(label_path, format!("instance {}: {what}", inst.id))
+        };
+        let m = meta
+            .iter()
+            .find(|m| m.instance == inst.id)
+            .ok_or_else(|| bad(format!("not listed in {}", meta_path.display())))?;
+        if m.class_id != inst.class_id() {
+            return Err(bad(format!(
+                "class id {} but {} says {}",
+                inst.class_id(),
+                meta_path.display(),
+                m.class_id
+            )));
+        }
+        let numbers = inst
+            .rotation
+            .iter()
+            .flatten()
+            .chain(&inst.translation)
+            .chain(&inst.size)
+            .chain(std::iter::once(&inst.scale));
+        if numbers.clone().any(|v| !v.is_finite()) {
+            return Err(bad("non-finite rotation, translation, size or scale".into()));
+        }
+        let err = Mat3::from_rows(inst.rotation).orthonormality_error();
+        if err > 1e-6 {
+            return Err(bad(format!(
+                "rotation is not orthonormal (error {err:.2e})"
+            )));
+        }
+        if inst.size.iter().any(|&s| s <= 0.0) {
+            return Err(bad(format!("size {:?} is not positive", inst.size)));
+        }
+    }
+    Ok(Some(label))
 }
