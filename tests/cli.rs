@@ -83,10 +83,13 @@ fn bad_arguments_are_reported_with_what_and_where() {
 fn help_explains_each_command() {
     let (ok, stdout, _) = istnet(&["--help"]);
     assert!(ok);
-    assert!(stdout.contains("sim") && stdout.contains("inspect"));
+    assert!(stdout.contains("sim") && stdout.contains("inspect") && stdout.contains("eval"));
     let (ok, stdout, _) = istnet(&["sim", "--help"]);
     assert!(ok);
     assert!(stdout.contains("--split") && stdout.contains("--intrinsics"));
+    let (ok, stdout, _) = istnet(&["eval", "--help"]);
+    assert!(ok);
+    assert!(stdout.contains("--results") && stdout.contains("--gt") && stdout.contains("exact"));
 }
 
 #[test]
