@@ -31,15 +31,12 @@ pub struct Intrinsics {
 /// Why intrinsics could not be loaded.
 #[derive(Debug, thiserror::Error)]
 pub enum IntrinsicsError {
-    #[error("{path}: cannot read intrinsics: {source}")]
-    Io {
-        path: String,
-        source: std::io::Error,
-    },
-    #[error("{path}: not an intrinsics JSON object {{width, height, fx, fy, cx, cy}}: {source}")]
+    #[error("{path}: cannot read intrinsics: {error}")]
+    Io { path: String, error: std::io::Error },
+    #[error("{path}: not an intrinsics JSON object {{width, height, fx, fy, cx, cy}}: {error}")]
     Parse {
         path: String,
-        source: serde_json::Error,
+        error: serde_json::Error,
     },
     #[error("{path}: invalid intrinsics: {what}")]
     Invalid { path: String, what: String },
@@ -69,14 +66,14 @@ impl Intrinsics {
     /// Reads `{width, height, fx, fy, cx, cy}` from a JSON file.
     pub fn from_json_file(path: &Path) -> Result<Intrinsics, IntrinsicsError> {
         let p = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|source| IntrinsicsError::Io {
+        let text = std::fs::read_to_string(path).map_err(|error| IntrinsicsError::Io {
             path: p.clone(),
-            source,
+            error,
         })?;
         let k: Intrinsics =
-            serde_json::from_str(&text).map_err(|source| IntrinsicsError::Parse {
+            serde_json::from_str(&text).map_err(|error| IntrinsicsError::Parse {
                 path: p.clone(),
-                source,
+                error,
             })?;
         k.validate()
             .map_err(|what| IntrinsicsError::Invalid { path: p, what })?;

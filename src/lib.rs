@@ -11,7 +11,9 @@
 //! - [`sim`]: the simulator that renders tabletop scenes with ground truth.
 //! - [`recording`]: NOCS-layout recordings on disk, writer and reader.
 //! - [`camera`]: the [`Source`](camera::Source) trait and its sources
-//!   (simulator, replay of a recording).
+//!   (simulator, replay of a recording, RealSense and OAK cameras behind
+//!   the `realsense` and `oak` features), device-buffer conversion, the
+//!   capture thread and hot-unplug reconnection.
 //! - [`inspect`]: recording summaries and overlay pictures for people.
 //! - [`protocol`]: the serial pose stream's wire format, encoder and
 //!   streaming decoder (no_std, no allocation; docs/PROTOCOL.md).

@@ -10,7 +10,10 @@ use clap::{Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use istnet_edge::annotation::Annotation;
-use istnet_edge::camera::{Rate, ReplayRate, ReplaySource, SimSource, Source};
+use istnet_edge::camera::capture::{Capture, Event};
+use istnet_edge::camera::{
+    CameraMode, DeviceInfo, Rate, ReplayRate, ReplaySource, SimSource, Source, SourceError,
+};
 use istnet_edge::eval::{self, IouMode};
 use istnet_edge::frame::{Frame, Intrinsics};
 use istnet_edge::inspect;
@@ -111,6 +114,37 @@ enum Command {
         #[arg(long, default_value = "overlay.png")]
         overlay: PathBuf,
     },
+    /// Record RGB-D frames from a source into a recording (docs/RECORDING.md;
+    /// masks and labels only where the source knows them), with a progress
+    /// bar and a dropped-frame count. Cameras that are unplugged are waited
+    /// for and reopened; the gap is counted.
+    Record {
+        /// `sim[:SEED]`, `replay:DIR`, `realsense[:SERIAL]` or `oak[:MXID]`
+        /// (cameras need the `realsense` / `oak` build features,
+        /// docs/CAMERAS.md).
+        #[arg(long)]
+        source: String,
+        /// Output directory (created if missing).
+        #[arg(long)]
+        out: PathBuf,
+        /// Stop after this many frames.
+        #[arg(long, conflicts_with = "seconds")]
+        frames: Option<u64>,
+        /// Stop after this many seconds.
+        #[arg(long)]
+        seconds: Option<f64>,
+        /// Camera image width.
+        #[arg(long, default_value_t = 640)]
+        width: u32,
+        /// Camera image height.
+        #[arg(long, default_value_t = 480)]
+        height: u32,
+        /// Camera (and simulator) frame rate.
+        #[arg(long, default_value_t = 30)]
+        fps: u32,
+    },
+    /// List the cameras the built-in drivers can see.
+    Devices,
     /// Score pose predictions with the REAL275 protocol (docs/EVALUATION.md)
     /// and print the paper's table (3D25 ... 10°10cm, per category and
     /// mean) as Markdown.
@@ -201,6 +235,236 @@ fn run_eval(
         let text = serde_json::to_string_pretty(&serde_json::json!({ "evaluations": reports }))?;
         std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))?;
         eprintln!("AP curves written to {}", path.display());
+    }
+    Ok(())
+}
+
+/// Provenance of a recording made by `istnet record`.
+fn provenance(source: &str, details: String) -> Provenance {
+    Provenance {
+        source: source.into(),
+        crate_version: env!("CARGO_PKG_VERSION").into(),
+        generator_version: None,
+        seed: None,
+        split: None,
+        details: Some(details),
+    }
+}
+
+/// Opens a source on the capture thread.
+type Opener = Box<dyn FnOnce() -> Result<Box<dyn Source>, SourceError> + Send>;
+
+/// What `--source` opens: the simulator (paced like a camera), a recording
+/// (at its recorded rate), or a camera wrapped to survive unplugging. The
+/// source is opened later, on the capture thread.
+fn source_opener(spec: &str, mode: CameraMode) -> Result<(Opener, Provenance)> {
+    let (kind, arg) = match spec.split_once(':') {
+        Some((k, a)) => (k, Some(a)),
+        None => (spec, None),
+    };
+    match kind {
+        "sim" => {
+            let seed = match arg {
+                None => 0,
+                Some(a) => a
+                    .parse()
+                    .with_context(|| format!("--source {spec}: seed {a:?} is not a number"))?,
+            };
+            let config = SimConfig::default();
+            let k = config.intrinsics;
+            if (mode.width, mode.height) != (k.width, k.height) {
+                bail!(
+                    "--source {spec}: the simulator renders {}x{} (--width/--height are for \
+                     cameras)",
+                    k.width,
+                    k.height
+                );
+            }
+            let mut p = provenance("sim", format!("recorded live at {} fps", mode.fps));
+            p.generator_version = Some(GENERATOR_VERSION);
+            p.seed = Some(seed);
+            p.split = Some(config.split.name().into());
+            let fps = mode.fps as f64;
+            let open: Opener = Box::new(move || {
+                let source = SimSource::new(config, seed, None, fps, Rate::Fps(fps));
+                Ok(Box::new(source) as Box<dyn Source>)
+            });
+            Ok((open, p))
+        }
+        "replay" => {
+            let dir = arg
+                .filter(|a| !a.is_empty())
+                .with_context(|| format!("--source {spec}: expected replay:DIR"))?;
+            let dir = PathBuf::from(dir);
+            let details = format!("from {}", dir.display());
+            let open: Opener = Box::new(move || {
+                let source = ReplaySource::open(&dir, ReplayRate::Recorded, false)?;
+                Ok(Box::new(source) as Box<dyn Source>)
+            });
+            Ok((open, provenance("replay", details)))
+        }
+        "realsense" => open_realsense(arg, mode),
+        "oak" => open_oak(arg, mode),
+        _ => bail!(
+            "--source {spec}: expected sim[:SEED], replay:DIR, realsense[:SERIAL] or oak[:MXID]"
+        ),
+    }
+}
+
+/// A camera opened on the capture thread behind [`Reconnecting`].
+#[cfg(any(feature = "realsense", feature = "oak"))]
+fn camera_opener<S, F>(driver: &str, open: F, mode: CameraMode) -> (Opener, Provenance)
+where
+    S: Source + 'static,
+    F: FnMut() -> Result<S, SourceError> + Send + 'static,
+{
+    use istnet_edge::camera::{Reconnecting, RetryPolicy};
+    let open: Opener = Box::new(move || {
+        let source = Reconnecting::new(open, RetryPolicy::default())?;
+        Ok(Box::new(source) as Box<dyn Source>)
+    });
+    (open, provenance(driver, mode.to_string()))
+}
+
+#[cfg(feature = "realsense")]
+fn open_realsense(serial: Option<&str>, mode: CameraMode) -> Result<(Opener, Provenance)> {
+    use istnet_edge::camera::realsense::{RealSenseConfig, RealSenseSource};
+    let cfg = RealSenseConfig {
+        serial: serial.map(String::from),
+        mode,
+    };
+    Ok(camera_opener(
+        "realsense",
+        move || RealSenseSource::open(&cfg),
+        mode,
+    ))
+}
+
+#[cfg(not(feature = "realsense"))]
+fn open_realsense(_: Option<&str>, _: CameraMode) -> Result<(Opener, Provenance)> {
+    bail!("this istnet was built without the `realsense` feature (docs/CAMERAS.md)")
+}
+
+#[cfg(feature = "oak")]
+fn open_oak(mx_id: Option<&str>, mode: CameraMode) -> Result<(Opener, Provenance)> {
+    use istnet_edge::camera::oak::{OakConfig, OakSource};
+    let cfg = OakConfig {
+        mx_id: mx_id.map(String::from),
+        mode,
+    };
+    Ok(camera_opener("oak", move || OakSource::open(&cfg), mode))
+}
+
+#[cfg(not(feature = "oak"))]
+fn open_oak(_: Option<&str>, _: CameraMode) -> Result<(Opener, Provenance)> {
+    bail!("this istnet was built without the `oak` feature (docs/CAMERAS.md)")
+}
+
+fn run_record(
+    spec: &str,
+    out: &Path,
+    frames: Option<u64>,
+    seconds: Option<f64>,
+    mode: CameraMode,
+) -> Result<()> {
+    if let Some(s) = seconds {
+        if !(s.is_finite() && s > 0.0) {
+            bail!("--seconds {s} must be a positive number");
+        }
+    }
+    if mode.fps == 0 {
+        bail!("--fps must be positive");
+    }
+    let (open, mut provenance) = source_opener(spec, mode)?;
+    let (capture, info) = Capture::spawn(open, 4).with_context(|| format!("--source {spec}"))?;
+    let name = info.name;
+    provenance.details = provenance.details.map(|d| format!("{name}: {d}"));
+    let mut writer = RecordingWriter::create(out, info.intrinsics, info.frame_rate, provenance)?;
+    let bar = match frames {
+        Some(n) => progress(n, "recording"),
+        None => ProgressBar::new_spinner(),
+    };
+    let started = std::time::Instant::now();
+    let (mut written, mut dropped, mut outages) = (0u64, 0u64, 0u64);
+    let mut last_sequence: Option<u64> = None;
+    let mut waiting = false;
+    let done = |written: u64| {
+        frames.is_some_and(|n| written >= n)
+            || seconds.is_some_and(|s| started.elapsed().as_secs_f64() >= s)
+    };
+    while !done(written) {
+        match capture.next(std::time::Duration::from_millis(200)) {
+            Some(Event::Frame(buffer)) => {
+                let seq = buffer.frame.sequence;
+                if let Some(last) = last_sequence {
+                    dropped += seq.saturating_sub(last + 1);
+                }
+                last_sequence = Some(seq);
+                let result = writer.write(&buffer.frame, &buffer.annotation);
+                capture.recycle(buffer);
+                result?;
+                written += 1;
+                waiting = false;
+                bar.inc(1);
+                bar.set_message(format!("recording, {dropped} dropped"));
+            }
+            Some(Event::Waiting(buffer, e)) => {
+                capture.recycle(buffer);
+                if !waiting {
+                    outages += 1;
+                    bar.println(format!("istnet: {e}"));
+                }
+                waiting = true;
+                bar.set_message(format!("waiting for the camera ({e})"));
+            }
+            Some(Event::End(None)) => break,
+            Some(Event::End(Some(e))) => {
+                bar.finish_and_clear();
+                writer.finish()?;
+                return Err(e).with_context(|| format!("recording from {name}"));
+            }
+            None => {}
+        }
+        bar.tick();
+    }
+    bar.finish_and_clear();
+    let info = writer.finish()?;
+    println!(
+        "wrote {} frames of {name} to {} ({dropped} dropped, {outages} outages)",
+        info.frames,
+        out.display()
+    );
+    Ok(())
+}
+
+type DeviceLister = fn() -> Result<Vec<DeviceInfo>, SourceError>;
+
+/// The camera drivers this build has.
+const CAMERA_DRIVERS: &[(&str, DeviceLister)] = &[
+    #[cfg(feature = "realsense")]
+    ("realsense", istnet_edge::camera::realsense::list_devices),
+    #[cfg(feature = "oak")]
+    ("oak", istnet_edge::camera::oak::list_devices),
+];
+
+fn run_devices() -> Result<()> {
+    println!("built-in sources: sim[:SEED], replay:DIR");
+    if CAMERA_DRIVERS.is_empty() {
+        println!(
+            "cameras: this istnet was built without camera drivers; build with \
+             --features realsense and/or oak (docs/CAMERAS.md)"
+        );
+    }
+    for (driver, list) in CAMERA_DRIVERS {
+        match list() {
+            Ok(found) if found.is_empty() => println!("{driver}: no cameras found"),
+            Ok(found) => {
+                for d in found {
+                    println!("{driver}: {} (use --source {driver}:{})", d.name, d.id);
+                }
+            }
+            Err(e) => println!("{driver}: {e}"),
+        }
     }
     Ok(())
 }
@@ -469,6 +733,22 @@ fn run(cli: Cli) -> Result<()> {
             println!("overlay of frame {frame} written to {}", overlay.display());
             Ok(())
         }
+        Command::Record {
+            source,
+            out,
+            frames,
+            seconds,
+            width,
+            height,
+            fps,
+        } => run_record(
+            &source,
+            &out,
+            frames,
+            seconds,
+            CameraMode { width, height, fps },
+        ),
+        Command::Devices => run_devices(),
         Command::Eval {
             results,
             gt,

@@ -1,11 +1,21 @@
-//! The per-frame output path allocates nothing in steady state: encoding a
-//! frame's poses (PoseStream), handing them to the serial sink, decoding a
-//! stream, and reshaping a frame buffer. A counting global allocator counts
-//! the allocations made by the test's own thread.
+//! The per-frame paths allocate nothing in steady state: on the output side
+//! encoding a frame's poses (PoseStream), handing them to the serial sink,
+//! decoding a stream, and reshaping a frame buffer; on the input side a
+//! camera source converting device buffers (YUYV colour, Z16 depth) into
+//! frames on the capture thread and the consumer taking and returning
+//! them. A counting global allocator counts allocations per thread.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+use istnet_edge::annotation::Annotation;
+use istnet_edge::camera::capture::{Capture, Event};
+use istnet_edge::camera::convert::{fill_frame, ColorBuffer, ColorFormat, DepthBuffer};
+use istnet_edge::camera::{Source, SourceError};
 use istnet_edge::frame::{Frame, Intrinsics};
 use istnet_edge::math::{Mat3, Vec3};
 use istnet_edge::pose::{Category, Pose};
@@ -89,4 +99,101 @@ fn output_path_allocates_nothing_in_steady_state() {
     let during = allocations() - before;
     sink.close();
     assert_eq!(during, 0, "{during} allocations in 500 steady-state frames");
+}
+
+/// A camera stand-in: device-layout buffers converted by the real
+/// conversion code; publishes its thread's allocation count each frame.
+struct DeviceBuffers {
+    yuyv: Vec<u8>,
+    z16: Vec<u8>,
+    sequence: u64,
+    thread_allocations: Arc<AtomicU64>,
+}
+
+impl Source for DeviceBuffers {
+    fn describe(&self) -> String {
+        "device-buffers".into()
+    }
+
+    fn intrinsics(&self) -> Intrinsics {
+        Intrinsics::REAL275
+    }
+
+    fn frame_rate(&self) -> f64 {
+        30.0
+    }
+
+    fn next_frame(&mut self, frame: &mut Frame, ann: &mut Annotation) -> Result<bool, SourceError> {
+        self.thread_allocations
+            .store(allocations(), Ordering::SeqCst);
+        let k = Intrinsics::REAL275;
+        let color = ColorBuffer {
+            data: &self.yuyv,
+            width: k.width,
+            height: k.height,
+            stride: 2 * k.width as usize,
+            format: ColorFormat::Yuyv,
+        };
+        let depth = DepthBuffer {
+            data: &self.z16,
+            width: k.width,
+            height: k.height,
+            stride: 2 * k.width as usize,
+            metres_per_unit: 0.0001,
+        };
+        fill_frame(frame, k, &color, &depth).map_err(|error| SourceError::Convert {
+            device: "device-buffers".into(),
+            error,
+        })?;
+        frame.sequence = self.sequence;
+        self.sequence += 1;
+        ann.clear();
+        Ok(true)
+    }
+}
+
+#[test]
+fn camera_input_path_allocates_nothing_in_steady_state() {
+    let n = Intrinsics::REAL275.pixel_count();
+    let thread_allocations = Arc::new(AtomicU64::new(0));
+    let published = thread_allocations.clone();
+    let open = move || {
+        Ok(DeviceBuffers {
+            yuyv: (0..2 * n).map(|i| (i * 7 % 251) as u8).collect(),
+            z16: (0..n)
+                .flat_map(|i| ((i % 9000) as u16).to_le_bytes())
+                .collect(),
+            sequence: 0,
+            thread_allocations: published,
+        })
+    };
+    let (capture, _) = Capture::spawn(open, 3).expect("starts");
+    let take = |count: usize| {
+        let mut last = 0;
+        for _ in 0..count {
+            match capture.next(Duration::from_secs(30)) {
+                Some(Event::Frame(b)) => {
+                    last = b.frame.sequence;
+                    capture.recycle(b);
+                }
+                other => panic!("{other:?}"),
+            }
+        }
+        last
+    };
+    take(10);
+    let consumer_before = allocations();
+    let capture_before = thread_allocations.load(Ordering::SeqCst);
+    let last = take(50);
+    let consumer = allocations() - consumer_before;
+    let capture_thread = thread_allocations.load(Ordering::SeqCst) - capture_before;
+    assert!(last >= 59, "frames flowed: {last}");
+    assert_eq!(
+        capture_thread, 0,
+        "capture thread allocated {capture_thread} times in 50 frames"
+    );
+    assert_eq!(
+        consumer, 0,
+        "consumer allocated {consumer} times in 50 frames"
+    );
 }

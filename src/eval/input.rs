@@ -26,10 +26,10 @@ pub const ORTHONORMALITY_TOLERANCE: f64 = 1e-4;
 pub enum InputError {
     #[error(transparent)]
     Recording(#[from] RecordingError),
-    #[error("{}: {source}", path.display())]
+    #[error("{}: {error}", path.display())]
     Io {
         path: std::path::PathBuf,
-        source: std::io::Error,
+        error: std::io::Error,
     },
     #[error("{location}: {what}")]
     Invalid { location: String, what: String },
@@ -186,9 +186,9 @@ pub fn parse_combined(text: &str, name: &str) -> Result<Loaded, InputError> {
 }
 
 fn read_text(path: &Path) -> Result<String, InputError> {
-    std::fs::read_to_string(path).map_err(|source| InputError::Io {
+    std::fs::read_to_string(path).map_err(|error| InputError::Io {
         path: path.to_path_buf(),
-        source,
+        error,
     })
 }
 

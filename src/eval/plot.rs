@@ -30,10 +30,10 @@ pub enum PlotError {
     Draw { path: PathBuf, what: String },
     #[error(transparent)]
     Write(#[from] crate::recording::RecordingError),
-    #[error("{}: {source}", path.display())]
+    #[error("{}: {error}", path.display())]
     Io {
         path: PathBuf,
-        source: std::io::Error,
+        error: std::io::Error,
     },
 }
 
@@ -124,9 +124,9 @@ impl Axis {
 /// `MODE_ap_translation.png` (MODE the IoU mode's name) into `dir`
 /// (created if missing); returns their paths.
 pub fn write_plots(eval: &Evaluation, dir: &Path) -> Result<Vec<PathBuf>, PlotError> {
-    std::fs::create_dir_all(dir).map_err(|source| PlotError::Io {
+    std::fs::create_dir_all(dir).map_err(|error| PlotError::Io {
         path: dir.to_path_buf(),
-        source,
+        error,
     })?;
     register_font();
     let g = &eval.grids;

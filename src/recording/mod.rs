@@ -77,20 +77,20 @@ pub struct MetaLine {
 /// A recording error, always naming the file.
 #[derive(Debug, thiserror::Error)]
 pub enum RecordingError {
-    #[error("{}: {source}", path.display())]
+    #[error("{}: {error}", path.display())]
     Io {
         path: PathBuf,
-        source: std::io::Error,
+        error: std::io::Error,
     },
     #[error("{}: {what}", path.display())]
     Format { path: PathBuf, what: String },
 }
 
 impl RecordingError {
-    fn io(path: &Path, source: std::io::Error) -> RecordingError {
+    fn io(path: &Path, error: std::io::Error) -> RecordingError {
         RecordingError::Io {
             path: path.to_path_buf(),
-            source,
+            error,
         }
     }
 
