@@ -168,9 +168,10 @@ fn camera_input_path_allocates_nothing_in_steady_state() {
         })
     };
     let (capture, _) = Capture::spawn(open, 3).expect("starts");
-    let take = |count: usize| {
+    let take = |count: usize, pause: Duration| {
         let mut last = 0;
         for _ in 0..count {
+            std::thread::sleep(pause);
             match capture.next(Duration::from_secs(30)) {
                 Some(Event::Frame(b)) => {
                     last = b.frame.sequence;
@@ -181,13 +182,17 @@ fn camera_input_path_allocates_nothing_in_steady_state() {
         }
         last
     };
-    take(10);
+    // Warm-up. The first time a thread waits on a channel, std's channel
+    // allocates its waiter slot once: let the capture thread wait for free
+    // buffers (slow consumer), then the consumer wait for frames (fast).
+    take(6, Duration::from_millis(20));
+    take(10, Duration::ZERO);
     let consumer_before = allocations();
     let capture_before = thread_allocations.load(Ordering::SeqCst);
-    let last = take(50);
+    let last = take(50, Duration::ZERO);
     let consumer = allocations() - consumer_before;
     let capture_thread = thread_allocations.load(Ordering::SeqCst) - capture_before;
-    assert!(last >= 59, "frames flowed: {last}");
+    assert!(last >= 65, "frames flowed: {last}");
     assert_eq!(
         capture_thread, 0,
         "capture thread allocated {capture_thread} times in 50 frames"
