@@ -51,7 +51,11 @@ for t in "${targets[@]}"; do
         runner=$(sed -n "/^\[target.$t\]/,/^\[/s/^runner = \"\(.*\)\"/\1/p" cross/config.toml)
         # pty_* tests open pseudo-terminals through serialport, whose
         # TCSETS2 ioctl qemu-user does not emulate (ENOSYS): native only.
-        ISTNET_CLI_RUNNER="$runner" cargo_cross test --release --locked --target "$t" -- --skip pty_
+        # With ISTNET_MODELS (exported by training/), the tract check on
+        # those models runs too (ignored otherwise).
+        models=()
+        [ -n "${ISTNET_MODELS:-}" ] && models=(--include-ignored)
+        ISTNET_CLI_RUNNER="$runner" cargo_cross test --release --locked --target "$t" -- --skip pty_ "${models[@]}"
         echo "== $t test suite under qemu: $(( $(date +%s) - start )) s"
     fi
     if [ ${#run_args[@]} -gt 0 ]; then

@@ -1,0 +1,122 @@
+//! Test vectors written by `python -m training.export`: a directory with
+//! manifest.json (inputs and outputs in graph order: name, dtype f32 or
+//! i64, shape) and one raw little-endian NAME.bin per tensor.
+
+use std::path::Path;
+
+use anyhow::{anyhow as format_err, bail, Result};
+use tract_onnx::prelude::*;
+
+/// One named tensor of a vectors directory.
+pub struct Named {
+    pub name: String,
+    pub tensor: Tensor,
+}
+
+/// Inputs and expected outputs.
+pub struct Vectors {
+    pub inputs: Vec<Named>,
+    pub outputs: Vec<Named>,
+}
+
+fn load(dir: &Path, entry: &serde_json::Value) -> Result<Named> {
+    let name = entry["name"]
+        .as_str()
+        .ok_or_else(|| format_err!("entry without name"))?;
+    let shape: Vec<usize> = entry["shape"]
+        .as_array()
+        .ok_or_else(|| format_err!("{name}: no shape"))?
+        .iter()
+        .map(|d| {
+            d.as_u64()
+                .map(|d| d as usize)
+                .ok_or_else(|| format_err!("{name}: bad dim"))
+        })
+        .collect::<Result<_>>()?;
+    let path = dir.join(format!("{name}.bin"));
+    let bytes = std::fs::read(&path).map_err(|e| format_err!("{}: {e}", path.display()))?;
+    let tensor = match entry["dtype"].as_str() {
+        Some("f32") => {
+            let v: Vec<f32> = bytes
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect();
+            Tensor::from_shape(&shape, &v)?
+        }
+        Some("i64") => {
+            let v: Vec<i64> = bytes
+                .chunks_exact(8)
+                .map(|b| i64::from_le_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]]))
+                .collect();
+            Tensor::from_shape(&shape, &v)?
+        }
+        other => bail!("{name}: dtype {other:?}"),
+    };
+    Ok(Named {
+        name: name.to_string(),
+        tensor,
+    })
+}
+
+impl Vectors {
+    pub fn read(dir: &Path) -> Result<Vectors> {
+        let path = dir.join("manifest.json");
+        let text =
+            std::fs::read_to_string(&path).map_err(|e| format_err!("{}: {e}", path.display()))?;
+        let manifest: serde_json::Value = serde_json::from_str(&text)?;
+        let list = |kind: &str| -> Result<Vec<Named>> {
+            manifest[kind]
+                .as_array()
+                .ok_or_else(|| format_err!("manifest: no {kind}"))?
+                .iter()
+                .map(|e| load(dir, e))
+                .collect()
+        };
+        Ok(Vectors {
+            inputs: list("inputs")?,
+            outputs: list("outputs")?,
+        })
+    }
+}
+
+/// Loads `onnx` in tract with the vectors' input shapes, optimises it, runs
+/// it on the inputs and returns the largest absolute difference from the
+/// expected outputs, per output.
+pub fn max_errors(onnx: &Path, vectors: &Vectors) -> Result<Vec<(String, f32)>> {
+    let mut model = tract_onnx::onnx().model_for_path(onnx)?;
+    for (i, input) in vectors.inputs.iter().enumerate() {
+        let t = &input.tensor;
+        model = model.with_input_fact(i, InferenceFact::dt_shape(t.datum_type(), t.shape()))?;
+    }
+    let plan = model.into_optimized()?.into_runnable()?;
+    let inputs: TVec<TValue> = vectors
+        .inputs
+        .iter()
+        .map(|n| n.tensor.clone().into())
+        .collect();
+    let outputs = plan.run(inputs)?;
+    vectors
+        .outputs
+        .iter()
+        .zip(outputs.iter())
+        .map(|(want, got)| {
+            let (a, b) = (
+                got.to_plain_array_view::<f32>()?,
+                want.tensor.to_plain_array_view::<f32>()?,
+            );
+            if a.shape() != b.shape() {
+                bail!(
+                    "{}: shape {:?}, expected {:?}",
+                    want.name,
+                    a.shape(),
+                    b.shape()
+                );
+            }
+            let err = a
+                .iter()
+                .zip(b.iter())
+                .fold(0f32, |m, (x, y)| m.max((x - y).abs()));
+            Ok((want.name.clone(), err))
+        })
+        .collect()
+}

@@ -1,0 +1,35 @@
+//! The exported IST-Net graphs run in tract and give PyTorch's outputs
+//! within 1e-4. Needs the files `python -m training.export` writes (ONNX and
+//! test vectors), so it is ignored by default; .ci/run exports them and
+//! runs it on x86_64 (edge and paper) and under qemu on aarch64 (edge):
+//!
+//! `training/.venv/bin/python -m training.export --out target/models`
+//! `ISTNET_MODELS=target/models cargo test --release --test tract_models -- --ignored`
+
+use std::path::PathBuf;
+
+#[path = "support/vectors.rs"]
+mod vectors;
+
+#[test]
+#[ignore = "needs models exported by training/ (see the file's first comment)"]
+fn exported_models_match_pytorch_in_tract() {
+    let dir = PathBuf::from(std::env::var("ISTNET_MODELS").unwrap_or("target/models".into()));
+    let mut checked = 0;
+    for entry in std::fs::read_dir(&dir).unwrap_or_else(|e| panic!("{}: {e}", dir.display())) {
+        let path = entry.expect("dir entry").path();
+        if path.extension().is_none_or(|e| e != "onnx") {
+            continue;
+        }
+        let vectors_dir = path.with_extension("vectors");
+        let v = vectors::Vectors::read(&vectors_dir)
+            .unwrap_or_else(|e| panic!("{}: {e}", vectors_dir.display()));
+        let errors =
+            vectors::max_errors(&path, &v).unwrap_or_else(|e| panic!("{}: {e:?}", path.display()));
+        for (name, err) in errors {
+            assert!(err <= 1e-4, "{}: {name} differs by {err:e}", path.display());
+        }
+        checked += 1;
+    }
+    assert!(checked > 0, "no .onnx files in {}", dir.display());
+}

@@ -1,0 +1,144 @@
+"""`python -m training.export --config edge --out models/`: the inference
+graph (no enhancers) as ONNX, with the rewrites tract needs, metadata
+properties, and test vectors (inputs and PyTorch's outputs) for the Rust
+side.
+
+Inputs (B objects; docs/MODEL.md): `rgb` (B, 3, S, S) normalised crop,
+`choose` (B, N) int64 pixel indices into it, `points` (B, N, 3) metres,
+`category` (B,) int64, and the PointNet++ indices of the centred points:
+per level l `sa{l}_centroids` (B, M_l), per scale s `sa{l}_group{s}`
+(B, M_l, K_s), per propagation step i `fp{i}_nn_idx` (B, N_i, 3) int64 and
+`fp{i}_nn_weight` (B, N_i, 3). Outputs: `rotation` (B, 3, 3), `translation`
+(B, 3), `size` (B, 3), `nocs` (B, N, 3).
+"""
+
+import argparse
+import json
+import subprocess
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from .config import CONFIGS
+from .model import ISTNet
+from .summary import example_inputs
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+def index_names(cfg):
+    names = []
+    for level, sa in enumerate(cfg.sa):
+        names.append(f"sa{level}_centroids")
+        names += [f"sa{level}_group{s}" for s in range(len(sa.radii))]
+    for i in range(len(cfg.fp)):
+        names += [f"fp{i}_nn_idx", f"fp{i}_nn_weight"]
+    return names
+
+
+def flatten_indices(cfg, idx):
+    flat = []
+    for level in range(len(cfg.sa)):
+        flat.append(idx["centroids"][level])
+        flat += idx["groups"][level]
+    for i in range(len(cfg.fp)):
+        flat += [idx["nn_idx"][i], idx["nn_weight"][i]]
+    return flat
+
+
+class InferenceGraph(nn.Module):
+    """ISTNet.forward with flat inputs, in the export form (`split`)."""
+
+    def __init__(self, model: ISTNet):
+        super().__init__()
+        self.model = model
+        self.cfg = model.cfg
+
+    def forward(self, rgb, choose, points, category, *flat):
+        cfg, it = self.cfg, iter(flat)
+        idx = {"centroids": [], "groups": [], "nn_idx": [], "nn_weight": []}
+        for sa in cfg.sa:
+            idx["centroids"].append(next(it))
+            idx["groups"].append([next(it) for _ in sa.radii])
+        for _ in cfg.fp:
+            idx["nn_idx"].append(next(it))
+            idx["nn_weight"].append(next(it))
+        return self.model(rgb, choose, points, category, idx, split=True)
+
+
+def code_revision():
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                             text=True, check=True, cwd=Path(__file__).parent)
+        return out.stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def export(cfg_name, out_dir, seed=0, batch=2):
+    """Writes OUT/istnet-CFG.onnx and OUT/istnet-CFG.vectors/ (inputs and
+    PyTorch outputs, raw little-endian, with a manifest). Weights are the
+    seeded initialisation unless the model is trained (later issue)."""
+    cfg = CONFIGS[cfg_name]
+    torch.manual_seed(seed)
+    model = ISTNet(cfg).eval()
+    graph = InferenceGraph(model).eval()
+    rgb, choose, points, category, idx = example_inputs(cfg, batch=batch, seed=seed + 1)
+    flat = flatten_indices(cfg, idx)
+    inputs = ["rgb", "choose", "points", "category"] + index_names(cfg)
+    outputs = ["rotation", "translation", "size", "nocs"]
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / f"istnet-{cfg.name}.onnx"
+    args = (rgb, choose, points, category, *flat)
+    torch.onnx.export(graph, args, str(path), input_names=inputs, output_names=outputs,
+                      opset_version=17, dynamo=False,
+                      dynamic_axes={n: {0: "batch"} for n in inputs + outputs})
+    import onnx
+    proto = onnx.load(str(path))
+    meta = {
+        "config": cfg.name, "n_points": str(cfg.n_points), "crop": str(cfg.crop),
+        "categories": "bottle,bowl,camera,can,laptop,mug",
+        "rgb_mean": ",".join(map(str, IMAGENET_MEAN)), "rgb_std": ",".join(map(str, IMAGENET_STD)),
+        "precision": "fp32", "code_revision": code_revision(),
+        "pointnet": json.dumps([{"npoint": s.npoint, "radii": s.radii, "nsamples": s.nsamples}
+                                for s in cfg.sa]),
+    }
+    for k, v in meta.items():
+        proto.metadata_props.add(key=k, value=v)
+    onnx.save(proto, str(path))
+    with torch.no_grad():
+        expected = model(rgb, choose, points, category, idx)
+    write_vectors(out_dir / f"istnet-{cfg.name}.vectors",
+                  dict(zip(inputs, args)), dict(zip(outputs, expected)))
+    return path
+
+
+def write_vectors(directory, inputs, outputs):
+    """NAME.bin (raw little-endian) per tensor and manifest.json listing
+    inputs and outputs in graph order with dtype (f32, i64) and shape."""
+    directory.mkdir(parents=True, exist_ok=True)
+    manifest = {"inputs": [], "outputs": []}
+    for kind, tensors in (("inputs", inputs), ("outputs", outputs)):
+        for name, t in tensors.items():
+            t = t.detach().contiguous()
+            dtype = {torch.float32: "f32", torch.int64: "i64"}[t.dtype]
+            (directory / f"{name}.bin").write_bytes(t.numpy().tobytes())
+            manifest[kind].append({"name": name, "dtype": dtype, "shape": list(t.shape)})
+    (directory / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--config", choices=sorted(CONFIGS), action="append")
+    parser.add_argument("--out", default="models")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    for name in args.config or sorted(CONFIGS):
+        print(export(name, args.out, args.seed))
+
+
+if __name__ == "__main__":
+    main()
