@@ -79,16 +79,23 @@ impl Vectors {
     }
 }
 
-/// Loads `onnx` in tract with the vectors' input shapes, optimises it, runs
-/// it on the inputs and returns the largest absolute difference from the
-/// expected outputs, per output.
-pub fn max_errors(onnx: &Path, vectors: &Vectors) -> Result<Vec<(String, f32)>> {
+/// Loads `onnx` in tract with the shapes and types of `inputs` and
+/// optimises it into a runnable plan.
+pub fn plan<'a>(
+    onnx: &Path,
+    inputs: impl IntoIterator<Item = &'a Tensor>,
+) -> Result<std::sync::Arc<TypedSimplePlan>> {
     let mut model = tract_onnx::onnx().model_for_path(onnx)?;
-    for (i, input) in vectors.inputs.iter().enumerate() {
-        let t = &input.tensor;
+    for (i, t) in inputs.into_iter().enumerate() {
         model = model.with_input_fact(i, InferenceFact::dt_shape(t.datum_type(), t.shape()))?;
     }
-    let plan = model.into_optimized()?.into_runnable()?;
+    model.into_optimized()?.into_runnable()
+}
+
+/// Runs `onnx` in tract on the vectors' inputs and returns the largest
+/// absolute difference from the expected outputs, per output.
+pub fn max_errors(onnx: &Path, vectors: &Vectors) -> Result<Vec<(String, f32)>> {
+    let plan = plan(onnx, vectors.inputs.iter().map(|n| &n.tensor))?;
     let inputs: TVec<TValue> = vectors
         .inputs
         .iter()

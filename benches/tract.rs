@@ -1,0 +1,74 @@
+//! Per-object latency of the exported IST-Net graphs in tract (fp32, one
+//! thread), batch 1 and 5, for each model in `ISTNET_MODELS` (default
+//! target/models; `python -m training.export` writes them). The peer is
+//! ONNX Runtime on the same files and inputs, one thread:
+//! `training/.venv/bin/python -m training.bench_onnxruntime target/models`,
+//! run right after this in the same session.
+//!
+//! `cargo bench --bench tract`
+
+use std::path::PathBuf;
+
+use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use tract_onnx::prelude::*;
+
+#[path = "../tests/support/vectors.rs"]
+mod vectors;
+
+/// The vectors' first object repeated `batch` times (each object's
+/// PointNet++ indices are its own, so repeating objects is valid input).
+fn batch_of(v: &vectors::Vectors, batch: usize) -> TractResult<Vec<Tensor>> {
+    v.inputs
+        .iter()
+        .map(|n| {
+            let one = n.tensor.slice(0, 0, 1)?;
+            let parts: Vec<Tensor> = (0..batch).map(|_| one.clone()).collect();
+            Tensor::stack_tensors(0, &parts)
+        })
+        .collect()
+}
+
+fn bench(c: &mut Criterion) {
+    let dir = PathBuf::from(std::env::var("ISTNET_MODELS").unwrap_or("target/models".into()));
+    let Ok(entries) = std::fs::read_dir(&dir) else {
+        eprintln!(
+            "no models in {}: run python -m training.export first",
+            dir.display()
+        );
+        return;
+    };
+    let mut models: Vec<PathBuf> = entries
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|e| e == "onnx"))
+        .collect();
+    models.sort();
+    let mut g = c.benchmark_group("tract_fp32_1thread");
+    g.sample_size(10);
+    for onnx in models {
+        let name = onnx
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let v = vectors::Vectors::read(&onnx.with_extension("vectors")).expect("vectors");
+        // Time only what computes the right thing.
+        for (output, err) in vectors::max_errors(&onnx, &v).expect("runs") {
+            assert!(
+                err <= 1e-4,
+                "{name}: {output} differs from PyTorch by {err:e}"
+            );
+        }
+        for batch in [1usize, 5] {
+            let inputs = batch_of(&v, batch).expect("batch");
+            let plan = vectors::plan(&onnx, &inputs).expect("plan");
+            let values: TVec<TValue> = inputs.iter().map(|t| t.clone().into()).collect();
+            g.throughput(Throughput::Elements(batch as u64));
+            g.bench_function(BenchmarkId::new(&name, format!("batch{batch}")), |b| {
+                b.iter(|| plan.run(values.clone()).expect("runs"))
+            });
+        }
+    }
+    g.finish();
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);

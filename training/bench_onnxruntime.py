@@ -1,0 +1,51 @@
+"""`python -m training.bench_onnxruntime DIR`: ONNX Runtime's per-object
+latency on the exported graphs in DIR (one thread, batch 1 and 5, the
+vectors' first object repeated), the peer of `cargo bench --bench tract`."""
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import onnxruntime
+
+
+def inputs_of(vectors, batch):
+    manifest = json.loads((vectors / "manifest.json").read_text())
+    dtypes = {"f32": np.float32, "i64": np.int64}
+    feeds = {}
+    for m in manifest["inputs"]:
+        a = np.fromfile(vectors / f"{m['name']}.bin", dtype=dtypes[m["dtype"]]).reshape(m["shape"])
+        feeds[m["name"]] = np.repeat(a[:1], batch, axis=0)
+    return feeds
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("dir")
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--seconds", type=float, default=5.0)
+    args = parser.parse_args()
+    options = onnxruntime.SessionOptions()
+    options.intra_op_num_threads = args.threads
+    options.inter_op_num_threads = 1
+    for onnx in sorted(Path(args.dir).glob("*.onnx")):
+        session = onnxruntime.InferenceSession(str(onnx), options, providers=["CPUExecutionProvider"])
+        for batch in (1, 5):
+            feeds = inputs_of(onnx.with_suffix(".vectors"), batch)
+            session.run(None, feeds)
+            times = []
+            end = time.perf_counter() + args.seconds
+            while time.perf_counter() < end or len(times) < 5:
+                t = time.perf_counter()
+                session.run(None, feeds)
+                times.append(time.perf_counter() - t)
+            median = float(np.median(times))
+            print(f"onnxruntime {onnx.stem} batch{batch}: median {median * 1e3:.2f} ms per run, "
+                  f"{median * 1e3 / batch:.2f} ms per object ({len(times)} runs, "
+                  f"{args.threads} thread)")
+
+
+if __name__ == "__main__":
+    main()
