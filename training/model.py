@@ -171,11 +171,13 @@ class SharedMLP(nn.Module):
 
 
 def gather_points(x, idx):
-    """x: B, N, C; idx: B, ... (long) -> B, ..., C."""
-    b = x.shape[0]
-    flat = idx.reshape(b, -1)
-    out = torch.gather(x, 1, flat.unsqueeze(-1).expand(-1, -1, x.shape[-1]))
-    return out.reshape(*idx.shape, x.shape[-1])
+    """x: B, N, C; idx: B, ... (long, into N) -> B, ..., C. Rows of the
+    flattened (B·N, C) array picked by one Gather: runtimes copy whole rows,
+    where an element-wise gather would need an index per channel."""
+    b, n, c = x.shape
+    offset = (torch.arange(b) * n).view(b, *([1] * (idx.dim() - 1)))
+    rows = (idx + offset).reshape(-1)
+    return x.reshape(b * n, c)[rows].reshape(*idx.shape, c)
 
 
 class SAModuleMSG(nn.Module):
