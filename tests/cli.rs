@@ -3,21 +3,12 @@
 
 mod common;
 
-fn istnet(args: &[&str]) -> (bool, String, String) {
-    let out = common::istnet().args(args).output().expect("run istnet");
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stdout).into_owned(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    )
-}
-
 #[test]
 fn sim_then_inspect() {
     let dir = tempfile::tempdir().expect("tempdir");
     let rec = dir.path().join("rec");
     let rec_s = rec.to_str().expect("utf-8 path");
-    let (ok, stdout, stderr) = istnet(&[
+    let (ok, stdout, stderr) = common::run(&[
         "sim",
         "--out",
         rec_s,
@@ -34,7 +25,7 @@ fn sim_then_inspect() {
     assert!(ok, "{stderr}");
     assert!(stdout.contains("wrote 2 frames"), "{stdout}");
     let overlay = dir.path().join("o.png");
-    let (ok, stdout, stderr) = istnet(&[
+    let (ok, stdout, stderr) = common::run(&[
         "inspect",
         rec_s,
         "--frame",
@@ -61,33 +52,33 @@ fn bad_arguments_are_reported_with_what_and_where() {
     let dir = tempfile::tempdir().expect("tempdir");
     let out = dir.path().join("x");
     let out_s = out.to_str().expect("utf-8");
-    let (ok, _, stderr) = istnet(&["sim", "--out", out_s, "--intrinsics", "/no/such/k.json"]);
+    let (ok, _, stderr) = common::run(&["sim", "--out", out_s, "--intrinsics", "/no/such/k.json"]);
     assert!(!ok);
     assert!(stderr.contains("/no/such/k.json"), "{stderr}");
-    let (ok, _, stderr) = istnet(&["inspect", "/no/such/recording"]);
+    let (ok, _, stderr) = common::run(&["inspect", "/no/such/recording"]);
     assert!(!ok);
     assert!(
         stderr.contains("/no/such/recording/recording.json"),
         "{stderr}"
     );
     let fixture = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/sim_test_8");
-    let (ok, _, stderr) = istnet(&["inspect", fixture, "--frame", "99", "--overlay", out_s]);
+    let (ok, _, stderr) = common::run(&["inspect", fixture, "--frame", "99", "--overlay", out_s]);
     assert!(!ok);
     assert!(stderr.contains("--frame 99"), "{stderr}");
-    let (ok, _, stderr) = istnet(&["sim", "--out", out_s, "--split", "validation"]);
+    let (ok, _, stderr) = common::run(&["sim", "--out", out_s, "--split", "validation"]);
     assert!(!ok);
     assert!(stderr.contains("validation"), "{stderr}");
 }
 
 #[test]
 fn help_explains_each_command() {
-    let (ok, stdout, _) = istnet(&["--help"]);
+    let (ok, stdout, _) = common::run(&["--help"]);
     assert!(ok);
     assert!(stdout.contains("sim") && stdout.contains("inspect") && stdout.contains("eval"));
-    let (ok, stdout, _) = istnet(&["sim", "--help"]);
+    let (ok, stdout, _) = common::run(&["sim", "--help"]);
     assert!(ok);
     assert!(stdout.contains("--split") && stdout.contains("--intrinsics"));
-    let (ok, stdout, _) = istnet(&["eval", "--help"]);
+    let (ok, stdout, _) = common::run(&["eval", "--help"]);
     assert!(ok);
     assert!(stdout.contains("--results") && stdout.contains("--gt") && stdout.contains("exact"));
 }
@@ -104,7 +95,7 @@ fn replay_poses_streams_every_ground_truth_pose_in_order() {
     let path = dir.path().join("stream.bin");
     let output = format!("file:{}", path.to_str().expect("utf-8"));
     let source = format!("replay:{fixture}");
-    let (ok, _, stderr) = istnet(&["replay-poses", "--source", &source, "--output", &output]);
+    let (ok, _, stderr) = common::run(&["replay-poses", "--source", &source, "--output", &output]);
     assert!(ok, "{stderr}");
     let bytes = std::fs::read(&path).expect("stream written");
     let mut decoder = Decoder::new();

@@ -13,17 +13,10 @@ const FIXTURE: &str = "tests/fixtures/sim_test_8";
 
 /// `istnet eval --gt FIXTURE --results RESULTS ARGS...`.
 fn eval_fixture(results: &Path, args: &[&str]) -> (bool, String, String) {
-    let out = common::istnet()
-        .args(["eval", "--gt", FIXTURE, "--results"])
-        .arg(results)
-        .args(args)
-        .output()
-        .expect("run istnet");
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stdout).into_owned(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    )
+    let results = results.to_str().expect("temp paths are UTF-8");
+    let mut all = vec!["eval", "--gt", FIXTURE, "--results", results];
+    all.extend_from_slice(args);
+    common::run(&all)
 }
 
 /// One results line per fixture frame: every labelled instance as a

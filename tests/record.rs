@@ -12,15 +12,6 @@ use istnet_edge::recording::Recording;
 
 mod common;
 
-fn run(args: &[&str]) -> (bool, String, String) {
-    let out = common::istnet().args(args).output().expect("run istnet");
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stdout).into_owned(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    )
-}
-
 /// `diff -r` of two recordings, recording.json aside (its provenance says
 /// how each was made).
 fn same_files(a: &Path, b: &Path) -> bool {
@@ -52,7 +43,7 @@ fn recording_the_simulator_matches_istnet_sim() {
     let dir = tempfile::tempdir().expect("tempdir");
     let recorded = dir.path().join("recorded");
     let rendered = dir.path().join("rendered");
-    let (ok, out, err) = run(&[
+    let (ok, out, err) = common::run(&[
         "record",
         "--source",
         "sim:5",
@@ -66,7 +57,7 @@ fn recording_the_simulator_matches_istnet_sim() {
         out.contains("wrote 6 frames") && out.contains("0 dropped"),
         "{out}"
     );
-    let (ok, _, err) = run(&[
+    let (ok, _, err) = common::run(&[
         "sim",
         "--out",
         rendered.to_str().unwrap(),
@@ -89,7 +80,7 @@ fn recording_the_simulator_matches_istnet_sim() {
 fn recording_a_replay_reproduces_the_recording() {
     let dir = tempfile::tempdir().expect("tempdir");
     let out_dir = dir.path().join("copy");
-    let (ok, out, err) = run(&[
+    let (ok, out, err) = common::run(&[
         "record",
         "--source",
         "replay:tests/fixtures/sim_test_8",
@@ -109,7 +100,7 @@ fn recording_a_replay_reproduces_the_recording() {
 fn recording_for_a_duration() {
     let dir = tempfile::tempdir().expect("tempdir");
     let out_dir = dir.path().join("timed");
-    let (ok, out, err) = run(&[
+    let (ok, out, err) = common::run(&[
         "record",
         "--source",
         "sim",
@@ -141,12 +132,13 @@ fn bad_sources_are_named() {
         ("realsense", "realsense"),
         ("oak:14442C10", "oak"),
     ] {
-        let (ok, _, err) = run(&["record", "--source", source, "--out", out, "--frames", "1"]);
+        let (ok, _, err) =
+            common::run(&["record", "--source", source, "--out", out, "--frames", "1"]);
         assert!(!ok, "{source} accepted");
         assert!(err.contains(expected), "{source}: {err}");
         assert!(!err.contains("panicked"), "{source}: {err}");
     }
-    let (ok, _, err) = run(&[
+    let (ok, _, err) = common::run(&[
         "record", "--source", "sim", "--out", out, "--frames", "1", "--width", "1280",
     ]);
     assert!(!ok && err.contains("renders 640x480"), "{err}");
@@ -154,7 +146,7 @@ fn bad_sources_are_named() {
 
 #[test]
 fn devices_lists_what_this_build_can_see() {
-    let (ok, out, err) = run(&["devices"]);
+    let (ok, out, err) = common::run(&["devices"]);
     assert!(ok, "{err}");
     assert!(out.contains("sim[:SEED], replay:DIR"), "{out}");
     if cfg!(not(any(feature = "realsense", feature = "oak"))) {

@@ -18,3 +18,15 @@ pub fn istnet() -> Command {
         None => Command::new(bin),
     }
 }
+
+/// Runs `istnet ARGS` to completion: (success, stdout, stderr).
+// Not every test binary that includes this module runs commands this way.
+#[allow(dead_code)]
+pub fn run(args: &[&str]) -> (bool, String, String) {
+    let out = istnet().args(args).output().expect("run istnet");
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
