@@ -1,7 +1,9 @@
-//! Per-object latency of the exported IST-Net graphs in tract (fp32, one
-//! thread), batch 1 and 5, for each model in `ISTNET_MODELS` (default
-//! target/models; `python -m training.export` writes them). The peer is
-//! ONNX Runtime on the same files and inputs, one thread:
+//! Per-object latency of the exported IST-Net graphs in tract, for each
+//! model in `ISTNET_MODELS` (default target/models; `python -m
+//! training.export` and `training.quantize` write them): float and int8
+//! graphs, one and two threads (tract's matrix products on a two-thread
+//! pool), batch 1 and 5. The peer is ONNX Runtime on the same files and
+//! inputs with the same threads:
 //! `training/.venv/bin/python -m training.bench_onnxruntime target/models`,
 //! run right after this in the same session.
 //!
@@ -10,6 +12,7 @@
 use std::path::PathBuf;
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use tract_linalg::multithread::{multithread_tract_scope, Executor};
 use tract_onnx::prelude::*;
 
 #[path = "../tests/support/vectors.rs"]
@@ -42,32 +45,47 @@ fn bench(c: &mut Criterion) {
         .filter(|p| p.extension().is_some_and(|e| e == "onnx"))
         .collect();
     models.sort();
-    let mut g = c.benchmark_group("tract_fp32_1thread");
-    g.sample_size(10);
-    for onnx in models {
-        let name = onnx
-            .file_stem()
-            .map(|s| s.to_string_lossy().into_owned())
-            .unwrap_or_default();
-        let v = vectors::Vectors::read(&onnx.with_extension("vectors")).expect("vectors");
-        // Time only what computes the right thing.
-        for (output, err) in vectors::max_errors(&onnx, &v).expect("runs") {
-            assert!(
-                err <= 1e-4,
-                "{name}: {output} differs from PyTorch by {err:e}"
-            );
+    let two_threads = Executor::multithread(2);
+    for threads in [1usize, 2] {
+        let mut g = c.benchmark_group(format!("tract_{threads}thread"));
+        g.sample_size(10);
+        for onnx in &models {
+            let name = onnx
+                .file_stem()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_default();
+            let v = vectors::Vectors::read(&onnx.with_extension("vectors")).expect("vectors");
+            let precision = vectors::precision(onnx).expect("precision metadata");
+            // Time only what computes the right thing.
+            for e in vectors::max_errors(onnx, &v).expect("runs") {
+                let allowed = vectors::tolerance(&precision, &e);
+                assert!(
+                    e.max <= allowed,
+                    "{name}: {} differs by {:e} (allowed {allowed:e})",
+                    e.name,
+                    e.max
+                );
+            }
+            for batch in [1usize, 5] {
+                let inputs = batch_of(&v, batch).expect("batch");
+                let plan = vectors::plan(onnx, &inputs).expect("plan");
+                let values: TVec<TValue> = inputs.iter().map(|t| t.clone().into()).collect();
+                g.throughput(Throughput::Elements(batch as u64));
+                g.bench_function(BenchmarkId::new(&name, format!("batch{batch}")), |b| {
+                    if threads == 1 {
+                        b.iter(|| plan.run(values.clone()).expect("runs"))
+                    } else {
+                        b.iter(|| {
+                            multithread_tract_scope(two_threads.clone(), || {
+                                plan.run(values.clone()).expect("runs")
+                            })
+                        })
+                    }
+                });
+            }
         }
-        for batch in [1usize, 5] {
-            let inputs = batch_of(&v, batch).expect("batch");
-            let plan = vectors::plan(&onnx, &inputs).expect("plan");
-            let values: TVec<TValue> = inputs.iter().map(|t| t.clone().into()).collect();
-            g.throughput(Throughput::Elements(batch as u64));
-            g.bench_function(BenchmarkId::new(&name, format!("batch{batch}")), |b| {
-                b.iter(|| plan.run(values.clone()).expect("runs"))
-            });
-        }
+        g.finish();
     }
-    g.finish();
 }
 
 criterion_group!(benches, bench);

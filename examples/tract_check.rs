@@ -1,29 +1,73 @@
 //! Loads an exported IST-Net graph in tract, runs it on the test vectors
-//! beside it (`python -m training.export` writes both) and prints the
-//! largest difference from PyTorch per output and the time per run.
+//! beside it (`python -m training.export` and `training.quantize` write
+//! both), prints the largest difference from the expected outputs and
+//! fails beyond the tolerance of the graph's precision. `--runs N` then
+//! runs N more inferences of one object (the vectors' first): cross/insns.sh counts the
+//! instructions of runs under qemu and takes the difference, which leaves
+//! instructions per inference without loading and optimisation.
 //!
-//! `cargo run --release --example tract_check -- target/models/istnet-edge.onnx`
+//! `cargo run --release --example tract_check -- target/models/istnet-edge.onnx [--runs N]`
 
 use std::path::PathBuf;
 use std::time::Instant;
 
+use tract_onnx::prelude::*;
+
 #[path = "../tests/support/vectors.rs"]
 mod vectors;
 
+const USAGE: &str = "usage: tract_check MODEL.onnx [--runs N] (with MODEL.vectors/ beside it)";
+
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let Some(onnx) = std::env::args().nth(1).map(PathBuf::from) else {
-        return Err("usage: tract_check MODEL.onnx (with MODEL.vectors/ beside it)".into());
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let (onnx, runs) = match args.as_slice() {
+        [model] => (PathBuf::from(model), 0),
+        [model, flag, n] if flag == "--runs" => (
+            PathBuf::from(model),
+            n.parse::<usize>()
+                .map_err(|e| format!("--runs {n}: {e}\n{USAGE}"))?,
+        ),
+        _ => return Err(USAGE.into()),
     };
     let v = vectors::Vectors::read(&onnx.with_extension("vectors"))?;
+    let precision = vectors::precision(&onnx)?;
     let start = Instant::now();
     let errors = vectors::max_errors(&onnx, &v)?;
     println!(
-        "{}: loaded, optimised and ran in {:.2?}",
+        "{} ({precision}): loaded, optimised and ran in {:.2?}",
         onnx.display(),
         start.elapsed()
     );
-    for (name, err) in errors {
-        println!("  {name}: largest difference from PyTorch {err:e}");
+    let mut failed = Vec::new();
+    for e in &errors {
+        let allowed = vectors::tolerance(&precision, e);
+        println!(
+            "  {}: largest difference {:e} (allowed {allowed:e})",
+            e.name, e.max
+        );
+        if e.max > allowed {
+            failed.push(e.name.as_str());
+        }
+    }
+    if !failed.is_empty() {
+        return Err(format!("{}: {} beyond tolerance", onnx.display(), failed.join(", ")).into());
+    }
+    if runs > 0 {
+        let one: Vec<Tensor> = v
+            .inputs
+            .iter()
+            .map(|n| n.tensor.slice(0, 0, 1))
+            .collect::<TractResult<_>>()?;
+        let plan = vectors::plan(&onnx, &one)?;
+        let inputs: TVec<TValue> = one.into_iter().map(TValue::from).collect();
+        let start = Instant::now();
+        for _ in 0..runs {
+            plan.run(inputs.clone())?;
+        }
+        println!(
+            "  {runs} more runs of one object: {:.2?} per run",
+            start.elapsed() / runs as u32
+        );
     }
     Ok(())
 }

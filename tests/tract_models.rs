@@ -1,9 +1,12 @@
 //! The exported IST-Net graphs run in tract and give PyTorch's outputs
-//! within 1e-4. Needs the files `python -m training.export` writes (ONNX and
-//! test vectors), so it is ignored by default; .ci/run exports them and
+//! within 1e-4; their int8 forms give ONNX Runtime's outputs of the same
+//! quantized graph within two quantization steps (`vectors::tolerance`). Needs
+//! the files `python -m training.export` and `training.quantize` write (ONNX
+//! and test vectors), so it is ignored by default; .ci/run makes them and
 //! runs it on x86_64 (edge and paper) and under qemu on aarch64 (edge):
 //!
 //! `training/.venv/bin/python -m training.export --out target/models`
+//! `training/.venv/bin/python -m training.quantize target/models/istnet-*.onnx`
 //! `ISTNET_MODELS=target/models cargo test --release --test tract_models -- --ignored`
 
 use std::path::PathBuf;
@@ -24,10 +27,19 @@ fn exported_models_match_pytorch_in_tract() {
         let vectors_dir = path.with_extension("vectors");
         let v = vectors::Vectors::read(&vectors_dir)
             .unwrap_or_else(|e| panic!("{}: {e}", vectors_dir.display()));
+        let precision =
+            vectors::precision(&path).unwrap_or_else(|e| panic!("{}: {e:?}", path.display()));
         let errors =
             vectors::max_errors(&path, &v).unwrap_or_else(|e| panic!("{}: {e:?}", path.display()));
-        for (name, err) in errors {
-            assert!(err <= 1e-4, "{}: {name} differs by {err:e}", path.display());
+        for e in errors {
+            let allowed = vectors::tolerance(&precision, &e);
+            assert!(
+                e.max <= allowed,
+                "{} ({precision}): {} differs by {:e} (allowed {allowed:e})",
+                path.display(),
+                e.name,
+                e.max
+            );
         }
         checked += 1;
     }

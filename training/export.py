@@ -49,7 +49,7 @@ def flatten_indices(cfg, idx):
 
 
 class InferenceGraph(nn.Module):
-    """ISTNet.forward with flat inputs, in the export form (`split`)."""
+    """ISTNet.forward with flat inputs, in the export form (`export_form`)."""
 
     def __init__(self, model: ISTNet):
         super().__init__()
@@ -65,7 +65,7 @@ class InferenceGraph(nn.Module):
         for _ in cfg.fp:
             idx["nn_idx"].append(next(it))
             idx["nn_weight"].append(next(it))
-        return self.model(rgb, choose, points, category, idx, split=True)
+        return self.model(rgb, choose, points, category, idx, export_form=True)
 
 
 def code_revision():

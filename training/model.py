@@ -22,6 +22,57 @@ from torch.nn import functional as F
 from .config import Config
 
 
+# ------------------------------------------------- export rewrites ----
+# Each takes `export_form`: False computes the layer as the published model
+# does, True as the ONNX export does; both are the same function
+# (training/tests/test_export.py), the second a graph tract runs faster.
+
+def interpolation_matrix(n_in, n_out, align_corners):
+    """(n_out, n_in): 1-D linear interpolation with PyTorch's source
+    coordinates for `bilinear` resizing."""
+    i = torch.arange(n_out, dtype=torch.float32)
+    if align_corners:
+        src = i * ((n_in - 1) / (n_out - 1) if n_out > 1 else 0.0)
+    else:
+        src = ((i + 0.5) * (n_in / n_out) - 0.5).clamp(min=0)
+    i0 = src.floor().long().clamp(max=n_in - 1)
+    i1 = (i0 + 1).clamp(max=n_in - 1)
+    frac = src - i0
+    a = torch.zeros(n_out, n_in)
+    rows = torch.arange(n_out)
+    a.index_put_((rows, i0), 1 - frac, accumulate=True)
+    a.index_put_((rows, i1), frac, accumulate=True)
+    return a
+
+
+def bilinear(x, size, align_corners, export_form):
+    """Bilinear resizing of B, C, H, W to `size`. Export form: A_h · x · A_w^T
+    with constant interpolation matrices, two matrix products instead of a
+    Resize (tract's is a slow per-element loop)."""
+    h, w = (int(v) for v in size)
+    if not export_form:
+        return F.interpolate(x, size=(h, w), mode="bilinear", align_corners=align_corners)
+    a_h = interpolation_matrix(int(x.shape[2]), h, align_corners)
+    a_w = interpolation_matrix(int(x.shape[3]), w, align_corners)
+    return a_h @ x @ a_w.t()
+
+
+def parametric_relu(prelu, x, export_form):
+    """`prelu(x)`. Export form: relu(x) + a · min(x, 0), element-wise
+    operators tract fuses, instead of PRelu (a comparison and a select)."""
+    if not export_form:
+        return prelu(x)
+    return F.relu(x) + prelu.weight * x.clamp(max=0)
+
+
+def max_over_neighbours(x, export_form):
+    """Max over the last axis (the K grouped neighbours) of B, C, M, K.
+    Export form: a (1, K) max pool; tract's ReduceMax slices per output."""
+    if not export_form:
+        return x.max(dim=3).values
+    return F.max_pool2d(x, (1, int(x.shape[3])))[..., 0]
+
+
 # ---------------------------------------------------------------- RGB ----
 
 class BasicBlock(nn.Module):
@@ -80,9 +131,9 @@ class PSPModule(nn.Module):
             for b in bins)
         self.bottleneck = nn.Conv2d(channels * (len(bins) + 1), out, 1)
 
-    def forward(self, feats):
+    def forward(self, feats, export_form=False):
         h, w = feats.shape[2:]
-        priors = [F.interpolate(stage(feats), size=(h, w), mode="bilinear", align_corners=False)
+        priors = [bilinear(stage(feats), (h, w), False, export_form)
                   for stage in self.stages] + [feats]
         return F.relu(self.bottleneck(torch.cat(priors, 1)))
 
@@ -94,8 +145,12 @@ class PSPUpsample(nn.Module):
             nn.Upsample(scale_factor=2, mode="bilinear", align_corners=True),
             nn.Conv2d(cin, cout, 3, padding=1), nn.BatchNorm2d(cout), nn.PReLU())
 
-    def forward(self, x):
-        return self.conv(x)
+    def forward(self, x, export_form=False):
+        upsample, conv, bn, prelu = self.conv
+        h, w = x.shape[2:]
+        x = bilinear(x, (upsample.scale_factor * h, upsample.scale_factor * w),
+                     upsample.align_corners, export_form)
+        return parametric_relu(prelu, bn(conv(x)), export_form)
 
 
 class PSPNet(nn.Module):
@@ -112,12 +167,13 @@ class PSPNet(nn.Module):
         self.final = nn.Sequential(nn.Conv2d(u[2], cfg.rgb_feat, 1),
                                    nn.BatchNorm2d(cfg.rgb_feat), nn.PReLU())
 
-    def forward(self, x):
-        p = self.drop_1(self.psp(self.feats(x)))
-        p = self.drop_2(self.up_1(p))
-        p = self.drop_2(self.up_2(p))
-        p = self.drop_2(self.up_3(p))
-        return self.final(p)
+    def forward(self, x, export_form=False):
+        p = self.drop_1(self.psp(self.feats(x), export_form))
+        p = self.drop_2(self.up_1(p, export_form))
+        p = self.drop_2(self.up_2(p, export_form))
+        p = self.drop_2(self.up_3(p, export_form))
+        conv, bn, prelu = self.final
+        return parametric_relu(prelu, bn(conv(p)), export_form)
 
 
 class RGBExtractor(nn.Module):
@@ -127,8 +183,8 @@ class RGBExtractor(nn.Module):
         super().__init__()
         self.model = PSPNet(cfg)
 
-    def forward(self, rgb, choose):
-        f = self.model(rgb)                      # B, C, S, S
+    def forward(self, rgb, choose, export_form=False):
+        f = self.model(rgb, export_form)         # B, C, S, S
         b, c = f.shape[:2]
         f = f.reshape(b, c, -1)
         idx = choose.unsqueeze(1).expand(b, c, choose.shape[1])
@@ -185,7 +241,7 @@ class SAModuleMSG(nn.Module):
         super().__init__()
         self.mlps = nn.ModuleList(SharedMLP((cin + 3,) + tuple(m)) for m in mlps)
 
-    def forward(self, xyz, feats, centroids, groups):
+    def forward(self, xyz, feats, centroids, groups, export_form=False):
         """xyz: B, N, 3; feats: B, N, C or None; centroids: B, M (indices
         into xyz); groups: one B, M, K index tensor per scale."""
         new_xyz = gather_points(xyz, centroids)                 # B, M, 3
@@ -194,7 +250,7 @@ class SAModuleMSG(nn.Module):
             rel = gather_points(xyz, g) - new_xyz.unsqueeze(2)  # B, M, K, 3
             x = rel if feats is None else torch.cat([rel, gather_points(feats, g)], -1)
             x = mlp(x.permute(0, 3, 1, 2))                      # B, C', M, K
-            outs.append(x.max(dim=3).values)                    # B, C', M
+            outs.append(max_over_neighbours(x, export_form))    # B, C', M
         return new_xyz, torch.cat(outs, 1).transpose(1, 2)      # B, M, C
 
 
@@ -231,10 +287,11 @@ class PointNet2MSG(nn.Module):
             fp_modules.append(FPModule((coarser + skip,) + tuple(widths)))
         self.FP_modules = nn.ModuleList(fp_modules)
 
-    def forward(self, xyz, idx):
+    def forward(self, xyz, idx, export_form=False):
         xyzs, feats = [xyz], [None]
         for level, sa in enumerate(self.SA_modules):
-            new_xyz, f = sa(xyzs[-1], feats[-1], idx["centroids"][level], idx["groups"][level])
+            new_xyz, f = sa(xyzs[-1], feats[-1], idx["centroids"][level], idx["groups"][level],
+                            export_form)
             xyzs.append(new_xyz)
             feats.append(f)
         for i in range(len(self.FP_modules) - 1, -1, -1):
@@ -328,16 +385,16 @@ def with_mean(x):
     return torch.cat([x, x.mean(2, keepdim=True).expand_as(x)], 1)
 
 
-def mean_concat_mlp(mlp, x, split):
-    """`mlp(with_mean(x))`. With `split`, the first convolution's weights
+def mean_concat_mlp(mlp, x, export_form):
+    """`mlp(with_mean(x))`. Export form: the first convolution's weights
     are split, W·[x; g] + b = W_x·x + (W_g·g + b) with g the mean over
     points computed once: algebraically the same, half the work, and a
     graph tract optimises (it cannot fold the expanded mean into a 1x1
     convolution)."""
-    if not split:
+    if not export_form:
         return mlp(with_mean(x))
     first, rest = mlp[0], mlp[1:]
-    c = x.shape[1]
+    c = first.in_channels // 2  # a constant: the exported weights are split initializers
     w_x, w_g = first.weight[:, :c], first.weight[:, c:]
     g = x.mean(2, keepdim=True)
     y = F.conv1d(x, w_x) + F.conv1d(g, w_g, first.bias)
@@ -358,10 +415,10 @@ class FeatureRefine(nn.Module):
                                   last_relu=False)
         self.n_categories = cfg.n_categories
 
-    def forward(self, pts, f_rgb, f_pts, category, split=False):
+    def forward(self, pts, f_rgb, f_pts, category, export_form=False):
         f_e = self.pts_mlp1(pts.transpose(1, 2))
         f_l = self.deform_mlp1(torch.cat([f_pts, f_rgb, f_e], 1))
-        f_q = mean_concat_mlp(self.deform_mlp2, f_l, split)
+        f_q = mean_concat_mlp(self.deform_mlp2, f_l, export_form)
         q = self.pred_nocs(f_q)                                   # B, 3K, N
         b, _, n = q.shape
         q = q.view(b, self.n_categories, 3, n)
@@ -375,8 +432,8 @@ class ImplicitTransform(nn.Module):
         super().__init__()
         self.feature_refine = FeatureRefine(cfg)
 
-    def forward(self, pts, f_rgb, f_pts, category, split=False):
-        return self.feature_refine(pts, f_rgb, f_pts, category, split)
+    def forward(self, pts, f_rgb, f_pts, category, export_form=False):
+        return self.feature_refine(pts, f_rgb, f_pts, category, export_form)
 
 
 def rotation_from_6d(r):
@@ -401,8 +458,8 @@ class PoseHeads(nn.Module):
         self.translation_estimator = linear_head(h + (3,))
         self.size_estimator = linear_head(h + (3,))
 
-    def pose(self, x, split=False):
-        x = mean_concat_mlp(self.pose_mlp2, self.pose_mlp1(x), split).mean(2)
+    def pose(self, x, export_form=False):
+        x = mean_concat_mlp(self.pose_mlp2, self.pose_mlp1(x), export_form).mean(2)
         r = rotation_from_6d(self.rotation_estimator(x))
         return r, self.translation_estimator(x), self.size_estimator(x)
 
@@ -417,10 +474,10 @@ class HeavyEstimator(PoseHeads):
         self.pts_mlp1 = conv_mlp((3,) + cfg.pe)
         self.pts_mlp2 = conv_mlp((3,) + cfg.pe)
 
-    def forward(self, pts, f_rgb, f_pts, q, f_q, split=False):
+    def forward(self, pts, f_rgb, f_pts, q, f_q, export_form=False):
         e_p = self.pts_mlp1(pts.transpose(1, 2))
         e_q = self.pts_mlp2(q.transpose(1, 2))
-        return self.pose(torch.cat([f_rgb, e_p, f_pts, e_q, f_q], 1), split)
+        return self.pose(torch.cat([f_rgb, e_p, f_pts, e_q, f_q], 1), export_form)
 
 
 class LiteEstimator(PoseHeads):
@@ -465,20 +522,21 @@ class ISTNet(nn.Module):
         self.cam_enhancer = LiteEstimator(cfg)
         self.world_enhancer = WorldEnhancer(cfg)
 
-    def features(self, rgb, choose, pts, category, idx, split=False):
-        f_rgb = self.rgb_cam_extractor(rgb, choose)
-        f_pts = self.pts_cam_extractor(pts, idx)
-        f_q, q = self.implicit_transform(pts, f_rgb, f_pts, category, split)
+    def features(self, rgb, choose, pts, category, idx, export_form=False):
+        f_rgb = self.rgb_cam_extractor(rgb, choose, export_form)
+        f_pts = self.pts_cam_extractor(pts, idx, export_form)
+        f_q, q = self.implicit_transform(pts, f_rgb, f_pts, category, export_form)
         return f_rgb, f_pts, f_q, q
 
-    def forward(self, rgb, choose, points, category, idx, split=False):
+    def forward(self, rgb, choose, points, category, idx, export_form=False):
         """Rotation (B, 3, 3), translation (B, 3), size (B, 3) and the world
-        coordinates Q~ (B, N, 3). `split` selects the export form of the
-        mean-concatenating layers (`mean_concat_mlp`), same result."""
+        coordinates Q~ (B, N, 3). `export_form` selects the rewritten
+        layers the ONNX export uses (docs/MODEL.md, "Rewrites for tract"):
+        the same function, a faster graph."""
         centre = points.mean(1, keepdim=True)
         pts = points - centre
-        f_rgb, f_pts, f_q, q = self.features(rgb, choose, pts, category, idx, split)
-        r, t, s = self.main_estimator(pts, f_rgb, f_pts, q, f_q, split)
+        f_rgb, f_pts, f_q, q = self.features(rgb, choose, pts, category, idx, export_form)
+        r, t, s = self.main_estimator(pts, f_rgb, f_pts, q, f_q, export_form)
         return r, t + centre[:, 0], s, q
 
 

@@ -1,6 +1,8 @@
-//! Test vectors written by `python -m training.export`: a directory with
-//! manifest.json (inputs and outputs in graph order: name, dtype f32 or
-//! i64, shape) and one raw little-endian NAME.bin per tensor.
+//! Test vectors written by `python -m training.export` (and
+//! `training.quantize`): a directory with manifest.json (inputs and outputs
+//! in graph order: name, dtype f32 or i64, shape, and for outputs of
+//! quantized graphs the quantization `step` where the output has one) and
+//! one raw little-endian NAME.bin per tensor.
 
 use std::path::Path;
 
@@ -11,6 +13,8 @@ use tract_onnx::prelude::*;
 pub struct Named {
     pub name: String,
     pub tensor: Tensor,
+    /// The quantization step of the tensor an int8 graph's output comes from.
+    pub step: Option<f32>,
 }
 
 /// Inputs and expected outputs.
@@ -55,6 +59,7 @@ fn load(dir: &Path, entry: &serde_json::Value) -> Result<Named> {
     Ok(Named {
         name: name.to_string(),
         tensor,
+        step: entry["step"].as_f64().map(|s| s as f32),
     })
 }
 
@@ -92,9 +97,44 @@ pub fn plan<'a>(
     model.into_optimized()?.into_runnable()
 }
 
-/// Runs `onnx` in tract on the vectors' inputs and returns the largest
-/// absolute difference from the expected outputs, per output.
-pub fn max_errors(onnx: &Path, vectors: &Vectors) -> Result<Vec<(String, f32)>> {
+/// The graph's `precision` metadata property (`fp32`, `int8`).
+pub fn precision(onnx: &Path) -> Result<String> {
+    let proto = tract_onnx::onnx().proto_model_for_path(onnx)?;
+    proto
+        .metadata_props
+        .iter()
+        .find(|p| p.key == "precision")
+        .map(|p| p.value.clone())
+        .ok_or_else(|| format_err!("{}: no precision metadata", onnx.display()))
+}
+
+/// How far tract may be from an output of the vectors. Float graphs: 1e-4
+/// from PyTorch. Int8 graphs, against ONNX Runtime on the same quantized
+/// graph: the runtimes may round a requantized value to neighbouring
+/// steps, so two quantization steps where the output is a dequantized
+/// tensor, else 1 % of the output's full scale.
+pub fn tolerance(precision: &str, error: &OutputError) -> f32 {
+    match (precision, error.step) {
+        ("int8", Some(step)) => 2.0 * step,
+        ("int8", None) => 0.01 * error.full_scale,
+        _ => 1e-4,
+    }
+}
+
+/// Differences between tract's outputs and the vectors' expected ones.
+pub struct OutputError {
+    pub name: String,
+    /// Largest absolute difference.
+    pub max: f32,
+    /// Largest magnitude of the expected output.
+    pub full_scale: f32,
+    /// Its quantization step, if any (`Named::step`).
+    pub step: Option<f32>,
+}
+
+/// Runs `onnx` in tract on the vectors' inputs and compares with the
+/// expected outputs, per output.
+pub fn max_errors(onnx: &Path, vectors: &Vectors) -> Result<Vec<OutputError>> {
     let plan = plan(onnx, vectors.inputs.iter().map(|n| &n.tensor))?;
     let inputs: TVec<TValue> = vectors
         .inputs
@@ -119,11 +159,17 @@ pub fn max_errors(onnx: &Path, vectors: &Vectors) -> Result<Vec<(String, f32)>> 
                     b.shape()
                 );
             }
-            let err = a
+            let max = a
                 .iter()
                 .zip(b.iter())
                 .fold(0f32, |m, (x, y)| m.max((x - y).abs()));
-            Ok((want.name.clone(), err))
+            let full_scale = b.iter().fold(0f32, |m, y| m.max(y.abs()));
+            Ok(OutputError {
+                name: want.name.clone(),
+                max,
+                full_scale,
+                step: want.step,
+            })
         })
         .collect()
 }

@@ -1,4 +1,4 @@
-"""The export: the rewritten (split) graph equals the original module, and
+"""The export: every rewritten layer (the export form) equals the original module, and
 ONNX Runtime on the exported file gives PyTorch's outputs within 1e-4."""
 
 import json
@@ -13,28 +13,57 @@ import torch
 
 from training.config import EDGE, PAPER
 from training.export import export
-from training.model import ISTNet, mean_concat_mlp
+from training.model import (ISTNet, bilinear, max_over_neighbours, mean_concat_mlp,
+                            parametric_relu)
 from training.summary import example_inputs
 
 
 class Rewrite(unittest.TestCase):
-    def test_split_mean_concat_layer_equals_the_original(self):
+    def test_split_mean_concat_equals_the_original(self):
         torch.manual_seed(3)
         mlp = torch.nn.Sequential(torch.nn.Conv1d(64, 48, 1), torch.nn.ReLU(),
                                   torch.nn.Conv1d(48, 16, 1))
         x = torch.randn(2, 32, 100)
-        a = mean_concat_mlp(mlp, x, split=False)
-        b = mean_concat_mlp(mlp, x, split=True)
+        a = mean_concat_mlp(mlp, x, export_form=False)
+        b = mean_concat_mlp(mlp, x, export_form=True)
         self.assertTrue(torch.allclose(a, b, atol=1e-5))
 
-    def test_whole_network_split_equals_original(self):
+    def test_bilinear_as_matrix_products_equals_interpolate(self):
+        torch.manual_seed(4)
+        # The PSP priors (align_corners=False, from 1, 2, 3, 6 bins, and a
+        # size that is no multiple) and the x2 upsampling (align_corners=True).
+        cases = [((1, 1), (12, 12), False), ((2, 2), (12, 12), False), ((3, 3), (12, 12), False),
+                 ((6, 6), (12, 12), False), ((5, 7), (13, 9), False), ((12, 12), (24, 24), True),
+                 ((48, 48), (96, 96), True), ((5, 7), (13, 9), True)]
+        for (h, w), size, corners in cases:
+            x = torch.randn(2, 3, h, w)
+            a = bilinear(x, size, corners, export_form=False)
+            b = bilinear(x, size, corners, export_form=True)
+            self.assertEqual(a.shape, b.shape)
+            self.assertLess((a - b).abs().max().item(), 1e-5, (h, w, size, corners))
+
+    def test_parametric_relu_as_relu_and_clamp_equals_prelu(self):
+        prelu = torch.nn.PReLU()
+        with torch.no_grad():
+            prelu.weight.fill_(-0.3)  # a negative slope too, not only the 0.25 default
+        x = torch.randn(2, 4, 5, 5)
+        x[0, 0, 0, 0] = 0.0
+        self.assertTrue(torch.equal(parametric_relu(prelu, x, export_form=False),
+                                    parametric_relu(prelu, x, export_form=True)))
+
+    def test_max_pool_over_neighbours_equals_max(self):
+        x = torch.randn(2, 8, 16, 32)
+        self.assertTrue(torch.equal(max_over_neighbours(x, export_form=False),
+                                    max_over_neighbours(x, export_form=True)))
+
+    def test_whole_network_export_form_equals_original(self):
         for cfg in (EDGE, PAPER):
             model = ISTNet(cfg).eval()
             inputs = example_inputs(cfg, batch=2)
             with torch.no_grad():
                 plain = model(*inputs)
-                split = model(*inputs, split=True)
-            for p, s in zip(plain, split):
+                rewritten = model(*inputs, export_form=True)
+            for p, s in zip(plain, rewritten):
                 self.assertLess((p - s).abs().max().item(), 1e-4, cfg.name)
 
 

@@ -1,0 +1,57 @@
+#!/usr/bin/env bash
+# aarch64 instructions per inference of exported IST-Net graphs, counted by
+# qemu's instruction-count plugin (docs/CROSS.md, "Counting instructions").
+#
+#   cross/insns.sh MODEL.onnx [MODEL.onnx ...]
+#   CPU=cortex-a72 cross/insns.sh ...     another emulated core (default cortex-a76)
+#
+# Builds the tract_check example for aarch64 and the plugin (once, into
+# target/qemu-plugin), runs each model with 1 and 1 + EXTRA (default 2)
+# timed runs of one object, and prints the difference divided by EXTRA:
+# instructions per inference, without loading and optimisation.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+[ $# -gt 0 ] || { echo "usage: cross/insns.sh MODEL.onnx [MODEL.onnx ...]" >&2; exit 2; }
+extra=${EXTRA:-2}
+cpu=${CPU:-cortex-a76}
+t=aarch64-unknown-linux-gnu
+
+bash cross/install.sh
+plugin=target/qemu-plugin/libinsn.so
+if [ ! -f "$plugin" ]; then
+    # qemu-user ships no plugins; the source package of the same qemu has
+    # the instruction-count example (tests/plugin/insn.c).
+    SUDO=""
+    [ "$(id -u)" -eq 0 ] || SUDO="sudo"
+    if ! apt-get source --print-uris qemu >/dev/null 2>&1 || ! pkg-config --exists glib-2.0; then
+        printf 'Types: deb-src\nURIs: http://deb.debian.org/debian\nSuites: bookworm\nComponents: main\nSigned-By: /usr/share/keyrings/debian-archive-keyring.gpg\n' \
+            | $SUDO tee /etc/apt/sources.list.d/deb-src.sources >/dev/null
+        $SUDO apt-get update -qq
+        DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq libglib2.0-dev
+    fi
+    src=target/qemu-plugin/src
+    mkdir -p "$src"
+    (cd "$src" && apt-get source --download-only qemu >/dev/null 2>&1)
+    tar xJf "$src"/qemu_*.orig.tar.xz -C "$src" --wildcards \
+        '*/include/qemu/qemu-plugin.h' '*/tests/plugin/insn.c'
+    top=$(echo "$src"/qemu-*/)
+    gcc -shared -fPIC -O2 -o "$plugin" "$top/tests/plugin/insn.c" \
+        -I"$top/include/qemu" $(pkg-config --cflags --libs glib-2.0)
+fi
+
+RUSTC=/usr/bin/rustc RUSTDOC=/usr/bin/rustdoc /usr/bin/cargo build --release --locked \
+    --config cross/config.toml --target-dir target/cross --target "$t" --example tract_check
+bin=target/cross/$t/release/examples/tract_check
+
+count() {  # model, runs -> total guest instructions
+    qemu-aarch64 -cpu "$cpu" -L /usr/aarch64-linux-gnu -E LD_LIBRARY_PATH=/usr/aarch64-linux-gnu/lib \
+        -plugin "$plugin" -d plugin "$bin" "$1" --runs "$2" 2>&1 >/dev/null \
+        | sed -n 's/^total insns: \([0-9]*\)$/\1/p'
+}
+
+for model in "$@"; do
+    a=$(count "$model" 1)
+    b=$(count "$model" $((1 + extra)))
+    [ -n "$a" ] && [ -n "$b" ] || { echo "$model: no instruction count (did tract_check fail?)" >&2; exit 1; }
+    echo "$model: $(( (b - a) / extra )) aarch64 instructions per inference (one object, $cpu)"
+done

@@ -1,0 +1,254 @@
+"""`python -m training.quantize MODEL.onnx [--recipe NAME] [--out DIR]`: the
+int8 form of an exported IST-Net graph, in the recipe tract runs fastest
+(docs/MODEL.md, "The int8 path", records what each recipe cost).
+
+Static quantization with ONNX Runtime's quantizer, calibrated (min/max) on
+inputs shaped like real ones (`training.summary.example_inputs`: a
+normalised crop, points in a 20 cm ball 0.7 m away, their PointNet++
+indices) until trained weights and real crops exist. Writes beside the
+model, or into --out, MODEL-int8.onnx (or MODEL-RECIPE.onnx for the other
+recipes) with the float model's metadata, `precision` = `int8` and the
+recipe, and MODEL-int8.vectors/: the float model's test inputs with ONNX
+Runtime's outputs of the quantized graph, which tract is checked against.
+
+Recipes (all QOperator format: QLinearConv and QLinearMatMul are standard
+ONNX operators tract implements; uint8 activations, int8 weights):
+  fast          1x1 convolutions with at least 64 input channels, per-tensor
+                scales, and the operators that only move uint8 values
+                (ReLU folded in, max pool, gathers, reshapes) between them
+  all-conv      every convolution, per tensor, no pass-through operators
+  per-channel   every convolution, per-channel weight scales
+and, for the record of what was tried (docs/MODEL.md):
+  qdq           every convolution in QDQ format (QuantizeLinear and
+                DequantizeLinear around float operators)
+  dynamic       every convolution as ConvInteger, activations quantized at
+                run time (DynamicQuantizeLinear), no calibration
+"""
+
+import argparse
+import json
+import logging
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import onnx
+import onnxruntime
+import torch
+from onnx import numpy_helper
+from onnxruntime.quantization import (CalibrationDataReader, QuantFormat, QuantType,
+                                      quant_pre_process, quantize_dynamic, quantize_static)
+
+from .config import CONFIGS
+from .export import flatten_indices, index_names, write_vectors
+from .summary import example_inputs
+
+# Operators ONNX Runtime's quantizer rewrites to act on uint8 values
+# without contrib operators (ReLU disappears into the preceding
+# QLinearConv's output range).
+MOVES_UINT8 = ["Relu", "MaxPool", "Gather", "Transpose", "Reshape", "Unsqueeze", "Squeeze"]
+MIN_INPUT_CHANNELS = 64
+
+RECIPES = {
+    "fast": dict(ops=["Conv"] + MOVES_UINT8, only_pointwise=True, per_channel=False),
+    "all-conv": dict(ops=["Conv"], only_pointwise=False, per_channel=False),
+    "per-channel": dict(ops=["Conv"], only_pointwise=False, per_channel=True),
+    "qdq": dict(ops=["Conv"], only_pointwise=False, per_channel=False, format=QuantFormat.QDQ),
+    "dynamic": dict(ops=["Conv"], only_pointwise=False, per_channel=False, dynamic=True),
+    "chain": dict(ops=["Conv"] + MOVES_UINT8, only_pointwise=False, per_channel=False),
+    "chain-s8": dict(ops=["Conv"] + MOVES_UINT8, only_pointwise=False, per_channel=False,
+                     activations=QuantType.QInt8),
+    "fast-s8": dict(ops=["Conv"] + MOVES_UINT8, only_pointwise=True, per_channel=False,
+                    activations=QuantType.QInt8),
+}
+
+
+class SkipIndexTensors(logging.Filter):
+    """Drops the quantizer's warning for every int64 tensor (the PointNet++
+    indices and their arithmetic) that a pass-through operator such as
+    Gather touches: integers are not quantized, rightly."""
+
+    def filter(self, record):
+        text = record.getMessage()
+        return not (text.startswith("Inference failed or unsupported type to quantize")
+                    and "elem_type: 7\n" in text)
+
+
+class Calibration(CalibrationDataReader):
+    """`count` single-object inputs from `example_inputs` (seeds 1000...)."""
+
+    def __init__(self, cfg, count):
+        self.cfg = cfg
+        self.names = ["rgb", "choose", "points", "category"] + index_names(cfg)
+        self.seeds = iter(range(1000, 1000 + count))
+
+    def get_next(self):
+        seed = next(self.seeds, None)
+        if seed is None:
+            return None
+        rgb, choose, points, category, idx = example_inputs(self.cfg, batch=1, seed=seed)
+        values = [rgb, choose, points, category] + flatten_indices(self.cfg, idx)
+        return {n: v.numpy() for n, v in zip(self.names, values)}
+
+
+def excluded_convolutions(model, recipe):
+    """Names of the convolutions the recipe keeps in float: with
+    `only_pointwise`, every kernel larger than 1 (tract quantizes those
+    through an explicit im2col copy that costs more than the int8 product
+    saves) and every 1x1 with fewer than MIN_INPUT_CHANNELS inputs (too
+    little work per value to pay for requantization)."""
+    if not recipe["only_pointwise"]:
+        return []
+    weights = {w.name: list(w.dims) for w in model.graph.initializer}
+    keep = []
+    for node in model.graph.node:
+        if node.op_type != "Conv":
+            continue
+        dims = weights.get(node.input[1])
+        if dims is None or any(k != 1 for k in dims[2:]) or dims[1] < MIN_INPUT_CHANNELS:
+            keep.append(node.name)
+    return keep
+
+
+def quantize(src, recipe_name="fast", out_dir=None, calibration=16):
+    """Writes the quantized graph and its vectors; returns the graph's path
+    and its outputs' largest differences from the float model's
+    (`float_differences`)."""
+    src = Path(src)
+    recipe = RECIPES[recipe_name]
+    if not src.is_file():
+        raise SystemExit(f"{src}: no such file")
+    try:
+        float_model = onnx.load(str(src))
+    except Exception as e:  # onnx raises protobuf's DecodeError and others
+        raise SystemExit(f"{src}: not an ONNX file ({e})") from e
+    meta = {p.key: p.value for p in float_model.metadata_props}
+    if "config" not in meta or meta.get("precision") != "fp32":
+        raise SystemExit(f"{src}: not a float graph written by training.export "
+                         "(no config metadata, or precision is not fp32)")
+    cfg = CONFIGS[meta["config"]]
+    out_dir = Path(out_dir) if out_dir else src.parent
+    out_dir.mkdir(parents=True, exist_ok=True)
+    suffix = "int8" if recipe_name == "fast" else recipe_name
+    dst = out_dir / f"{src.stem}-{suffix}.onnx"
+    with tempfile.TemporaryDirectory() as tmp:
+        pre = Path(tmp) / "pre.onnx"
+        # Constant folding and Conv + BatchNorm fusion before quantization.
+        quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)
+        model = onnx.load(str(pre))
+        fmt = recipe.get("format", QuantFormat.QOperator)
+        if recipe.get("dynamic"):
+            quantize_dynamic(str(pre), str(dst), op_types_to_quantize=recipe["ops"],
+                             weight_type=QuantType.QUInt8)
+        else:
+            quantize_static(str(pre), str(dst), Calibration(cfg, calibration), quant_format=fmt,
+                            op_types_to_quantize=recipe["ops"],
+                            nodes_to_exclude=excluded_convolutions(model, recipe),
+                            per_channel=recipe["per_channel"],
+                            activation_type=recipe.get("activations", QuantType.QUInt8),
+                            weight_type=QuantType.QInt8)
+    quantized = onnx.load(str(dst))
+    # Shape inference's intermediate shapes name the batch differently
+    # from the outputs; runtimes infer them again.
+    del quantized.graph.value_info[:]
+    del quantized.metadata_props[:]
+    meta.update(precision="int8", quantization=json.dumps({
+        "recipe": recipe_name,
+        "format": "QDQ" if fmt == QuantFormat.QDQ else "QOperator",
+        "activations": ("uint8, dynamic" if recipe.get("dynamic") else
+                        "int8" if recipe.get("activations") == QuantType.QInt8 else "uint8"),
+        "weights": ("uint8 per-tensor" if recipe.get("dynamic") else
+                    "int8 per-channel" if recipe["per_channel"] else "int8 per-tensor"),
+        "calibration": "none" if recipe.get("dynamic") else
+                       f"min/max over {calibration} example inputs"}))
+    for k, v in meta.items():
+        quantized.metadata_props.add(key=k, value=v)
+    onnx.save(quantized, str(dst))
+    differences = write_int8_vectors(dst, src.with_suffix(".vectors"), output_steps(quantized))
+    return dst, differences
+
+
+# Operators that select or move values without computing new ones.
+MOVES = {"Transpose", "Gather", "GatherElements", "Reshape", "Squeeze", "Unsqueeze", "Slice",
+         "Identity"}
+
+
+def output_steps(model):
+    """Per graph output whose values come straight from a dequantized
+    tensor (through moves only), that tensor's quantization step: two
+    runtimes may round a requantized value to neighbouring steps, so the
+    Rust check allows two steps there."""
+    producer = {o: n for n in model.graph.node for o in n.output}
+    scales = {i.name: numpy_helper.to_array(i) for i in model.graph.initializer}
+    steps = {}
+    for out in model.graph.output:
+        node = producer.get(out.name)
+        while node is not None and node.op_type in MOVES:
+            node = producer.get(node.input[0])
+        if node is not None and node.op_type == "DequantizeLinear":
+            scale = scales.get(node.input[1])
+            if scale is not None and scale.size == 1:
+                steps[out.name] = float(scale.reshape(()))
+    return steps
+
+
+def write_int8_vectors(model, float_vectors, steps):
+    """MODEL.vectors/: the float vectors' inputs, ONNX Runtime's outputs,
+    and each output's quantization `step` where there is one."""
+    manifest = json.loads((float_vectors / "manifest.json").read_text())
+    dtypes = {"f32": np.float32, "i64": np.int64}
+
+    def load(m):
+        return np.fromfile(float_vectors / f"{m['name']}.bin",
+                           dtype=dtypes[m["dtype"]]).reshape(m["shape"])
+
+    inputs = {m["name"]: load(m) for m in manifest["inputs"]}
+    session = onnxruntime.InferenceSession(str(model), providers=["CPUExecutionProvider"])
+    names = [m["name"] for m in manifest["outputs"]]
+    outputs = dict(zip(names, session.run(names, inputs)))
+    directory = model.with_suffix(".vectors")
+    write_vectors(directory, {k: torch.from_numpy(v) for k, v in inputs.items()},
+                  {k: torch.from_numpy(v) for k, v in outputs.items()})
+    manifest = json.loads((directory / "manifest.json").read_text())
+    for m in manifest["outputs"]:
+        if m["name"] in steps:
+            m["step"] = steps[m["name"]]
+    (directory / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
+    want = {m["name"]: np.fromfile(float_vectors / f"{m['name']}.bin", dtype=np.float32)
+            .reshape(m["shape"]) for m in manifest["outputs"]}
+    return float_differences(outputs, want)
+
+
+def float_differences(got, want):
+    """How far the quantized graph's outputs are from the float model's
+    (PyTorch's, from the float vectors): rotation in degrees, translation
+    and size in millimetres, world coordinates in units of the object's
+    normalised frame. With random weights this shows the recipe's rounding,
+    not accuracy on real objects (that needs trained weights)."""
+    cos = (np.einsum("bij,bij->b", got["rotation"], want["rotation"]) - 1) / 2
+    return {
+        "rotation_deg": float(np.degrees(np.arccos(np.clip(cos, -1, 1))).max()),
+        "translation_mm": float(np.abs(got["translation"] - want["translation"]).max() * 1e3),
+        "size_mm": float(np.abs(got["size"] - want["size"]).max() * 1e3),
+        "nocs": float(np.abs(got["nocs"] - want["nocs"]).max()),
+    }
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("model", nargs="+", help="float graphs from training.export")
+    parser.add_argument("--recipe", choices=sorted(RECIPES), action="append",
+                        help="default: fast (repeat for several)")
+    parser.add_argument("--out", help="directory (default: beside each model)")
+    parser.add_argument("--calibration", type=int, default=16, help="calibration inputs")
+    args = parser.parse_args()
+    logging.getLogger().addFilter(SkipIndexTensors())
+    for src in args.model:
+        for recipe in args.recipe or ["fast"]:
+            path, differences = quantize(src, recipe, args.out, args.calibration)
+            print(path, "largest differences from the float model:",
+                  ", ".join(f"{k} {v:.4g}" for k, v in differences.items()))
+
+
+if __name__ == "__main__":
+    main()

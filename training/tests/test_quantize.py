@@ -1,0 +1,79 @@
+"""The int8 path: `training.quantize` writes a graph of standard ONNX
+operators (tract has no contrib ops), in the recipe asked for, with
+metadata, and vectors whose outputs ONNX Runtime computed from it."""
+
+import json
+import tempfile
+import unittest
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import onnx
+
+from training.export import export
+from training.quantize import MIN_INPUT_CHANNELS, quantize
+from training.tests.test_export import run_onnx
+
+
+class Quantize(unittest.TestCase):
+    @classmethod
+    def setUpClass(cls):
+        cls.tmp = tempfile.TemporaryDirectory()
+        cls.float_path = export("edge", cls.tmp.name)
+        cls.path, cls.differences = quantize(cls.float_path, "fast")
+        cls.model = onnx.load(str(cls.path))
+
+    @classmethod
+    def tearDownClass(cls):
+        cls.tmp.cleanup()
+
+    def test_only_standard_operators(self):
+        domains = {n.domain for n in self.model.graph.node}
+        self.assertLessEqual(domains, {"", "ai.onnx"})
+
+    def test_fast_recipe_quantizes_wide_pointwise_convolutions_only(self):
+        weights = {w.name: list(w.dims) for w in self.model.graph.initializer}
+        ops = Counter(n.op_type for n in self.model.graph.node)
+        self.assertGreater(ops["QLinearConv"], 20)
+        for n in self.model.graph.node:
+            if n.op_type == "QLinearConv":
+                dims = weights[n.input[3]]  # x, x_scale, x_zero_point, w, ...
+                self.assertEqual(dims[2:], [1] * (len(dims) - 2), n.name)
+                self.assertGreaterEqual(dims[1], MIN_INPUT_CHANNELS, n.name)
+        float_convs = [n for n in self.model.graph.node if n.op_type == "Conv"]
+        self.assertTrue(any(weights[n.input[1]][2:] == [3, 3] for n in float_convs))
+
+    def test_metadata(self):
+        meta = {p.key: p.value for p in self.model.metadata_props}
+        self.assertEqual(meta["precision"], "int8")
+        self.assertEqual(meta["config"], "edge")
+        recipe = json.loads(meta["quantization"])
+        self.assertEqual(recipe["recipe"], "fast")
+        self.assertEqual(recipe["weights"], "int8 per-tensor")
+
+    def test_vectors_are_onnx_runtime_on_the_quantized_graph(self):
+        vectors = self.path.with_suffix(".vectors")
+        for name, (got, want) in run_onnx(self.path, vectors).items():
+            self.assertLess(np.abs(got - want).max(), 1e-6, name)
+        manifest = json.loads((vectors / "manifest.json").read_text())
+        steps = {m["name"]: m.get("step") for m in manifest["outputs"]}
+        # The world coordinates come from a dequantized convolution output.
+        self.assertGreater(steps["nocs"], 0)
+
+    def test_close_to_the_float_model(self):
+        # Random weights: a bound on the recipe's rounding, not accuracy.
+        self.assertLess(self.differences["rotation_deg"], 1.0)
+        self.assertLess(self.differences["translation_mm"], 1.0)
+        self.assertLess(self.differences["size_mm"], 1.0)
+        self.assertLess(self.differences["nocs"], 0.01)
+
+    def test_refuses_a_graph_that_is_not_a_float_export(self):
+        with self.assertRaises(SystemExit):
+            quantize(self.path)
+        with self.assertRaises(SystemExit):
+            quantize(Path(self.tmp.name) / "missing.onnx")
+
+
+if __name__ == "__main__":
+    unittest.main()
