@@ -15,8 +15,10 @@ per level l `sa{l}_centroids` (B, M_l), per scale s `sa{l}_group{s}`
 import argparse
 import json
 import subprocess
+import warnings
 from pathlib import Path
 
+import onnx
 import torch
 from torch import nn
 
@@ -93,10 +95,16 @@ def export(cfg_name, out_dir, seed=0, batch=2):
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / f"istnet-{cfg.name}.onnx"
     args = (rgb, choose, points, category, *flat)
-    torch.onnx.export(graph, args, str(path), input_names=inputs, output_names=outputs,
-                      opset_version=17, dynamo=False,
-                      dynamic_axes={n: {0: "batch"} for n in inputs + outputs})
-    import onnx
+    with warnings.catch_warnings():
+        # Spatial sizes and neighbour counts become constants of the graph
+        # (only the batch is dynamic), which is what the tracer warns of;
+        # the deprecation is of this TorchScript-based exporter
+        # (dynamo=False), the one the export and its tests are made with.
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)
+        warnings.simplefilter("ignore", DeprecationWarning)
+        torch.onnx.export(graph, args, str(path), input_names=inputs, output_names=outputs,
+                          opset_version=17, dynamo=False,
+                          dynamic_axes={n: {0: "batch"} for n in inputs + outputs})
     proto = onnx.load(str(path))
     meta = {
         "config": cfg.name, "n_points": str(cfg.n_points), "crop": str(cfg.crop),
