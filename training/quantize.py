@@ -131,22 +131,27 @@ def quantize(src, recipe_name="fast", out_dir=None, calibration=16):
     out_dir.mkdir(parents=True, exist_ok=True)
     suffix = "int8" if recipe_name == "fast" else recipe_name
     dst = out_dir / f"{src.stem}-{suffix}.onnx"
-    with tempfile.TemporaryDirectory() as tmp:
-        pre = Path(tmp) / "pre.onnx"
-        # Constant folding and Conv + BatchNorm fusion before quantization.
-        quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)
-        model = onnx.load(str(pre))
-        fmt = recipe.get("format", QuantFormat.QOperator)
-        if recipe.get("dynamic"):
-            quantize_dynamic(str(pre), str(dst), op_types_to_quantize=recipe["ops"],
-                             weight_type=QuantType.QUInt8)
-        else:
-            quantize_static(str(pre), str(dst), Calibration(cfg, calibration), quant_format=fmt,
-                            op_types_to_quantize=recipe["ops"],
-                            nodes_to_exclude=excluded_convolutions(model, recipe),
-                            per_channel=recipe["per_channel"],
-                            activation_type=recipe.get("activations", QuantType.QUInt8),
-                            weight_type=QuantType.QInt8)
+    skip = SkipIndexTensors()
+    logging.getLogger().addFilter(skip)
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            pre = Path(tmp) / "pre.onnx"
+            # Constant folding and Conv + BatchNorm fusion before quantization.
+            quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)
+            model = onnx.load(str(pre))
+            fmt = recipe.get("format", QuantFormat.QOperator)
+            if recipe.get("dynamic"):
+                quantize_dynamic(str(pre), str(dst), op_types_to_quantize=recipe["ops"],
+                                 weight_type=QuantType.QUInt8)
+            else:
+                quantize_static(str(pre), str(dst), Calibration(cfg, calibration), quant_format=fmt,
+                                op_types_to_quantize=recipe["ops"],
+                                nodes_to_exclude=excluded_convolutions(model, recipe),
+                                per_channel=recipe["per_channel"],
+                                activation_type=recipe.get("activations", QuantType.QUInt8),
+                                weight_type=QuantType.QInt8)
+    finally:
+        logging.getLogger().removeFilter(skip)
     quantized = onnx.load(str(dst))
     # Shape inference's intermediate shapes name the batch differently
     # from the outputs; runtimes infer them again.
@@ -242,7 +247,6 @@ def main():
     parser.add_argument("--out", help="directory (default: beside each model)")
     parser.add_argument("--calibration", type=int, default=16, help="calibration inputs")
     args = parser.parse_args()
-    logging.getLogger().addFilter(SkipIndexTensors())
     for src in args.model:
         for recipe in args.recipe or ["fast"]:
             path, differences = quantize(src, recipe, args.out, args.calibration)
