@@ -230,9 +230,12 @@ def float_differences(got, want):
     and size in millimetres, world coordinates in units of the object's
     normalised frame. With random weights this shows the recipe's rounding,
     not accuracy on real objects (that needs trained weights)."""
-    cos = (np.einsum("bij,bij->b", got["rotation"], want["rotation"]) - 1) / 2
+    # The angle of Ra^T Rb from the chord ||Ra - Rb||_F = 2 sqrt(2) sin(angle / 2):
+    # stable for small angles, where arccos of the trace is float32 noise.
+    chord = np.linalg.norm((got["rotation"].astype(np.float64) - want["rotation"]), axis=(1, 2))
+    angle = 2 * np.arcsin(np.clip(chord / (2 * np.sqrt(2)), 0, 1))
     return {
-        "rotation_deg": float(np.degrees(np.arccos(np.clip(cos, -1, 1))).max()),
+        "rotation_deg": float(np.degrees(angle).max()),
         "translation_mm": float(np.abs(got["translation"] - want["translation"]).max() * 1e3),
         "size_mm": float(np.abs(got["size"] - want["size"]).max() * 1e3),
         "nocs": float(np.abs(got["nocs"] - want["nocs"]).max()),

@@ -12,7 +12,7 @@ import numpy as np
 import onnx
 
 from training.export import export
-from training.quantize import MIN_INPUT_CHANNELS, quantize
+from training.quantize import MIN_INPUT_CHANNELS, float_differences, quantize
 from training.tests.test_export import run_onnx
 
 
@@ -67,6 +67,23 @@ class Quantize(unittest.TestCase):
         self.assertLess(self.differences["translation_mm"], 1.0)
         self.assertLess(self.differences["size_mm"], 1.0)
         self.assertLess(self.differences["nocs"], 0.01)
+
+    def test_float_differences_by_hand(self):
+        # A 0.01-degree turn about z against the identity: below what the
+        # arccos of the trace resolves in float32, the chord form gets it.
+        a = np.radians(0.01)
+        turn = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]],
+                        dtype=np.float32)
+        zeros = np.zeros((1, 3), np.float32)
+        got = {"rotation": turn[None], "translation": zeros + 0.002, "size": zeros,
+               "nocs": np.full((1, 4, 3), 0.5, np.float32)}
+        want = {"rotation": np.eye(3, dtype=np.float32)[None], "translation": zeros,
+                "size": zeros - 0.001, "nocs": np.full((1, 4, 3), 0.25, np.float32)}
+        d = float_differences(got, want)
+        self.assertAlmostEqual(d["rotation_deg"], 0.01, delta=1e-4)
+        self.assertAlmostEqual(d["translation_mm"], 2.0, places=4)
+        self.assertAlmostEqual(d["size_mm"], 1.0, places=4)
+        self.assertAlmostEqual(d["nocs"], 0.25, places=6)
 
     def test_refuses_a_graph_that_is_not_a_float_export(self):
         with self.assertRaises(SystemExit):
