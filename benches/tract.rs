@@ -55,17 +55,10 @@ fn bench(c: &mut Criterion) {
                 .map(|s| s.to_string_lossy().into_owned())
                 .unwrap_or_default();
             let v = vectors::Vectors::read(&onnx.with_extension("vectors")).expect("vectors");
-            let precision = vectors::precision(onnx).expect("precision metadata");
             // Time only what computes the right thing.
-            for e in vectors::max_errors(onnx, &v).expect("runs") {
-                let allowed = vectors::tolerance(&precision, &e);
-                assert!(
-                    e.max <= allowed,
-                    "{name}: {} differs by {:e} (allowed {allowed:e})",
-                    e.name,
-                    e.max
-                );
-            }
+            vectors::compare(onnx, &v)
+                .and_then(|c| c.check())
+                .unwrap_or_else(|e| panic!("{name}: {e:?}"));
             for batch in [1usize, 5] {
                 let inputs = batch_of(&v, batch).expect("batch");
                 let plan = vectors::plan(onnx, &inputs).expect("plan");

@@ -30,28 +30,23 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         _ => return Err(USAGE.into()),
     };
     let v = vectors::Vectors::read(&onnx.with_extension("vectors"))?;
-    let precision = vectors::precision(&onnx)?;
     let start = Instant::now();
-    let errors = vectors::max_errors(&onnx, &v)?;
+    let comparison = vectors::compare(&onnx, &v)?;
     println!(
-        "{} ({precision}): loaded, optimised and ran in {:.2?}",
+        "{} ({}): loaded, optimised and ran in {:.2?}",
         onnx.display(),
+        comparison.precision,
         start.elapsed()
     );
-    let mut failed = Vec::new();
-    for e in &errors {
-        let allowed = vectors::tolerance(&precision, e);
+    for e in &comparison.outputs {
         println!(
-            "  {}: largest difference {:e} (allowed {allowed:e})",
-            e.name, e.max
+            "  {}: largest difference {:e} (allowed {:e})",
+            e.name, e.max, e.allowed
         );
-        if e.max > allowed {
-            failed.push(e.name.as_str());
-        }
     }
-    if !failed.is_empty() {
-        return Err(format!("{}: {} beyond tolerance", onnx.display(), failed.join(", ")).into());
-    }
+    comparison
+        .check()
+        .map_err(|e| format!("{}: {e}", onnx.display()))?;
     if runs > 0 {
         let one: Vec<Tensor> = v
             .inputs

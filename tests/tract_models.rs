@@ -27,20 +27,9 @@ fn exported_models_match_pytorch_in_tract() {
         let vectors_dir = path.with_extension("vectors");
         let v = vectors::Vectors::read(&vectors_dir)
             .unwrap_or_else(|e| panic!("{}: {e}", vectors_dir.display()));
-        let precision =
-            vectors::precision(&path).unwrap_or_else(|e| panic!("{}: {e:?}", path.display()));
-        let errors =
-            vectors::max_errors(&path, &v).unwrap_or_else(|e| panic!("{}: {e:?}", path.display()));
-        for e in errors {
-            let allowed = vectors::tolerance(&precision, &e);
-            assert!(
-                e.max <= allowed,
-                "{} ({precision}): {} differs by {:e} (allowed {allowed:e})",
-                path.display(),
-                e.name,
-                e.max
-            );
-        }
+        vectors::compare(&path, &v)
+            .and_then(|c| c.check())
+            .unwrap_or_else(|e| panic!("{}: {e:?}", path.display()));
         checked += 1;
     }
     assert!(checked > 0, "no .onnx files in {}", dir.display());

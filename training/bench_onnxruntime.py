@@ -4,22 +4,18 @@ threads, batch 1 and 5, the vectors' first object repeated), the peer of
 `cargo bench --bench tract`."""
 
 import argparse
-import json
 import time
 from pathlib import Path
 
 import numpy as np
 import onnxruntime
 
+from .export import read_vectors
+
 
 def inputs_of(vectors, batch):
-    manifest = json.loads((vectors / "manifest.json").read_text())
-    dtypes = {"f32": np.float32, "i64": np.int64}
-    feeds = {}
-    for m in manifest["inputs"]:
-        a = np.fromfile(vectors / f"{m['name']}.bin", dtype=dtypes[m["dtype"]]).reshape(m["shape"])
-        feeds[m["name"]] = np.repeat(a[:1], batch, axis=0)
-    return feeds
+    inputs, _ = read_vectors(vectors)
+    return {name: np.repeat(a[:1], batch, axis=0) for name, a in inputs.items()}
 
 
 def main():

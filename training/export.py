@@ -18,6 +18,7 @@ import subprocess
 import warnings
 from pathlib import Path
 
+import numpy as np
 import onnx
 import torch
 from torch import nn
@@ -124,18 +125,38 @@ def export(cfg_name, out_dir, seed=0, batch=2):
     return path
 
 
-def write_vectors(directory, inputs, outputs):
+def write_vectors(directory, inputs, outputs, steps=None):
     """NAME.bin (raw little-endian) per tensor and manifest.json listing
-    inputs and outputs in graph order with dtype (f32, i64) and shape."""
+    inputs and outputs in graph order with dtype (f32, i64) and shape, and
+    for outputs named in `steps` their quantization step. Tensors are
+    PyTorch tensors or numpy arrays."""
     directory.mkdir(parents=True, exist_ok=True)
+    steps = steps or {}
     manifest = {"inputs": [], "outputs": []}
     for kind, tensors in (("inputs", inputs), ("outputs", outputs)):
         for name, t in tensors.items():
-            t = t.detach().contiguous()
-            dtype = {torch.float32: "f32", torch.int64: "i64"}[t.dtype]
-            (directory / f"{name}.bin").write_bytes(t.numpy().tobytes())
-            manifest[kind].append({"name": name, "dtype": dtype, "shape": list(t.shape)})
+            a = np.ascontiguousarray(t.detach().numpy() if torch.is_tensor(t) else t)
+            dtype = {np.dtype(np.float32): "f32", np.dtype(np.int64): "i64"}[a.dtype]
+            (directory / f"{name}.bin").write_bytes(a.tobytes())
+            entry = {"name": name, "dtype": dtype, "shape": list(a.shape)}
+            if kind == "outputs" and name in steps:
+                entry["step"] = steps[name]
+            manifest[kind].append(entry)
     (directory / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
+
+
+def read_vectors(directory):
+    """(inputs, outputs) of a vectors directory as dicts of numpy arrays in
+    graph order: the inverse of `write_vectors`."""
+    manifest = json.loads((directory / "manifest.json").read_text())
+    dtypes = {"f32": np.float32, "i64": np.int64}
+
+    def load(m):
+        return np.fromfile(directory / f"{m['name']}.bin",
+                           dtype=dtypes[m["dtype"]]).reshape(m["shape"])
+
+    return ({m["name"]: load(m) for m in manifest["inputs"]},
+            {m["name"]: load(m) for m in manifest["outputs"]})
 
 
 def main():

@@ -29,18 +29,18 @@ import argparse
 import json
 import logging
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import onnx
 import onnxruntime
-import torch
 from onnx import numpy_helper
 from onnxruntime.quantization import (CalibrationDataReader, QuantFormat, QuantType,
                                       quant_pre_process, quantize_dynamic, quantize_static)
 
 from .config import CONFIGS
-from .export import flatten_indices, index_names, write_vectors
+from .export import flatten_indices, index_names, read_vectors, write_vectors
 from .summary import example_inputs
 
 # Operators ONNX Runtime's quantizer rewrites to act on uint8 values
@@ -49,17 +49,40 @@ from .summary import example_inputs
 MOVES_UINT8 = ["Relu", "MaxPool", "Gather", "Transpose", "Reshape", "Unsqueeze", "Squeeze"]
 MIN_INPUT_CHANNELS = 64
 
+@dataclass(frozen=True)
+class Recipe:
+    """What to quantize, and how (module docstring)."""
+    moves_uint8: bool = False       # ReLU, max pool, gathers, reshapes on uint8 too
+    only_pointwise: bool = False    # only 1x1 convolutions with >= MIN_INPUT_CHANNELS
+    per_channel: bool = False
+    qdq: bool = False               # QDQ format instead of QOperator
+    int8_activations: bool = False  # int8 instead of uint8 activations
+    dynamic: bool = False           # ConvInteger, activations quantized at run time
+
+    def ops(self):
+        return ["Conv"] + (MOVES_UINT8 if self.moves_uint8 else [])
+
+    def describe(self, name, calibration):
+        """The `quantization` metadata property."""
+        if self.dynamic:
+            activations, weights, calibrated = "uint8, dynamic", "uint8 per-tensor", "none"
+        else:
+            activations = "int8" if self.int8_activations else "uint8"
+            weights = "int8 per-channel" if self.per_channel else "int8 per-tensor"
+            calibrated = f"min/max over {calibration} example inputs"
+        return {"recipe": name, "format": "QDQ" if self.qdq else "QOperator",
+                "activations": activations, "weights": weights, "calibration": calibrated}
+
+
 RECIPES = {
-    "fast": dict(ops=["Conv"] + MOVES_UINT8, only_pointwise=True, per_channel=False),
-    "all-conv": dict(ops=["Conv"], only_pointwise=False, per_channel=False),
-    "per-channel": dict(ops=["Conv"], only_pointwise=False, per_channel=True),
-    "qdq": dict(ops=["Conv"], only_pointwise=False, per_channel=False, format=QuantFormat.QDQ),
-    "dynamic": dict(ops=["Conv"], only_pointwise=False, per_channel=False, dynamic=True),
-    "chain": dict(ops=["Conv"] + MOVES_UINT8, only_pointwise=False, per_channel=False),
-    "chain-s8": dict(ops=["Conv"] + MOVES_UINT8, only_pointwise=False, per_channel=False,
-                     activations=QuantType.QInt8),
-    "fast-s8": dict(ops=["Conv"] + MOVES_UINT8, only_pointwise=True, per_channel=False,
-                    activations=QuantType.QInt8),
+    "fast": Recipe(moves_uint8=True, only_pointwise=True),
+    "all-conv": Recipe(),
+    "per-channel": Recipe(per_channel=True),
+    "qdq": Recipe(qdq=True),
+    "dynamic": Recipe(dynamic=True),
+    "chain": Recipe(moves_uint8=True),
+    "chain-s8": Recipe(moves_uint8=True, int8_activations=True),
+    "fast-s8": Recipe(moves_uint8=True, only_pointwise=True, int8_activations=True),
 }
 
 
@@ -97,7 +120,7 @@ def excluded_convolutions(model, recipe):
     through an explicit im2col copy that costs more than the int8 product
     saves) and every 1x1 with fewer than MIN_INPUT_CHANNELS inputs (too
     little work per value to pay for requantization)."""
-    if not recipe["only_pointwise"]:
+    if not recipe.only_pointwise:
         return []
     weights = {w.name: list(w.dims) for w in model.graph.initializer}
     keep = []
@@ -139,16 +162,17 @@ def quantize(src, recipe_name="fast", out_dir=None, calibration=16):
             # Constant folding and Conv + BatchNorm fusion before quantization.
             quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)
             model = onnx.load(str(pre))
-            fmt = recipe.get("format", QuantFormat.QOperator)
-            if recipe.get("dynamic"):
-                quantize_dynamic(str(pre), str(dst), op_types_to_quantize=recipe["ops"],
+            if recipe.dynamic:
+                quantize_dynamic(str(pre), str(dst), op_types_to_quantize=recipe.ops(),
                                  weight_type=QuantType.QUInt8)
             else:
+                fmt = QuantFormat.QDQ if recipe.qdq else QuantFormat.QOperator
                 quantize_static(str(pre), str(dst), Calibration(cfg, calibration), quant_format=fmt,
-                                op_types_to_quantize=recipe["ops"],
+                                op_types_to_quantize=recipe.ops(),
                                 nodes_to_exclude=excluded_convolutions(model, recipe),
-                                per_channel=recipe["per_channel"],
-                                activation_type=recipe.get("activations", QuantType.QUInt8),
+                                per_channel=recipe.per_channel,
+                                activation_type=(QuantType.QInt8 if recipe.int8_activations
+                                                 else QuantType.QUInt8),
                                 weight_type=QuantType.QInt8)
     finally:
         logging.getLogger().removeFilter(skip)
@@ -157,15 +181,8 @@ def quantize(src, recipe_name="fast", out_dir=None, calibration=16):
     # from the outputs; runtimes infer them again.
     del quantized.graph.value_info[:]
     del quantized.metadata_props[:]
-    meta.update(precision="int8", quantization=json.dumps({
-        "recipe": recipe_name,
-        "format": "QDQ" if fmt == QuantFormat.QDQ else "QOperator",
-        "activations": ("uint8, dynamic" if recipe.get("dynamic") else
-                        "int8" if recipe.get("activations") == QuantType.QInt8 else "uint8"),
-        "weights": ("uint8 per-tensor" if recipe.get("dynamic") else
-                    "int8 per-channel" if recipe["per_channel"] else "int8 per-tensor"),
-        "calibration": "none" if recipe.get("dynamic") else
-                       f"min/max over {calibration} example inputs"}))
+    meta.update(precision="int8",
+                quantization=json.dumps(recipe.describe(recipe_name, calibration)))
     for k, v in meta.items():
         quantized.metadata_props.add(key=k, value=v)
     onnx.save(quantized, str(dst))
@@ -199,28 +216,13 @@ def output_steps(model):
 
 def write_int8_vectors(model, float_vectors, steps):
     """MODEL.vectors/: the float vectors' inputs, ONNX Runtime's outputs,
-    and each output's quantization `step` where there is one."""
-    manifest = json.loads((float_vectors / "manifest.json").read_text())
-    dtypes = {"f32": np.float32, "i64": np.int64}
-
-    def load(m):
-        return np.fromfile(float_vectors / f"{m['name']}.bin",
-                           dtype=dtypes[m["dtype"]]).reshape(m["shape"])
-
-    inputs = {m["name"]: load(m) for m in manifest["inputs"]}
+    and each output's quantization `step` where there is one. Returns the
+    outputs' largest differences from the float vectors' (`float_differences`)."""
+    inputs, want = read_vectors(float_vectors)
     session = onnxruntime.InferenceSession(str(model), providers=["CPUExecutionProvider"])
-    names = [m["name"] for m in manifest["outputs"]]
+    names = list(want)
     outputs = dict(zip(names, session.run(names, inputs)))
-    directory = model.with_suffix(".vectors")
-    write_vectors(directory, {k: torch.from_numpy(v) for k, v in inputs.items()},
-                  {k: torch.from_numpy(v) for k, v in outputs.items()})
-    manifest = json.loads((directory / "manifest.json").read_text())
-    for m in manifest["outputs"]:
-        if m["name"] in steps:
-            m["step"] = steps[m["name"]]
-    (directory / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
-    want = {m["name"]: np.fromfile(float_vectors / f"{m['name']}.bin", dtype=np.float32)
-            .reshape(m["shape"]) for m in manifest["outputs"]}
+    write_vectors(model.with_suffix(".vectors"), inputs, outputs, steps)
     return float_differences(outputs, want)
 
 

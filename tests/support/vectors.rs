@@ -98,7 +98,7 @@ pub fn plan<'a>(
 }
 
 /// The graph's `precision` metadata property (`fp32`, `int8`).
-pub fn precision(onnx: &Path) -> Result<String> {
+fn precision(onnx: &Path) -> Result<String> {
     let proto = tract_onnx::onnx().proto_model_for_path(onnx)?;
     proto
         .metadata_props
@@ -113,28 +113,54 @@ pub fn precision(onnx: &Path) -> Result<String> {
 /// graph: the runtimes may round a requantized value to neighbouring
 /// steps, so two quantization steps where the output is a dequantized
 /// tensor, else 1 % of the output's full scale.
-pub fn tolerance(precision: &str, error: &OutputError) -> f32 {
-    match (precision, error.step) {
+fn tolerance(precision: &str, step: Option<f32>, full_scale: f32) -> f32 {
+    match (precision, step) {
         ("int8", Some(step)) => 2.0 * step,
-        ("int8", None) => 0.01 * error.full_scale,
+        ("int8", None) => 0.01 * full_scale,
         _ => 1e-4,
     }
 }
 
-/// Differences between tract's outputs and the vectors' expected ones.
+/// How far tract's output is from the vectors' expected one.
 pub struct OutputError {
     pub name: String,
     /// Largest absolute difference.
     pub max: f32,
-    /// Largest magnitude of the expected output.
-    pub full_scale: f32,
-    /// Its quantization step, if any (`Named::step`).
-    pub step: Option<f32>,
+    /// What the graph's precision allows (`tolerance`).
+    pub allowed: f32,
+}
+
+/// tract's outputs against the vectors', for a graph of `precision`.
+pub struct Comparison {
+    pub precision: String,
+    pub outputs: Vec<OutputError>,
+}
+
+impl Comparison {
+    /// An error naming every output beyond its tolerance.
+    pub fn check(&self) -> Result<()> {
+        let beyond: Vec<String> = self
+            .outputs
+            .iter()
+            .filter(|e| e.max > e.allowed)
+            .map(|e| {
+                format!(
+                    "{} differs by {:e} (allowed {:e})",
+                    e.name, e.max, e.allowed
+                )
+            })
+            .collect();
+        if !beyond.is_empty() {
+            bail!("{}: {}", self.precision, beyond.join(", "));
+        }
+        Ok(())
+    }
 }
 
 /// Runs `onnx` in tract on the vectors' inputs and compares with the
 /// expected outputs, per output.
-pub fn max_errors(onnx: &Path, vectors: &Vectors) -> Result<Vec<OutputError>> {
+pub fn compare(onnx: &Path, vectors: &Vectors) -> Result<Comparison> {
+    let precision = precision(onnx)?;
     let plan = plan(onnx, vectors.inputs.iter().map(|n| &n.tensor))?;
     let inputs: TVec<TValue> = vectors
         .inputs
@@ -142,7 +168,7 @@ pub fn max_errors(onnx: &Path, vectors: &Vectors) -> Result<Vec<OutputError>> {
         .map(|n| n.tensor.clone().into())
         .collect();
     let outputs = plan.run(inputs)?;
-    vectors
+    let outputs = vectors
         .outputs
         .iter()
         .zip(outputs.iter())
@@ -167,9 +193,9 @@ pub fn max_errors(onnx: &Path, vectors: &Vectors) -> Result<Vec<OutputError>> {
             Ok(OutputError {
                 name: want.name.clone(),
                 max,
-                full_scale,
-                step: want.step,
+                allowed: tolerance(&precision, want.step, full_scale),
             })
         })
-        .collect()
+        .collect::<Result<_>>()?;
+    Ok(Comparison { precision, outputs })
 }

@@ -1,7 +1,6 @@
 """The export: every rewritten layer (the export form) equals the original module, and
 ONNX Runtime on the exported file gives PyTorch's outputs within 1e-4."""
 
-import json
 import tempfile
 import unittest
 from pathlib import Path
@@ -12,7 +11,7 @@ import onnxruntime
 import torch
 
 from training.config import EDGE, PAPER
-from training.export import export
+from training.export import export, read_vectors
 from training.model import (ISTNet, bilinear, max_over_neighbours, mean_concat_mlp,
                             parametric_relu)
 from training.summary import example_inputs
@@ -68,17 +67,11 @@ class Rewrite(unittest.TestCase):
 
 
 def run_onnx(path, vectors):
-    manifest = json.loads((vectors / "manifest.json").read_text())
-    dtypes = {"f32": np.float32, "i64": np.int64}
-
-    def load(m):
-        return np.fromfile(vectors / f"{m['name']}.bin", dtype=dtypes[m["dtype"]]).reshape(m["shape"])
-
+    """{output: (ONNX Runtime's value, the vectors' value)}."""
+    inputs, want = read_vectors(vectors)
     session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    feeds = {m["name"]: load(m) for m in manifest["inputs"]}
-    names = [m["name"] for m in manifest["outputs"]]
-    got = dict(zip(names, session.run(names, feeds)))
-    return {m["name"]: (got[m["name"]], load(m)) for m in manifest["outputs"]}
+    got = dict(zip(want, session.run(list(want), inputs)))
+    return {name: (got[name], want[name]) for name in want}
 
 
 class Onnx(unittest.TestCase):
