@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
-# Makes training/.venv with the training tooling's dependencies
-# (training/requirements.txt). Idempotent: an existing environment is
-# updated in place. Prints the environment's python.
+# Makes training/.venv (or $TRAINING_VENV) with the training tooling's
+# dependencies (training/requirements.txt). Idempotent: an existing
+# environment is updated in place. Prints the environment's python.
 set -euo pipefail
 here="$(cd "$(dirname "$0")" && pwd)"
-venv="$here/.venv"
+venv="${TRAINING_VENV:-$here/.venv}"
 [ -x "$venv/bin/python" ] || python3 -m venv "$venv"
 "$venv/bin/pip" install --quiet --disable-pip-version-check -r "$here/requirements.txt"
 echo "$venv/bin/python"
