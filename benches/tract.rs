@@ -2,8 +2,10 @@
 //! model in `ISTNET_MODELS` (default target/models; `python -m
 //! training.export` and `training.quantize` write them): float and int8
 //! graphs, one and two threads (tract's matrix products on a two-thread
-//! pool), batch 1 and 5. The peer is ONNX Runtime on the same files and
-//! inputs with the same threads:
+//! pool), batch 1 and 5, in the crate's plan (`istnet_edge::model::plan`);
+//! int8 graphs also in tract's plan alone, without the crate's kernels
+//! (`batch1-tract-alone`, one thread). The peer is ONNX Runtime on the
+//! same files and inputs with the same threads:
 //! `training/.venv/bin/python -m training.bench_onnxruntime target/models`,
 //! run right after this in the same session.
 //!
@@ -75,6 +77,19 @@ fn bench(c: &mut Criterion) {
                         })
                     }
                 });
+                if threads == 1 && batch == 1 && name.ends_with("-int8") {
+                    // The peer of the crate's kernels: tract's plan alone.
+                    let facts: Vec<InferenceFact> = inputs
+                        .iter()
+                        .map(|t| InferenceFact::dt_shape(t.datum_type(), t.shape()))
+                        .collect();
+                    let alone = istnet_edge::model::optimise(onnx, &facts)
+                        .and_then(|m| m.into_runnable())
+                        .expect("plan");
+                    g.bench_function(BenchmarkId::new(&name, "batch1-tract-alone"), |b| {
+                        b.iter(|| alone.run(values.clone()).expect("runs"))
+                    });
+                }
             }
         }
         g.finish();

@@ -7,6 +7,8 @@
 #   cross/build.sh --test aarch64     also run `cargo test --release` under qemu
 #   cross/build.sh armv7 --run -- ARGS  also run `istnet ARGS` under qemu
 #
+#   FEATURES=std cross/build.sh armv7  only these features (default: the crate's defaults)
+#
 # Binaries land in target/cross/<triple>/release/istnet.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -39,9 +41,12 @@ cargo_cross() {
         --config cross/config.toml --target-dir target/cross "$@"
 }
 
+features=()
+[ -n "${FEATURES:-}" ] && features=(--no-default-features --features "$FEATURES")
+
 for t in "${targets[@]}"; do
     echo "== build $t"
-    cargo_cross build --release --locked --target "$t"
+    cargo_cross build --release --locked --target "$t" "${features[@]}"
     file "target/cross/$t/release/istnet" 2>/dev/null || ls -l "target/cross/$t/release/istnet"
     if [ "$run_tests" -eq 1 ]; then
         echo "== test $t (under qemu)"
@@ -55,10 +60,13 @@ for t in "${targets[@]}"; do
         # those models runs too (ignored otherwise).
         models=()
         [ -n "${ISTNET_MODELS:-}" ] && models=(--include-ignored)
-        ISTNET_CLI_RUNNER="$runner" cargo_cross test --release --locked --target "$t" -- --skip pty_ "${models[@]}"
+        # --lib --tests: the library's and integration tests, not the
+        # examples (tract_check alone is a large link for nothing tested).
+        ISTNET_CLI_RUNNER="$runner" cargo_cross test --release --locked --target "$t" "${features[@]}" \
+            --lib --tests -- --skip pty_ "${models[@]}"
         echo "== $t test suite under qemu: $(( $(date +%s) - start )) s"
     fi
     if [ ${#run_args[@]} -gt 0 ]; then
-        cargo_cross run --release --locked --quiet --target "$t" -- "${run_args[@]}"
+        cargo_cross run --release --locked --quiet --target "$t" "${features[@]}" -- "${run_args[@]}"
     fi
 done

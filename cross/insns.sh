@@ -4,6 +4,7 @@
 #
 #   cross/insns.sh MODEL.onnx [MODEL.onnx ...]
 #   CPU=cortex-a72 cross/insns.sh ...     another emulated core (default cortex-a76)
+#   TRACT_ALONE=1 cross/insns.sh ...      tract's plan without the crate's kernels
 #
 # Builds the tract_check example for aarch64 and the plugin (once, into
 # target/qemu-plugin), runs each model with 1 and 1 + EXTRA (default 2)
@@ -14,6 +15,8 @@ cd "$(dirname "$0")/.."
 [ $# -gt 0 ] || { echo "usage: cross/insns.sh MODEL.onnx [MODEL.onnx ...]" >&2; exit 2; }
 extra=${EXTRA:-2}
 cpu=${CPU:-cortex-a76}
+alone=()
+[ -n "${TRACT_ALONE:-}" ] && alone=(--tract-alone)
 t=aarch64-unknown-linux-gnu
 
 bash cross/install.sh
@@ -45,7 +48,7 @@ bin=target/cross/$t/release/examples/tract_check
 
 count() {  # model, runs -> total guest instructions
     qemu-aarch64 -cpu "$cpu" -L /usr/aarch64-linux-gnu -E LD_LIBRARY_PATH=/usr/aarch64-linux-gnu/lib \
-        -plugin "$plugin" -d plugin "$bin" "$1" --runs "$2" 2>&1 >/dev/null \
+        -plugin "$plugin" -d plugin "$bin" "$1" --runs "$2" "${alone[@]}" 2>&1 >/dev/null \
         | sed -n 's/^total insns: \([0-9]*\)$/\1/p'
 }
 

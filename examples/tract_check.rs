@@ -5,8 +5,10 @@
 //! runs N more inferences of one object (the vectors' first): cross/insns.sh counts the
 //! instructions of runs under qemu and takes the difference, which leaves
 //! instructions per inference without loading and optimisation.
+//! `--tract-alone` times the plan tract makes without the crate's kernels
+//! (`istnet_edge::model::kernels`), for comparison.
 //!
-//! `cargo run --release --example tract_check -- target/models/istnet-edge.onnx [--runs N]`
+//! `cargo run --release --example tract_check -- target/models/istnet-edge.onnx [--runs N] [--tract-alone]`
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -16,19 +18,25 @@ use tract_onnx::prelude::*;
 #[path = "../tests/support/vectors.rs"]
 mod vectors;
 
-const USAGE: &str = "usage: tract_check MODEL.onnx [--runs N] (with MODEL.vectors/ beside it)";
+const USAGE: &str =
+    "usage: tract_check MODEL.onnx [--runs N] [--tract-alone] (with MODEL.vectors/ beside it)";
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    let (onnx, runs) = match args.as_slice() {
-        [model] => (PathBuf::from(model), 0),
-        [model, flag, n] if flag == "--runs" => (
-            PathBuf::from(model),
-            n.parse::<usize>()
-                .map_err(|e| format!("--runs {n}: {e}\n{USAGE}"))?,
-        ),
-        _ => return Err(USAGE.into()),
-    };
+    let mut args = std::env::args().skip(1);
+    let onnx = PathBuf::from(args.next().ok_or(USAGE)?);
+    let (mut runs, mut tract_alone) = (0, false);
+    while let Some(arg) = args.next() {
+        match arg.as_str() {
+            "--runs" => {
+                let n = args.next().ok_or(USAGE)?;
+                runs = n
+                    .parse::<usize>()
+                    .map_err(|e| format!("--runs {n}: {e}\n{USAGE}"))?;
+            }
+            "--tract-alone" => tract_alone = true,
+            _ => return Err(format!("unknown argument {arg}\n{USAGE}").into()),
+        }
+    }
     let v = vectors::Vectors::read(&onnx.with_extension("vectors"))?;
     let start = Instant::now();
     let comparison = vectors::compare(&onnx, &v)?;
@@ -53,7 +61,15 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             .iter()
             .map(|n| n.tensor.slice(0, 0, 1))
             .collect::<TractResult<_>>()?;
-        let plan = vectors::plan(&onnx, &one)?;
+        let plan = if tract_alone {
+            let facts: Vec<InferenceFact> = one
+                .iter()
+                .map(|t| InferenceFact::dt_shape(t.datum_type(), t.shape()))
+                .collect();
+            istnet_edge::model::optimise(&onnx, &facts)?.into_runnable()?
+        } else {
+            vectors::plan(&onnx, &one)?
+        };
         let inputs: TVec<TValue> = one.into_iter().map(TValue::from).collect();
         let start = Instant::now();
         for _ in 0..runs {

@@ -15,6 +15,9 @@
 //!   the `realsense` and `oak` features), device-buffer conversion, the
 //!   capture thread and hot-unplug reconnection.
 //! - [`inspect`]: recording summaries and overlay pictures for people.
+//! - [`model`]: the network in tract: an exported graph made into a
+//!   runnable plan, with the crate's kernels for operators tract runs
+//!   slowly (feature `model`, on by default).
 //! - [`protocol`]: the serial pose stream's wire format, encoder and
 //!   streaming decoder (no_std, no allocation; docs/PROTOCOL.md).
 //! - [`sink`]: pose outputs; [`PoseStream`](sink::PoseStream) frames a
@@ -37,6 +40,8 @@ pub mod eval;
 pub mod frame;
 #[cfg(feature = "std")]
 pub mod inspect;
+#[cfg(feature = "model")]
+pub mod model;
 #[cfg(feature = "std")]
 pub mod recording;
 #[cfg(feature = "std")]

@@ -236,6 +236,24 @@ def gather_points(x, idx):
     return x.reshape(b * n, c)[rows].reshape(*idx.shape, c)
 
 
+def first_layer_before_grouping(layer, xyz, feats, new_xyz, g):
+    """A scale's first ConvBNReLU on its grouped neighbours,
+    relu(BN(W · [xyz[g] - centre; feats[g]])), as B, C0, M, K, with the
+    product taken before the grouping (eval mode: BN folded into W and a
+    bias): W·[xyz; feats] once per source point (N of them, not M·K
+    neighbours), rows picked by g, minus W_xyz·centre. Exact: a linear map
+    commutes with picking rows."""
+    bn = layer.normlayer.bn
+    scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+    w = layer.conv.weight[:, :, 0, 0] * scale[:, None]           # C0, 3 + C
+    bias = bn.bias - bn.running_mean * scale
+    points = xyz if feats is None else torch.cat([xyz, feats], -1)  # B, N, 3 + C
+    per_point = points @ w.t()                                   # B, N, C0
+    centre = new_xyz @ w[:, :3].t()                              # B, M, C0
+    x = gather_points(per_point, g) - centre.unsqueeze(2) + bias  # B, M, K, C0
+    return F.relu(x).permute(0, 3, 1, 2)
+
+
 class SAModuleMSG(nn.Module):
     def __init__(self, cin, mlps):
         super().__init__()
@@ -247,9 +265,15 @@ class SAModuleMSG(nn.Module):
         new_xyz = gather_points(xyz, centroids)                 # B, M, 3
         outs = []
         for mlp, g in zip(self.mlps, groups):
-            rel = gather_points(xyz, g) - new_xyz.unsqueeze(2)  # B, M, K, 3
-            x = rel if feats is None else torch.cat([rel, gather_points(feats, g)], -1)
-            x = mlp(x.permute(0, 3, 1, 2))                      # B, C', M, K
+            if export_form:
+                layers = list(mlp.children())
+                x = first_layer_before_grouping(layers[0], xyz, feats, new_xyz, g)
+                for layer in layers[1:]:
+                    x = layer(x)
+            else:
+                rel = gather_points(xyz, g) - new_xyz.unsqueeze(2)  # B, M, K, 3
+                x = rel if feats is None else torch.cat([rel, gather_points(feats, g)], -1)
+                x = mlp(x.permute(0, 3, 1, 2))                  # B, C', M, K
             outs.append(max_over_neighbours(x, export_form))    # B, C', M
         return new_xyz, torch.cat(outs, 1).transpose(1, 2)      # B, M, C
 

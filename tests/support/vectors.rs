@@ -84,17 +84,17 @@ impl Vectors {
     }
 }
 
-/// Loads `onnx` in tract with the shapes and types of `inputs` and
-/// optimises it into a runnable plan.
+/// The plan the crate runs (`istnet_edge::model::plan`) for `onnx`, typed
+/// with the shapes and types of `inputs`.
 pub fn plan<'a>(
     onnx: &Path,
     inputs: impl IntoIterator<Item = &'a Tensor>,
 ) -> Result<std::sync::Arc<TypedSimplePlan>> {
-    let mut model = tract_onnx::onnx().model_for_path(onnx)?;
-    for (i, t) in inputs.into_iter().enumerate() {
-        model = model.with_input_fact(i, InferenceFact::dt_shape(t.datum_type(), t.shape()))?;
-    }
-    model.into_optimized()?.into_runnable()
+    let facts: Vec<InferenceFact> = inputs
+        .into_iter()
+        .map(|t| InferenceFact::dt_shape(t.datum_type(), t.shape()))
+        .collect();
+    istnet_edge::model::plan(onnx, &facts)
 }
 
 /// The graph's `precision` metadata property (`fp32`, `int8`).

@@ -12,8 +12,8 @@ import torch
 
 from training.config import EDGE, PAPER
 from training.export import export, read_vectors
-from training.model import (ISTNet, bilinear, max_over_neighbours, mean_concat_mlp,
-                            parametric_relu)
+from training.model import (ISTNet, SAModuleMSG, bilinear, gather_points,
+                            max_over_neighbours, mean_concat_mlp, parametric_relu)
 from training.summary import example_inputs
 
 
@@ -54,6 +54,31 @@ class Rewrite(unittest.TestCase):
         x = torch.randn(2, 8, 16, 32)
         self.assertTrue(torch.equal(max_over_neighbours(x, export_form=False),
                                     max_over_neighbours(x, export_form=True)))
+
+    def test_first_layer_before_grouping_equals_grouped_layer(self):
+        torch.manual_seed(5)
+        for cin in (0, 24):
+            sa = SAModuleMSG(cin, ((16, 8), (12, 8))).eval()
+            # Batch statistics and affine parameters that are not the identity.
+            for m in sa.modules():
+                if isinstance(m, torch.nn.BatchNorm2d):
+                    m.running_mean.uniform_(-0.5, 0.5)
+                    m.running_var.uniform_(0.5, 2.0)
+                    m.weight.data.uniform_(0.5, 1.5)
+                    m.bias.data.uniform_(-0.5, 0.5)
+            xyz = torch.randn(2, 40, 3)
+            feats = torch.randn(2, 40, cin) if cin else None
+            centroids = torch.randint(0, 40, (2, 10))
+            groups = [torch.randint(0, 40, (2, 10, k)) for k in (4, 6)]
+            with torch.no_grad():
+                a = sa(xyz, feats, centroids, groups, export_form=False)
+                b = sa(xyz, feats, centroids, groups, export_form=True)
+            self.assertTrue(torch.equal(a[0], b[0]))
+            self.assertEqual(a[1].shape, b[1].shape)
+            self.assertLess((a[1] - b[1]).abs().max().item(), 1e-5, cin)
+            # Not vacuous: the layers compute something, some of it clipped.
+            self.assertGreater(a[1].abs().max().item(), 0.1)
+            self.assertTrue(torch.equal(gather_points(xyz, centroids), a[0]))
 
     def test_whole_network_export_form_equals_original(self):
         for cfg in (EDGE, PAPER):
