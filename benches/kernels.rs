@@ -1,7 +1,8 @@
 //! The crate's kernels (`istnet_edge::model::kernels`) against the tract
-//! operators they replace, in the same run, on the size of the largest
-//! float-to-uint8 border of the edge graph before the first-layer rewrite
-//! (64 channels of 256 centroids x 32 neighbours). Whole graphs with and
+//! operators they replace, in the same run: quantization on the size of
+//! the largest float-to-uint8 border of the edge graph before the
+//! first-layer rewrite (64 channels of 256 centroids x 32 neighbours), the
+//! max over neighbours on its largest max pool. Whole graphs with and
 //! without them: `cargo bench --bench tract`.
 //!
 //! `cargo bench --bench kernels`
@@ -38,5 +39,45 @@ fn quantize(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, quantize);
+/// tract's optimised (1, K) max pool as a one-node plan, and the same plan
+/// with the substitute, on the edge graph's largest one (32 channels of 256
+/// centroids x 32 neighbours), f32 and u8.
+fn max_pool(c: &mut Criterion) {
+    let (channels, m, k) = (32, 256, 32);
+    let mut g = c.benchmark_group("max_over_neighbours");
+    g.throughput(Throughput::Elements((channels * m * k) as u64));
+    for dt in [DatumType::F32, DatumType::U8] {
+        let values: Vec<f32> = (0..channels * m * k)
+            .map(|i| ((i * 7919) % 251) as f32)
+            .collect();
+        let input = Tensor::from_shape(&[1, channels, m, k], &values)
+            .and_then(|t| t.cast_to_dt(dt).map(|t| t.into_owned()))
+            .expect("input");
+        let mut model = TypedModel::default();
+        let plans = model
+            .add_source("x", dt.fact([1, channels, m, k]))
+            .and_then(|x| {
+                let pool = kernels::MaxOverLastAxis::tract_pool(channels, k);
+                model.wire_node("pool", pool, &[x])
+            })
+            .and_then(|out| model.select_output_outlets(&out))
+            .and_then(|_| model.into_optimized())
+            .and_then(|tract| {
+                let mut ours = tract.clone();
+                assert_eq!(kernels::substitute(&mut ours), 1);
+                Ok((tract.into_runnable()?, ours.into_runnable()?))
+            })
+            .expect("plans");
+        let inputs: TVec<TValue> = tvec!(input.into());
+        g.bench_function(format!("tract_{dt:?}"), |b| {
+            b.iter(|| plans.0.run(inputs.clone()).expect("runs"))
+        });
+        g.bench_function(format!("istnet_{dt:?}"), |b| {
+            b.iter(|| plans.1.run(inputs.clone()).expect("runs"))
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, quantize, max_pool);
 criterion_main!(benches);

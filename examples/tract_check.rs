@@ -61,15 +61,16 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             .iter()
             .map(|n| n.tensor.slice(0, 0, 1))
             .collect::<TractResult<_>>()?;
-        let plan = if tract_alone {
-            let facts: Vec<InferenceFact> = one
-                .iter()
-                .map(|t| InferenceFact::dt_shape(t.datum_type(), t.shape()))
-                .collect();
-            istnet_edge::model::optimise(&onnx, &facts)?.into_runnable()?
-        } else {
-            vectors::plan(&onnx, &one)?
-        };
+        let facts: Vec<InferenceFact> = one
+            .iter()
+            .map(|t| InferenceFact::dt_shape(t.datum_type(), t.shape()))
+            .collect();
+        let mut model = istnet_edge::model::optimise(&onnx, &facts)?;
+        if !tract_alone {
+            let n = istnet_edge::model::kernels::substitute(&mut model);
+            println!("  {n} nodes run the crate's kernels");
+        }
+        let plan = model.into_runnable()?;
         let inputs: TVec<TValue> = one.into_iter().map(TValue::from).collect();
         let start = Instant::now();
         for _ in 0..runs {

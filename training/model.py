@@ -240,17 +240,19 @@ def first_layer_before_grouping(layer, xyz, feats, new_xyz, g):
     """A scale's first ConvBNReLU on its grouped neighbours,
     relu(BN(W · [xyz[g] - centre; feats[g]])), as B, C0, M, K, with the
     product taken before the grouping (eval mode: BN folded into W and a
-    bias): W·[xyz; feats] once per source point (N of them, not M·K
-    neighbours), rows picked by g, minus W_xyz·centre. Exact: a linear map
-    commutes with picking rows."""
+    bias b): W·[xyz; feats] once per source point (N of them, not M·K
+    neighbours), rows picked by g, minus (W_xyz·centre - b). Exact: a
+    linear map commutes with picking rows."""
     bn = layer.normlayer.bn
     scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
     w = layer.conv.weight[:, :, 0, 0] * scale[:, None]           # C0, 3 + C
     bias = bn.bias - bn.running_mean * scale
     points = xyz if feats is None else torch.cat([xyz, feats], -1)  # B, N, 3 + C
     per_point = points @ w.t()                                   # B, N, C0
-    centre = new_xyz @ w[:, :3].t()                              # B, M, C0
-    x = gather_points(per_point, g) - centre.unsqueeze(2) + bias  # B, M, K, C0
+    # The centre's term and the bias are per centroid: one subtraction over
+    # the M·K neighbours.
+    offset = new_xyz @ w[:, :3].t() - bias                       # B, M, C0
+    x = gather_points(per_point, g) - offset.unsqueeze(2)        # B, M, K, C0
     return F.relu(x).permute(0, 3, 1, 2)
 
 

@@ -8,13 +8,21 @@
 //!   exactly as tract does, and leaves the integer in the low mantissa
 //!   bits: multiply, clamp, add, integer subtract and saturate, all in
 //!   vector registers.
+//! - [`MaxOverLastAxis`] for tract's `OptMaxPool` where the window is the
+//!   whole last axis (PointNet++'s max over the K neighbours, a (1, K)
+//!   max pool in the export): tract walks the window one tap at a time
+//!   through its generic patch loop; here each row of K is read in eight
+//!   lanes at once.
 //!
-//! A substitute gives bit-identical outputs to the operator it replaces
-//! (tests below), so a graph's checks against ONNX Runtime hold unchanged.
+//! A substitute gives the values of the operator it replaces (tests
+//! below), so a graph's checks against ONNX Runtime hold unchanged.
 
-use tract_onnx::prelude::*;
+use tract_onnx::tract_core::internal::*;
+use tract_onnx::tract_core::ops::cnn::{MaxPool, OptMaxPool, PaddingSpec, PoolSpec};
 use tract_onnx::tract_core::ops::element_wise::{ElementWiseMiniOp, ElementWiseOp};
+use tract_onnx::tract_core::ops::nn::DataFormat;
 use tract_onnx::tract_core::ops::quant::QuantizeLinearU8;
+use tract_onnx::tract_core::{as_op, op_as_typed_op, op_out_of_plan};
 
 /// `round(x · multiplier) + zero_point`, saturated to `0..=255`, of f32
 /// values: ONNX QuantizeLinear to uint8, `multiplier` being 1/scale.
@@ -79,8 +87,134 @@ impl ElementWiseMiniOp for QuantizeU8 {
     }
 }
 
+/// The maximum over the last axis of a tensor, that axis kept with length
+/// 1: tract's `OptMaxPool` of an NCHW tensor whose window is its whole
+/// width, with no padding, dilation or index output. f32, u8 and i8.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct MaxOverLastAxis;
+
+/// The maxima of consecutive rows of `k` values, as tract computes them:
+/// from the type's lowest value, a value replaces the running maximum only
+/// when greater (so NaN never does). Eight running maxima per row, for
+/// vector registers, then the greatest of them.
+fn row_maxima<T: Copy + PartialOrd>(xs: &[T], k: usize, lowest: T, ys: &mut [T]) {
+    const LANES: usize = 8;
+    for (row, y) in xs.chunks_exact(k).zip(ys.iter_mut()) {
+        let mut lanes = [lowest; LANES];
+        let mut chunks = row.chunks_exact(LANES);
+        for chunk in &mut chunks {
+            for (lane, &v) in lanes.iter_mut().zip(chunk) {
+                if v > *lane {
+                    *lane = v;
+                }
+            }
+        }
+        let mut max = lowest;
+        for &v in lanes.iter().chain(chunks.remainder()) {
+            if v > max {
+                max = v;
+            }
+        }
+        *y = max;
+    }
+}
+
+impl MaxOverLastAxis {
+    /// `input`'s maxima over its last axis.
+    pub fn run(&self, input: &Tensor) -> TractResult<Tensor> {
+        let shape = input.shape();
+        let (&k, outer) = shape
+            .split_last()
+            .context("MaxOverLastAxis: a scalar has no last axis")?;
+        ensure!(k > 0, "MaxOverLastAxis: empty last axis in {shape:?}");
+        let mut out_shape: TVec<usize> = outer.into();
+        out_shape.push(1);
+        let mut out = Tensor::zero_dt(input.datum_type(), &out_shape)?;
+        let xs = input.try_as_plain_ram()?;
+        let mut ys = out.try_as_plain_ram_mut()?;
+        match input.datum_type() {
+            DatumType::F32 => row_maxima(xs.as_slice()?, k, f32::MIN, ys.as_slice_mut()?),
+            DatumType::U8 => row_maxima(xs.as_slice()?, k, u8::MIN, ys.as_slice_mut()?),
+            DatumType::I8 => row_maxima(xs.as_slice()?, k, i8::MIN, ys.as_slice_mut()?),
+            dt => bail!("MaxOverLastAxis: no kernel for {dt:?}"),
+        }
+        Ok(out)
+    }
+
+    /// The max pool this replaces, before tract optimises it into an
+    /// `OptMaxPool`: `channels` channels, a (1, `k`) window and stride
+    /// over an input whose last axis is `k` long (what the export writes).
+    pub fn tract_pool(channels: usize, k: usize) -> MaxPool {
+        let pool_spec = PoolSpec {
+            data_format: DataFormat::NCHW,
+            kernel_shape: tvec![1, k],
+            padding: PaddingSpec::Valid,
+            dilations: None,
+            strides: Some(tvec![1, k]),
+            input_channels: channels,
+            output_channels: channels,
+        };
+        MaxPool {
+            pool_spec,
+            with_index_outputs: None,
+        }
+    }
+
+    /// Whether `pool`, on an input of `shape`, is a maximum over the whole
+    /// last axis.
+    fn replaces(pool: &OptMaxPool, shape: &[usize]) -> bool {
+        let spec = &pool.pool_spec;
+        let width = shape.last().copied();
+        let ones = |v: &Option<TVec<usize>>| v.as_ref().is_none_or(|v| v.iter().all(|&d| d == 1));
+        pool.with_index_outputs.is_none()
+            && spec.data_format == DataFormat::NCHW
+            && shape.len() == 4
+            && matches!(spec.padding, PaddingSpec::Valid)
+            && ones(&spec.dilations)
+            && spec.kernel_shape.len() == 2
+            && spec.kernel_shape[0] == 1
+            && Some(spec.kernel_shape[1]) == width
+            && spec
+                .strides
+                .as_ref()
+                .is_none_or(|s| s.len() == 2 && s[0] == 1)
+    }
+}
+
+impl Op for MaxOverLastAxis {
+    fn name(&self) -> StaticName {
+        "MaxOverLastAxis".into()
+    }
+
+    op_as_typed_op!();
+}
+
+impl EvalOp for MaxOverLastAxis {
+    op_out_of_plan!();
+
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        let input = inputs.first().context("MaxOverLastAxis: no input")?;
+        Ok(tvec!(self.run(input)?.into_tvalue()))
+    }
+}
+
+impl TypedOp for MaxOverLastAxis {
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        let input = inputs.first().context("MaxOverLastAxis: no input")?;
+        let mut shape = input.shape.to_tvec();
+        let last = shape
+            .last_mut()
+            .context("MaxOverLastAxis: a scalar has no last axis")?;
+        *last = 1.to_dim();
+        Ok(tvec!(input.datum_type.fact(shape)))
+    }
+
+    as_op!();
+}
+
 /// Puts the crate's kernels in place of the tract operators they replace,
-/// where the operator's input is f32. Returns how many nodes changed.
+/// where they apply (f32 input for [`QuantizeU8`], a window over the whole
+/// last axis for [`MaxOverLastAxis`]). Returns how many nodes changed.
 pub fn substitute(model: &mut TypedModel) -> usize {
     let mut changed = 0;
     for id in 0..model.nodes().len() {
@@ -88,19 +222,32 @@ pub fn substitute(model: &mut TypedModel) -> usize {
         let Some(input) = node.inputs.first() else {
             continue;
         };
-        let is_f32 = model
-            .outlet_fact(*input)
-            .is_ok_and(|f| f.datum_type == f32::datum_type());
-        let replacement = node.op_as::<ElementWiseOp>().and_then(|op| {
-            let q = op.0.downcast_ref::<QuantizeLinearU8>().filter(|_| is_f32)?;
-            let kernel = QuantizeU8 {
-                multiplier: q.scale,
-                zero_point: q.zero_point,
-            };
-            Some(ElementWiseOp(Box::new(kernel), op.1))
-        });
+        let Ok(fact) = model.outlet_fact(*input) else {
+            continue;
+        };
+        let replacement: Option<Box<dyn TypedOp>> = if let Some(op) = node.op_as::<ElementWiseOp>()
+        {
+            op.0.downcast_ref::<QuantizeLinearU8>()
+                .filter(|_| fact.datum_type == f32::datum_type())
+                .map(|q| {
+                    let kernel = QuantizeU8 {
+                        multiplier: q.scale,
+                        zero_point: q.zero_point,
+                    };
+                    Box::new(ElementWiseOp(Box::new(kernel), op.1)) as Box<dyn TypedOp>
+                })
+        } else if let Some(pool) = node.op_as::<OptMaxPool>() {
+            let kernel_types = [DatumType::F32, DatumType::U8, DatumType::I8];
+            fact.shape
+                .as_concrete()
+                .filter(|shape| MaxOverLastAxis::replaces(pool, shape))
+                .filter(|_| kernel_types.contains(&fact.datum_type))
+                .map(|_| Box::new(MaxOverLastAxis) as Box<dyn TypedOp>)
+        } else {
+            None
+        };
         if let Some(op) = replacement {
-            model.node_mut(id).op = Box::new(op);
+            model.node_mut(id).op = op;
             changed += 1;
         }
     }
@@ -170,6 +317,84 @@ mod tests {
             );
         }
         Ok(())
+    }
+
+    /// tract's own max pool, optimised (`OptMaxPool`), against the
+    /// substitute, on the (1, K) windows of the export: values with ties,
+    /// NaN and infinities for f32, the whole range for u8 and i8.
+    #[test]
+    fn substitute_matches_tract_max_pool() -> TractResult<()> {
+        let (c, m) = (3, 5);
+        for (dt, k) in [
+            (DatumType::F32, 16),
+            (DatumType::F32, 11),
+            (DatumType::U8, 32),
+            (DatumType::I8, 9),
+        ] {
+            let n = 2 * c * m * k;
+            let ints: Vec<i32> = (0..n as i32).map(|i| (i * 7919 + 13) % 251 - 125).collect();
+            let input = match dt {
+                DatumType::F32 => {
+                    let mut xs: Vec<f32> = ints.iter().map(|&i| i as f32 * 0.25).collect();
+                    xs[3] = f32::NAN;
+                    xs[k + 1] = f32::INFINITY;
+                    xs[2 * k..3 * k].fill(f32::NEG_INFINITY);
+                    xs[3 * k..4 * k].fill(f32::NAN);
+                    tensor1(&xs)
+                }
+                DatumType::U8 => {
+                    tensor1(&ints.iter().map(|&i| (i + 125) as u8).collect::<Vec<_>>())
+                }
+                _ => tensor1(&ints.iter().map(|&i| i as i8).collect::<Vec<_>>()),
+            }
+            .into_shape(&[2, c, m, k])?;
+            let mut model = TypedModel::default();
+            let source = model.add_source("x", dt.fact([2, c, m, k]))?;
+            let pool = MaxOverLastAxis::tract_pool(c, k);
+            let out = model.wire_node("pool", pool, &[source])?;
+            model.select_output_outlets(&out)?;
+            let mut model = model.into_optimized()?;
+            let want = model
+                .clone()
+                .into_runnable()?
+                .run(tvec!(input.clone().into()))?;
+            assert_eq!(substitute(&mut model), 1, "{dt:?} k {k}");
+            let got = model.into_runnable()?.run(tvec!(input.clone().into()))?;
+            assert_eq!(got[0].shape(), &[2, c, m, 1]);
+            assert_eq!(got[0].datum_type(), dt);
+            // Equal values (a NaN-only row gives the type's lowest in both).
+            match dt {
+                DatumType::F32 => assert_eq!(
+                    got[0].try_as_plain_ram()?.as_slice::<f32>()?,
+                    want[0].try_as_plain_ram()?.as_slice::<f32>()?
+                ),
+                DatumType::U8 => assert_eq!(
+                    got[0].try_as_plain_ram()?.as_slice::<u8>()?,
+                    want[0].try_as_plain_ram()?.as_slice::<u8>()?
+                ),
+                _ => assert_eq!(
+                    got[0].try_as_plain_ram()?.as_slice::<i8>()?,
+                    want[0].try_as_plain_ram()?.as_slice::<i8>()?
+                ),
+            }
+        }
+        Ok(())
+    }
+
+    /// Hand-derived: the lanes and the remainder both count, NaN never
+    /// wins, an all-NaN row gives the lowest value.
+    #[test]
+    fn row_maxima_by_hand() {
+        let mut xs = vec![0f32; 30];
+        // k = 10: eight lanes, then a remainder of two.
+        xs[9] = 4.0; // row 0, in the remainder
+        xs[10] = 2.0; // row 1, lanes 0 to 2
+        xs[11] = 5.0;
+        xs[12] = f32::NAN;
+        xs[20..30].fill(f32::NAN);
+        let mut ys = [0f32; 3];
+        row_maxima(&xs, 10, f32::MIN, &mut ys);
+        assert_eq!(ys, [4.0, 5.0, f32::MIN]);
     }
 
     #[test]
