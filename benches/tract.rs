@@ -79,11 +79,7 @@ fn bench(c: &mut Criterion) {
                 });
                 if threads == 1 && batch == 1 && name.ends_with("-int8") {
                     // The peer of the crate's kernels: tract's plan alone.
-                    let facts: Vec<InferenceFact> = inputs
-                        .iter()
-                        .map(|t| InferenceFact::dt_shape(t.datum_type(), t.shape()))
-                        .collect();
-                    let alone = istnet_edge::model::optimise(onnx, &facts)
+                    let alone = istnet_edge::model::optimise(onnx, &vectors::facts(&inputs))
                         .and_then(|m| m.into_runnable())
                         .expect("plan");
                     g.bench_function(BenchmarkId::new(&name, "batch1-tract-alone"), |b| {

@@ -61,11 +61,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             .iter()
             .map(|n| n.tensor.slice(0, 0, 1))
             .collect::<TractResult<_>>()?;
-        let facts: Vec<InferenceFact> = one
-            .iter()
-            .map(|t| InferenceFact::dt_shape(t.datum_type(), t.shape()))
-            .collect();
-        let mut model = istnet_edge::model::optimise(&onnx, &facts)?;
+        let mut model = istnet_edge::model::optimise(&onnx, &vectors::facts(&one))?;
         if !tract_alone {
             let n = istnet_edge::model::kernels::substitute(&mut model);
             println!("  {n} nodes run the crate's kernels");

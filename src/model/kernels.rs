@@ -160,20 +160,25 @@ impl MaxOverLastAxis {
         }
     }
 
-    /// Whether `pool`, on an input of `shape`, is a maximum over the whole
-    /// last axis.
-    fn replaces(pool: &OptMaxPool, shape: &[usize]) -> bool {
+    /// Whether `pool`, on `input`, is a maximum over the whole last axis
+    /// of a type [`run`](Self::run) has a kernel for.
+    fn replaces(pool: &OptMaxPool, input: &TypedFact) -> bool {
+        let Some(shape) = input.shape.as_concrete() else {
+            return false;
+        };
         let spec = &pool.pool_spec;
-        let width = shape.last().copied();
         let ones = |v: &Option<TVec<usize>>| v.as_ref().is_none_or(|v| v.iter().all(|&d| d == 1));
-        pool.with_index_outputs.is_none()
+        matches!(
+            input.datum_type,
+            DatumType::F32 | DatumType::U8 | DatumType::I8
+        ) && pool.with_index_outputs.is_none()
             && spec.data_format == DataFormat::NCHW
             && shape.len() == 4
             && matches!(spec.padding, PaddingSpec::Valid)
             && ones(&spec.dilations)
             && spec.kernel_shape.len() == 2
             && spec.kernel_shape[0] == 1
-            && Some(spec.kernel_shape[1]) == width
+            && Some(&spec.kernel_shape[1]) == shape.last()
             && spec
                 .strides
                 .as_ref()
@@ -219,39 +224,33 @@ pub fn substitute(model: &mut TypedModel) -> usize {
     let mut changed = 0;
     for id in 0..model.nodes().len() {
         let node = model.node(id);
-        let Some(input) = node.inputs.first() else {
+        let Some(fact) = node.inputs.first().and_then(|i| model.outlet_fact(*i).ok()) else {
             continue;
         };
-        let Ok(fact) = model.outlet_fact(*input) else {
-            continue;
-        };
-        let replacement: Option<Box<dyn TypedOp>> = if let Some(op) = node.op_as::<ElementWiseOp>()
-        {
-            op.0.downcast_ref::<QuantizeLinearU8>()
-                .filter(|_| fact.datum_type == f32::datum_type())
-                .map(|q| {
-                    let kernel = QuantizeU8 {
-                        multiplier: q.scale,
-                        zero_point: q.zero_point,
-                    };
-                    Box::new(ElementWiseOp(Box::new(kernel), op.1)) as Box<dyn TypedOp>
-                })
-        } else if let Some(pool) = node.op_as::<OptMaxPool>() {
-            let kernel_types = [DatumType::F32, DatumType::U8, DatumType::I8];
-            fact.shape
-                .as_concrete()
-                .filter(|shape| MaxOverLastAxis::replaces(pool, shape))
-                .filter(|_| kernel_types.contains(&fact.datum_type))
-                .map(|_| Box::new(MaxOverLastAxis) as Box<dyn TypedOp>)
-        } else {
-            None
-        };
-        if let Some(op) = replacement {
+        if let Some(op) = replacement(node, fact) {
             model.node_mut(id).op = op;
             changed += 1;
         }
     }
     changed
+}
+
+/// The crate's operator for `node`, whose first input is `input`, if it
+/// has one.
+fn replacement(node: &TypedNode, input: &TypedFact) -> Option<Box<dyn TypedOp>> {
+    if let Some(op) = node.op_as::<ElementWiseOp>() {
+        let q = op.0.downcast_ref::<QuantizeLinearU8>()?;
+        let kernel = QuantizeU8 {
+            multiplier: q.scale,
+            zero_point: q.zero_point,
+        };
+        (input.datum_type == f32::datum_type())
+            .then(|| Box::new(ElementWiseOp(Box::new(kernel), op.1)) as Box<dyn TypedOp>)
+    } else {
+        let pool = node.op_as::<OptMaxPool>()?;
+        MaxOverLastAxis::replaces(pool, input)
+            .then(|| Box::new(MaxOverLastAxis) as Box<dyn TypedOp>)
+    }
 }
 
 #[cfg(test)]

@@ -84,17 +84,21 @@ impl Vectors {
     }
 }
 
+/// The facts (type and shape) of `inputs`, to type a graph with.
+pub fn facts<'a>(inputs: impl IntoIterator<Item = &'a Tensor>) -> Vec<InferenceFact> {
+    inputs
+        .into_iter()
+        .map(|t| InferenceFact::dt_shape(t.datum_type(), t.shape()))
+        .collect()
+}
+
 /// The plan the crate runs (`istnet_edge::model::plan`) for `onnx`, typed
 /// with the shapes and types of `inputs`.
 pub fn plan<'a>(
     onnx: &Path,
     inputs: impl IntoIterator<Item = &'a Tensor>,
 ) -> Result<std::sync::Arc<TypedSimplePlan>> {
-    let facts: Vec<InferenceFact> = inputs
-        .into_iter()
-        .map(|t| InferenceFact::dt_shape(t.datum_type(), t.shape()))
-        .collect();
-    istnet_edge::model::plan(onnx, &facts)
+    istnet_edge::model::plan(onnx, &facts(inputs))
 }
 
 /// The graph's `precision` metadata property (`fp32`, `int8`).
