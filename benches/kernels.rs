@@ -2,15 +2,21 @@
 //! operators they replace, in the same run: quantization on the size of
 //! the largest float-to-uint8 border of the edge graph before the
 //! first-layer rewrite (64 channels of 256 centroids x 32 neighbours), the
-//! max over neighbours on its largest max pool. Whole graphs with and
-//! without them: `cargo bench --bench tract`.
+//! max over neighbours on its largest max pool, the patches of its largest
+//! 3x3 convolution (32 channels of 96 x 96) for the int8 dot-product
+//! kernels. Whole graphs with and without them: `cargo bench --bench
+//! tract`.
 //!
 //! `cargo bench --bench kernels`
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use istnet_edge::model::kernels;
+use tract_linalg::pack::PackedI8K4;
 use tract_onnx::prelude::*;
+use tract_onnx::tract_core::ops::cnn::conv::Im2Col;
+use tract_onnx::tract_core::ops::cnn::{PaddingSpec, PoolSpec};
 use tract_onnx::tract_core::ops::element_wise::ElementWiseMiniOp;
+use tract_onnx::tract_core::ops::nn::DataFormat;
 use tract_onnx::tract_core::ops::quant::QuantizeLinearU8;
 
 fn quantize(c: &mut Criterion) {
@@ -79,5 +85,65 @@ fn max_pool(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, quantize, max_pool);
+/// tract's `Im2col` into `PackedI8K4` panels as a one-node plan, and the
+/// same plan with the substitute, on the patches of the edge graph's
+/// largest 3x3 convolution (32 channels of 96 x 96, padding 1), u8 with a
+/// zero point: one of this build's kernels with that packing gives the
+/// panel width.
+fn patches(c: &mut Criterion) {
+    let shape = [1, 32, 96, 96];
+    let kernel = tract_linalg::mmm_routines::declared()
+        .map(|routine| (routine.make)())
+        .find_map(|kernel| {
+            let packing = kernel
+                .packings()
+                .iter()
+                .position(|(_, b)| b.is::<PackedI8K4>())?;
+            Some((kernel, packing))
+        });
+    let Some((kernel, packing)) = kernel else {
+        eprintln!("patches: no PackedI8K4 kernel in this build");
+        return;
+    };
+    let spec = PoolSpec {
+        data_format: DataFormat::NCHW,
+        kernel_shape: tvec![3, 3],
+        padding: PaddingSpec::Explicit(tvec![1, 1], tvec![1, 1]),
+        dilations: None,
+        strides: None,
+        input_channels: 32,
+        output_channels: 32,
+    };
+    let full_shape = ShapeFact::from_dims(shape.iter().map(|&d| d.to_dim()));
+    let values: Vec<u8> = (0..shape.iter().product::<usize>())
+        .map(|i| (i * 37) as u8)
+        .collect();
+    let input = Tensor::from_shape(&shape, &values).expect("input");
+    let mut model = TypedModel::default();
+    let plans = Im2Col::new(spec, 1, 32 * 9, &full_shape, kernel, packing)
+        .and_then(|im2col| {
+            let x = model.add_source("x", u8::fact(shape))?;
+            let pad = model.add_const("pad", tensor0(128u8))?;
+            model.wire_node("im2col", im2col, &[x, pad])
+        })
+        .and_then(|out| model.select_output_outlets(&out))
+        .and_then(|_| {
+            let mut ours = model.clone();
+            assert_eq!(kernels::substitute(&mut ours), 1);
+            Ok((model.into_runnable()?, ours.into_runnable()?))
+        })
+        .expect("plans");
+    let inputs: TVec<TValue> = tvec!(input.into());
+    let mut g = c.benchmark_group("patches_k4");
+    g.throughput(Throughput::Bytes((32 * 9 * 96 * 96) as u64));
+    g.bench_function("tract", |b| {
+        b.iter(|| plans.0.run(inputs.clone()).expect("runs"))
+    });
+    g.bench_function("istnet", |b| {
+        b.iter(|| plans.1.run(inputs.clone()).expect("runs"))
+    });
+    g.finish();
+}
+
+criterion_group!(benches, quantize, max_pool, patches);
 criterion_main!(benches);

@@ -5,6 +5,8 @@
 #   cross/insns.sh MODEL.onnx [MODEL.onnx ...]
 #   CPU=cortex-a72 cross/insns.sh ...     another emulated core (default cortex-a76)
 #   TRACT_ALONE=1 cross/insns.sh ...      tract's plan without the crate's kernels
+#   PROFILE=1 cross/insns.sh ...          also the instructions by function
+#                                         (cross/tbprof.c, cross/profile.py)
 #
 # Builds the tract_check example for aarch64 and the plugin (once, into
 # target/qemu-plugin), runs each model with 1 and 1 + EXTRA (default 2)
@@ -42,14 +44,23 @@ if [ ! -f "$plugin" ]; then
         -I"$top/include/qemu" $(pkg-config --cflags --libs glib-2.0)
 fi
 
+if [ -n "${PROFILE:-}" ] && [ ! -f target/qemu-plugin/libtbprof.so ]; then
+    top=$(echo target/qemu-plugin/src/qemu-*/)
+    gcc -shared -fPIC -O2 -o target/qemu-plugin/libtbprof.so cross/tbprof.c \
+        -I"$top/include/qemu" $(pkg-config --cflags --libs glib-2.0)
+fi
+
 RUSTC=/usr/bin/rustc RUSTDOC=/usr/bin/rustdoc /usr/bin/cargo build --release --locked \
     --config cross/config.toml --target-dir target/cross --target "$t" --example tract_check
 bin=target/cross/$t/release/examples/tract_check
 
-count() {  # model, runs -> total guest instructions
+guest() {  # plugin, model, runs -> the plugin's output
     qemu-aarch64 -cpu "$cpu" -L /usr/aarch64-linux-gnu -E LD_LIBRARY_PATH=/usr/aarch64-linux-gnu/lib \
-        -plugin "$plugin" -d plugin "$bin" "$1" --runs "$2" "${alone[@]}" 2>&1 >/dev/null \
-        | sed -n 's/^total insns: \([0-9]*\)$/\1/p'
+        -plugin "$1" -d plugin "$bin" "$2" --runs "$3" "${alone[@]}" 2>&1 >/dev/null
+}
+
+count() {  # model, runs -> total guest instructions
+    guest "$plugin" "$1" "$2" | sed -n 's/^total insns: \([0-9]*\)$/\1/p'
 }
 
 for model in "$@"; do
@@ -57,4 +68,11 @@ for model in "$@"; do
     b=$(count "$model" $((1 + extra)))
     [ -n "$a" ] && [ -n "$b" ] || { echo "$model: no instruction count (did tract_check fail?)" >&2; exit 1; }
     echo "$model: $(( (b - a) / extra )) aarch64 instructions per inference (one object, $cpu)"
+    if [ -n "${PROFILE:-}" ]; then
+        blocks=$(mktemp -d)
+        guest target/qemu-plugin/libtbprof.so "$model" 1 | grep '^TB ' > "$blocks/few"
+        guest target/qemu-plugin/libtbprof.so "$model" $((1 + extra)) | grep '^TB ' > "$blocks/more"
+        python3 cross/profile.py "$bin" "$blocks/few" "$blocks/more" "$extra" "${TOP:-15}"
+        rm -r "$blocks"
+    fi
 done

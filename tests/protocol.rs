@@ -192,7 +192,11 @@ fn random_bytes_never_panic_and_are_almost_never_accepted() {
         x ^= x >> 7;
         x ^= x << 17;
         // Mostly non-zero bytes with frequent delimiters.
-        let b = if x % 23 == 0 { 0 } else { (x >> 24) as u8 };
+        let b = if x.is_multiple_of(23) {
+            0
+        } else {
+            (x >> 24) as u8
+        };
         if let Some(r) = d.push(b) {
             frames += 1;
             accepted += r.is_ok() as u32;

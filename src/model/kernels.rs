@@ -14,10 +14,20 @@
 //!   through its generic patch loop; here each row of K is read in eight
 //!   lanes at once.
 //!
+//! - [`PatchesK4`] for tract's `Im2col` where it writes the panels of
+//!   the int8 dot-product kernels (a quantized 2-D convolution): tract
+//!   stores them one byte at a time; here whole rows are copied, then
+//!   interleaved in vector registers.
+//!
 //! A substitute gives the values of the operator it replaces (tests
 //! below), so a graph's checks against ONNX Runtime hold unchanged.
 
+mod patches;
+
+pub use patches::PatchesK4;
+
 use tract_onnx::tract_core::internal::*;
+use tract_onnx::tract_core::ops::cnn::conv::Im2Col;
 use tract_onnx::tract_core::ops::cnn::{MaxPool, OptMaxPool, PaddingSpec, PoolSpec};
 use tract_onnx::tract_core::ops::element_wise::{ElementWiseMiniOp, ElementWiseOp};
 use tract_onnx::tract_core::ops::nn::DataFormat;
@@ -219,7 +229,8 @@ impl TypedOp for MaxOverLastAxis {
 
 /// Puts the crate's kernels in place of the tract operators they replace,
 /// where they apply (f32 input for [`QuantizeU8`], a window over the whole
-/// last axis for [`MaxOverLastAxis`]). Returns how many nodes changed.
+/// last axis for [`MaxOverLastAxis`], dot-product panels for
+/// [`PatchesK4`]). Returns how many nodes changed.
 pub fn substitute(model: &mut TypedModel) -> usize {
     let mut changed = 0;
     for id in 0..model.nodes().len() {
@@ -238,7 +249,10 @@ pub fn substitute(model: &mut TypedModel) -> usize {
 /// The crate's operator for `node`, whose first input is `input`, if it
 /// has one.
 fn replacement(node: &TypedNode, input: &TypedFact) -> Option<Box<dyn TypedOp>> {
-    if let Some(op) = node.op_as::<ElementWiseOp>() {
+    if let Some(im2col) = node.op_as::<Im2Col>() {
+        let output = &node.outputs.first()?.fact;
+        PatchesK4::replacing(im2col, input, output).map(|op| Box::new(op) as Box<dyn TypedOp>)
+    } else if let Some(op) = node.op_as::<ElementWiseOp>() {
         let q = op.0.downcast_ref::<QuantizeLinearU8>()?;
         let kernel = QuantizeU8 {
             multiplier: q.scale,

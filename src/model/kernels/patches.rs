@@ -1,0 +1,524 @@
+//! [`PatchesK4`]: the patches of a 2-D convolution's input, laid out for
+//! tract's int8 dot-product kernels, in place of tract's `Im2col`.
+//!
+//! tract's int8 kernels (SDOT on aarch64, VNNI and AMX on x86) read their
+//! activations in `PackedI8K4` panels: for each group of four rows of the
+//! im2col matrix (rows are input channel × kernel tap, columns are output
+//! pixels), the four values of one column side by side, `r` columns per
+//! panel. tract's `Im2col` writes that layout one byte at a time through a
+//! strided writer (a third of the `chain` recipe's aarch64 instructions);
+//! here four rows are first copied whole (slices of input rows, padding
+//! filled around them) and then interleaved `r` columns at a time, which
+//! the compiler turns into vector shuffles.
+
+use tract_linalg::mmm::{EagerPackedInput, MMMInputValue, PackedExoticFact, PackedMatrixStorage};
+use tract_linalg::pack::PackedI8K4;
+use tract_onnx::tract_core::internal::*;
+use tract_onnx::tract_core::ops::cnn::conv::Im2Col;
+use tract_onnx::tract_core::ops::cnn::PoolSpec;
+use tract_onnx::tract_core::{as_op, op_as_typed_op, op_out_of_plan};
+
+/// Where the taps of one 2-D convolution read its input, for one input
+/// shape: channels × rows × columns, any axis order, batched or not.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+struct Geometry {
+    batches: usize,
+    channels: usize,
+    /// Input rows and columns.
+    input: [usize; 2],
+    /// Output rows and columns.
+    output: [usize; 2],
+    kernel: [usize; 2],
+    strides: [usize; 2],
+    dilations: [usize; 2],
+    /// Padding before the first row and column.
+    padding: [usize; 2],
+    /// Element strides of the input: batch, channel, row, column.
+    batch_stride: usize,
+    channel_stride: usize,
+    input_strides: [usize; 2],
+}
+
+impl Geometry {
+    /// The geometry of a convolution with `spec` and `group` groups on an
+    /// input of `shape`, if it is a 2-D convolution with one group.
+    fn of(spec: &PoolSpec, group: usize, shape: &[usize]) -> Option<Geometry> {
+        if group != 1 || spec.kernel_shape.len() != 2 {
+            return None;
+        }
+        let data = spec
+            .data_format
+            .shape(shape.iter().copied().collect::<TVec<_>>())
+            .ok()?;
+        let hw = data.hw_dims();
+        let padding = spec.computed_padding(hw);
+        let pair = |v: &[usize]| [v[0], v[1]];
+        Some(Geometry {
+            batches: data.n().copied().unwrap_or(1),
+            channels: *data.c(),
+            input: pair(hw),
+            output: [padding[0].convoluted, padding[1].convoluted],
+            kernel: pair(&spec.kernel_shape),
+            strides: pair(&spec.strides()),
+            dilations: pair(&spec.dilations()),
+            padding: [padding[0].pad_before, padding[1].pad_before],
+            batch_stride: data.n_stride().copied().unwrap_or(0),
+            channel_stride: *data.c_stride(),
+            input_strides: pair(data.hw_strides()),
+        })
+    }
+
+    /// Rows of the im2col matrix: channels × taps.
+    fn k(&self) -> usize {
+        self.channels * self.kernel[0] * self.kernel[1]
+    }
+
+    /// Columns of the im2col matrix: output pixels.
+    fn mn(&self) -> usize {
+        self.output[0] * self.output[1]
+    }
+
+    /// Row `row` of batch `batch`'s im2col matrix into `out` (at least
+    /// [`mn`](Self::mn) long): the input under one tap for every output
+    /// pixel, `pad` where the tap falls outside the input.
+    fn fill_row(&self, input: &[u8], batch: usize, row: usize, pad: u8, out: &mut [u8]) {
+        let taps = self.kernel[0] * self.kernel[1];
+        let (channel, tap) = (row / taps, row % taps);
+        let (ky, kx) = (tap / self.kernel[1], tap % self.kernel[1]);
+        let base = batch * self.batch_stride + channel * self.channel_stride;
+        let [sy, sx] = self.strides;
+        let [in_h, in_w] = self.input;
+        let [out_h, out_w] = self.output;
+        let [row_stride, column_stride] = self.input_strides;
+        // Output pixel (y, x) reads input (y·sy + first_y, x·sx + first_x),
+        // inside the input for y in rows and x in columns.
+        let first_y = (ky * self.dilations[0]) as isize - self.padding[0] as isize;
+        let first_x = (kx * self.dilations[1]) as isize - self.padding[1] as isize;
+        let rows = first_valid(first_y, sy, out_h)..first_valid(first_y - in_h as isize, sy, out_h);
+        let columns =
+            first_valid(first_x, sx, out_w)..first_valid(first_x - in_w as isize, sx, out_w);
+        let out = &mut out[..out_h * out_w];
+        if rows.is_empty() || columns.is_empty() {
+            out.fill(pad);
+            return;
+        }
+        out[..rows.start * out_w].fill(pad);
+        out[rows.end * out_w..].fill(pad);
+        let at = |y: usize, x: usize| {
+            let y = (y * sy) as isize + first_y;
+            let x = (x * sx) as isize + first_x;
+            (base as isize + y * row_stride as isize + x * column_stride as isize) as usize
+        };
+        if sy == 1 && sx == 1 && column_stride == 1 && row_stride == out_w && in_w == out_w {
+            // Output rows are input rows shifted by a constant: one copy
+            // for all of them, then the columns outside the input (which
+            // the copy filled from the neighbouring rows) set to pad.
+            let from = rows.start * out_w + columns.start;
+            let to = (rows.end - 1) * out_w + columns.end;
+            let src = at(rows.start, columns.start);
+            out[from..to].copy_from_slice(&input[src..src + (to - from)]);
+            if columns.start > 0 || columns.end < out_w {
+                for out_row in out[rows.start * out_w..rows.end * out_w].chunks_exact_mut(out_w) {
+                    out_row[..columns.start].fill(pad);
+                    out_row[columns.end..].fill(pad);
+                }
+            }
+            return;
+        }
+        let step = sx * column_stride;
+        for y in rows.clone() {
+            let out_row = &mut out[y * out_w..(y + 1) * out_w];
+            out_row[..columns.start].fill(pad);
+            out_row[columns.end..].fill(pad);
+            let valid = &mut out_row[columns.clone()];
+            let src = at(y, columns.start);
+            if step == 1 {
+                valid.copy_from_slice(&input[src..src + valid.len()]);
+            } else {
+                for (o, &v) in valid.iter_mut().zip(input[src..].iter().step_by(step)) {
+                    *o = v;
+                }
+            }
+        }
+    }
+}
+
+/// The first output column x (of `width`) with x·stride + offset ≥ 0.
+fn first_valid(offset: isize, stride: usize, width: usize) -> usize {
+    if offset >= 0 {
+        0
+    } else {
+        ((-offset) as usize).div_ceil(stride).min(width)
+    }
+}
+
+/// One column of four rows, as the compiler vectorises it best: on
+/// aarch64 the byte array becomes interleaving stores (`st4`), elsewhere
+/// (SSE2, with no byte interleave) the integer form becomes unpacks.
+#[cfg(target_arch = "aarch64")]
+#[inline(always)]
+fn column(a: u8, b: u8, c: u8, d: u8) -> [u8; 4] {
+    [a, b, c, d]
+}
+
+#[cfg(not(target_arch = "aarch64"))]
+#[inline(always)]
+fn column(a: u8, b: u8, c: u8, d: u8) -> [u8; 4] {
+    (u32::from(a) | u32::from(b) << 8 | u32::from(c) << 16 | u32::from(d) << 24).to_le_bytes()
+}
+
+/// Four im2col rows (each `row_len` long, consecutive in `rows`) into
+/// their `B`-byte block (`B` = 4 × columns per panel) of each panel of
+/// `blocks`: the four values of a column side by side, as `PackedI8K4`
+/// lays them out. The rows are interleaved whole into `wide` first (one
+/// pass of vector interleaving stores), then copied panel by panel.
+fn interleave<const B: usize>(
+    rows: &[u8],
+    row_len: usize,
+    wide: &mut [[u8; 4]],
+    blocks: &mut [u8],
+    panel_len: usize,
+) {
+    let (r0, rest) = rows.split_at(row_len);
+    let (r1, rest) = rest.split_at(row_len);
+    let (r2, r3) = rest.split_at(row_len);
+    for ((((o, &a), &b), &c), &d) in wide.iter_mut().zip(r0).zip(r1).zip(r2).zip(r3) {
+        *o = column(a, b, c, d);
+    }
+    let panels = wide.as_flattened().as_chunks::<B>().0;
+    for (block, panel) in blocks.chunks_mut(panel_len).zip(panels) {
+        block[..B].copy_from_slice(panel);
+    }
+}
+
+/// tract's `Im2col` of a 2-D convolution (one group, 8-bit input) that
+/// writes `PackedI8K4` panels, for one input shape; the same bytes.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct PatchesK4 {
+    geometry: Geometry,
+    format: PackedI8K4,
+}
+
+impl PatchesK4 {
+    /// The replacement for `im2col`, whose input is `input` and whose
+    /// output is `output`, if it is one this kernel writes.
+    pub fn replacing(im2col: &Im2Col, input: &TypedFact, output: &TypedFact) -> Option<PatchesK4> {
+        let shape = input.shape.as_concrete()?;
+        let packed = output.exotic_fact()?.downcast_ref::<PackedExoticFact>()?;
+        let format = packed.format.downcast_ref::<PackedI8K4>()?;
+        let geometry = Geometry::of(&im2col.pool_spec, im2col.group, shape)?;
+        (input.datum_type.size_of() == 1
+            && geometry.k() == packed.k
+            && packed.mn.to_usize().ok() == Some(geometry.mn())
+            && geometry.mn() > 0)
+            .then(|| PatchesK4 {
+                geometry,
+                format: format.clone(),
+            })
+    }
+
+    /// The packed patches of each batch of `input` (bytes in the input's
+    /// layout), `pad` outside the input.
+    pub fn run(&self, input: &[u8], pad: u8) -> TractResult<TVec<Box<dyn MMMInputValue>>> {
+        let g = &self.geometry;
+        let r = self.format.r;
+        let (k, mn) = (g.k(), g.mn());
+        let columns = mn.div_ceil(r) * r;
+        let panel_len = self.format.single_panel_len(k);
+        let last = (g.batches.max(1) - 1) * g.batch_stride
+            + (g.channels - 1) * g.channel_stride
+            + (g.input[0] - 1) * g.input_strides[0]
+            + (g.input[1] - 1) * g.input_strides[1];
+        ensure!(
+            last < input.len(),
+            "PatchesK4: input of {} bytes, geometry {g:?}",
+            input.len()
+        );
+        // Four rows at a time; columns past mn stay 0, as do rows past k.
+        let mut rows = vec![0u8; 4 * columns];
+        let mut wide = vec![[0u8; 4]; columns];
+        let mut values: TVec<Box<dyn MMMInputValue>> = tvec!();
+        for batch in 0..g.batches {
+            let mut packed =
+                Tensor::zero_aligned::<u8>(&[self.format.len(k, mn)], self.format.alignment())?;
+            let bytes = packed.as_bytes_mut();
+            for block in 0..k.div_ceil(4) {
+                for (i, row) in rows.chunks_exact_mut(columns).enumerate() {
+                    let row_index = 4 * block + i;
+                    if row_index < k {
+                        g.fill_row(input, batch, row_index, pad, row);
+                    } else {
+                        row.fill(0);
+                    }
+                }
+                let blocks = &mut bytes[block * 4 * r..];
+                let w = &mut wide;
+                match r {
+                    4 => interleave::<16>(&rows, columns, w, blocks, panel_len),
+                    8 => interleave::<32>(&rows, columns, w, blocks, panel_len),
+                    16 => interleave::<64>(&rows, columns, w, blocks, panel_len),
+                    32 => interleave::<128>(&rows, columns, w, blocks, panel_len),
+                    _ => bail!("PatchesK4: no interleave for panels of {r} columns"),
+                }
+            }
+            values.push(Box::new(EagerPackedInput {
+                fact: PackedExoticFact {
+                    format: Box::new(self.format.clone()),
+                    k,
+                    mn: mn.to_dim(),
+                },
+                packed: Arc::new(packed.into_blob()?),
+                panel_bytes: panel_len,
+                mn,
+            }));
+        }
+        Ok(values)
+    }
+}
+
+impl Op for PatchesK4 {
+    fn name(&self) -> StaticName {
+        "PatchesK4".into()
+    }
+
+    op_as_typed_op!();
+}
+
+impl EvalOp for PatchesK4 {
+    op_out_of_plan!();
+
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        let input = inputs.first().context("PatchesK4: no input")?;
+        let pad = match inputs.get(1) {
+            Some(pad) => *pad
+                .try_as_plain_ram()?
+                .as_bytes()
+                .first()
+                .context("PatchesK4: empty pad value")?,
+            None => 0,
+        };
+        let values = self.run(input.try_as_plain_ram()?.as_bytes(), pad)?;
+        let storage = PackedMatrixStorage::new_batched(&[self.geometry.batches, 1], values);
+        Ok(tvec!(storage.into_tensor(input.datum_type()).into_tvalue()))
+    }
+}
+
+impl TypedOp for PatchesK4 {
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        let input = inputs.first().context("PatchesK4: no input")?;
+        let packed = PackedExoticFact {
+            format: Box::new(self.format.clone()),
+            k: self.geometry.k(),
+            mn: self.geometry.mn().to_dim(),
+        };
+        Ok(tvec!(input
+            .datum_type
+            .fact([self.geometry.batches, 1])
+            .with_exotic_fact(packed)))
+    }
+
+    as_op!();
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::kernels::substitute;
+    use tract_linalg::mmm::MatMatMul;
+    use tract_onnx::tract_core::ops::cnn::PaddingSpec;
+    use tract_onnx::tract_core::ops::nn::DataFormat;
+
+    /// One kernel of this build per panel width whose int8 activations are
+    /// `PackedI8K4` panels (whether or not this CPU runs it: `Im2col` only
+    /// reads its packing), with that packing's index.
+    fn k4_kernels() -> Vec<(Box<dyn MatMatMul>, usize)> {
+        let mut kernels: Vec<(Box<dyn MatMatMul>, usize)> = vec![];
+        for routine in tract_linalg::mmm_routines::declared() {
+            let kernel = (routine.make)();
+            let packing = kernel
+                .packings()
+                .iter()
+                .position(|(_, b)| b.is::<PackedI8K4>());
+            if let Some(packing) = packing {
+                let r = |k: &dyn MatMatMul, p: usize| {
+                    k.packings()[p].1.downcast_ref::<PackedI8K4>().map(|f| f.r)
+                };
+                if kernels
+                    .iter()
+                    .all(|(k, p)| r(&**k, *p) != r(&*kernel, packing))
+                {
+                    kernels.push((kernel, packing));
+                }
+            }
+        }
+        kernels
+    }
+
+    fn spec(
+        data_format: DataFormat,
+        channels: usize,
+        kernel: [usize; 2],
+        padding: PaddingSpec,
+        strides: [usize; 2],
+        dilations: [usize; 2],
+    ) -> PoolSpec {
+        PoolSpec {
+            data_format,
+            kernel_shape: tvec![kernel[0], kernel[1]],
+            padding,
+            dilations: Some(tvec![dilations[0], dilations[1]]),
+            strides: Some(tvec![strides[0], strides[1]]),
+            input_channels: channels,
+            output_channels: 4,
+        }
+    }
+
+    /// The packed bytes of each value of an `Im2col`-like output.
+    fn packed_bytes(t: &Tensor) -> TractResult<Vec<Vec<u8>>> {
+        let storage = t.try_storage_as::<PackedMatrixStorage>()?;
+        storage
+            .values()
+            .iter()
+            .map(|v| {
+                let v = v
+                    .downcast_ref::<EagerPackedInput>()
+                    .context("not eagerly packed")?;
+                Ok(v.packed.as_bytes().to_vec())
+            })
+            .collect()
+    }
+
+    /// tract's own `Im2col`, for each `PackedI8K4` panel width this build
+    /// has, against the substitute, byte for byte: padding (explicit,
+    /// asymmetric, same), strides, dilations, rows past k (k not a multiple
+    /// of 4), columns past mn, a non-zero pad value, i8 and u8, batched
+    /// and not.
+    #[test]
+    fn substitute_matches_tract_im2col() -> TractResult<()> {
+        let kernels = k4_kernels();
+        assert!(!kernels.is_empty(), "no PackedI8K4 kernel in this build");
+        let explicit = |b: usize, a: usize| PaddingSpec::Explicit(tvec![b, b], tvec![a, a]);
+        let cases = [
+            (
+                tvec![2, 8, 7, 9],
+                spec(DataFormat::NCHW, 8, [3, 3], explicit(1, 1), [1, 1], [1, 1]),
+            ),
+            (
+                tvec![1, 3, 10, 11],
+                spec(DataFormat::NCHW, 3, [7, 7], explicit(3, 3), [2, 2], [1, 1]),
+            ),
+            (
+                tvec![1, 5, 12, 12],
+                spec(DataFormat::NCHW, 5, [3, 3], explicit(4, 4), [1, 1], [4, 4]),
+            ),
+            (
+                tvec![2, 4, 6, 5],
+                spec(DataFormat::NCHW, 4, [3, 3], explicit(1, 1), [2, 2], [1, 1]),
+            ),
+            (
+                tvec![1, 6, 5, 8],
+                spec(
+                    DataFormat::NCHW,
+                    6,
+                    [1, 3],
+                    PaddingSpec::SameUpper,
+                    [1, 1],
+                    [1, 1],
+                ),
+            ),
+            (
+                tvec![3, 5, 6],
+                spec(DataFormat::CHW, 3, [2, 3], explicit(0, 2), [1, 2], [1, 1]),
+            ),
+            (
+                tvec![1, 6, 7, 3],
+                spec(DataFormat::NHWC, 3, [3, 3], explicit(1, 1), [1, 1], [1, 1]),
+            ),
+            (
+                tvec![1, 2, 4, 4],
+                spec(
+                    DataFormat::NCHW,
+                    2,
+                    [3, 3],
+                    PaddingSpec::Valid,
+                    [1, 1],
+                    [1, 1],
+                ),
+            ),
+        ];
+        for (kernel, packing) in &kernels {
+            for (shape, spec) in &cases {
+                for (dt, pad) in [(DatumType::I8, None), (DatumType::U8, Some(131u8))] {
+                    let len: usize = shape.iter().product();
+                    let bytes: Vec<u8> = (0..len).map(|i| (i * 37 + 11) as u8).collect();
+                    let input = match dt {
+                        DatumType::U8 => tensor1(&bytes),
+                        _ => tensor1(&bytes.iter().map(|&b| b as i8).collect::<Vec<_>>()),
+                    }
+                    .into_shape(shape)?;
+                    let channels = spec.input_channels;
+                    let k = channels * spec.kernel_shape.iter().product::<usize>();
+                    let full_shape = ShapeFact::from_dims(shape.iter().map(|&d| d.to_dim()));
+                    let im2col =
+                        Im2Col::new(spec.clone(), 1, k, &full_shape, kernel.clone(), *packing)?;
+                    let mut model = TypedModel::default();
+                    let mut inputs = tvec![model.add_source("x", dt.fact(shape))?];
+                    if let Some(pad) = pad {
+                        inputs.push(model.add_const("pad", tensor0(pad))?);
+                    }
+                    let out = model.wire_node("im2col", im2col, &inputs)?;
+                    model.select_output_outlets(&out)?;
+                    let want = model
+                        .clone()
+                        .into_runnable()?
+                        .run(tvec!(input.clone().into()))?;
+                    let what = format!("{} on {shape:?} {dt:?} {spec:?}", kernel.name());
+                    assert_eq!(substitute(&mut model), 1, "{what}");
+                    assert_eq!(model.node(out[0].node).op.name(), "PatchesK4");
+                    let got = model.into_runnable()?.run(tvec!(input.into()))?;
+                    assert_eq!(got[0].shape(), want[0].shape(), "{what}");
+                    assert_eq!(packed_bytes(&got[0])?, packed_bytes(&want[0])?, "{what}");
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// A (1, 2) window over one channel of 2 x 2, in 8-column panels.
+    fn two_by_two() -> TractResult<PatchesK4> {
+        let valid = PaddingSpec::Valid;
+        let spec = spec(DataFormat::NCHW, 1, [1, 2], valid, [1, 1], [1, 1]);
+        let geometry = Geometry::of(&spec, 1, &[1, 1, 2, 2]).context("2-D geometry")?;
+        Ok(PatchesK4 {
+            geometry,
+            format: PackedI8K4::new(8),
+        })
+    }
+
+    /// Hand-derived: input [[1, 2], [3, 4]] under a (1, 2) window: two
+    /// output pixels, im2col rows [1, 3] (left tap) and [2, 4] (right tap);
+    /// in 8-column panels, column 0 is (1, 2, 0, 0), column 1 is (3, 4, 0,
+    /// 0), everything else 0.
+    #[test]
+    fn packs_by_hand() -> TractResult<()> {
+        let values = two_by_two()?.run(&[1, 2, 3, 4], 0)?;
+        let packed = values[0]
+            .downcast_ref::<EagerPackedInput>()
+            .context("eagerly packed")?;
+        let mut want = [0u8; 32];
+        want[..8].copy_from_slice(&[1, 2, 0, 0, 3, 4, 0, 0]);
+        assert_eq!(packed.packed.as_bytes(), &want);
+        assert_eq!((packed.mn, packed.panel_bytes), (2, 32));
+        Ok(())
+    }
+
+    #[test]
+    fn refuses_a_short_input() -> TractResult<()> {
+        let err = two_by_two()?
+            .run(&[1, 2, 3], 0)
+            .err()
+            .context("a 3-byte input")?;
+        assert!(err.to_string().contains("input of 3 bytes"), "{err}");
+        Ok(())
+    }
+}
