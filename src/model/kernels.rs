@@ -11,25 +11,29 @@
 //! - [`MaxOverLastAxis`] for tract's `OptMaxPool` where the window is the
 //!   whole last axis (PointNet++'s max over the K neighbours, a (1, K)
 //!   max pool in the export): tract walks the window one tap at a time
-//!   through its generic patch loop; here each row of K is read in eight
-//!   lanes at once.
-//!
-//! - [`PatchesK4`] for tract's `Im2col` where it writes the panels of
-//!   the int8 dot-product kernels (a quantized 2-D convolution): tract
-//!   stores them one byte at a time; here whole rows are copied, then
-//!   interleaved in vector registers.
+//!   through its generic patch loop; here float rows are read in eight
+//!   lanes at once, integer rows of the export's lengths with vector
+//!   maxima.
+//! - [`PatchesK4`] for tract's `Im2col` and [`PackK4`] for tract's
+//!   `OptMatMulPack` where they write the `PackedI8K4` panels of the int8
+//!   dot-product kernels (the activations of quantized 3x3 and 1x1
+//!   convolutions): tract stores them one byte at a time; here whole rows
+//!   are copied, then interleaved in vector registers (the `panels`
+//!   module).
 //!
 //! A substitute gives the values of the operator it replaces (tests
-//! below), so a graph's checks against ONNX Runtime hold unchanged.
+//! below and in `panels`), so a graph's checks against ONNX Runtime hold
+//! unchanged.
 
-mod patches;
+mod panels;
 
-pub use patches::PatchesK4;
+pub use panels::{PackK4, PatchesK4};
 
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::cnn::conv::Im2Col;
 use tract_onnx::tract_core::ops::cnn::{MaxPool, OptMaxPool, PaddingSpec, PoolSpec};
 use tract_onnx::tract_core::ops::element_wise::{ElementWiseMiniOp, ElementWiseOp};
+use tract_onnx::tract_core::ops::matmul::pack::OptMatMulPack;
 use tract_onnx::tract_core::ops::nn::DataFormat;
 use tract_onnx::tract_core::ops::quant::QuantizeLinearU8;
 use tract_onnx::tract_core::{as_op, op_as_typed_op, op_out_of_plan};
@@ -106,7 +110,8 @@ pub struct MaxOverLastAxis;
 /// The maxima of consecutive rows of `k` values, as tract computes them:
 /// from the type's lowest value, a value replaces the running maximum only
 /// when greater (so NaN never does). Eight running maxima per row, for
-/// vector registers, then the greatest of them.
+/// vector registers, then the greatest of them. For floats; integers take
+/// [`integer_row_maxima`].
 fn row_maxima<T: Copy + PartialOrd>(xs: &[T], k: usize, lowest: T, ys: &mut [T]) {
     const LANES: usize = 8;
     for (row, y) in xs.chunks_exact(k).zip(ys.iter_mut()) {
@@ -129,6 +134,29 @@ fn row_maxima<T: Copy + PartialOrd>(xs: &[T], k: usize, lowest: T, ys: &mut [T])
     }
 }
 
+/// [`row_maxima`] for integers, where the maximum is a plain `max` that
+/// the compiler turns into vector maxima and one horizontal maximum per
+/// row (`umaxv` on aarch64) when the row length is a constant: rows of 8,
+/// 16, 32 and 64 (the export's neighbour counts) get their own copy.
+fn integer_row_maxima<T: Copy + Ord>(xs: &[T], k: usize, lowest: T, ys: &mut [T]) {
+    fn rows<T: Copy + Ord, const K: usize>(xs: &[T], lowest: T, ys: &mut [T]) {
+        for (row, y) in xs.as_chunks::<K>().0.iter().zip(ys.iter_mut()) {
+            *y = row.iter().copied().fold(lowest, T::max);
+        }
+    }
+    match k {
+        8 => rows::<T, 8>(xs, lowest, ys),
+        16 => rows::<T, 16>(xs, lowest, ys),
+        32 => rows::<T, 32>(xs, lowest, ys),
+        64 => rows::<T, 64>(xs, lowest, ys),
+        _ => {
+            for (row, y) in xs.chunks_exact(k).zip(ys.iter_mut()) {
+                *y = row.iter().copied().fold(lowest, T::max);
+            }
+        }
+    }
+}
+
 impl MaxOverLastAxis {
     /// `input`'s maxima over its last axis.
     pub fn run(&self, input: &Tensor) -> TractResult<Tensor> {
@@ -144,8 +172,8 @@ impl MaxOverLastAxis {
         let mut ys = out.try_as_plain_ram_mut()?;
         match input.datum_type() {
             DatumType::F32 => row_maxima(xs.as_slice()?, k, f32::MIN, ys.as_slice_mut()?),
-            DatumType::U8 => row_maxima(xs.as_slice()?, k, u8::MIN, ys.as_slice_mut()?),
-            DatumType::I8 => row_maxima(xs.as_slice()?, k, i8::MIN, ys.as_slice_mut()?),
+            DatumType::U8 => integer_row_maxima(xs.as_slice()?, k, u8::MIN, ys.as_slice_mut()?),
+            DatumType::I8 => integer_row_maxima(xs.as_slice()?, k, i8::MIN, ys.as_slice_mut()?),
             dt => bail!("MaxOverLastAxis: no kernel for {dt:?}"),
         }
         Ok(out)
@@ -230,7 +258,7 @@ impl TypedOp for MaxOverLastAxis {
 /// Puts the crate's kernels in place of the tract operators they replace,
 /// where they apply (f32 input for [`QuantizeU8`], a window over the whole
 /// last axis for [`MaxOverLastAxis`], dot-product panels for
-/// [`PatchesK4`]). Returns how many nodes changed.
+/// [`PatchesK4`] and [`PackK4`]). Returns how many nodes changed.
 pub fn substitute(model: &mut TypedModel) -> usize {
     let mut changed = 0;
     for id in 0..model.nodes().len() {
@@ -252,6 +280,9 @@ fn replacement(node: &TypedNode, input: &TypedFact) -> Option<Box<dyn TypedOp>> 
     if let Some(im2col) = node.op_as::<Im2Col>() {
         let output = &node.outputs.first()?.fact;
         PatchesK4::replacing(im2col, input, output).map(|op| Box::new(op) as Box<dyn TypedOp>)
+    } else if let Some(pack) = node.op_as::<OptMatMulPack>() {
+        let output = &node.outputs.first()?.fact;
+        PackK4::replacing(pack, input, output).map(|op| Box::new(op) as Box<dyn TypedOp>)
     } else if let Some(op) = node.op_as::<ElementWiseOp>() {
         let q = op.0.downcast_ref::<QuantizeLinearU8>()?;
         let kernel = QuantizeU8 {
@@ -342,7 +373,10 @@ mod tests {
             (DatumType::F32, 16),
             (DatumType::F32, 11),
             (DatumType::U8, 32),
+            (DatumType::U8, 16),
+            (DatumType::U8, 5),
             (DatumType::I8, 9),
+            (DatumType::I8, 16),
         ] {
             let n = 2 * c * m * k;
             let ints: Vec<i32> = (0..n as i32).map(|i| (i * 7919 + 13) % 251 - 125).collect();

@@ -1,7 +1,7 @@
 //! A z-buffer triangle rasteriser on the CPU.
 //!
 //! Pixel `(u, v)` is sampled at its integer coordinates (the convention of
-//! [`Intrinsics`](crate::frame::Intrinsics)). The first pass keeps, per
+//! [`Intrinsics`]). The first pass keeps, per
 //! pixel, the nearest triangle by perspective-correct depth; the caller then
 //! shades each pixel once (deferred), intersecting the pixel's ray with that
 //! triangle's plane for the exact surface point. All arithmetic is `f64`,

@@ -1,21 +1,26 @@
-//! [`PatchesK4`]: the patches of a 2-D convolution's input, laid out for
-//! tract's int8 dot-product kernels, in place of tract's `Im2col`.
+//! The `PackedI8K4` panels of tract's int8 dot-product kernels, written
+//! in place of tract's own writers: [`PatchesK4`] for `Im2col` (the
+//! patches of a quantized 2-D convolution), [`PackK4`] for
+//! `OptMatMulPack` (the activations of a quantized 1x1 convolution or
+//! matrix product).
 //!
 //! tract's int8 kernels (SDOT on aarch64, VNNI and AMX on x86) read their
 //! activations in `PackedI8K4` panels: for each group of four rows of the
-//! im2col matrix (rows are input channel × kernel tap, columns are output
-//! pixels), the four values of one column side by side, `r` columns per
-//! panel. tract's `Im2col` writes that layout one byte at a time through a
-//! strided writer (a third of the `chain` recipe's aarch64 instructions);
-//! here four rows are first copied whole (slices of input rows, padding
-//! filled around them) and then interleaved `r` columns at a time, which
-//! the compiler turns into vector shuffles.
+//! k x mn matrix (for a convolution, rows are input channel × kernel tap,
+//! columns output pixels), the four values of one column side by side,
+//! `r` columns per panel. tract writes that layout one byte at a time
+//! through strided writers (its `Im2col` alone is a third of the `chain`
+//! recipe's aarch64 instructions); here four rows are taken whole (input
+//! slices, or for patches copied with the padding filled around them) and
+//! interleaved in one pass the compiler turns into vector stores
+//! ([`PanelWriter`]).
 
 use tract_linalg::mmm::{EagerPackedInput, MMMInputValue, PackedExoticFact, PackedMatrixStorage};
 use tract_linalg::pack::PackedI8K4;
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::cnn::conv::Im2Col;
 use tract_onnx::tract_core::ops::cnn::PoolSpec;
+use tract_onnx::tract_core::ops::matmul::pack::{DynPackedExoticFact, OptMatMulPack};
 use tract_onnx::tract_core::{as_op, op_as_typed_op, op_out_of_plan};
 
 /// Where the taps of one 2-D convolution read its input, for one input
@@ -167,27 +172,104 @@ fn column(a: u8, b: u8, c: u8, d: u8) -> [u8; 4] {
     (u32::from(a) | u32::from(b) << 8 | u32::from(c) << 16 | u32::from(d) << 24).to_le_bytes()
 }
 
-/// Four im2col rows (each `row_len` long, consecutive in `rows`) into
-/// their `B`-byte block (`B` = 4 × columns per panel) of each panel of
-/// `blocks`: the four values of a column side by side, as `PackedI8K4`
-/// lays them out. The rows are interleaved whole into `wide` first (one
-/// pass of vector interleaving stores), then copied panel by panel.
+/// Four rows into `wide`, column by column (one pass of vector
+/// interleaving stores); entries past the rows' length keep their values.
+fn interleave_rows(rows: [&[u8]; 4], wide: &mut [[u8; 4]]) {
+    let [r0, r1, r2, r3] = rows;
+    for ((((o, &a), &b), &c), &d) in wide.iter_mut().zip(r0).zip(r1).zip(r2).zip(r3) {
+        *o = column(a, b, c, d);
+    }
+}
+
+/// Four rows into their `B`-byte block (`B` = 4 × columns per panel) of
+/// each panel of `blocks`: the four values of a column side by side, as
+/// `PackedI8K4` lays them out: [`interleave_rows`] into `wide`, then
+/// copied panel by panel.
 fn interleave<const B: usize>(
-    rows: &[u8],
-    row_len: usize,
+    rows: [&[u8]; 4],
     wide: &mut [[u8; 4]],
     blocks: &mut [u8],
     panel_len: usize,
 ) {
-    let (r0, rest) = rows.split_at(row_len);
-    let (r1, rest) = rest.split_at(row_len);
-    let (r2, r3) = rest.split_at(row_len);
-    for ((((o, &a), &b), &c), &d) in wide.iter_mut().zip(r0).zip(r1).zip(r2).zip(r3) {
-        *o = column(a, b, c, d);
-    }
+    interleave_rows(rows, wide);
     let panels = wide.as_flattened().as_chunks::<B>().0;
     for (block, panel) in blocks.chunks_mut(panel_len).zip(panels) {
         block[..B].copy_from_slice(panel);
+    }
+}
+
+/// One `PackedI8K4` value under construction: `k` rows of `mn` columns,
+/// written four rows at a time.
+struct PanelWriter<'f> {
+    format: &'f PackedI8K4,
+    k: usize,
+    mn: usize,
+    panel_len: usize,
+    /// The interleaved rows, whole panels long: entries past mn are
+    /// never written, so they stay 0 (tract's padding columns).
+    wide: Vec<[u8; 4]>,
+    /// The rows past k.
+    zeros: Vec<u8>,
+}
+
+impl<'f> PanelWriter<'f> {
+    fn new(format: &'f PackedI8K4, k: usize, mn: usize) -> PanelWriter<'f> {
+        let columns = mn.div_ceil(format.r) * format.r;
+        PanelWriter {
+            format,
+            k,
+            mn,
+            panel_len: format.single_panel_len(k),
+            wide: vec![[0; 4]; columns],
+            zeros: vec![0; columns],
+        }
+    }
+
+    /// The bytes of one value, zeroed.
+    fn buffer(&self) -> TractResult<Tensor> {
+        let len = self.format.len(self.k, self.mn);
+        Tensor::zero_aligned::<u8>(&[len], self.format.alignment())
+    }
+
+    /// Rows `4·block .. 4·block + 4` into `packed` (from
+    /// [`buffer`](Self::buffer)); `None` for the rows past k.
+    fn write(
+        &mut self,
+        packed: &mut [u8],
+        block: usize,
+        rows: [Option<&[u8]>; 4],
+    ) -> TractResult<()> {
+        let r = self.format.r;
+        let rows = rows.map(|row| row.unwrap_or(&self.zeros));
+        let (wide, blocks, len) = (&mut self.wide, &mut packed[block * 4 * r..], self.panel_len);
+        match r {
+            4 => interleave::<16>(rows, wide, blocks, len),
+            8 => interleave::<32>(rows, wide, blocks, len),
+            16 => interleave::<64>(rows, wide, blocks, len),
+            32 => interleave::<128>(rows, wide, blocks, len),
+            _ => bail!("no PackedI8K4 interleave for panels of {r} columns"),
+        }
+        Ok(())
+    }
+
+    /// Where the four values of column `m` in rows `4·block ..` start.
+    fn word(&self, m: usize, block: usize) -> usize {
+        let r = self.format.r;
+        (m / r) * self.panel_len + block * 4 * r + (m % r) * 4
+    }
+
+    /// `packed`, written, as the value tract's products read.
+    fn value(&self, packed: Tensor) -> TractResult<Box<dyn MMMInputValue>> {
+        Ok(Box::new(EagerPackedInput {
+            fact: PackedExoticFact {
+                format: Box::new(self.format.clone()),
+                k: self.k,
+                mn: self.mn.to_dim(),
+            },
+            packed: Arc::new(packed.into_blob()?),
+            panel_bytes: self.panel_len,
+            mn: self.mn,
+        }))
     }
 }
 
@@ -221,10 +303,7 @@ impl PatchesK4 {
     /// layout), `pad` outside the input.
     pub fn run(&self, input: &[u8], pad: u8) -> TractResult<TVec<Box<dyn MMMInputValue>>> {
         let g = &self.geometry;
-        let r = self.format.r;
         let (k, mn) = (g.k(), g.mn());
-        let columns = mn.div_ceil(r) * r;
-        let panel_len = self.format.single_panel_len(k);
         let last = (g.batches.max(1) - 1) * g.batch_stride
             + (g.channels - 1) * g.channel_stride
             + (g.input[0] - 1) * g.input_strides[0]
@@ -234,43 +313,27 @@ impl PatchesK4 {
             "PatchesK4: input of {} bytes, geometry {g:?}",
             input.len()
         );
-        // Four rows at a time; columns past mn stay 0, as do rows past k.
+        let mut writer = PanelWriter::new(&self.format, k, mn);
+        // Four im2col rows at a time, each as long as the panels' columns
+        // (the columns past mn stay 0).
+        let columns = writer.wide.len();
         let mut rows = vec![0u8; 4 * columns];
-        let mut wide = vec![[0u8; 4]; columns];
         let mut values: TVec<Box<dyn MMMInputValue>> = tvec!();
         for batch in 0..g.batches {
-            let mut packed =
-                Tensor::zero_aligned::<u8>(&[self.format.len(k, mn)], self.format.alignment())?;
-            let bytes = packed.as_bytes_mut();
+            let mut packed = writer.buffer()?;
             for block in 0..k.div_ceil(4) {
+                let first = 4 * block;
                 for (i, row) in rows.chunks_exact_mut(columns).enumerate() {
-                    let row_index = 4 * block + i;
-                    if row_index < k {
-                        g.fill_row(input, batch, row_index, pad, row);
-                    } else {
-                        row.fill(0);
+                    if first + i < k {
+                        g.fill_row(input, batch, first + i, pad, row);
                     }
                 }
-                let blocks = &mut bytes[block * 4 * r..];
-                let w = &mut wide;
-                match r {
-                    4 => interleave::<16>(&rows, columns, w, blocks, panel_len),
-                    8 => interleave::<32>(&rows, columns, w, blocks, panel_len),
-                    16 => interleave::<64>(&rows, columns, w, blocks, panel_len),
-                    32 => interleave::<128>(&rows, columns, w, blocks, panel_len),
-                    _ => bail!("PatchesK4: no interleave for panels of {r} columns"),
-                }
+                let four = std::array::from_fn(|i| {
+                    (first + i < k).then(|| &rows[i * columns..(i + 1) * columns])
+                });
+                writer.write(packed.as_bytes_mut(), block, four)?;
             }
-            values.push(Box::new(EagerPackedInput {
-                fact: PackedExoticFact {
-                    format: Box::new(self.format.clone()),
-                    k,
-                    mn: mn.to_dim(),
-                },
-                packed: Arc::new(packed.into_blob()?),
-                panel_bytes: panel_len,
-                mn,
-            }));
+            values.push(writer.value(packed)?);
         }
         Ok(values)
     }
@@ -320,12 +383,182 @@ impl TypedOp for PatchesK4 {
     as_op!();
 }
 
+/// tract's `OptMatMulPack` of an 8-bit operand into `PackedI8K4` panels
+/// (the activations of a quantized 1x1 convolution or matrix product),
+/// where the mn axis is contiguous, for one input shape; the same bytes.
+/// tract copies one byte at a time (`PackedI8K4::pack_view`); here each
+/// k row is a slice of the input, interleaved four rows at a time.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct PackK4 {
+    format: PackedI8K4,
+    shape: TVec<usize>,
+    k_axis: usize,
+    mn_axis: usize,
+}
+
+impl PackK4 {
+    /// The replacement for `pack`, whose input is `input` and whose output
+    /// is `output`, if it is one this kernel writes. tract keeps the
+    /// operator's axes to itself; they are the only pair of axes whose
+    /// lengths are the output's k and mn and whose removal leaves the
+    /// output's shape (no replacement when another pair would do too).
+    pub fn replacing(
+        _pack: &OptMatMulPack,
+        input: &TypedFact,
+        output: &TypedFact,
+    ) -> Option<PackK4> {
+        let shape = input.shape.as_concrete()?;
+        let packed = output
+            .exotic_fact()?
+            .downcast_ref::<DynPackedExoticFact>()?;
+        let [format] = packed.packers.as_slice() else {
+            return None;
+        };
+        let format = format.downcast_ref::<PackedI8K4>()?;
+        let (k, mn) = (packed.k.to_usize().ok()?, packed.mn.to_usize().ok()?);
+        let out_shape = output.shape.as_concrete()?;
+        let mut pairs = (0..shape.len()).flat_map(|a| (0..shape.len()).map(move |b| (a, b)));
+        let fits = |&(k_axis, mn_axis): &(usize, usize)| {
+            let rest = (0..shape.len()).filter(|&a| a != k_axis && a != mn_axis);
+            k_axis != mn_axis
+                && shape[k_axis] == k
+                && shape[mn_axis] == mn
+                && rest.map(|a| shape[a]).eq(out_shape.iter().copied())
+        };
+        let (k_axis, mn_axis) = pairs.find(fits)?;
+        // `run` reads contiguous rows or contiguous columns (the axes
+        // after one of the two have length 1). Elsewhere tract's copy is
+        // as fast as a gather here would be.
+        let contiguous = |axis: usize| shape[axis + 1..].iter().all(|&d| d == 1);
+        (input.datum_type.size_of() == 1
+            && k > 0
+            && mn > 0
+            && (contiguous(mn_axis) || contiguous(k_axis))
+            && !pairs.any(|p| fits(&p)))
+        .then(|| PackK4 {
+            format: format.clone(),
+            shape: shape.into(),
+            k_axis,
+            mn_axis,
+        })
+    }
+
+    /// The panels of every k x mn matrix of `input` (bytes of a contiguous
+    /// tensor of the shape this was made for), in the order of the other
+    /// axes.
+    pub fn run(&self, input: &[u8]) -> TractResult<TVec<Box<dyn MMMInputValue>>> {
+        let len: usize = self.shape.iter().product();
+        ensure!(
+            input.len() == len,
+            "PackK4: input of {} bytes for shape {:?}",
+            input.len(),
+            self.shape
+        );
+        let stride = |a: usize| self.shape[a + 1..].iter().product::<usize>();
+        let (k, mn) = (self.shape[self.k_axis], self.shape[self.mn_axis]);
+        let (k_stride, mn_stride) = (stride(self.k_axis), stride(self.mn_axis));
+        // The offsets of every coordinate of the other axes before k
+        // (outer) and after it (inner), row-major: one matrix per pair,
+        // in the order of the output.
+        let offsets = |axes: std::ops::Range<usize>| {
+            let mut offsets = vec![0usize];
+            for a in axes.filter(|&a| a != self.mn_axis) {
+                offsets = offsets
+                    .iter()
+                    .flat_map(|&o| (0..self.shape[a]).map(move |i| o + i * stride(a)))
+                    .collect();
+            }
+            offsets
+        };
+        let outer = offsets(0..self.k_axis);
+        let inner = offsets(self.k_axis + 1..self.shape.len());
+        let mut writer = PanelWriter::new(&self.format, k, mn);
+        let mut values: TVec<Box<dyn MMMInputValue>> = tvec!();
+        for base in outer
+            .iter()
+            .flat_map(|&o| inner.iter().map(move |&i| o + i))
+        {
+            let mut packed = writer.buffer()?;
+            if mn_stride == 1 {
+                // Each row is contiguous.
+                for block in 0..k.div_ceil(4) {
+                    let four = std::array::from_fn(|i| {
+                        let row = 4 * block + i;
+                        (row < k).then(|| &input[base + row * k_stride..][..mn])
+                    });
+                    writer.write(packed.as_bytes_mut(), block, four)?;
+                }
+            } else {
+                // Each column's k values are contiguous: four at a time
+                // straight into their place in the panels.
+                let bytes = packed.as_bytes_mut();
+                for m in 0..mn {
+                    let (words, tail) = input[base + m * mn_stride..][..k].as_chunks::<4>();
+                    for (block, word) in words.iter().enumerate() {
+                        let at = writer.word(m, block);
+                        bytes[at..at + 4].copy_from_slice(word);
+                    }
+                    for (i, &v) in tail.iter().enumerate() {
+                        bytes[writer.word(m, words.len()) + i] = v;
+                    }
+                }
+            }
+            values.push(writer.value(packed)?);
+        }
+        Ok(values)
+    }
+
+    fn output_shape(&self) -> TVec<usize> {
+        (0..self.shape.len())
+            .filter(|&a| a != self.k_axis && a != self.mn_axis)
+            .map(|a| self.shape[a])
+            .collect()
+    }
+}
+
+impl Op for PackK4 {
+    fn name(&self) -> StaticName {
+        "PackK4".into()
+    }
+
+    op_as_typed_op!();
+}
+
+impl EvalOp for PackK4 {
+    op_out_of_plan!();
+
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        let input = inputs.first().context("PackK4: no input")?;
+        let values = self.run(input.try_as_plain_ram()?.as_bytes())?;
+        let storage = PackedMatrixStorage::new_batched(&self.output_shape(), values);
+        Ok(tvec!(storage.into_tensor(input.datum_type()).into_tvalue()))
+    }
+}
+
+impl TypedOp for PackK4 {
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        let input = inputs.first().context("PackK4: no input")?;
+        let packed = DynPackedExoticFact {
+            k: self.shape[self.k_axis].to_dim(),
+            mn: self.shape[self.mn_axis].to_dim(),
+            packers: vec![Box::new(self.format.clone())],
+        };
+        Ok(tvec!(input
+            .datum_type
+            .fact(self.output_shape())
+            .with_exotic_fact(packed)))
+    }
+
+    as_op!();
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::model::kernels::substitute;
     use tract_linalg::mmm::MatMatMul;
     use tract_onnx::tract_core::ops::cnn::PaddingSpec;
+    use tract_onnx::tract_core::ops::einsum::EinSum;
     use tract_onnx::tract_core::ops::nn::DataFormat;
 
     /// One kernel of this build per panel width whose int8 activations are
@@ -519,6 +752,74 @@ mod tests {
             .err()
             .context("a 3-byte input")?;
         assert!(err.to_string().contains("input of 3 bytes"), "{err}");
+        Ok(())
+    }
+
+    /// tract's int8 matrix product (`EinSum` of i8 operands into i32,
+    /// optimised: its operands packed by `OptMatMulPack`), with and
+    /// without the substitute for the packs that write `PackedI8K4`:
+    /// exactly the same products, through tract's own kernels, with the
+    /// mn axis contiguous, the k axis contiguous, batch axes before and
+    /// after (tract moves the latter first), k and mn not multiples of 4
+    /// or of the panel width.
+    #[test]
+    fn substitute_matches_tract_pack() -> TractResult<()> {
+        let cases = [
+            ("mk,kn->mn", tvec![24, 70], tvec![70, 37]),
+            ("mk,nk->mn", tvec![16, 66], tvec![21, 66]),
+            ("bmk,bkn->bmn", tvec![2, 9, 13], tvec![2, 13, 50]),
+            ("mk,knb->mnb", tvec![8, 12], tvec![12, 40, 3]),
+            ("km,kn->mn", tvec![70, 24], tvec![70, 37]),
+            ("bkm,bkn->bmn", tvec![2, 13, 9], tvec![2, 13, 50]),
+            ("km,nk->mn", tvec![5, 3], tvec![2, 5]),
+        ];
+        let mut replaced = 0;
+        for (expr, a_shape, b_shape) in cases {
+            let bytes = |shape: &[usize], seed: usize| {
+                let n: usize = shape.iter().product();
+                let v: Vec<i8> = (0..n)
+                    .map(|i| ((i * 37 + seed) % 255) as u8 as i8)
+                    .collect();
+                tensor1(&v).into_shape(shape)
+            };
+            let (a, b) = (bytes(&a_shape, 3)?, bytes(&b_shape, 11)?);
+            let mut model = TypedModel::default();
+            let x = model.add_source("a", i8::fact(&a_shape))?;
+            let y = model.add_source("b", i8::fact(&b_shape))?;
+            let op = EinSum::new(expr.parse()?, i32::datum_type());
+            let out = model.wire_node("product", op, &[x, y])?;
+            model.select_output_outlets(&out)?;
+            let mut model = model.into_optimized()?;
+            let k4_packs = |model: &TypedModel| {
+                let k4 = |n: &&TypedNode| {
+                    let fact = n.outputs[0].fact.exotic_fact();
+                    let packed = fact.and_then(|f| f.downcast_ref::<DynPackedExoticFact>());
+                    packed.is_some_and(|p| p.packers.iter().all(|f| f.is::<PackedI8K4>()))
+                };
+                let packs = model.nodes().iter().filter(|n| n.op_is::<OptMatMulPack>());
+                packs.filter(k4).count()
+            };
+            let before = k4_packs(&model);
+            let inputs = tvec!(a.into_tvalue(), b.into_tvalue());
+            let want = model.clone().into_runnable()?.run(inputs.clone())?;
+            let substituted = substitute(&mut model);
+            assert_eq!(
+                substituted, before,
+                "{expr}: the PackedI8K4 packs, nothing else"
+            );
+            assert_eq!(
+                k4_packs(&model),
+                0,
+                "{expr}: every PackedI8K4 pack replaced"
+            );
+            let got = model.into_runnable()?.run(inputs)?;
+            assert_eq!(got[0], want[0], "{expr}");
+            replaced += substituted;
+        }
+        // On a CPU without int8 dot-product kernels tract packs otherwise.
+        if replaced == 0 {
+            eprintln!("no PackedI8K4 pack in tract's plans on this CPU: nothing compared");
+        }
         Ok(())
     }
 }
