@@ -280,9 +280,9 @@ fn replacement(node: &TypedNode, input: &TypedFact) -> Option<Box<dyn TypedOp>> 
     if let Some(im2col) = node.op_as::<Im2Col>() {
         let output = &node.outputs.first()?.fact;
         PatchesK4::replacing(im2col, input, output).map(|op| Box::new(op) as Box<dyn TypedOp>)
-    } else if let Some(pack) = node.op_as::<OptMatMulPack>() {
+    } else if node.op_is::<OptMatMulPack>() {
         let output = &node.outputs.first()?.fact;
-        PackK4::replacing(pack, input, output).map(|op| Box::new(op) as Box<dyn TypedOp>)
+        PackK4::replacing(input, output).map(|op| Box::new(op) as Box<dyn TypedOp>)
     } else if let Some(op) = node.op_as::<ElementWiseOp>() {
         let q = op.0.downcast_ref::<QuantizeLinearU8>()?;
         let kernel = QuantizeU8 {

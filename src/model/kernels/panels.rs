@@ -20,7 +20,7 @@ use tract_linalg::pack::PackedI8K4;
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::cnn::conv::Im2Col;
 use tract_onnx::tract_core::ops::cnn::PoolSpec;
-use tract_onnx::tract_core::ops::matmul::pack::{DynPackedExoticFact, OptMatMulPack};
+use tract_onnx::tract_core::ops::matmul::pack::DynPackedExoticFact;
 use tract_onnx::tract_core::{as_op, op_as_typed_op, op_out_of_plan};
 
 /// Where the taps of one 2-D convolution read its input, for one input
@@ -131,7 +131,7 @@ impl Geometry {
             return;
         }
         let step = sx * column_stride;
-        for y in rows.clone() {
+        for y in rows {
             let out_row = &mut out[y * out_w..(y + 1) * out_w];
             out_row[..columns.start].fill(pad);
             out_row[columns.end..].fill(pad);
@@ -172,26 +172,21 @@ fn column(a: u8, b: u8, c: u8, d: u8) -> [u8; 4] {
     (u32::from(a) | u32::from(b) << 8 | u32::from(c) << 16 | u32::from(d) << 24).to_le_bytes()
 }
 
-/// Four rows into `wide`, column by column (one pass of vector
-/// interleaving stores); entries past the rows' length keep their values.
-fn interleave_rows(rows: [&[u8]; 4], wide: &mut [[u8; 4]]) {
-    let [r0, r1, r2, r3] = rows;
-    for ((((o, &a), &b), &c), &d) in wide.iter_mut().zip(r0).zip(r1).zip(r2).zip(r3) {
-        *o = column(a, b, c, d);
-    }
-}
-
 /// Four rows into their `B`-byte block (`B` = 4 × columns per panel) of
 /// each panel of `blocks`: the four values of a column side by side, as
-/// `PackedI8K4` lays them out: [`interleave_rows`] into `wide`, then
-/// copied panel by panel.
+/// `PackedI8K4` lays them out. The rows are interleaved whole into `wide`
+/// first (one pass of vector interleaving stores; entries past the rows'
+/// length keep their values), then copied panel by panel.
 fn interleave<const B: usize>(
     rows: [&[u8]; 4],
     wide: &mut [[u8; 4]],
     blocks: &mut [u8],
     panel_len: usize,
 ) {
-    interleave_rows(rows, wide);
+    let [r0, r1, r2, r3] = rows;
+    for ((((o, &a), &b), &c), &d) in wide.iter_mut().zip(r0).zip(r1).zip(r2).zip(r3) {
+        *o = column(a, b, c, d);
+    }
     let panels = wide.as_flattened().as_chunks::<B>().0;
     for (block, panel) in blocks.chunks_mut(panel_len).zip(panels) {
         block[..B].copy_from_slice(panel);
@@ -385,9 +380,10 @@ impl TypedOp for PatchesK4 {
 
 /// tract's `OptMatMulPack` of an 8-bit operand into `PackedI8K4` panels
 /// (the activations of a quantized 1x1 convolution or matrix product),
-/// where the mn axis is contiguous, for one input shape; the same bytes.
-/// tract copies one byte at a time (`PackedI8K4::pack_view`); here each
-/// k row is a slice of the input, interleaved four rows at a time.
+/// where the mn or the k axis is contiguous, for one input shape; the same
+/// bytes. tract copies one byte at a time (`PackedI8K4::pack_view`); here
+/// contiguous rows are interleaved four at a time, contiguous columns
+/// copied four values at a time.
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
 pub struct PackK4 {
     format: PackedI8K4,
@@ -397,16 +393,12 @@ pub struct PackK4 {
 }
 
 impl PackK4 {
-    /// The replacement for `pack`, whose input is `input` and whose output
-    /// is `output`, if it is one this kernel writes. tract keeps the
-    /// operator's axes to itself; they are the only pair of axes whose
-    /// lengths are the output's k and mn and whose removal leaves the
-    /// output's shape (no replacement when another pair would do too).
-    pub fn replacing(
-        _pack: &OptMatMulPack,
-        input: &TypedFact,
-        output: &TypedFact,
-    ) -> Option<PackK4> {
+    /// The replacement for an `OptMatMulPack` whose input is `input` and
+    /// whose output is `output`, if it is one this kernel writes. tract
+    /// keeps the operator's axes to itself; they are the only pair of axes
+    /// whose lengths are the output's k and mn and whose removal leaves
+    /// the output's shape (no replacement when another pair would do too).
+    pub fn replacing(input: &TypedFact, output: &TypedFact) -> Option<PackK4> {
         let shape = input.shape.as_concrete()?;
         let packed = output
             .exotic_fact()?
@@ -457,27 +449,18 @@ impl PackK4 {
         let stride = |a: usize| self.shape[a + 1..].iter().product::<usize>();
         let (k, mn) = (self.shape[self.k_axis], self.shape[self.mn_axis]);
         let (k_stride, mn_stride) = (stride(self.k_axis), stride(self.mn_axis));
-        // The offsets of every coordinate of the other axes before k
-        // (outer) and after it (inner), row-major: one matrix per pair,
-        // in the order of the output.
-        let offsets = |axes: std::ops::Range<usize>| {
-            let mut offsets = vec![0usize];
-            for a in axes.filter(|&a| a != self.mn_axis) {
-                offsets = offsets
-                    .iter()
-                    .flat_map(|&o| (0..self.shape[a]).map(move |i| o + i * stride(a)))
-                    .collect();
-            }
-            offsets
-        };
-        let outer = offsets(0..self.k_axis);
-        let inner = offsets(self.k_axis + 1..self.shape.len());
+        // The offset of every coordinate of the other axes, row-major: one
+        // matrix each, in the order of the output.
+        let mut offsets = vec![0usize];
+        for a in (0..self.shape.len()).filter(|&a| a != self.k_axis && a != self.mn_axis) {
+            offsets = offsets
+                .iter()
+                .flat_map(|&o| (0..self.shape[a]).map(move |i| o + i * stride(a)))
+                .collect();
+        }
         let mut writer = PanelWriter::new(&self.format, k, mn);
         let mut values: TVec<Box<dyn MMMInputValue>> = tvec!();
-        for base in outer
-            .iter()
-            .flat_map(|&o| inner.iter().map(move |&i| o + i))
-        {
+        for base in offsets {
             let mut packed = writer.buffer()?;
             if mn_stride == 1 {
                 // Each row is contiguous.
@@ -559,6 +542,7 @@ mod tests {
     use tract_linalg::mmm::MatMatMul;
     use tract_onnx::tract_core::ops::cnn::PaddingSpec;
     use tract_onnx::tract_core::ops::einsum::EinSum;
+    use tract_onnx::tract_core::ops::matmul::pack::OptMatMulPack;
     use tract_onnx::tract_core::ops::nn::DataFormat;
 
     /// One kernel of this build per panel width whose int8 activations are
