@@ -4,7 +4,8 @@
 //! first-layer rewrite (64 channels of 256 centroids x 32 neighbours), the
 //! max over neighbours on its largest max pool, the patches of its largest
 //! 3x3 convolution (32 channels of 96 x 96) for the int8 dot-product
-//! kernels. Whole graphs with and without them: `cargo bench --bench
+//! kernels, the centroids' subtraction on its largest grouping (256
+//! centroids x 32 neighbours x 16 channels). Whole graphs with and without them: `cargo bench --bench
 //! tract`.
 //!
 //! `cargo bench --bench kernels`
@@ -18,6 +19,15 @@ use tract_onnx::tract_core::ops::cnn::{PaddingSpec, PoolSpec};
 use tract_onnx::tract_core::ops::element_wise::ElementWiseMiniOp;
 use tract_onnx::tract_core::ops::nn::DataFormat;
 use tract_onnx::tract_core::ops::quant::QuantizeLinearU8;
+
+/// `model` optimised by tract, as tract runs it and with the one
+/// substitute it has.
+fn tract_and_ours(model: TypedModel) -> TractResult<(Arc<TypedSimplePlan>, Arc<TypedSimplePlan>)> {
+    let tract = model.into_optimized()?;
+    let mut ours = tract.clone();
+    assert_eq!(kernels::substitute(&mut ours), 1);
+    Ok((tract.into_runnable()?, ours.into_runnable()?))
+}
 
 fn quantize(c: &mut Criterion) {
     let values = 64 * 256 * 32;
@@ -67,12 +77,7 @@ fn max_pool(c: &mut Criterion) {
                 model.wire_node("pool", pool, &[x])
             })
             .and_then(|out| model.select_output_outlets(&out))
-            .and_then(|_| model.into_optimized())
-            .and_then(|tract| {
-                let mut ours = tract.clone();
-                assert_eq!(kernels::substitute(&mut ours), 1);
-                Ok((tract.into_runnable()?, ours.into_runnable()?))
-            })
+            .and_then(|_| tract_and_ours(model))
             .expect("plans");
         let inputs: TVec<TValue> = tvec!(input.into());
         g.bench_function(format!("tract_{dt:?}"), |b| {
@@ -145,5 +150,36 @@ fn patches(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, quantize, max_pool, patches);
+/// tract's optimised `Sub` of the grouped points minus their centroid's
+/// term (256 x 32 x 16 minus 256 x 1 x 16, f32) as a one-node plan, and
+/// the same plan with the substitute.
+fn sub_repeated(c: &mut Criterion) {
+    let (m, k, channels) = (256, 32, 16);
+    let values =
+        |n: usize| -> Vec<f32> { (0..n).map(|i| ((i * 7919) % 251) as f32 * 0.1).collect() };
+    let a = Tensor::from_shape(&[m, k, channels], &values(m * k * channels)).expect("a");
+    let b = Tensor::from_shape(&[m, 1, channels], &values(m * channels)).expect("b");
+    let mut model = TypedModel::default();
+    let plans = model
+        .add_source("a", f32::fact([m, k, channels]))
+        .and_then(|a| Ok((a, model.add_source("b", f32::fact([m, 1, channels]))?)))
+        .and_then(|(a, b)| {
+            model.wire_node("sub", tract_onnx::tract_core::ops::math::sub(), &[a, b])
+        })
+        .and_then(|out| model.select_output_outlets(&out))
+        .and_then(|_| tract_and_ours(model))
+        .expect("plans");
+    let inputs: TVec<TValue> = tvec!(a.into(), b.into());
+    let mut g = c.benchmark_group("sub_repeated");
+    g.throughput(Throughput::Elements((m * k * channels) as u64));
+    g.bench_function("tract", |b| {
+        b.iter(|| plans.0.run(inputs.clone()).expect("runs"))
+    });
+    g.bench_function("istnet", |b| {
+        b.iter(|| plans.1.run(inputs.clone()).expect("runs"))
+    });
+    g.finish();
+}
+
+criterion_group!(benches, quantize, max_pool, patches, sub_repeated);
 criterion_main!(benches);

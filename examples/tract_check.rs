@@ -64,7 +64,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let mut model = istnet_edge::model::optimise(&onnx, &vectors::facts(&one))?;
         if !tract_alone {
             let n = istnet_edge::model::kernels::substitute(&mut model);
-            println!("  {n} nodes run the crate's kernels");
+            println!("  {n} nodes changed by the crate's kernels");
         }
         let plan = model.into_runnable()?;
         let inputs: TVec<TValue> = one.into_iter().map(TValue::from).collect();

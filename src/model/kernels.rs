@@ -14,25 +14,45 @@
 //!   through its generic patch loop; here float rows are read in eight
 //!   lanes at once, integer rows of the export's lengths with vector
 //!   maxima.
+//! - [`SubRepeated`] for tract's `Sub` where the second operand is
+//!   repeated along one axis of the first (PointNet++'s grouped features
+//!   minus their centroid's, after the first-layer rewrite): tract walks
+//!   both through ndarray's generic broadcasting; here each row is one
+//!   slice minus another.
 //! - [`PatchesK4`] for tract's `Im2col` and [`PackK4`] for tract's
 //!   `OptMatMulPack` where they write the `PackedI8K4` panels of the int8
 //!   dot-product kernels (the activations of quantized 3x3 and 1x1
 //!   convolutions): tract stores them one byte at a time; here whole rows
 //!   are copied, then interleaved in vector registers (the `panels`
 //!   module).
+//! - For tract's `OptMatMul` (every int8 product), the requantization
+//!   after the product rounds ties by the rule with the shortest kernel
+//!   code where no tie can occur (the `requant` module); tract rounds
+//!   ties to even, which costs three times the instructions on aarch64.
+//! - Index round trips: tract types the export's batch offsets of point
+//!   indices as symbolic dimensions (`TDim`), so each gather's int64
+//!   indices are cast to `TDim` and back, even where the offset folded
+//!   away (one object): [`substitute`] wires the consumers of such a pair
+//!   to the int64 indices themselves (the round trip is exact), and the
+//!   casts leave the plan.
 //!
-//! A substitute gives the values of the operator it replaces (tests
-//! below and in `panels`), so a graph's checks against ONNX Runtime hold
-//! unchanged.
+//! A substitute gives the values of what it replaces (tests below, in
+//! `panels` and in `requant`), so a graph's checks against ONNX Runtime
+//! hold unchanged.
 
 mod panels;
+mod requant;
 
 pub use panels::{PackK4, PatchesK4};
 
 use tract_onnx::tract_core::internal::*;
+use tract_onnx::tract_core::ops::binary::TypedBinOp;
+use tract_onnx::tract_core::ops::cast::Cast;
 use tract_onnx::tract_core::ops::cnn::conv::Im2Col;
 use tract_onnx::tract_core::ops::cnn::{MaxPool, OptMaxPool, PaddingSpec, PoolSpec};
 use tract_onnx::tract_core::ops::element_wise::{ElementWiseMiniOp, ElementWiseOp};
+use tract_onnx::tract_core::ops::math::Sub;
+use tract_onnx::tract_core::ops::matmul::optimized::OptMatMul;
 use tract_onnx::tract_core::ops::matmul::pack::OptMatMulPack;
 use tract_onnx::tract_core::ops::nn::DataFormat;
 use tract_onnx::tract_core::ops::quant::QuantizeLinearU8;
@@ -255,34 +275,162 @@ impl TypedOp for MaxOverLastAxis {
     as_op!();
 }
 
+/// `a − b` of f32 tensors where `b` has `a`'s shape but for one axis of
+/// length 1, repeated along `a`'s: the rows of `a` after that axis minus
+/// the one row of `b`, for every index before it.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct SubRepeated {
+    /// The axis `b` is repeated along.
+    pub axis: usize,
+}
+
+impl SubRepeated {
+    /// `a − b`, `b` of length 1 on [`axis`](Self::axis) and otherwise of
+    /// `a`'s shape, into a new tensor of `a`'s shape.
+    pub fn run(&self, a: &Tensor, b: &Tensor) -> TractResult<Tensor> {
+        let (shape, axis) = (a.shape(), self.axis);
+        ensure!(
+            axis < shape.len()
+                && b.rank() == shape.len()
+                && b.shape()
+                    .iter()
+                    .enumerate()
+                    .all(|(i, &d)| d == if i == axis { 1 } else { shape[i] }),
+            "SubRepeated: {:?} minus {:?} repeated on axis {axis}",
+            shape,
+            b.shape()
+        );
+        let row: usize = shape[axis + 1..].iter().product();
+        let repeats = shape[axis];
+        let mut out = Tensor::zero::<f32>(shape)?;
+        let (xs, ys) = (a.try_as_plain_ram()?, b.try_as_plain_ram()?);
+        let (xs, ys) = (xs.as_slice::<f32>()?, ys.as_slice::<f32>()?);
+        let mut zs = out.try_as_plain_ram_mut()?;
+        let zs = zs.as_slice_mut::<f32>()?;
+        let block = row * repeats;
+        if block > 0 {
+            for ((xs, zs), y) in xs
+                .chunks_exact(block)
+                .zip(zs.chunks_exact_mut(block))
+                .zip(ys.chunks_exact(row))
+            {
+                for (xs, zs) in xs.chunks_exact(row).zip(zs.chunks_exact_mut(row)) {
+                    for ((x, z), y) in xs.iter().zip(zs.iter_mut()).zip(y) {
+                        *z = x - y;
+                    }
+                }
+            }
+        }
+        Ok(out)
+    }
+
+    /// The kernel for tract's `op` on `a` and `b`, if it is a `Sub` of
+    /// f32 with `b` repeated along one axis of `a`.
+    fn replacing(op: &TypedBinOp, a: &TypedFact, b: &TypedFact) -> Option<Self> {
+        let f32_only = a.datum_type == DatumType::F32
+            && b.datum_type == DatumType::F32
+            && op.1.is_none_or(|dt| dt == DatumType::F32);
+        let (a, b) = (a.shape.as_concrete()?, b.shape.as_concrete()?);
+        if !op.0.is::<Sub>() || !f32_only || a.len() != b.len() {
+            return None;
+        }
+        let mut differing = (0..a.len()).filter(|&i| a[i] != b[i]);
+        let axis = differing.next()?;
+        (differing.next().is_none() && b[axis] == 1).then_some(SubRepeated { axis })
+    }
+}
+
+impl Op for SubRepeated {
+    fn name(&self) -> StaticName {
+        "SubRepeated".into()
+    }
+
+    fn info(&self) -> TractResult<Vec<String>> {
+        Ok(vec![format!("axis: {}", self.axis)])
+    }
+
+    op_as_typed_op!();
+}
+
+impl EvalOp for SubRepeated {
+    op_out_of_plan!();
+
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        let (Some(a), Some(b)) = (inputs.first(), inputs.get(1)) else {
+            bail!("SubRepeated: two inputs wanted, {} given", inputs.len());
+        };
+        Ok(tvec!(self.run(a, b)?.into_tvalue()))
+    }
+}
+
+impl TypedOp for SubRepeated {
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        let a = inputs.first().context("SubRepeated: no input")?;
+        Ok(tvec!(f32::fact(a.shape.clone())))
+    }
+
+    as_op!();
+}
+
 /// Puts the crate's kernels in place of the tract operators they replace,
 /// where they apply (f32 input for [`QuantizeU8`], a window over the whole
 /// last axis for [`MaxOverLastAxis`], dot-product panels for
-/// [`PatchesK4`] and [`PackK4`]). Returns how many nodes changed.
+/// [`PatchesK4`] and [`PackK4`], one repeated axis for [`SubRepeated`],
+/// no possible tie for the requantization rule), and skips integer round
+/// trips through `TDim`. Returns how many nodes changed (a skipped round
+/// trip counts its second cast; a consumer that cannot be rewired keeps
+/// reading the cast, with the same values).
 pub fn substitute(model: &mut TypedModel) -> usize {
     let mut changed = 0;
     for id in 0..model.nodes().len() {
-        let node = model.node(id);
-        let Some(fact) = node.inputs.first().and_then(|i| model.outlet_fact(*i).ok()) else {
-            continue;
-        };
-        if let Some(op) = replacement(node, fact) {
+        if let Some(op) = replacement(model, model.node(id)) {
             model.node_mut(id).op = op;
             changed += 1;
+        }
+        if let Some(source) = round_trip_source(model, model.node(id)) {
+            let successors = model.node(id).outputs[0].successors.clone();
+            if successors
+                .iter()
+                .all(|s| model.add_edge(source, *s).is_ok())
+            {
+                changed += 1;
+            }
         }
     }
     changed
 }
 
-/// The crate's operator for `node`, whose first input is `input`, if it
-/// has one.
-fn replacement(node: &TypedNode, input: &TypedFact) -> Option<Box<dyn TypedOp>> {
-    if let Some(im2col) = node.op_as::<Im2Col>() {
+/// Where `node` is a cast back to the type its input was cast from (to
+/// `TDim`, from an integer type) and not a model output: the outlet
+/// before the first cast.
+fn round_trip_source(model: &TypedModel, node: &TypedNode) -> Option<OutletId> {
+    let back = node.op_as::<Cast>()?;
+    let there = model.node(node.inputs.first()?.node);
+    let source = *there.inputs.first()?;
+    let from = model.outlet_fact(source).ok()?.datum_type;
+    let is_output = model.outputs.contains(&OutletId::new(node.id, 0));
+    (there.op_as::<Cast>()?.to == DatumType::TDim
+        && from == back.to
+        && from.is_integer()
+        && !is_output)
+        .then_some(source)
+}
+
+/// The crate's operator for `node` of `model`, if it has one.
+fn replacement(model: &TypedModel, node: &TypedNode) -> Option<Box<dyn TypedOp>> {
+    if let Some(product) = node.op_as::<OptMatMul>() {
+        return requant::tie_free(model, node, product).map(|op| Box::new(op) as Box<dyn TypedOp>);
+    }
+    let input = model.outlet_fact(*node.inputs.first()?).ok()?;
+    if let Some(op) = node.op_as::<TypedBinOp>() {
+        let b = model.outlet_fact(*node.inputs.get(1)?).ok()?;
+        SubRepeated::replacing(op, input, b).map(|op| Box::new(op) as Box<dyn TypedOp>)
+    } else if let Some(im2col) = node.op_as::<Im2Col>() {
         let output = &node.outputs.first()?.fact;
         PatchesK4::replacing(im2col, input, output).map(|op| Box::new(op) as Box<dyn TypedOp>)
-    } else if node.op_is::<OptMatMulPack>() {
+    } else if let Some(pack) = node.op_as::<OptMatMulPack>() {
         let output = &node.outputs.first()?.fact;
-        PackK4::replacing(input, output).map(|op| Box::new(op) as Box<dyn TypedOp>)
+        PackK4::replacing(pack, input, output).map(|op| Box::new(op) as Box<dyn TypedOp>)
     } else if let Some(op) = node.op_as::<ElementWiseOp>() {
         let q = op.0.downcast_ref::<QuantizeLinearU8>()?;
         let kernel = QuantizeU8 {
@@ -425,6 +573,124 @@ mod tests {
                 ),
             }
         }
+        Ok(())
+    }
+
+    /// tract's own `Sub`, optimised, against the substitute: the repeated
+    /// axis first, in the middle (the export's grouped points) and last,
+    /// with NaN, infinities and signed zeros. A scalar `b` (tract's plan
+    /// has its own kernel for it) is left to tract.
+    #[test]
+    fn substitute_matches_tract_sub() -> TractResult<()> {
+        use tract_onnx::tract_core::ops::math::sub;
+        for (a_shape, b_shape, substituted) in [
+            (vec![2, 5, 7, 16], vec![2, 5, 1, 16], 1),
+            (vec![4, 3, 5], vec![1, 3, 5], 1),
+            (vec![3, 4, 5], vec![3, 4, 1], 1),
+            (vec![6, 9], vec![6, 1], 1),
+            (vec![6, 9], vec![1, 1], 0),
+        ] {
+            let values = |shape: &[usize], seed: usize| -> TractResult<Tensor> {
+                let n: usize = shape.iter().product();
+                let mut v: Vec<f32> = (0..n)
+                    .map(|i| ((i * 7919 + seed) % 211) as f32 * 0.37 - 39.0)
+                    .collect();
+                v[0] = f32::NAN;
+                v[n / 2] = f32::INFINITY;
+                v[n - 1] = -0.0;
+                tensor1(&v).into_shape(shape)
+            };
+            let (a, b) = (values(&a_shape, 1)?, values(&b_shape, 5)?);
+            let mut model = TypedModel::default();
+            let x = model.add_source("a", f32::fact(&a_shape))?;
+            let y = model.add_source("b", f32::fact(&b_shape))?;
+            let out = model.wire_node("sub", sub(), &[x, y])?;
+            model.select_output_outlets(&out)?;
+            let mut model = model.into_optimized()?;
+            let inputs = tvec!(a.into_tvalue(), b.into_tvalue());
+            let want = model.clone().into_runnable()?.run(inputs.clone())?;
+            assert_eq!(
+                substitute(&mut model),
+                substituted,
+                "{a_shape:?} - {b_shape:?}"
+            );
+            let got = model.into_runnable()?.run(inputs)?;
+            let bits = |t: &Tensor| -> TractResult<Vec<u32>> {
+                let plain = t.try_as_plain_ram()?;
+                Ok(plain
+                    .as_slice::<f32>()?
+                    .iter()
+                    .map(|v| v.to_bits())
+                    .collect())
+            };
+            assert_eq!(got[0].shape(), &a_shape[..]);
+            assert_eq!(bits(&got[0])?, bits(&want[0])?, "{a_shape:?} - {b_shape:?}");
+        }
+        Ok(())
+    }
+
+    /// Hand-derived: rows of three, repeated twice, two outer indices.
+    #[test]
+    fn sub_repeated_by_hand() -> TractResult<()> {
+        let a = tensor1(&[1f32, 2., 3., 4., 5., 6., 10., 20., 30., 40., 50., 60.])
+            .into_shape(&[2, 2, 3])?;
+        let b = tensor1(&[1f32, 1., 1., 10., 10., 10.]).into_shape(&[2, 1, 3])?;
+        let got = SubRepeated { axis: 1 }.run(&a, &b)?;
+        let want = [0f32, 1., 2., 3., 4., 5., 0., 10., 20., 30., 40., 50.];
+        assert_eq!(got.try_as_plain_ram()?.as_slice::<f32>()?, want);
+        let wrong = tensor1(&[1f32; 4]).into_shape(&[2, 1, 2])?;
+        let err = SubRepeated { axis: 1 }
+            .run(&a, &wrong)
+            .map(|_| ())
+            .unwrap_err();
+        assert!(
+            err.to_string().contains("[2, 2, 3] minus [2, 1, 2]"),
+            "{err}"
+        );
+        // No rows to repeat over: an empty result, no panic.
+        let empty = Tensor::zero::<f32>(&[2, 0, 3])?;
+        assert_eq!(SubRepeated { axis: 1 }.run(&empty, &b)?.shape(), &[2, 0, 3]);
+        Ok(())
+    }
+
+    /// int64 indices cast to `TDim` and back before a gather (the export's
+    /// pattern): the gather reads the indices themselves, the casts leave
+    /// the plan, the values stay.
+    #[test]
+    fn skips_index_round_trips() -> TractResult<()> {
+        use tract_onnx::tract_core::ops::array::Gather;
+        let mut model = TypedModel::default();
+        let idx = model.add_source("idx", i64::fact([2, 3]))?;
+        let there = model.wire_node(
+            "to_tdim",
+            Cast {
+                to: DatumType::TDim,
+            },
+            &[idx],
+        )?;
+        let back = model.wire_node("to_i64", Cast { to: DatumType::I64 }, &there)?;
+        let table = model.add_const("table", tensor1(&[10f32, 11., 12., 13., 14.]))?;
+        let out = model.wire_node("gather", Gather::new(0), &[table, back[0]])?;
+        model.select_output_outlets(&out)?;
+        let idx = tensor2(&[[4i64, 0, 2], [1, 1, 3]]);
+        let want = model
+            .clone()
+            .into_runnable()?
+            .run(tvec!(idx.clone().into()))?;
+        assert_eq!(substitute(&mut model), 1);
+        let plan = model.into_runnable()?;
+        let ran: Vec<_> = plan
+            .order_without_consts()
+            .iter()
+            .map(|&n| plan.model().node(n).name.clone())
+            .collect();
+        assert_eq!(ran, ["idx", "gather"]);
+        let got = plan.run(tvec!(idx.into()))?;
+        assert_eq!(got[0], want[0]);
+        assert_eq!(
+            got[0],
+            tensor2(&[[14f32, 10., 12.], [11., 11., 13.]]).into_tvalue()
+        );
         Ok(())
     }
 

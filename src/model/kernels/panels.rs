@@ -20,7 +20,7 @@ use tract_linalg::pack::PackedI8K4;
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::cnn::conv::Im2Col;
 use tract_onnx::tract_core::ops::cnn::PoolSpec;
-use tract_onnx::tract_core::ops::matmul::pack::DynPackedExoticFact;
+use tract_onnx::tract_core::ops::matmul::pack::{DynPackedExoticFact, OptMatMulPack};
 use tract_onnx::tract_core::{as_op, op_as_typed_op, op_out_of_plan};
 
 /// Where the taps of one 2-D convolution read its input, for one input
@@ -393,12 +393,16 @@ pub struct PackK4 {
 }
 
 impl PackK4 {
-    /// The replacement for an `OptMatMulPack` whose input is `input` and
-    /// whose output is `output`, if it is one this kernel writes. tract
-    /// keeps the operator's axes to itself; they are the only pair of axes
-    /// whose lengths are the output's k and mn and whose removal leaves
-    /// the output's shape (no replacement when another pair would do too).
-    pub fn replacing(input: &TypedFact, output: &TypedFact) -> Option<PackK4> {
+    /// The replacement for `pack`, an `OptMatMulPack` whose input is
+    /// `input` and whose output is `output`, if it is one this kernel
+    /// writes. tract keeps the operator's axes to itself but states them
+    /// in its description ("k axis: K, mn axis: M"); they must have the
+    /// output's k and mn lengths and leave the output's shape.
+    pub fn replacing(
+        pack: &OptMatMulPack,
+        input: &TypedFact,
+        output: &TypedFact,
+    ) -> Option<PackK4> {
         let shape = input.shape.as_concrete()?;
         let packed = output
             .exotic_fact()?
@@ -409,24 +413,21 @@ impl PackK4 {
         let format = format.downcast_ref::<PackedI8K4>()?;
         let (k, mn) = (packed.k.to_usize().ok()?, packed.mn.to_usize().ok()?);
         let out_shape = output.shape.as_concrete()?;
-        let mut pairs = (0..shape.len()).flat_map(|a| (0..shape.len()).map(move |b| (a, b)));
-        let fits = |&(k_axis, mn_axis): &(usize, usize)| {
-            let rest = (0..shape.len()).filter(|&a| a != k_axis && a != mn_axis);
-            k_axis != mn_axis
-                && shape[k_axis] == k
-                && shape[mn_axis] == mn
-                && rest.map(|a| shape[a]).eq(out_shape.iter().copied())
-        };
-        let (k_axis, mn_axis) = pairs.find(fits)?;
+        let (k_axis, mn_axis) = stated_axes(pack)?;
+        let rest = (0..shape.len()).filter(|&a| a != k_axis && a != mn_axis);
+        let fits = k_axis != mn_axis
+            && shape.get(k_axis) == Some(&k)
+            && shape.get(mn_axis) == Some(&mn)
+            && rest.map(|a| shape[a]).eq(out_shape.iter().copied());
         // `run` reads contiguous rows or contiguous columns (the axes
         // after one of the two have length 1). Elsewhere tract's copy is
         // as fast as a gather here would be.
         let contiguous = |axis: usize| shape[axis + 1..].iter().all(|&d| d == 1);
         (input.datum_type.size_of() == 1
+            && fits
             && k > 0
             && mn > 0
-            && (contiguous(mn_axis) || contiguous(k_axis))
-            && !pairs.any(|p| fits(&p)))
+            && (contiguous(mn_axis) || contiguous(k_axis)))
         .then(|| PackK4 {
             format: format.clone(),
             shape: shape.into(),
@@ -497,6 +498,15 @@ impl PackK4 {
             .map(|a| self.shape[a])
             .collect()
     }
+}
+
+/// The k and mn axes `pack` states in its description (tract 0.23: "…
+/// k axis: K, mn axis: M"); `None` if it says otherwise.
+fn stated_axes(pack: &OptMatMulPack) -> Option<(usize, usize)> {
+    let info = pack.info().ok()?;
+    let (_, axes) = info.first()?.rsplit_once("k axis: ")?;
+    let (k, mn) = axes.split_once(", mn axis: ")?;
+    Some((k.trim().parse().ok()?, mn.trim().parse().ok()?))
 }
 
 impl Op for PackK4 {
@@ -745,7 +755,8 @@ mod tests {
     /// exactly the same products, through tract's own kernels, with the
     /// mn axis contiguous, the k axis contiguous, batch axes before and
     /// after (tract moves the latter first), k and mn not multiples of 4
-    /// or of the panel width.
+    /// or of the panel width, and axes of equal lengths (k = mn, a batch
+    /// axis as long as mn: the axes tract states decide).
     #[test]
     fn substitute_matches_tract_pack() -> TractResult<()> {
         let cases = [
@@ -756,6 +767,9 @@ mod tests {
             ("km,kn->mn", tvec![70, 24], tvec![70, 37]),
             ("bkm,bkn->bmn", tvec![2, 13, 9], tvec![2, 13, 50]),
             ("km,nk->mn", tvec![5, 3], tvec![2, 5]),
+            ("mk,kn->mn", tvec![24, 37], tvec![37, 37]),
+            ("mk,nk->mn", tvec![20, 37], tvec![37, 37]),
+            ("mk,bkn->bmn", tvec![16, 32], tvec![12, 32, 12]),
         ];
         let mut replaced = 0;
         for (expr, a_shape, b_shape) in cases {
