@@ -5,8 +5,8 @@
 //! max over neighbours on its largest max pool, the patches of its largest
 //! 3x3 convolution (32 channels of 96 x 96) for the int8 dot-product
 //! kernels, the centroids' subtraction on its largest grouping (256
-//! centroids x 32 neighbours x 16 channels). Whole graphs with and without them: `cargo bench --bench
-//! tract`.
+//! centroids x 32 neighbours x 16 channels). Whole graphs with and
+//! without them: `cargo bench --bench tract`.
 //!
 //! `cargo bench --bench kernels`
 

@@ -45,15 +45,10 @@ features=()
 [ -n "${FEATURES:-}" ] && features=(--no-default-features --features "$FEATURES")
 
 for t in "${targets[@]}"; do
-    if [ "$run_tests" -eq 0 ]; then
-        # (With --test, cargo test builds the binary for the integration
-        # tests; a separate build would compile part of tract twice, the
-        # tests' dependencies unifying other features.)
-        echo "== build $t"
-        cargo_cross build --release --locked --target "$t" "${features[@]}"
-        file "target/cross/$t/release/istnet" 2>/dev/null || ls -l "target/cross/$t/release/istnet"
-    fi
     if [ "$run_tests" -eq 1 ]; then
+        # (cargo test builds the binary for the integration tests; a
+        # separate build would compile part of tract twice, the tests'
+        # dependencies unifying other features.)
         echo "== test $t (under qemu)"
         start=$(date +%s)
         # tests/common runs the foreign istnet binary through the same
@@ -69,9 +64,12 @@ for t in "${targets[@]}"; do
         # examples (tract_check alone is a large link for nothing tested).
         ISTNET_CLI_RUNNER="$runner" cargo_cross test --release --locked --target "$t" "${features[@]}" \
             --lib --tests -- --skip pty_ "${models[@]}"
-        file "target/cross/$t/release/istnet" 2>/dev/null || ls -l "target/cross/$t/release/istnet"
         echo "== $t test suite under qemu, with its build: $(( $(date +%s) - start )) s"
+    else
+        echo "== build $t"
+        cargo_cross build --release --locked --target "$t" "${features[@]}"
     fi
+    file "target/cross/$t/release/istnet" 2>/dev/null || ls -l "target/cross/$t/release/istnet"
     if [ ${#run_args[@]} -gt 0 ]; then
         cargo_cross run --release --locked --quiet --target "$t" "${features[@]}" -- "${run_args[@]}"
     fi

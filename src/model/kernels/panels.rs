@@ -412,13 +412,17 @@ impl PackK4 {
         };
         let format = format.downcast_ref::<PackedI8K4>()?;
         let (k, mn) = (packed.k.to_usize().ok()?, packed.mn.to_usize().ok()?);
-        let out_shape = output.shape.as_concrete()?;
         let (k_axis, mn_axis) = stated_axes(pack)?;
-        let rest = (0..shape.len()).filter(|&a| a != k_axis && a != mn_axis);
+        let kernel = PackK4 {
+            format: format.clone(),
+            shape: shape.into(),
+            k_axis,
+            mn_axis,
+        };
         let fits = k_axis != mn_axis
             && shape.get(k_axis) == Some(&k)
             && shape.get(mn_axis) == Some(&mn)
-            && rest.map(|a| shape[a]).eq(out_shape.iter().copied());
+            && output.shape.as_concrete() == Some(&kernel.output_shape()[..]);
         // `run` reads contiguous rows or contiguous columns (the axes
         // after one of the two have length 1). Elsewhere tract's copy is
         // as fast as a gather here would be.
@@ -428,12 +432,7 @@ impl PackK4 {
             && k > 0
             && mn > 0
             && (contiguous(mn_axis) || contiguous(k_axis)))
-        .then(|| PackK4 {
-            format: format.clone(),
-            shape: shape.into(),
-            k_axis,
-            mn_axis,
-        })
+        .then_some(kernel)
     }
 
     /// The panels of every k x mn matrix of `input` (bytes of a contiguous
@@ -453,7 +452,7 @@ impl PackK4 {
         // The offset of every coordinate of the other axes, row-major: one
         // matrix each, in the order of the output.
         let mut offsets = vec![0usize];
-        for a in (0..self.shape.len()).filter(|&a| a != self.k_axis && a != self.mn_axis) {
+        for a in self.other_axes() {
             offsets = offsets
                 .iter()
                 .flat_map(|&o| (0..self.shape[a]).map(move |i| o + i * stride(a)))
@@ -492,11 +491,13 @@ impl PackK4 {
         Ok(values)
     }
 
+    /// The input's axes other than k and mn, in order: the output's.
+    fn other_axes(&self) -> impl Iterator<Item = usize> + '_ {
+        (0..self.shape.len()).filter(|&a| a != self.k_axis && a != self.mn_axis)
+    }
+
     fn output_shape(&self) -> TVec<usize> {
-        (0..self.shape.len())
-            .filter(|&a| a != self.k_axis && a != self.mn_axis)
-            .map(|a| self.shape[a])
-            .collect()
+        self.other_axes().map(|a| self.shape[a]).collect()
     }
 }
 
