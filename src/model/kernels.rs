@@ -7,7 +7,8 @@
 //!   is an addition of 1.5·2²³, which rounds to nearest, ties to even,
 //!   exactly as tract does, and leaves the integer in the low mantissa
 //!   bits: multiply, clamp, add, integer subtract and saturate, all in
-//!   vector registers.
+//!   vector registers. On aarch64, NEON's rounding conversion and
+//!   saturating narrowings do the same in fewer instructions.
 //! - [`MaxOverLastAxis`] for tract's `OptMaxPool` where the window is the
 //!   whole last axis (PointNet++'s max over the K neighbours, a (1, K)
 //!   max pool in the export): tract walks the window one tap at a time
@@ -81,6 +82,42 @@ impl QuantizeU8 {
     /// Quantizes `xs` into `ys` (same length). NaN gives the zero point, as
     /// in tract.
     pub fn run(&self, xs: &[f32], ys: &mut [u8]) {
+        #[cfg(target_arch = "aarch64")]
+        let (xs, ys) = {
+            let whole = xs.len().min(ys.len()) / 16 * 16;
+            let (xs, tail_xs) = xs.split_at(whole);
+            let (ys, tail_ys) = ys.split_at_mut(whole);
+            self.run_neon(xs, ys);
+            (tail_xs, tail_ys)
+        };
+        self.run_scalar(xs, ys);
+    }
+
+    /// Sixteen values at a time in NEON registers: `fcvtns` rounds to
+    /// nearest, ties to even, saturates, and turns NaN into 0; saturating
+    /// narrowings to i16, the zero point added with saturation, and a
+    /// saturating narrowing to u8 give the scalar path's values.
+    #[cfg(target_arch = "aarch64")]
+    fn run_neon(&self, xs: &[f32], ys: &mut [u8]) {
+        use std::arch::aarch64::*;
+        // SAFETY: NEON is part of every aarch64 target; each `x` holds 16
+        // f32 and each `y` 16 bytes (chunks_exact).
+        unsafe {
+            let multiplier = vdupq_n_f32(self.multiplier);
+            let zero_point = vdupq_n_s16(i16::from(self.zero_point));
+            let round = |v| vcvtnq_s32_f32(vmulq_f32(v, multiplier));
+            for (x, y) in xs.chunks_exact(16).zip(ys.chunks_exact_mut(16)) {
+                let v = vld1q_f32_x4(x.as_ptr());
+                let low = vqmovn_high_s32(vqmovn_s32(round(v.0)), round(v.1));
+                let high = vqmovn_high_s32(vqmovn_s32(round(v.2)), round(v.3));
+                let low = vqaddq_s16(low, zero_point);
+                let high = vqaddq_s16(high, zero_point);
+                vst1q_u8(y.as_mut_ptr(), vqmovun_high_s16(vqmovun_s16(low), high));
+            }
+        }
+    }
+
+    fn run_scalar(&self, xs: &[f32], ys: &mut [u8]) {
         let zero_point = i32::from(self.zero_point);
         for (x, y) in xs.iter().zip(ys.iter_mut()) {
             let scaled = x * self.multiplier;
@@ -106,7 +143,8 @@ impl ElementWiseMiniOp for QuantizeU8 {
     }
 
     fn eval_out_of_place(&self, t: &Tensor, _out_dt: Option<DatumType>) -> TractResult<Tensor> {
-        let mut out = Tensor::zero::<u8>(t.shape())?;
+        // SAFETY: `run` writes every value of `out` (as long as `t`).
+        let mut out = unsafe { Tensor::uninitialized::<u8>(t.shape())? };
         let xs = t.try_as_plain_ram()?;
         let mut ys = out.try_as_plain_ram_mut()?;
         self.run(xs.as_slice::<f32>()?, ys.as_slice_mut::<u8>()?);
@@ -451,7 +489,8 @@ mod tests {
     use super::*;
     use tract_onnx::tract_core::ops::quant::quantize_linear_u8;
 
-    /// Hand-derived: multiplier 1, zero point 128.
+    /// Hand-derived: multiplier 1, zero point 128, each value at every
+    /// position of a vector block and in the tail after the blocks.
     #[test]
     fn rounds_ties_to_even_and_saturates() {
         let q = QuantizeU8 {
@@ -477,7 +516,10 @@ mod tests {
         let want = [
             128, 130, 130, 128, 126, 126, 128, 254, 255, 0, 0, 255, 0, 128,
         ];
-        let mut ys = [0u8; 14];
+        let n = 3 * 16 + 5;
+        let xs: Vec<f32> = xs.iter().copied().cycle().take(n).collect();
+        let want: Vec<u8> = want.iter().copied().cycle().take(n).collect();
+        let mut ys = vec![0u8; n];
         q.run(&xs, &mut ys);
         assert_eq!(ys, want);
     }
@@ -486,7 +528,7 @@ mod tests {
     /// operator, through the graph substitution.
     #[test]
     fn substitute_matches_tract_quantize_linear() -> TractResult<()> {
-        let xs: Vec<f32> = (-40_000..40_000).map(|i| i as f32 * 0.0125).collect();
+        let xs: Vec<f32> = (-40_000..40_007).map(|i| i as f32 * 0.0125).collect();
         let input = tensor1(&xs);
         for (scale, zero_point) in [(0.1f32, 0u8), (0.05, 128), (0.0173, 3), (2.0, 255)] {
             let mut model = TypedModel::default();

@@ -15,6 +15,8 @@
 //! interleaved in one pass the compiler turns into vector stores
 //! ([`PanelWriter`]).
 
+use std::ops::Range;
+
 use tract_linalg::mmm::{EagerPackedInput, MMMInputValue, PackedExoticFact, PackedMatrixStorage};
 use tract_linalg::pack::PackedI8K4;
 use tract_onnx::tract_core::internal::*;
@@ -122,20 +124,12 @@ impl Geometry {
             let to = (rows.end - 1) * out_w + columns.end;
             let src = at(rows.start, columns.start);
             out[from..to].copy_from_slice(&input[src..src + (to - from)]);
-            if columns.start > 0 || columns.end < out_w {
-                for out_row in out[rows.start * out_w..rows.end * out_w].chunks_exact_mut(out_w) {
-                    out_row[..columns.start].fill(pad);
-                    out_row[columns.end..].fill(pad);
-                }
-            }
+            pad_columns(out, out_w, rows, columns, pad);
             return;
         }
         let step = sx * column_stride;
-        for y in rows {
-            let out_row = &mut out[y * out_w..(y + 1) * out_w];
-            out_row[..columns.start].fill(pad);
-            out_row[columns.end..].fill(pad);
-            let valid = &mut out_row[columns.clone()];
+        for y in rows.clone() {
+            let valid = &mut out[y * out_w + columns.start..y * out_w + columns.end];
             let src = at(y, columns.start);
             if step == 1 {
                 valid.copy_from_slice(&input[src..src + valid.len()]);
@@ -144,6 +138,20 @@ impl Geometry {
                     *o = v;
                 }
             }
+        }
+        pad_columns(out, out_w, rows, columns, pad);
+    }
+}
+
+/// Sets the columns outside `columns` of rows `rows` of `out` (rows
+/// `width` long) to `pad`, one column at a time down the rows: a row at a
+/// time, each row's one or two padding values would cost a call to the C
+/// library's `memset`.
+fn pad_columns(out: &mut [u8], width: usize, rows: Range<usize>, columns: Range<usize>, pad: u8) {
+    for x in (0..columns.start).chain(columns.end..width) {
+        let column = out[rows.start * width + x..].iter_mut().step_by(width);
+        for value in column.take(rows.len()) {
+            *value = pad;
         }
     }
 }
@@ -220,10 +228,18 @@ impl<'f> PanelWriter<'f> {
         }
     }
 
-    /// The bytes of one value, zeroed.
-    fn buffer(&self) -> TractResult<Tensor> {
+    /// The bytes of one value: zeroed, or with `whole` (the caller calls
+    /// [`write`](Self::write) for every block of four rows, which writes
+    /// every byte) as the allocator leaves them.
+    fn buffer(&self, whole: bool) -> TractResult<Tensor> {
         let len = self.format.len(self.k, self.mn);
-        Tensor::zero_aligned::<u8>(&[len], self.format.alignment())
+        let align = self.format.alignment();
+        if whole {
+            // SAFETY: the caller writes every byte before the value is read.
+            unsafe { Tensor::uninitialized_aligned::<u8>(&[len], align) }
+        } else {
+            Tensor::zero_aligned::<u8>(&[len], align)
+        }
     }
 
     /// Rows `4·block .. 4·block + 4` into `packed` (from
@@ -315,7 +331,7 @@ impl PatchesK4 {
         let mut rows = vec![0u8; 4 * columns];
         let mut values: TVec<Box<dyn MMMInputValue>> = tvec!();
         for batch in 0..g.batches {
-            let mut packed = writer.buffer()?;
+            let mut packed = writer.buffer(true)?;
             for block in 0..k.div_ceil(4) {
                 let first = 4 * block;
                 for (i, row) in rows.chunks_exact_mut(columns).enumerate() {
@@ -461,7 +477,7 @@ impl PackK4 {
         let mut writer = PanelWriter::new(&self.format, k, mn);
         let mut values: TVec<Box<dyn MMMInputValue>> = tvec!();
         for base in offsets {
-            let mut packed = writer.buffer()?;
+            let mut packed = writer.buffer(mn_stride == 1)?;
             if mn_stride == 1 {
                 // Each row is contiguous.
                 for block in 0..k.div_ceil(4) {
