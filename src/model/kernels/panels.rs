@@ -12,8 +12,8 @@
 //! through strided writers (its `Im2col` alone is a third of the `chain`
 //! recipe's aarch64 instructions); here four rows are taken whole (input
 //! slices, or for patches copied with the padding filled around them) and
-//! interleaved in one pass the compiler turns into vector stores
-//! ([`PanelWriter`]).
+//! each panel's block written from them with vector loads and one
+//! interleaving store ([`PanelWriter`]).
 
 use std::ops::Range;
 
@@ -131,15 +131,32 @@ impl Geometry {
         for y in rows.clone() {
             let valid = &mut out[y * out_w + columns.start..y * out_w + columns.end];
             let src = at(y, columns.start);
-            if step == 1 {
-                valid.copy_from_slice(&input[src..src + valid.len()]);
-            } else {
-                for (o, &v) in valid.iter_mut().zip(input[src..].iter().step_by(step)) {
-                    *o = v;
+            let span = &input[src..src + (valid.len() - 1) * step + 1];
+            match step {
+                1 => valid.copy_from_slice(span),
+                2 => every_second(span, valid),
+                _ => {
+                    for (o, &v) in valid.iter_mut().zip(span.iter().step_by(step)) {
+                        *o = v;
+                    }
                 }
             }
         }
         pad_columns(out, out_w, rows, columns, pad);
+    }
+}
+
+/// `out[i] = span[2·i]` (`span` 2·len − 1 long): the stride-2
+/// convolutions' rows, in pairs the compiler deinterleaves in vector
+/// registers (`ld2` on aarch64), where a step-by iterator copies a byte at
+/// a time.
+fn every_second(span: &[u8], out: &mut [u8]) {
+    let (pairs, _) = span.as_chunks::<2>();
+    for (o, pair) in out.iter_mut().zip(pairs) {
+        *o = pair[0];
+    }
+    if let (Some(o), Some(&v)) = (out.get_mut(pairs.len()), span.get(2 * pairs.len())) {
+        *o = v;
     }
 }
 
@@ -165,39 +182,81 @@ fn first_valid(offset: isize, stride: usize, width: usize) -> usize {
     }
 }
 
-/// One column of four rows, as the compiler vectorises it best: on
-/// aarch64 the byte array becomes interleaving stores (`st4`), elsewhere
-/// (SSE2, with no byte interleave) the integer form becomes unpacks.
+/// Four rows of `mn` values (at least) into their block of `4·R` bytes
+/// in each panel of `blocks` (`R` columns per panel): the four values of a
+/// column side by side, as `PackedI8K4` lays them out. Each block is
+/// written straight from the rows' `R` columns (vector loads and one
+/// interleaving store, `st4` on aarch64); the last, partial panel from
+/// copies padded with zeros (tract's padding columns).
+fn interleave<const R: usize>(rows: [&[u8]; 4], mn: usize, blocks: &mut [u8], panel_len: usize) {
+    let full = mn / R;
+    let [a, b, c, d] = rows.map(|row| row[..full * R].as_chunks::<R>().0);
+    for ((((block, a), b), c), d) in blocks.chunks_mut(panel_len).zip(a).zip(b).zip(c).zip(d) {
+        write_block([a, b, c, d], block);
+    }
+    if let Some(block) = blocks.chunks_mut(panel_len).nth(full) {
+        // Column by column (R is a constant): a copy of the row's tail
+        // would call the C library's `memcpy` for a few bytes.
+        let tail: [[u8; R]; 4] = rows.map(|row| {
+            let row = &row[full * R..mn];
+            std::array::from_fn(|i| row.get(i).copied().unwrap_or(0))
+        });
+        write_block(tail.each_ref(), block);
+    }
+}
+
+/// One panel's block of four rows: column `i` of the four at `4·i`,
+/// eight columns at a time ([`interleave_eight`]).
+#[inline(always)]
+fn write_block<const R: usize>(columns: [&[u8; R]; 4], block: &mut [u8]) {
+    let (groups, rest) = block[..4 * R].as_chunks_mut::<32>();
+    let [a, b, c, d] = columns.map(|column| column.as_chunks::<8>().0);
+    for ((((out, a), b), c), d) in groups.iter_mut().zip(a).zip(b).zip(c).zip(d) {
+        interleave_eight([a, b, c, d], out);
+    }
+    let done = 8 * groups.len();
+    for (i, out) in rest.as_chunks_mut::<4>().0.iter_mut().enumerate() {
+        *out = columns.map(|column| column[done + i]);
+    }
+}
+
+/// Eight columns of four rows, the four values of each side by side: one
+/// interleaving store (`st4`) on aarch64.
 #[cfg(target_arch = "aarch64")]
 #[inline(always)]
-fn column(a: u8, b: u8, c: u8, d: u8) -> [u8; 4] {
-    [a, b, c, d]
-}
-
-#[cfg(not(target_arch = "aarch64"))]
-#[inline(always)]
-fn column(a: u8, b: u8, c: u8, d: u8) -> [u8; 4] {
-    (u32::from(a) | u32::from(b) << 8 | u32::from(c) << 16 | u32::from(d) << 24).to_le_bytes()
-}
-
-/// Four rows into their `B`-byte block (`B` = 4 × columns per panel) of
-/// each panel of `blocks`: the four values of a column side by side, as
-/// `PackedI8K4` lays them out. The rows are interleaved whole into `wide`
-/// first (one pass of vector interleaving stores; entries past the rows'
-/// length keep their values), then copied panel by panel.
-fn interleave<const B: usize>(
-    rows: [&[u8]; 4],
-    wide: &mut [[u8; 4]],
-    blocks: &mut [u8],
-    panel_len: usize,
-) {
-    let [r0, r1, r2, r3] = rows;
-    for ((((o, &a), &b), &c), &d) in wide.iter_mut().zip(r0).zip(r1).zip(r2).zip(r3) {
-        *o = column(a, b, c, d);
+fn interleave_eight(rows: [&[u8; 8]; 4], out: &mut [u8; 32]) {
+    use std::arch::aarch64::*;
+    // SAFETY: NEON is part of every aarch64 target; each row holds the 8
+    // bytes loaded, `out` the 32 stored.
+    unsafe {
+        let [a, b, c, d] = rows.map(|row| vld1_u8(row.as_ptr()));
+        vst4_u8(out.as_mut_ptr(), uint8x8x4_t(a, b, c, d));
     }
-    let panels = wide.as_flattened().as_chunks::<B>().0;
-    for (block, panel) in blocks.chunks_mut(panel_len).zip(panels) {
-        block[..B].copy_from_slice(panel);
+}
+
+/// Eight columns of four rows, the four values of each side by side:
+/// byte then word unpacks (SSE2, part of every x86-64 target).
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn interleave_eight(rows: [&[u8; 8]; 4], out: &mut [u8; 32]) {
+    use std::arch::x86_64::*;
+    // SAFETY: SSE2 is part of every x86-64 target; each row holds the 8
+    // bytes loaded, `out` the 32 stored (unaligned accesses).
+    unsafe {
+        let [a, b, c, d] = rows.map(|row| _mm_loadl_epi64(row.as_ptr().cast()));
+        let (ab, cd) = (_mm_unpacklo_epi8(a, b), _mm_unpacklo_epi8(c, d));
+        let out = out.as_mut_ptr().cast::<__m128i>();
+        _mm_storeu_si128(out, _mm_unpacklo_epi16(ab, cd));
+        _mm_storeu_si128(out.add(1), _mm_unpackhi_epi16(ab, cd));
+    }
+}
+
+/// Eight columns of four rows, the four values of each side by side.
+#[cfg(not(any(target_arch = "aarch64", target_arch = "x86_64")))]
+#[inline(always)]
+fn interleave_eight(rows: [&[u8; 8]; 4], out: &mut [u8; 32]) {
+    for (i, word) in out.as_chunks_mut::<4>().0.iter_mut().enumerate() {
+        *word = rows.map(|row| row[i]);
     }
 }
 
@@ -208,23 +267,18 @@ struct PanelWriter<'f> {
     k: usize,
     mn: usize,
     panel_len: usize,
-    /// The interleaved rows, whole panels long: entries past mn are
-    /// never written, so they stay 0 (tract's padding columns).
-    wide: Vec<[u8; 4]>,
     /// The rows past k.
     zeros: Vec<u8>,
 }
 
 impl<'f> PanelWriter<'f> {
     fn new(format: &'f PackedI8K4, k: usize, mn: usize) -> PanelWriter<'f> {
-        let columns = mn.div_ceil(format.r) * format.r;
         PanelWriter {
             format,
             k,
             mn,
             panel_len: format.single_panel_len(k),
-            wide: vec![[0; 4]; columns],
-            zeros: vec![0; columns],
+            zeros: vec![0; mn],
         }
     }
 
@@ -242,22 +296,18 @@ impl<'f> PanelWriter<'f> {
         }
     }
 
-    /// Rows `4·block .. 4·block + 4` into `packed` (from
-    /// [`buffer`](Self::buffer)); `None` for the rows past k.
-    fn write(
-        &mut self,
-        packed: &mut [u8],
-        block: usize,
-        rows: [Option<&[u8]>; 4],
-    ) -> TractResult<()> {
+    /// Rows `4·block .. 4·block + 4` (each at least mn long) into
+    /// `packed` (from [`buffer`](Self::buffer)); `None` for the rows past
+    /// k.
+    fn write(&self, packed: &mut [u8], block: usize, rows: [Option<&[u8]>; 4]) -> TractResult<()> {
         let r = self.format.r;
         let rows = rows.map(|row| row.unwrap_or(&self.zeros));
-        let (wide, blocks, len) = (&mut self.wide, &mut packed[block * 4 * r..], self.panel_len);
+        let (mn, blocks, len) = (self.mn, &mut packed[block * 4 * r..], self.panel_len);
         match r {
-            4 => interleave::<16>(rows, wide, blocks, len),
-            8 => interleave::<32>(rows, wide, blocks, len),
-            16 => interleave::<64>(rows, wide, blocks, len),
-            32 => interleave::<128>(rows, wide, blocks, len),
+            4 => interleave::<4>(rows, mn, blocks, len),
+            8 => interleave::<8>(rows, mn, blocks, len),
+            16 => interleave::<16>(rows, mn, blocks, len),
+            32 => interleave::<32>(rows, mn, blocks, len),
             _ => bail!("no PackedI8K4 interleave for panels of {r} columns"),
         }
         Ok(())
@@ -324,24 +374,21 @@ impl PatchesK4 {
             "PatchesK4: input of {} bytes, geometry {g:?}",
             input.len()
         );
-        let mut writer = PanelWriter::new(&self.format, k, mn);
-        // Four im2col rows at a time, each as long as the panels' columns
-        // (the columns past mn stay 0).
-        let columns = writer.wide.len();
-        let mut rows = vec![0u8; 4 * columns];
+        let writer = PanelWriter::new(&self.format, k, mn);
+        // Four im2col rows at a time.
+        let mut rows = vec![0u8; 4 * mn];
         let mut values: TVec<Box<dyn MMMInputValue>> = tvec!();
         for batch in 0..g.batches {
             let mut packed = writer.buffer(true)?;
             for block in 0..k.div_ceil(4) {
                 let first = 4 * block;
-                for (i, row) in rows.chunks_exact_mut(columns).enumerate() {
+                for (i, row) in rows.chunks_exact_mut(mn).enumerate() {
                     if first + i < k {
                         g.fill_row(input, batch, first + i, pad, row);
                     }
                 }
-                let four = std::array::from_fn(|i| {
-                    (first + i < k).then(|| &rows[i * columns..(i + 1) * columns])
-                });
+                let four =
+                    std::array::from_fn(|i| (first + i < k).then(|| &rows[i * mn..(i + 1) * mn]));
                 writer.write(packed.as_bytes_mut(), block, four)?;
             }
             values.push(writer.value(packed)?);
@@ -474,7 +521,7 @@ impl PackK4 {
                 .flat_map(|&o| (0..self.shape[a]).map(move |i| o + i * stride(a)))
                 .collect();
         }
-        let mut writer = PanelWriter::new(&self.format, k, mn);
+        let writer = PanelWriter::new(&self.format, k, mn);
         let mut values: TVec<Box<dyn MMMInputValue>> = tvec!();
         for base in offsets {
             let mut packed = writer.buffer(mn_stride == 1)?;
