@@ -30,6 +30,12 @@
 //!   after the product rounds ties by the rule with the shortest kernel
 //!   code where no tie can occur (the `requant` module); tract rounds
 //!   ties to even, which costs three times the instructions on aarch64.
+//! - [`ProductK4`] for those products that end in uint8, on aarch64 with
+//!   the dot-product instructions: tract matches every fused operation
+//!   to every 8 x 8 tile and stores tiles a byte at a time; here the
+//!   per-channel constants are summed once per product and each tile is
+//!   the same SDOT loop followed by one epilogue in NEON registers and
+//!   8-byte stores (the `product` module).
 //! - Index round trips: tract types the export's batch offsets of point
 //!   indices as symbolic dimensions (`TDim`), so each gather's int64
 //!   indices are cast to `TDim` and back, even where the offset folded
@@ -42,9 +48,11 @@
 //! hold unchanged.
 
 mod panels;
+mod product;
 mod requant;
 
 pub use panels::{PackK4, PatchesK4};
+pub use product::ProductK4;
 
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::binary::TypedBinOp;
@@ -414,7 +422,8 @@ impl TypedOp for SubRepeated {
 /// where they apply (f32 input for [`QuantizeU8`], a window over the whole
 /// last axis for [`MaxOverLastAxis`], dot-product panels for
 /// [`PatchesK4`] and [`PackK4`], one repeated axis for [`SubRepeated`],
-/// no possible tie for the requantization rule), and skips integer round
+/// no possible tie for the requantization rule, and then SDOT on this CPU
+/// and a uint8 output for [`ProductK4`]), and skips integer round
 /// trips through `TDim`. Returns how many nodes changed (a skipped round
 /// trip counts its second cast; a consumer that cannot be rewired keeps
 /// reading the cast, with the same values).
@@ -457,7 +466,14 @@ fn round_trip_source(model: &TypedModel, node: &TypedNode) -> Option<OutletId> {
 /// The crate's operator for `node` of `model`, if it has one.
 fn replacement(model: &TypedModel, node: &TypedNode) -> Option<Box<dyn TypedOp>> {
     if let Some(product) = node.op_as::<OptMatMul>() {
-        return requant::tie_free(model, node, product).map(|op| Box::new(op) as Box<dyn TypedOp>);
+        let tie_free = requant::tie_free(model, node, product);
+        if product::runs_here() {
+            let op = tie_free.as_ref().unwrap_or(product);
+            if let Some(op) = ProductK4::replacing(model, node, op) {
+                return Some(Box::new(op));
+            }
+        }
+        return tie_free.map(|op| Box::new(op) as Box<dyn TypedOp>);
     }
     let input = model.outlet_fact(*node.inputs.first()?).ok()?;
     if let Some(op) = node.op_as::<TypedBinOp>() {

@@ -223,14 +223,17 @@ mod tests {
                 .clone()
                 .into_runnable()?
                 .run(tvec!(inputs.clone().into()))?;
+            // (Where tract's products read PackedI8K4 panels, the pack of
+            // the input is substituted too.)
             let mut changed = model.clone();
-            assert_eq!(substitute(&mut changed), 1);
+            substitute(&mut changed);
             assert_eq!(policies(&changed), [CHEAPEST]);
             let got = changed.into_runnable()?.run(tvec!(inputs.into()))?;
             assert_eq!(got[0], want[0]);
         }
         model = requantized_product(&a, &bias, 0.000_456_303_47, n)?;
-        assert_eq!(substitute(&mut model), 1, "a smaller scale, finer ties");
+        substitute(&mut model);
+        assert_eq!(policies(&model), [CHEAPEST], "a smaller scale, finer ties");
         Ok(())
     }
 
@@ -243,7 +246,7 @@ mod tests {
         let a = int8((0..m * k).map(|_| 1), &[m, k])?;
         let bias = tensor1(&[0i32; 4]).into_shape(&[m, 1])?;
         let mut model = requantized_product(&a, &bias, 0.75, n)?;
-        assert_eq!(substitute(&mut model), 0);
+        substitute(&mut model);
         assert_eq!(policies(&model), [RoundingPolicy::Even]);
         // Sums 3·b: 6 (a tie, 4.5) at b = 2, and odd multiples of 1.5 elsewhere.
         let inputs = int8((0..k * n).map(|i| (i % n) as i32 - 8), &[k, n])?;
