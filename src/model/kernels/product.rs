@@ -75,7 +75,8 @@ impl Operand {
                 let storage = inputs
                     .get(*slot)
                     .with_context(|| format!("ProductK4: no input {slot}"))?
-                    .try_storage_as::<PackedMatrixStorage>()?;
+                    .try_storage_as::<PackedMatrixStorage>()
+                    .with_context(|| format!("ProductK4: input {slot} is not packed panels"))?;
                 let strides = storage.batch_strides();
                 let mut flat = 0isize;
                 for &(out_axis, in_axis) in mapping {
@@ -398,6 +399,12 @@ impl<'t> Panels<'t> {
     ) -> TractResult<Panels<'t>> {
         let bytes = value.packed.as_bytes();
         let len = blocks * BLOCK;
+        let format = value.fact.format.downcast_ref::<PackedI8K4>();
+        ensure!(
+            format.is_some_and(|f| f.r == R),
+            "ProductK4: operand {what} in {:?}, PackedI8K4 panels of {R} columns wanted",
+            value.fact.format
+        );
         ensure!(
             value.mn == mn
                 && value.fact.k == k
@@ -837,6 +844,7 @@ impl TypedOp for ProductK4 {
 mod tests {
     use super::*;
     use crate::model::kernels::substitute;
+    use tract_linalg::mmm::PackedExoticFact;
     use tract_onnx::tract_core::ops::cnn::{Conv, KernelFormat, PaddingSpec, PoolSpec};
     use tract_onnx::tract_core::ops::einsum::EinSum;
     use tract_onnx::tract_core::ops::nn::DataFormat;
@@ -974,6 +982,150 @@ mod tests {
                 assert_eq!(v, (10 * d + i) as u8);
             }
         }
+    }
+
+    /// `matrix` (k x mn, row-major) as one `EagerPackedInput` of
+    /// 8-column `PackedI8K4` panels.
+    fn packed(matrix: &[i8], k: usize) -> TractResult<EagerPackedInput> {
+        let (mn, blocks) = (matrix.len() / k, k.div_ceil(4));
+        let bytes: Vec<u8> = (0..mn.div_ceil(R))
+            .flat_map(|p| panel_of(matrix, k, p * R, blocks))
+            .collect();
+        Ok(EagerPackedInput {
+            fact: PackedExoticFact {
+                format: Box::new(PackedI8K4::new(R)),
+                k,
+                mn: mn.to_dim(),
+            },
+            packed: Arc::new(tensor1(&bytes).into_blob()?),
+            panel_bytes: blocks * BLOCK,
+            mn,
+        })
+    }
+
+    /// Products built by hand (constant a, a batched input b) in every
+    /// output layout `run` tells apart, against sums of the unpacked
+    /// matrices: m contiguous (a in the lanes), n contiguous (b in the
+    /// lanes), a contiguous batch axis of 16 (eight batches transposed
+    /// together) and of 5 (a byte at a time); m 10 and n 9, partial tiles
+    /// on both axes; constants per row and per column.
+    #[test]
+    fn runs_every_layout() -> TractResult<()> {
+        let (m, n, k) = (10, 9, 13);
+        let a: Vec<i8> = bytes(k * m, 21).into_iter().map(|b| b as i8).collect();
+        let requant = Requant {
+            mult: 1_452_839_936,
+            shift: 41,
+            zero_point: 20,
+            high: 250,
+            low: 20,
+        };
+        let padded = |len: usize, f: &dyn Fn(usize) -> i32| -> Vec<i32> {
+            (0..len.div_ceil(R) * R)
+                .map(|i| if i < len { f(i) } else { 0 })
+                .collect()
+        };
+        let row_offsets = padded(m, &|i| i as i32 * 1000 - 4000);
+        let col_offsets = padded(n, &|j| 3000 - j as i32 * 700);
+        // (m axis, n axis, batch axis, batches)
+        for (m_axis, n_axis, batch_axis, batches) in
+            [(1, 2, 0, 3), (2, 0, 1, 3), (0, 1, 2, 16), (0, 1, 2, 5)]
+        {
+            let bs: Vec<Vec<i8>> = (0..batches)
+                .map(|b| {
+                    let values = bytes(k * n, 50 + b as u32);
+                    values.into_iter().map(|v| v as i8).collect()
+                })
+                .collect();
+            let values = bs
+                .iter()
+                .map(|b| Ok(Box::new(packed(b, k)?) as Box<dyn MMMInputValue>))
+                .collect::<TractResult<TVec<_>>>()?;
+            let input =
+                PackedMatrixStorage::new_batched(&[batches], values).into_tensor(i8::datum_type());
+            let mut c_shape = tvec![0; 3];
+            (c_shape[m_axis], c_shape[n_axis], c_shape[batch_axis]) = (m, n, batches);
+            let product = ProductK4 {
+                c_shape: c_shape.clone(),
+                m_axis,
+                n_axis,
+                k,
+                a: Operand::Const(packed(&a, k)?),
+                b: Operand::Input {
+                    slot: 0,
+                    mapping: tvec![(batch_axis, 0)],
+                },
+                row_offsets: row_offsets.clone(),
+                col_offsets: col_offsets.clone(),
+                requant,
+            };
+            let got = product.run(&[input.into_tvalue()])?;
+            let got = got.try_as_plain_ram()?;
+            let got = got.as_slice::<u8>()?;
+            let strides = [c_shape[1] * c_shape[2], c_shape[2], 1];
+            for (batch, b) in bs.iter().enumerate() {
+                for i in 0..m {
+                    for j in 0..n {
+                        let dot: i32 = (0..k)
+                            .map(|t| i32::from(a[t * m + i]) * i32::from(b[t * n + j]))
+                            .sum();
+                        let want = requant.apply(dot + row_offsets[i] + col_offsets[j]);
+                        let at =
+                            i * strides[m_axis] + j * strides[n_axis] + batch * strides[batch_axis];
+                        assert_eq!(
+                            got[at], want,
+                            "{c_shape:?}: batch {batch}, row {i}, column {j}"
+                        );
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Inputs that are not what the product was made for: an error
+    /// naming the product and the input or operand, no panic.
+    #[test]
+    fn refuses_other_inputs() -> TractResult<()> {
+        let k = 4;
+        let a = packed(&[1i8; 4 * 8], k)?;
+        let product = |b: Operand| ProductK4 {
+            c_shape: tvec![8, 8],
+            m_axis: 0,
+            n_axis: 1,
+            k,
+            a: Operand::Const(a.clone()),
+            b,
+            row_offsets: vec![0; 8],
+            col_offsets: vec![0; 8],
+            requant: Requant {
+                mult: 1 << 30,
+                shift: 33,
+                zero_point: 0,
+                high: 255,
+                low: 0,
+            },
+        };
+        let input = || Operand::Input {
+            slot: 0,
+            mapping: tvec![],
+        };
+        let cases = [
+            (product(input()).run(&[]), "ProductK4: no input 0"),
+            (
+                product(input()).run(&[tensor1(&[0u8; 32]).into_tvalue()]),
+                "ProductK4: input 0 is not packed panels",
+            ),
+            (
+                product(Operand::Const(packed(&[1i8; 8 * 8], 8)?)).run(&[]),
+                "ProductK4: operand b holds 8 x 8",
+            ),
+        ];
+        for (result, want) in cases {
+            let error = result.err().with_context(|| format!("accepted: {want}"))?;
+            assert!(format!("{error:#}").contains(want), "{error:#}");
+        }
+        Ok(())
     }
 
     /// A quantized 2-D convolution as the ONNX importer writes one
