@@ -447,6 +447,20 @@ pub fn substitute(model: &mut TypedModel) -> usize {
     changed
 }
 
+/// The value of `node`'s input `input` in `model` where it is a constant,
+/// cast to `T`, with its shape.
+fn constant_input<T: Datum>(
+    model: &TypedModel,
+    node: &TypedNode,
+    input: usize,
+) -> Option<(TVec<usize>, Vec<T>)> {
+    let fact = model.outlet_fact(*node.inputs.get(input)?).ok()?;
+    let konst = fact.konst.as_ref()?;
+    let values = konst.cast_to::<T>().ok()?;
+    let values = values.try_as_plain_ram().ok()?;
+    Some((konst.shape().into(), values.as_slice::<T>().ok()?.to_vec()))
+}
+
 /// Where `node` is a cast back to the type its input was cast from (to
 /// `TDim`, from an integer type) and not a model output: the outlet
 /// before the first cast.

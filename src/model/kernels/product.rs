@@ -32,6 +32,8 @@ use tract_onnx::tract_core::ops::matmul::optimized::{
 use tract_onnx::tract_core::ops::matmul::ModePicker;
 use tract_onnx::tract_core::{as_op, op_as_typed_op, op_out_of_plan};
 
+use super::constant_input;
+
 /// Columns per panel of the `PackedI8K4` operands this product reads, and
 /// the tile's width on both axes.
 const R: usize = 8;
@@ -183,12 +185,6 @@ impl ProductK4 {
         if !eight(&**a_format) || !eight(&**b_format) || k == 0 {
             return None;
         }
-        let konst = |slot: usize| -> Option<Vec<i32>> {
-            let fact = model.outlet_fact(*node.inputs.get(slot)?).ok()?;
-            let values = fact.konst.as_ref()?.cast_to::<i32>().ok()?;
-            let values = values.try_as_plain_ram().ok()?;
-            Some(values.as_slice::<i32>().ok()?.to_vec())
-        };
         let padded = |len: usize| vec![0i32; len.div_ceil(R) * R];
         let (mut row_offsets, mut col_offsets) = (padded(m), padded(n));
         let mut spec = specs.next()?;
@@ -198,12 +194,7 @@ impl ProductK4 {
                 ProtoFusedSpec::BinPerCol(slot, bin, map) => (slot, bin, map, &mut col_offsets, n),
                 _ => break,
             };
-            let values = konst(*slot)?;
-            let shape = model
-                .outlet_fact(*node.inputs.get(*slot)?)
-                .ok()?
-                .shape
-                .as_concrete()?;
+            let (shape, values) = constant_input::<i32>(model, node, *slot)?;
             if shape.iter().filter(|&&d| d > 1).count() > 1 {
                 return None;
             }
@@ -238,7 +229,7 @@ impl ProductK4 {
         let byte = |spec: Option<&ProtoFusedSpec>, op: BinOp| -> Option<i32> {
             match spec? {
                 ProtoFusedSpec::BinScalar(slot, bin) if *bin == op => {
-                    let values = konst(*slot)?;
+                    let (_, values) = constant_input::<i32>(model, node, *slot)?;
                     let [v] = values.as_slice() else { return None };
                     (0..=255).contains(v).then_some(*v)
                 }

@@ -19,6 +19,8 @@ use tract_linalg::{BinOp, Scaler, WeightType};
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::matmul::optimized::{OptMatMul, ProtoFusedSpec};
 
+use super::constant_input;
+
 /// The tie rule with the shortest code in tract's int8 kernels of this
 /// target.
 #[cfg(target_arch = "aarch64")]
@@ -85,15 +87,8 @@ fn bound_before(
     specs: &[ProtoFusedSpec],
 ) -> Option<i64> {
     let largest = |input: usize| -> Option<i64> {
-        let fact = model.outlet_fact(*node.inputs.get(input)?).ok()?;
-        let values = fact.konst.as_ref()?.cast_to::<i64>().ok()?;
-        let values = values.try_as_plain_ram().ok()?;
-        values
-            .as_slice::<i64>()
-            .ok()?
-            .iter()
-            .map(|v| v.checked_abs())
-            .max()?
+        let (_, values) = constant_input::<i64>(model, node, input)?;
+        values.iter().map(|v| v.checked_abs()).max()?
     };
     let additive = |op: &BinOp| matches!(op, BinOp::Add | BinOp::Sub | BinOp::SubF);
     let mut bound = 0i64;
