@@ -5,7 +5,8 @@
 //! max over neighbours on its largest max pool, the patches of its largest
 //! 3x3 convolution (32 channels of 96 x 96) for the int8 dot-product
 //! kernels, the centroids' subtraction on its largest grouping (256
-//! centroids x 32 neighbours x 16 channels). Whole graphs with and
+//! centroids x 32 neighbours x 16 channels), and float 3x3 convolutions
+//! of four of its shapes. Whole graphs with and
 //! without them: `cargo bench --bench tract`.
 //!
 //! `cargo bench --bench kernels`
@@ -14,7 +15,7 @@ use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use istnet_edge::model::kernels;
 use tract_linalg::pack::PackedI8K4;
 use tract_onnx::prelude::*;
-use tract_onnx::tract_core::ops::cnn::conv::Im2Col;
+use tract_onnx::tract_core::ops::cnn::conv::{Conv, Im2Col, KernelFormat};
 use tract_onnx::tract_core::ops::cnn::{PaddingSpec, PoolSpec};
 use tract_onnx::tract_core::ops::element_wise::ElementWiseMiniOp;
 use tract_onnx::tract_core::ops::nn::DataFormat;
@@ -181,5 +182,83 @@ fn sub_repeated(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, quantize, max_pool, patches, sub_repeated);
+/// tract's float 3x3 convolution (stride 1, the size kept) as a one-node
+/// plan, and the same model with [`kernels::Conv3x3`] in its place, on
+/// the edge graph's shapes: the last upsampling block (32 to 32 channels
+/// at 96 x 96), the first (128 to 64 at 24 x 24), layer1 (32 at 24 x 24),
+/// layer4 (128 at 12 x 12, dilation 4); and two of the paper graph's:
+/// its last upsampling block (64 to 64 at 192 x 192) and layer4 (512 at
+/// 24 x 24, dilation 4).
+fn conv3x3(c: &mut Criterion) {
+    let cases = [
+        (32, 32, 96, 1),
+        (128, 64, 24, 1),
+        (32, 32, 24, 1),
+        (128, 128, 12, 4),
+        (64, 64, 192, 1),
+        (512, 512, 24, 4),
+    ];
+    let mut g = c.benchmark_group("conv3x3");
+    for (channels_in, channels_out, size, dilation) in cases {
+        let spec = PoolSpec {
+            data_format: DataFormat::NCHW,
+            kernel_shape: tvec![3, 3],
+            padding: PaddingSpec::Explicit(tvec![dilation; 2], tvec![dilation; 2]),
+            dilations: Some(tvec![dilation; 2]),
+            strides: None,
+            input_channels: channels_in,
+            output_channels: channels_out,
+        };
+        let conv = Conv {
+            pool_spec: spec,
+            kernel_fmt: KernelFormat::OIHW,
+            group: 1,
+            q_params: None,
+        };
+        let values =
+            |n: usize| -> Vec<f32> { (0..n).map(|i| ((i * 7919) % 251) as f32 * 0.01).collect() };
+        let shape = [1, channels_in, size, size];
+        let input = Tensor::from_shape(&shape, &values(channels_in * size * size)).expect("input");
+        let weights = Tensor::from_shape(
+            &[channels_out, channels_in, 3, 3],
+            &values(channels_out * channels_in * 9),
+        )
+        .expect("weights");
+        let bias = Tensor::from_shape(&[channels_out], &values(channels_out)).expect("bias");
+        let mut model = TypedModel::default();
+        let plans = model
+            .add_source("x", f32::fact(shape))
+            .and_then(|x| {
+                let w = model.add_const("w", weights)?;
+                let b = model.add_const("b", bias)?;
+                model.wire_node("conv", conv, &[x, w, b])
+            })
+            .and_then(|out| model.select_output_outlets(&out))
+            .and_then(|_| {
+                let mut ours = model.clone().into_decluttered()?;
+                let changed = kernels::substitute_convolutions(&mut ours)?;
+                let tract = model.into_optimized()?.into_runnable()?;
+                Ok((changed, tract, ours.into_optimized()?.into_runnable()?))
+            })
+            .expect("plans");
+        if plans.0 == 0 {
+            eprintln!("conv3x3: this CPU has no tile for Conv3x3 (x86-64 with AVX2 and FMA)");
+            return;
+        }
+        let inputs: TVec<TValue> = tvec!(input.into());
+        let name = format!("{channels_in}to{channels_out}x{size}d{dilation}");
+        g.throughput(Throughput::Elements(
+            (2 * channels_in * channels_out * 9 * size * size) as u64,
+        ));
+        g.bench_function(format!("tract/{name}"), |b| {
+            b.iter(|| plans.1.run(inputs.clone()).expect("runs"))
+        });
+        g.bench_function(format!("istnet/{name}"), |b| {
+            b.iter(|| plans.2.run(inputs.clone()).expect("runs"))
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, quantize, max_pool, patches, sub_repeated, conv3x3);
 criterion_main!(benches);

@@ -3,7 +3,7 @@
 //! training.export` and `training.quantize` write them): float and int8
 //! graphs, one and two threads (tract's matrix products on a two-thread
 //! pool), batch 1 and 5, in the crate's plan (`istnet_edge::model::plan`);
-//! int8 graphs also in tract's plan alone, without the crate's kernels
+//! each also in tract's plan alone, without the crate's kernels
 //! (`batch1-tract-alone`, one thread). The peer is ONNX Runtime on the
 //! same files and inputs with the same threads:
 //! `training/.venv/bin/python -m training.bench_onnxruntime target/models`,
@@ -77,7 +77,7 @@ fn bench(c: &mut Criterion) {
                         })
                     }
                 });
-                if threads == 1 && batch == 1 && name.ends_with("-int8") {
+                if threads == 1 && batch == 1 {
                     // The peer of the crate's kernels: tract's plan alone.
                     let alone = istnet_edge::model::optimise(onnx, &vectors::facts(&inputs))
                         .and_then(|m| m.into_runnable())

@@ -61,11 +61,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             .iter()
             .map(|n| n.tensor.slice(0, 0, 1))
             .collect::<TractResult<_>>()?;
-        let mut model = istnet_edge::model::optimise(&onnx, &vectors::facts(&one))?;
-        if !tract_alone {
-            let n = istnet_edge::model::kernels::substitute(&mut model);
+        let facts = vectors::facts(&one);
+        let model = if tract_alone {
+            istnet_edge::model::optimise(&onnx, &facts)?
+        } else {
+            let (model, n) = istnet_edge::model::optimise_with_kernels(&onnx, &facts)?;
             println!("  {n} nodes changed by the crate's kernels");
-        }
+            model
+        };
         let plan = model.into_runnable()?;
         let inputs: TVec<TValue> = one.into_iter().map(TValue::from).collect();
         let start = Instant::now();

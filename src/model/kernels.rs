@@ -1,6 +1,16 @@
 //! The crate's replacements for tract operators that tract 0.23 runs one
-//! value at a time, substituted into an optimised model by [`substitute`].
+//! value at a time (or, for [`Conv3x3`], through a product that gathers
+//! its operand), substituted into an optimised model by [`substitute`] and
+//! into a decluttered one, before tract's code generation, by
+//! [`substitute_convolutions`].
 //!
+//! - [`Conv3x3`] for tract's f32 `Conv` with a 3x3 kernel, stride 1 and
+//!   the image's size kept (the RGB extractor's convolutions but the
+//!   strided ones), on x86 with AVX2 and FMA: tract makes each a product
+//!   of the weights with patches it gathers panel by panel; here the
+//!   input is copied once into zero-padded planes in which every tap is a
+//!   fixed offset, and tiles of eight output channels by 48 positions
+//!   (AVX-512) sum in registers (the `conv` module).
 //! - [`QuantizeU8`] for tract's `QuantizeLinearU8` (every float-to-uint8
 //!   border of an int8 graph): tract rounds each value through a branchy
 //!   bit-level function the compiler cannot vectorise; here the rounding
@@ -47,17 +57,19 @@
 //! `panels` and in `requant`), so a graph's checks against ONNX Runtime
 //! hold unchanged.
 
+mod conv;
 mod panels;
 mod product;
 mod requant;
 
+pub use conv::Conv3x3;
 pub use panels::{PackK4, PatchesK4};
 pub use product::ProductK4;
 
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::binary::TypedBinOp;
 use tract_onnx::tract_core::ops::cast::Cast;
-use tract_onnx::tract_core::ops::cnn::conv::Im2Col;
+use tract_onnx::tract_core::ops::cnn::conv::{Conv, Im2Col};
 use tract_onnx::tract_core::ops::cnn::{MaxPool, OptMaxPool, PaddingSpec, PoolSpec};
 use tract_onnx::tract_core::ops::element_wise::{ElementWiseMiniOp, ElementWiseOp};
 use tract_onnx::tract_core::ops::math::Sub;
@@ -445,6 +457,31 @@ pub fn substitute(model: &mut TypedModel) -> usize {
         }
     }
     changed
+}
+
+/// Puts [`Conv3x3`] in place of tract's `Conv` in a decluttered `model`
+/// where it applies (f32, 3x3, stride 1, the size kept, constant weights)
+/// and this CPU has its vector tiles (x86-64 with AVX2 and FMA): before
+/// tract's code generation, which makes every convolution a matrix
+/// product. Returns how many convolutions changed.
+pub fn substitute_convolutions(model: &mut TypedModel) -> TractResult<usize> {
+    if !conv::runs_here() {
+        return Ok(0);
+    }
+    let mut changed = 0;
+    for id in 0..model.nodes().len() {
+        let node = model.node(id);
+        let Some(op) = node
+            .op_as::<Conv>()
+            .and_then(|conv| Conv3x3::replacing(model, node, conv))
+        else {
+            continue;
+        };
+        let patch = TypedModelPatch::replace_single_op(model, node, &node.inputs[..1], op)?;
+        patch.apply(model)?;
+        changed += 1;
+    }
+    Ok(changed)
 }
 
 /// The value of `node`'s input `input` in `model` where it is a constant,

@@ -14,6 +14,38 @@ use tract_onnx::prelude::*;
 /// `onnx` loaded with one fact (type and shape) per input, in graph order,
 /// and optimised by tract, as tract alone would run it.
 pub fn optimise(onnx: &Path, inputs: &[InferenceFact]) -> TractResult<TypedModel> {
+    let mut model = declutter(onnx, inputs)?;
+    model
+        .optimize()
+        .with_context(|| format!("optimising {}", onnx.display()))?;
+    Ok(model)
+}
+
+/// The model this crate runs: `onnx` typed and decluttered, then
+/// [`kernels::substitute_convolutions`], tract's optimisation and
+/// [`kernels::substitute`]; with how many nodes the crate's kernels
+/// changed.
+pub fn optimise_with_kernels(
+    onnx: &Path,
+    inputs: &[InferenceFact],
+) -> TractResult<(TypedModel, usize)> {
+    let mut model = declutter(onnx, inputs)?;
+    let convolutions = kernels::substitute_convolutions(&mut model)
+        .with_context(|| format!("replacing the convolutions of {}", onnx.display()))?;
+    model
+        .optimize()
+        .with_context(|| format!("optimising {}", onnx.display()))?;
+    let others = kernels::substitute(&mut model);
+    Ok((model, convolutions + others))
+}
+
+/// The plan this crate runs: [`optimise_with_kernels`]' model.
+pub fn plan(onnx: &Path, inputs: &[InferenceFact]) -> TractResult<Arc<TypedSimplePlan>> {
+    optimise_with_kernels(onnx, inputs)?.0.into_runnable()
+}
+
+/// `onnx` loaded with one fact per input, typed and decluttered by tract.
+fn declutter(onnx: &Path, inputs: &[InferenceFact]) -> TractResult<TypedModel> {
     let mut model = tract_onnx::onnx()
         .model_for_path(onnx)
         .with_context(|| format!("loading {}", onnx.display()))?;
@@ -21,13 +53,7 @@ pub fn optimise(onnx: &Path, inputs: &[InferenceFact]) -> TractResult<TypedModel
         model = model.with_input_fact(i, fact.clone())?;
     }
     model
-        .into_optimized()
-        .with_context(|| format!("optimising {}", onnx.display()))
-}
-
-/// The plan this crate runs: [`optimise`], then [`kernels::substitute`].
-pub fn plan(onnx: &Path, inputs: &[InferenceFact]) -> TractResult<Arc<TypedSimplePlan>> {
-    let mut model = optimise(onnx, inputs)?;
-    kernels::substitute(&mut model);
-    model.into_runnable()
+        .into_typed()
+        .and_then(|model| model.into_decluttered())
+        .with_context(|| format!("typing {}", onnx.display()))
 }
