@@ -115,6 +115,7 @@ impl Geometry {
 /// bias, or the sums already there, plus, over the planes' input channels
 /// and every tap, weight times plane value) at `tile` positions from
 /// `start`, into `sums` (`BLOCK` rows of `positions`).
+#[derive(Clone, Copy)]
 struct TileKernel {
     tile: usize,
     run: fn(&Tile),
@@ -340,28 +341,35 @@ pub(super) fn runs_here() -> bool {
 
 /// The fastest tile this CPU has.
 fn tile_kernel() -> TileKernel {
+    tile_kernels()[0]
+}
+
+/// Every tile this CPU has, fastest first, the portable one last.
+fn tile_kernels() -> Vec<TileKernel> {
+    let mut kernels = vec![];
     #[cfg(target_arch = "x86_64")]
     {
         if std::arch::is_x86_feature_detected!("avx512f") {
-            return TileKernel {
+            kernels.push(TileKernel {
                 tile: 3 * 16,
                 run: |tile| {
                     // SAFETY: AVX-512F is present (checked above).
                     unsafe { x86::tile_avx512(tile) }
                 },
-            };
+            });
         }
         if runs_here() {
-            return TileKernel {
+            kernels.push(TileKernel {
                 tile: 3 * 8,
                 run: |tile| {
                     // SAFETY: AVX2 and FMA are present (checked above).
                     unsafe { x86::tile_avx2(tile) }
                 },
-            };
+            });
         }
     }
-    PORTABLE
+    kernels.push(PORTABLE);
+    kernels
 }
 
 /// Positions per portable tile.
@@ -606,17 +614,6 @@ mod tests {
         Ok(())
     }
 
-    /// Every tile this CPU has, and the portable one.
-    fn kernels() -> Vec<TileKernel> {
-        let native = tile_kernel();
-        let portable = PORTABLE;
-        if native.tile == portable.tile {
-            vec![portable]
-        } else {
-            vec![native, portable]
-        }
-    }
-
     /// tract's own convolution (optimised, its im2col product) against
     /// each tile on sizes that are no multiple of the tiles or blocks,
     /// every dilation of the RGB extractor, batched and one image,
@@ -647,7 +644,7 @@ mod tests {
                 let ours = Conv3x3::replacing(&model, node, conv).context(case.clone())?;
                 let tract = model.into_optimized()?.into_runnable()?;
                 let expected = tract.run(tvec![x.clone().into_tvalue()])?;
-                for kernel in kernels() {
+                for kernel in tile_kernels() {
                     let tile = kernel.tile;
                     let got = ours.run_with(&x, kernel)?;
                     assert_close(&got, &expected[0], &format!("{case}, tile {tile}"))?;
@@ -665,7 +662,7 @@ mod tests {
         let op = Conv3x3::new(1, &[1.0; 9], &[0.5], 1, 1, false)?;
         let x = Tensor::from_shape(&[1, 3, 4], &[1.0f32; 12])?;
         let expected = [4.5, 6.5, 6.5, 4.5, 6.5, 9.5, 9.5, 6.5, 4.5, 6.5, 6.5, 4.5];
-        for kernel in kernels() {
+        for kernel in tile_kernels() {
             let y = op.run_with(&x, kernel)?;
             assert_eq!(y.shape(), &[1, 3, 4]);
             assert_eq!(y.try_as_plain_ram()?.as_slice::<f32>()?, &expected);
