@@ -5,8 +5,8 @@
 //! max over neighbours on its largest max pool, the patches of its largest
 //! 3x3 convolution (32 channels of 96 x 96) for the int8 dot-product
 //! kernels, the centroids' subtraction on its largest grouping (256
-//! centroids x 32 neighbours x 16 channels), and float 3x3 convolutions
-//! of four of its shapes. Whole graphs with and
+//! centroids x 32 neighbours x 16 channels), and float convolutions of
+//! its shapes and the paper graph's. Whole graphs with and
 //! without them: `cargo bench --bench tract`.
 //!
 //! `cargo bench --bench kernels`
@@ -182,28 +182,34 @@ fn sub_repeated(c: &mut Criterion) {
     g.finish();
 }
 
-/// tract's float 3x3 convolution (stride 1, the size kept) as a one-node
-/// plan, and the same model with [`kernels::Conv3x3`] in its place, on
-/// the edge graph's shapes: the last upsampling block (32 to 32 channels
-/// at 96 x 96), the first (128 to 64 at 24 x 24), layer1 (32 at 24 x 24),
-/// layer4 (128 at 12 x 12, dilation 4); and two of the paper graph's:
-/// its last upsampling block (64 to 64 at 192 x 192) and layer4 (512 at
-/// 24 x 24, dilation 4).
-fn conv3x3(c: &mut Criterion) {
+/// tract's float convolutions of stride 1 (3x3 keeping the size, 1x1) as
+/// one-node plans, and the same models with [`kernels::DirectConv`] in
+/// their place, on the edge graph's shapes: the last upsampling block (32
+/// to 32 channels at 96 x 96), the first (128 to 64 at 24 x 24), layer1
+/// (32 at 24 x 24), layer4 (128 at 12 x 12, dilation 4), the last 1x1 (32
+/// to 64 at 96 x 96), a grouping's second 1x1 (32 to 64 on 128 centroids
+/// x 32 neighbours), the pose estimator's 1x1 (256 to 256 on 512 points);
+/// and two of the paper graph's: its last upsampling block (64 to 64 at
+/// 192 x 192) and layer4 (512 at 24 x 24, dilation 4).
+fn direct_conv(c: &mut Criterion) {
     let cases = [
-        (32, 32, 96, 1),
-        (128, 64, 24, 1),
-        (32, 32, 24, 1),
-        (128, 128, 12, 4),
-        (64, 64, 192, 1),
-        (512, 512, 24, 4),
+        (3, 32, 32, [96, 96], 1),
+        (3, 128, 64, [24, 24], 1),
+        (3, 32, 32, [24, 24], 1),
+        (3, 128, 128, [12, 12], 4),
+        (1, 32, 64, [96, 96], 1),
+        (1, 32, 64, [128, 32], 1),
+        (1, 256, 256, [512, 1], 1),
+        (3, 64, 64, [192, 192], 1),
+        (3, 512, 512, [24, 24], 4),
     ];
-    let mut g = c.benchmark_group("conv3x3");
-    for (channels_in, channels_out, size, dilation) in cases {
+    let mut g = c.benchmark_group("direct_conv");
+    for (side, channels_in, channels_out, [height, width], dilation) in cases {
+        let pad = if side == 3 { dilation } else { 0 };
         let spec = PoolSpec {
             data_format: DataFormat::NCHW,
-            kernel_shape: tvec![3, 3],
-            padding: PaddingSpec::Explicit(tvec![dilation; 2], tvec![dilation; 2]),
+            kernel_shape: tvec![side, side],
+            padding: PaddingSpec::Explicit(tvec![pad; 2], tvec![pad; 2]),
             dilations: Some(tvec![dilation; 2]),
             strides: None,
             input_channels: channels_in,
@@ -217,11 +223,12 @@ fn conv3x3(c: &mut Criterion) {
         };
         let values =
             |n: usize| -> Vec<f32> { (0..n).map(|i| ((i * 7919) % 251) as f32 * 0.01).collect() };
-        let shape = [1, channels_in, size, size];
-        let input = Tensor::from_shape(&shape, &values(channels_in * size * size)).expect("input");
+        let shape = [1, channels_in, height, width];
+        let input =
+            Tensor::from_shape(&shape, &values(channels_in * height * width)).expect("input");
         let weights = Tensor::from_shape(
-            &[channels_out, channels_in, 3, 3],
-            &values(channels_out * channels_in * 9),
+            &[channels_out, channels_in, side, side],
+            &values(channels_out * channels_in * side * side),
         )
         .expect("weights");
         let bias = Tensor::from_shape(&[channels_out], &values(channels_out)).expect("bias");
@@ -242,13 +249,16 @@ fn conv3x3(c: &mut Criterion) {
             })
             .expect("plans");
         if plans.0 == 0 {
-            eprintln!("conv3x3: this CPU has no tile for Conv3x3 (x86-64 with AVX2 and FMA)");
+            eprintln!(
+                "direct_conv: this CPU has no tile for DirectConv (x86-64 with AVX2 and FMA)"
+            );
             return;
         }
         let inputs: TVec<TValue> = tvec!(input.into());
-        let name = format!("{channels_in}to{channels_out}x{size}d{dilation}");
+        let name =
+            format!("{side}x{side}/{channels_in}to{channels_out}at{height}x{width}d{dilation}");
         g.throughput(Throughput::Elements(
-            (2 * channels_in * channels_out * 9 * size * size) as u64,
+            (2 * channels_in * channels_out * side * side * height * width) as u64,
         ));
         g.bench_function(format!("tract/{name}"), |b| {
             b.iter(|| plans.1.run(inputs.clone()).expect("runs"))
@@ -260,5 +270,12 @@ fn conv3x3(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, quantize, max_pool, patches, sub_repeated, conv3x3);
+criterion_group!(
+    benches,
+    quantize,
+    max_pool,
+    patches,
+    sub_repeated,
+    direct_conv
+);
 criterion_main!(benches);

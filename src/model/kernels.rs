@@ -1,16 +1,18 @@
 //! The crate's replacements for tract operators that tract 0.23 runs one
-//! value at a time (or, for [`Conv3x3`], through a product that gathers
-//! its operand), substituted into an optimised model by [`substitute`] and
-//! into a decluttered one, before tract's code generation, by
-//! [`substitute_convolutions`].
+//! value at a time (or, for [`DirectConv`], as products that gather their
+//! operand or store their tiles a value at a time), substituted into an
+//! optimised model by [`substitute`] and into a decluttered one, before
+//! tract's code generation, by [`substitute_convolutions`].
 //!
-//! - [`Conv3x3`] for tract's f32 `Conv` with a 3x3 kernel, stride 1 and
-//!   the image's size kept (the RGB extractor's convolutions but the
-//!   strided ones), on x86 with AVX2 and FMA: tract makes each a product
-//!   of the weights with patches it gathers panel by panel; here the
-//!   input is copied once into zero-padded planes in which every tap is a
-//!   fixed offset, and tiles of eight output channels by 48 positions
-//!   (AVX-512) sum in registers (the `conv` module).
+//! - [`DirectConv`] for tract's f32 `Conv` with a 3x3 kernel, stride 1
+//!   and the image's size kept (the RGB extractor's convolutions but the
+//!   strided ones), and for the products (with their bias) that tract
+//!   makes of 1x1 convolutions, on x86 with AVX2 and FMA: tract makes the
+//!   3x3 ones products of the weights with patches it gathers panel by
+//!   panel, and stores the 1x1 ones' tiles along their strided axis; here
+//!   the input is copied once into zero-padded planes in which every tap
+//!   is a fixed offset, and tiles of eight output channels by 48
+//!   positions (AVX-512) sum in registers (the `conv` module).
 //! - [`QuantizeU8`] for tract's `QuantizeLinearU8` (every float-to-uint8
 //!   border of an int8 graph): tract rounds each value through a branchy
 //!   bit-level function the compiler cannot vectorise; here the rounding
@@ -62,7 +64,7 @@ mod panels;
 mod product;
 mod requant;
 
-pub use conv::Conv3x3;
+pub use conv::{DirectConv, Layout};
 pub use panels::{PackK4, PatchesK4};
 pub use product::ProductK4;
 
@@ -71,6 +73,7 @@ use tract_onnx::tract_core::ops::binary::TypedBinOp;
 use tract_onnx::tract_core::ops::cast::Cast;
 use tract_onnx::tract_core::ops::cnn::conv::{Conv, Im2Col};
 use tract_onnx::tract_core::ops::cnn::{MaxPool, OptMaxPool, PaddingSpec, PoolSpec};
+use tract_onnx::tract_core::ops::einsum::EinSum;
 use tract_onnx::tract_core::ops::element_wise::{ElementWiseMiniOp, ElementWiseOp};
 use tract_onnx::tract_core::ops::math::Sub;
 use tract_onnx::tract_core::ops::matmul::optimized::OptMatMul;
@@ -459,11 +462,13 @@ pub fn substitute(model: &mut TypedModel) -> usize {
     changed
 }
 
-/// Puts [`Conv3x3`] in place of tract's `Conv` in a decluttered `model`
-/// where it applies (f32, 3x3, stride 1, the size kept, constant weights)
-/// and this CPU has its vector tiles (x86-64 with AVX2 and FMA): before
-/// tract's code generation, which makes every convolution a matrix
-/// product. Returns how many convolutions changed.
+/// Puts [`DirectConv`] in place of tract's `Conv` (f32, 3x3, stride 1,
+/// the size kept, constant weights) and of tract's f32 products of an
+/// input's channels with constant weights (1x1 convolutions, decluttered)
+/// and their bias, in a decluttered `model`, where this CPU has its vector
+/// tiles (x86-64 with AVX2 and FMA): before tract's code generation,
+/// which makes every convolution a matrix product. Returns how many
+/// convolutions changed.
 pub fn substitute_convolutions(model: &mut TypedModel) -> TractResult<usize> {
     if !conv::runs_here() {
         return Ok(0);
@@ -471,13 +476,20 @@ pub fn substitute_convolutions(model: &mut TypedModel) -> TractResult<usize> {
     let mut changed = 0;
     for id in 0..model.nodes().len() {
         let node = model.node(id);
-        let Some(op) = node
-            .op_as::<Conv>()
-            .and_then(|conv| Conv3x3::replacing(model, node, conv))
-        else {
+        let replacement = if let Some(conv) = node.op_as::<Conv>() {
+            DirectConv::replacing_conv(model, node, conv).map(|op| (op, OutletId::new(id, 0)))
+        } else if let Some(product) = node.op_as::<EinSum>() {
+            DirectConv::replacing_product(model, node, product)
+        } else {
+            None
+        };
+        let Some((op, replaced)) = replacement else {
             continue;
         };
-        let patch = TypedModelPatch::replace_single_op(model, node, &node.inputs[..1], op)?;
+        let mut patch = TypedModelPatch::new(format!("{} as DirectConv", node.name));
+        let input = patch.tap_model(model, node.inputs[0])?;
+        let output = patch.wire_node(&node.name, op, &[input])?[0];
+        patch.shunt_outside(model, replaced, output)?;
         patch.apply(model)?;
         changed += 1;
     }

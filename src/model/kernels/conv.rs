@@ -1,9 +1,9 @@
-//! f32 3x3 convolutions of stride 1 that keep the image's size, computed
-//! directly on x86 instead of as tract's matrix product over patches:
-//! [`Conv3x3`].
+//! f32 convolutions of stride 1, 3x3 that keep the image's size and 1x1,
+//! computed directly on x86 instead of as tract's matrix products:
+//! [`DirectConv`].
 //!
-//! tract 0.23 runs every such convolution of the RGB extractor (the
-//! ResNet blocks but the strided ones, the dilated ones, the upsampling
+//! tract 0.23 runs every 3x3 convolution of the RGB extractor but the
+//! strided ones (the ResNet blocks, the dilated ones, the upsampling
 //! blocks) as a product of the weights with patches it gathers panel by
 //! panel (its lazy im2col): 3.1 ms for the edge graph's largest (32 to 32
 //! channels at 96 x 96), where ONNX Runtime's direct convolution takes
@@ -12,11 +12,19 @@
 //! the d zeros after a row are the right padding of that row and the left
 //! padding of the next, so every tap of the kernel is one fixed offset
 //! into the plane. Output position q = y·(W + d) + x reads
-//! `plane[q + ky·d·(W + d) + kx·d]` for tap (ky, kx). A tile of four
+//! `plane[q + ky·d·(W + d) + kx·d]` for tap (ky, kx). A tile of eight
 //! output channels by a run of positions is then, per input channel and
-//! tap, four broadcast weights times unaligned vector loads of the plane,
-//! all sums in registers; the d positions per row that fall in the
+//! tap, eight broadcast weights times unaligned vector loads of the
+//! plane, all sums in registers; the d positions per row that fall in the
 //! padding are computed and dropped when the rows are copied out.
+//!
+//! A 1x1 convolution (tract's declutter makes it a product of the weights
+//! `[O, I]` with the input's channels, then an addition of the bias) is
+//! the same with one tap and no padding, each channel one row. tract runs
+//! those with its tiles along the output channels, which are the output's
+//! strided axis: where the input channels are few (32 to 64 channels at
+//! 96 x 96, the grouped points' second layers) each tile's stores, one
+//! value at a time, outweigh its multiply-adds.
 //!
 //! On aarch64 tract's float products stay: its int8 graphs are the ones
 //! to ship there (docs/MODEL.md), and the portable tile here is slower
@@ -26,7 +34,10 @@ use std::cell::RefCell;
 use std::sync::Arc;
 
 use tract_onnx::tract_core::internal::*;
+use tract_onnx::tract_core::ops::binary::TypedBinOp;
 use tract_onnx::tract_core::ops::cnn::conv::{Conv, KernelFormat};
+use tract_onnx::tract_core::ops::einsum::EinSum;
+use tract_onnx::tract_core::ops::math::Add;
 use tract_onnx::tract_core::ops::nn::DataFormat;
 use tract_onnx::tract_core::{as_op, op_as_typed_op, op_out_of_plan};
 
@@ -35,32 +46,46 @@ use super::constant_input;
 /// Output channels per tile; the weights are stored by blocks of as many.
 const BLOCK: usize = 8;
 
-/// Taps of a 3x3 kernel.
-const TAPS: usize = 9;
+/// Taps of a 3x3 kernel, the most a convolution here has.
+const MAX_TAPS: usize = 9;
 
 /// Input channels per pass over the positions: 64 channels' planes
 /// around a tile and their weights stay in the core's caches.
 const CHUNK: usize = 64;
 
-/// A 3x3 convolution of f32 NCHW (or CHW) images, stride 1, one group,
-/// padded by its dilation on every side (so the output has the input's
-/// height and width), with a bias per output channel.
+/// A convolution of f32 values, stride 1, one group, with a bias per
+/// output channel: 3x3 on NCHW (or CHW) images, padded by its dilation on
+/// every side (so the output has the input's height and width), or 1x1
+/// on channels of contiguous positions.
 #[derive(Debug, Clone, PartialEq)]
-pub struct Conv3x3 {
-    /// Spacing of the kernel's taps, and the padding on every side.
+pub struct DirectConv {
+    /// The kernel's side: 3 or 1.
+    pub side: usize,
+    /// Spacing of the kernel's taps, and the padding on every side (0 for
+    /// 1x1).
     pub dilation: usize,
     pub channels_in: usize,
     pub channels_out: usize,
-    /// Whether the images have a batch axis first (NCHW) or are one
-    /// image (CHW).
-    pub batched: bool,
+    pub layout: Layout,
     /// `[block][input channel][tap][BLOCK]`, zero past `channels_out`.
     weights: Arc<Vec<f32>>,
     /// One per output channel, zero past `channels_out`.
     bias: Arc<Vec<f32>>,
 }
 
-impl Eq for Conv3x3 {}
+impl Eq for DirectConv {}
+
+/// How a [`DirectConv`]'s input and output are laid out.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Layout {
+    /// Images, with a batch axis first (NCHW) or one image (CHW); the
+    /// output has the input's shape but for its channels.
+    Images { batched: bool },
+    /// One group of channels (any axes before them of length 1), each
+    /// its positions contiguous; the output of `output_shape`, its
+    /// channels likewise.
+    Channels { output_shape: TVec<usize> },
+}
 
 /// Where a tile reads and writes, for images of one size.
 struct Geometry {
@@ -72,25 +97,33 @@ struct Geometry {
     positions: usize,
     /// Length of one input channel's plane.
     plane: usize,
-    /// Offset of each tap from the position it sums into.
-    taps: [usize; TAPS],
+    /// Offset of each tap from the position it sums into (the first
+    /// `taps`).
+    offsets: [usize; MAX_TAPS],
+    taps: usize,
 }
 
 impl Geometry {
-    fn new(height: usize, width: usize, dilation: usize, tile: usize) -> Geometry {
+    fn new(height: usize, width: usize, side: usize, dilation: usize, tile: usize) -> Geometry {
         let row = width + dilation;
         let positions = (height * row).div_ceil(tile) * tile;
-        let mut taps = [0; TAPS];
-        for (i, tap) in taps.iter_mut().enumerate() {
-            *tap = (i / 3) * dilation * row + (i % 3) * dilation;
+        let taps = side * side;
+        let mut offsets = [0; MAX_TAPS];
+        for (i, offset) in offsets.iter_mut().enumerate().take(taps) {
+            *offset = (i / side) * dilation * row + (i % side) * dilation;
         }
         Geometry {
             width,
             row,
             positions,
-            plane: positions + taps[TAPS - 1],
+            plane: positions + offsets[taps - 1],
+            offsets,
             taps,
         }
+    }
+
+    fn offsets(&self) -> &[usize] {
+        &self.offsets[..self.taps]
     }
 
     /// Writes one channel's `plane`: `pixels` (its rows of `width`) after
@@ -134,29 +167,31 @@ struct Tile<'a> {
     sums: *mut f32,
 }
 
-impl Conv3x3 {
+impl DirectConv {
     /// The convolution with OIHW `weights` (`channels_out` x `channels_in`
-    /// x 3 x 3) and `bias` (one value per output channel, or one for all).
+    /// x `side` x `side`) and `bias` (one value per output channel, or one
+    /// for all).
     pub fn new(
+        side: usize,
         dilation: usize,
         weights: &[f32],
         bias: &[f32],
-        channels_out: usize,
-        channels_in: usize,
-        batched: bool,
-    ) -> TractResult<Conv3x3> {
+        (channels_out, channels_in): (usize, usize),
+        layout: Layout,
+    ) -> TractResult<DirectConv> {
+        let taps = side * side;
         ensure!(
-            weights.len() == channels_out * channels_in * TAPS
+            weights.len() == channels_out * channels_in * taps
                 && (bias.len() == channels_out || bias.len() == 1)
-                && dilation > 0,
-            "Conv3x3: {} weights and {} biases for {channels_out} x {channels_in} x 3 x 3, dilation {dilation}",
+                && ((side == 3 && dilation > 0) || (side == 1 && dilation == 0)),
+            "DirectConv: {} weights and {} biases for {channels_out} x {channels_in} x {side} x {side}, dilation {dilation}",
             weights.len(),
             bias.len()
         );
         let blocks = channels_out.div_ceil(BLOCK);
-        let mut packed = vec![0.0; blocks * channels_in * TAPS * BLOCK];
-        for (o, kernel) in weights.chunks_exact(channels_in * TAPS).enumerate() {
-            let block = o / BLOCK * channels_in * TAPS * BLOCK;
+        let mut packed = vec![0.0; blocks * channels_in * taps * BLOCK];
+        for (o, kernel) in weights.chunks_exact(channels_in * taps).enumerate() {
+            let block = o / BLOCK * channels_in * taps * BLOCK;
             for (i, w) in kernel.iter().enumerate() {
                 packed[block + i * BLOCK + o % BLOCK] = *w;
             }
@@ -165,11 +200,12 @@ impl Conv3x3 {
         for (o, b) in padded_bias.iter_mut().take(channels_out).enumerate() {
             *b = if bias.len() == 1 { bias[0] } else { bias[o] };
         }
-        Ok(Conv3x3 {
+        Ok(DirectConv {
+            side,
             dilation,
             channels_in,
             channels_out,
-            batched,
+            layout,
             weights: Arc::new(packed),
             bias: Arc::new(padded_bias),
         })
@@ -178,7 +214,7 @@ impl Conv3x3 {
     /// The convolution for tract's `conv` at `node` of a decluttered
     /// `model`, if it is one this kernel computes and its weights and bias
     /// are constants.
-    pub fn replacing(model: &TypedModel, node: &TypedNode, conv: &Conv) -> Option<Conv3x3> {
+    pub fn replacing_conv(model: &TypedModel, node: &TypedNode, conv: &Conv) -> Option<DirectConv> {
         let input = model.outlet_fact(*node.inputs.first()?).ok()?;
         let spec = &conv.pool_spec;
         let batched = match spec.data_format {
@@ -210,40 +246,119 @@ impl Conv3x3 {
             return None;
         };
         (*channels_in == *image.c()).then_some(())?;
-        Conv3x3::new(
+        DirectConv::new(
+            3,
             dilation,
             &weights,
             &bias,
-            *channels_out,
-            *channels_in,
-            batched,
+            (*channels_out, *channels_in),
+            Layout::Images { batched },
         )
         .ok()
     }
 
-    /// The convolution of `input` (NCHW or CHW as the op was made).
+    /// The 1x1 convolution for tract's `product` at `node` of a
+    /// decluttered `model` (what tract's declutter makes of a 1x1
+    /// convolution), if it is f32 weights `[O, I]` times an input whose
+    /// first axis longer than 1 is I, into an output whose first such axis
+    /// is O, the input's other axes following in their order; with the
+    /// outlet it replaces: the product's, or where the product's one
+    /// successor adds a constant per output channel (the convolution's
+    /// bias), that sum's, the bias then the kernel's.
+    pub fn replacing_product(
+        model: &TypedModel,
+        node: &TypedNode,
+        product: &EinSum,
+    ) -> Option<(DirectConv, OutletId)> {
+        let input = model.outlet_fact(*node.inputs.first()?).ok()?;
+        let (weight_shape, weights) = constant_input::<f32>(model, node, 1)?;
+        let output = node.outputs.first()?.fact.shape.as_concrete()?;
+        let shape = input.shape.as_concrete()?;
+        let plain = node.inputs.len() == 2
+            && input.konst.is_none()
+            && input.datum_type == f32::datum_type()
+            && product.operating_dt == f32::datum_type()
+            && product.q_params.is_none();
+        let &[channels_out, channels_in] = weight_shape.as_slice() else {
+            return None;
+        };
+        if !plain {
+            return None;
+        }
+        // Where each axis is: (input, weights, output) positions.
+        let mut axes = vec![];
+        for axis in product.axes.iter_all_axes() {
+            let at = |positions: &TVec<usize>| match positions.as_slice() {
+                [] => Some(None),
+                [p] => Some(Some(*p)),
+                _ => None,
+            };
+            axes.push((
+                at(&axis.inputs[0])?,
+                at(&axis.inputs[1])?,
+                at(&axis.outputs[0])?,
+            ));
+        }
+        let (in_channels, _, _) = axes.iter().find(|a| a.1 == Some(1) && a.2.is_none())?;
+        let (_, _, out_channels) = axes.iter().find(|a| a.1 == Some(0) && a.0.is_none())?;
+        let (in_channels, out_channels) = ((*in_channels)?, (*out_channels)?);
+        let ones_before = |shape: &[usize], axis: usize| shape[..axis].iter().all(|&d| d == 1);
+        // Every other axis: the input's after its channels, in the same
+        // order after the output's; or of length 1 on one side.
+        let mut after = vec![];
+        for &(i, w, o) in &axes {
+            match (i, w, o) {
+                (_, Some(_), _) => (),
+                (Some(i), None, _) if shape[i] == 1 => (),
+                (None, None, Some(o)) if output[o] == 1 => (),
+                (Some(i), None, Some(o)) if i > in_channels && o > out_channels => {
+                    after.push((i, o))
+                }
+                _ => return None,
+            }
+        }
+        after.sort();
+        let in_order = after.windows(2).all(|w| w[0].1 < w[1].1);
+        (in_order
+            && shape[in_channels] == channels_in
+            && output[out_channels] == channels_out
+            && ones_before(shape, in_channels)
+            && ones_before(output, out_channels)
+            && shape.iter().product::<usize>() / channels_in.max(1)
+                == output.iter().product::<usize>() / channels_out.max(1))
+        .then_some(())?;
+        let (bias, replaced) = match bias_after(model, node, out_channels) {
+            Some((bias, add)) => (bias, OutletId::new(add, 0)),
+            None => (vec![0.0], OutletId::new(node.id, 0)),
+        };
+        let op = DirectConv::new(
+            1,
+            0,
+            &weights,
+            &bias,
+            (channels_out, channels_in),
+            Layout::Channels {
+                output_shape: output.into(),
+            },
+        )
+        .ok()?;
+        Some((op, replaced))
+    }
+
+    /// The convolution of `input` (laid out as the op was made).
     pub fn run(&self, input: &Tensor) -> TractResult<Tensor> {
         self.run_with(input, tile_kernel())
     }
 
     fn run_with(&self, input: &Tensor, kernel: TileKernel) -> TractResult<Tensor> {
         let shape = input.shape();
-        let (channels, height, width) = match (self.batched, shape) {
-            (true, &[_, c, h, w]) | (false, &[c, h, w]) => (c, h, w),
-            _ => bail!(
-                "Conv3x3: input of shape {shape:?}, wanted {} with {} channels",
-                if self.batched { "NCHW" } else { "CHW" },
-                self.channels_in
-            ),
-        };
+        let (channels, height, width, output_shape) = self.dimensions(shape)?;
         ensure!(
             channels == self.channels_in && input.datum_type() == f32::datum_type(),
-            "Conv3x3: input {:?} of {shape:?}, wanted f32 with {} channels",
+            "DirectConv: input {:?} of {shape:?}, wanted f32 with {} channels",
             input.datum_type(),
             self.channels_in
         );
-        let mut output_shape: TVec<usize> = shape.into();
-        output_shape[shape.len() - 3] = self.channels_out;
         let image = channels * height * width;
         let output_image = self.channels_out * height * width;
         if image == 0 || output_image == 0 {
@@ -252,12 +367,13 @@ impl Conv3x3 {
         // SAFETY: f32 has no invalid bit patterns, and the rows copied out
         // below write every value of every channel of every image.
         let mut output = unsafe { Tensor::uninitialized::<f32>(&output_shape)? };
-        let geometry = Geometry::new(height, width, self.dilation, kernel.tile);
+        let geometry = Geometry::new(height, width, self.side, self.dilation, kernel.tile);
         let xs = input.try_as_plain_ram()?;
         let xs = xs.as_slice::<f32>()?;
         let mut ys = output.try_as_plain_ram_mut()?;
         let ys = ys.as_slice_mut::<f32>()?;
-        let per_block = self.channels_in * TAPS * BLOCK;
+        let per_channel = geometry.taps * BLOCK;
+        let per_block = self.channels_in * per_channel;
         let blocks = self.channels_out.div_ceil(BLOCK);
         SCRATCH.with_borrow_mut(|(planes, sums)| {
             let planes = grown(planes, channels * geometry.plane);
@@ -286,7 +402,7 @@ impl Conv3x3 {
                             let weights = block * per_block;
                             (kernel.run)(&Tile {
                                 weights: &self.weights
-                                    [weights + first * TAPS * BLOCK..weights + last * TAPS * BLOCK],
+                                    [weights + first * per_channel..weights + last * per_channel],
                                 bias: (first == 0)
                                     .then(|| &self.bias[block * BLOCK..(block + 1) * BLOCK]),
                                 planes: chunk,
@@ -312,6 +428,62 @@ impl Conv3x3 {
         });
         Ok(output)
     }
+
+    /// Channels, height and width of the images in an input of `shape`
+    /// (a 1x1 convolution's channels as one row each), and the output's
+    /// shape.
+    fn dimensions(&self, shape: &[usize]) -> TractResult<(usize, usize, usize, TVec<usize>)> {
+        match (&self.layout, shape) {
+            (Layout::Images { batched: true }, &[n, c, h, w]) => {
+                Ok((c, h, w, tvec![n, self.channels_out, h, w]))
+            }
+            (Layout::Images { batched: false }, &[c, h, w]) => {
+                Ok((c, h, w, tvec![self.channels_out, h, w]))
+            }
+            (Layout::Channels { output_shape }, _) => {
+                let values: usize = shape.iter().product();
+                let positions = values / self.channels_in.max(1);
+                let out: usize = output_shape.iter().product();
+                ensure!(
+                    positions * self.channels_in == values && positions * self.channels_out == out,
+                    "DirectConv: input of shape {shape:?} for {} channels to {output_shape:?}",
+                    self.channels_in
+                );
+                Ok((self.channels_in, 1, positions, output_shape.clone()))
+            }
+            (Layout::Images { batched }, _) => bail!(
+                "DirectConv: input of shape {shape:?}, wanted {} with {} channels",
+                if *batched { "NCHW" } else { "CHW" },
+                self.channels_in
+            ),
+        }
+    }
+}
+
+/// Where `node`'s output has one successor, an f32 `Add` of a constant
+/// of length 1 on every axis but `channels` (or a scalar), into a sum
+/// of `node`'s output shape: that constant's values and the `Add`'s node.
+fn bias_after(model: &TypedModel, node: &TypedNode, channels: usize) -> Option<(Vec<f32>, usize)> {
+    let [successor] = node.outputs.first()?.successors.as_slice() else {
+        return None;
+    };
+    let add = model.node(successor.node);
+    let op = add.op_as::<TypedBinOp>()?;
+    let other = 1 - successor.slot;
+    let (shape, values) = constant_input::<f32>(model, add, other)?;
+    let output = &node.outputs.first()?.fact;
+    let per_channel = shape.len() == output.rank()
+        && shape
+            .iter()
+            .enumerate()
+            .all(|(axis, &d)| d == 1 || axis == channels);
+    let same_shape = add.outputs.first()?.fact.shape == output.shape;
+    (op.0.is::<Add>()
+        && output.datum_type == f32::datum_type()
+        && (per_channel || shape.is_empty())
+        && same_shape
+        && add.inputs.len() == 2)
+        .then_some((values, add.id))
 }
 
 thread_local! {
@@ -329,7 +501,7 @@ fn grown(buffer: &mut Vec<f32>, len: usize) -> &mut [f32] {
 }
 
 /// Whether [`substitute_convolutions`](super::substitute_convolutions)
-/// puts [`Conv3x3`] in tract's place on this CPU: x86-64 with AVX2 and
+/// puts [`DirectConv`] in tract's place on this CPU: x86-64 with AVX2 and
 /// FMA (or AVX-512).
 pub(super) fn runs_here() -> bool {
     #[cfg(target_arch = "x86_64")]
@@ -396,9 +568,9 @@ fn portable_tile(tile: &Tile) {
     for (plane, weights) in tile
         .planes
         .chunks_exact(geometry.plane)
-        .zip(tile.weights.chunks_exact(TAPS * BLOCK))
+        .zip(tile.weights.chunks_exact(geometry.taps * BLOCK))
     {
-        for (tap, weights) in geometry.taps.iter().zip(weights.chunks_exact(BLOCK)) {
+        for (tap, weights) in geometry.offsets().iter().zip(weights.chunks_exact(BLOCK)) {
             let xs = &plane[tile.start + tap..tile.start + tap + PORTABLE_TILE];
             for (sums, w) in sums.iter_mut().zip(weights) {
                 for (sum, x) in sums.iter_mut().zip(xs) {
@@ -424,7 +596,7 @@ mod x86 {
     //! 24 and 12 sums in registers, one broadcast weight per channel and
     //! one unaligned load per vector for each input channel and tap.
 
-    use super::{Tile, BLOCK, TAPS};
+    use super::{Tile, BLOCK};
     use std::arch::x86_64::*;
 
     macro_rules! tile {
@@ -434,16 +606,16 @@ mod x86 {
             ///
             /// # Safety
             /// The CPU has the target feature; `tile` is one of
-            /// [`Conv3x3::run`](super::Conv3x3)'s (its planes and sums hold
+            /// [`DirectConv::run`](super::DirectConv)'s (its planes and sums hold
             /// the tile's positions for every tap).
             #[target_feature(enable = $feature)]
             pub(super) unsafe fn $name(tile: &Tile) {
                 let geometry = tile.geometry;
-                let channels = tile.weights.len() / (TAPS * BLOCK);
+                let channels = tile.weights.len() / (geometry.taps * BLOCK);
                 for first in (0..BLOCK).step_by($channels) {
                     // SAFETY: every plane holds `positions` plus the last
                     // tap's offset values, and the tile ends at or before
-                    // `positions`; the weights hold TAPS · BLOCK per
+                    // `positions`; the weights hold taps · BLOCK per
                     // channel; the sums BLOCK rows of `positions`.
                     unsafe {
                         let row =
@@ -459,7 +631,7 @@ mod x86 {
                                 .planes
                                 .as_ptr()
                                 .add(channel * geometry.plane + tile.start);
-                            for &tap in &geometry.taps {
+                            for &tap in geometry.offsets() {
                                 let at = plane.add(tap);
                                 let xs: [$vector; $vectors] =
                                     std::array::from_fn(|v| $load(at.add(v * $lanes)));
@@ -509,39 +681,48 @@ mod x86 {
     );
 }
 
-impl Op for Conv3x3 {
+impl Op for DirectConv {
     fn name(&self) -> StaticName {
-        "Conv3x3".into()
+        "DirectConv".into()
     }
 
     fn info(&self) -> TractResult<Vec<String>> {
         Ok(vec![format!(
-            "{} to {} channels, dilation {}",
-            self.channels_in, self.channels_out, self.dilation
+            "{side}x{side}, {} to {} channels, dilation {}",
+            self.channels_in,
+            self.channels_out,
+            self.dilation,
+            side = self.side
         )])
     }
 
     op_as_typed_op!();
 }
 
-impl EvalOp for Conv3x3 {
+impl EvalOp for DirectConv {
     op_out_of_plan!();
 
     fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
-        let input = inputs.first().context("Conv3x3: no input")?;
+        let input = inputs.first().context("DirectConv: no input")?;
         Ok(tvec!(self.run(input)?.into_tvalue()))
     }
 }
 
-impl TypedOp for Conv3x3 {
+impl TypedOp for DirectConv {
     fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
-        let input = inputs.first().context("Conv3x3: no input")?;
-        let mut shape = input.shape.clone();
-        let channel_axis = shape
-            .len()
-            .checked_sub(3)
-            .context("Conv3x3: input rank < 3")?;
-        shape.set(channel_axis, self.channels_out.to_dim());
+        let input = inputs.first().context("DirectConv: no input")?;
+        let shape = match &self.layout {
+            Layout::Images { .. } => {
+                let mut shape = input.shape.clone();
+                let channel_axis = shape
+                    .len()
+                    .checked_sub(3)
+                    .context("DirectConv: input rank < 3")?;
+                shape.set(channel_axis, self.channels_out.to_dim());
+                shape
+            }
+            Layout::Channels { output_shape } => output_shape.iter().collect(),
+        };
         Ok(tvec!(f32::fact(shape)))
     }
 
@@ -641,7 +822,7 @@ mod tests {
                 let (model, x) = tract_conv(format, shape, channels_out, 3, 1, padding, dilation)?;
                 let node = &model.nodes()[3];
                 let conv = node.op_as::<Conv>().context("a Conv")?;
-                let ours = Conv3x3::replacing(&model, node, conv).context(case.clone())?;
+                let ours = DirectConv::replacing_conv(&model, node, conv).context(case.clone())?;
                 let tract = model.into_optimized()?.into_runnable()?;
                 let expected = tract.run(tvec![x.clone().into_tvalue()])?;
                 for kernel in tile_kernels() {
@@ -659,7 +840,14 @@ mod tests {
     /// (itself included): 4 at the corners, 6 on the edges, 9 inside.
     #[test]
     fn counts_neighbours() -> TractResult<()> {
-        let op = Conv3x3::new(1, &[1.0; 9], &[0.5], 1, 1, false)?;
+        let op = DirectConv::new(
+            3,
+            1,
+            &[1.0; 9],
+            &[0.5],
+            (1, 1),
+            Layout::Images { batched: false },
+        )?;
         let x = Tensor::from_shape(&[1, 3, 4], &[1.0f32; 12])?;
         let expected = [4.5, 6.5, 6.5, 4.5, 6.5, 9.5, 9.5, 6.5, 4.5, 6.5, 6.5, 4.5];
         for kernel in tile_kernels() {
@@ -674,18 +862,29 @@ mod tests {
     /// shape named.
     #[test]
     fn refuses_other_inputs() -> TractResult<()> {
-        let op = Conv3x3::new(1, &[1.0; 18], &[0.0], 1, 2, true)?;
+        let op = DirectConv::new(
+            3,
+            1,
+            &[1.0; 18],
+            &[0.0],
+            (1, 2),
+            Layout::Images { batched: true },
+        )?;
         for shape in [&[1, 3, 4, 4][..], &[2, 4, 4]] {
             let x = Tensor::zero::<f32>(shape)?;
             let error = op.run(&x).err().context("refused")?.to_string();
             assert!(error.contains(&format!("{shape:?}")), "{error}");
         }
-        assert!(Conv3x3::new(1, &[1.0; 17], &[0.0], 1, 2, true).is_err());
+        let images = Layout::Images { batched: true };
+        assert!(DirectConv::new(3, 1, &[1.0; 17], &[0.0], (1, 2), images.clone()).is_err());
+        assert!(DirectConv::new(1, 1, &[1.0; 2], &[0.0], (1, 2), images).is_err());
         Ok(())
     }
 
-    /// Only 3x3 convolutions of stride 1 that keep the size are replaced,
-    /// and the model's values stay tract's.
+    /// Only 3x3 convolutions of stride 1 that keep the size, and 1x1 ones
+    /// (the products tract's declutter makes of them, after its
+    /// downsampling for a stride), are replaced, and the model's values
+    /// stay tract's.
     #[test]
     fn replaces_only_what_it_computes() -> TractResult<()> {
         let same = |d: usize| PaddingSpec::Explicit(tvec![d, d], tvec![d, d]);
@@ -693,7 +892,8 @@ mod tests {
             (3, 1, same(1), 1, true),
             (3, 1, same(2), 2, true),
             (3, 2, same(1), 1, false),
-            (1, 1, PaddingSpec::Valid, 1, false),
+            (1, 1, PaddingSpec::Valid, 1, true),
+            (1, 2, PaddingSpec::Valid, 1, true),
             (3, 1, PaddingSpec::Valid, 1, false),
             (3, 1, same(1), 2, false),
         ];
@@ -713,9 +913,67 @@ mod tests {
             let mut ours = model.into_decluttered()?;
             let changed = substitute_convolutions(&mut ours)?;
             assert_eq!(changed, usize::from(replaced && runs_here()), "{case}");
+            // The bias is the kernel's: nothing after it.
+            let last = ours.node(ours.outputs[0].node);
+            assert_eq!(last.op_is::<DirectConv>(), changed == 1, "{case}: {last}");
             let got = ours.into_optimized()?.into_runnable()?;
             let got = got.run(tvec![x.into_tvalue()])?;
             assert_close(&got[0], &expected[0], &case)?;
+        }
+        Ok(())
+    }
+
+    /// tract's f32 product of an input with constant weights `[O, I]`,
+    /// optimised, against the 1x1 convolution in its place, on the forms
+    /// tract's declutter makes of 1x1 convolutions (a batch axis of 1 or
+    /// none, one to three position axes, channels in one or two chunks);
+    /// forms whose channels are not the first axis or whose positions
+    /// change order are left to tract.
+    #[test]
+    fn replaces_products() -> TractResult<()> {
+        let cases: &[(&str, &[usize], usize, bool)] = &[
+            ("NIHW,OI->NOHW", &[1, 5, 7, 9], 6, true),
+            ("IHW,OI->NOHW", &[16, 20, 8], 12, true),
+            ("IH,OI->OH", &[40, 33], 9, true),
+            ("NIH,OI->OH", &[1, 70, 30], 10, true),
+            ("NIH,OI->NOH", &[1, 3, 1000], 17, true),
+            ("HWI,OI->OHW", &[6, 5, 4], 8, false),
+            ("IHW,OI->OWH", &[4, 6, 5], 8, false),
+            ("NIH,OI->NOH", &[2, 4, 6], 8, false),
+        ];
+        for &(expr, shape, channels_out, replaced) in cases {
+            let axes: AxesMapping = expr.parse()?;
+            let channels_in = shape[expr.find('I').context("I")?];
+            let product = EinSum {
+                axes,
+                operating_dt: f32::datum_type(),
+                q_params: None,
+            };
+            let weights = values(channels_out * channels_in, 4);
+            let weights = Tensor::from_shape(&[channels_out, channels_in], &weights)?;
+            let mut model = TypedModel::default();
+            let x = model.add_source("x", f32::fact(shape))?;
+            let w = model.add_const("w", weights)?;
+            let y = model.wire_node("product", product, &[x, w])?;
+            model.select_output_outlets(&y)?;
+            let x = Tensor::from_shape(shape, &values(shape.iter().product(), 5))?;
+            let expected = model.clone().into_optimized()?.into_runnable()?;
+            let expected = expected.run(tvec![x.clone().into_tvalue()])?;
+            let node = &model.nodes()[2];
+            let product = node.op_as::<EinSum>().context("an EinSum")?;
+            let ours = DirectConv::replacing_product(&model, node, product);
+            assert_eq!(ours.is_some(), replaced, "{expr} on {shape:?}");
+            if let Some((ours, _)) = ours {
+                for kernel in tile_kernels() {
+                    let tile = kernel.tile;
+                    let got = ours.run_with(&x, kernel)?;
+                    assert_close(
+                        &got,
+                        &expected[0],
+                        &format!("{expr} on {shape:?}, tile {tile}"),
+                    )?;
+                }
+            }
         }
         Ok(())
     }
