@@ -858,8 +858,8 @@ mod tests {
         Ok(())
     }
 
-    /// Inputs of the wrong rank or channel count are refused with their
-    /// shape named.
+    /// Inputs of the wrong rank, channel count or length are refused with
+    /// their shape named.
     #[test]
     fn refuses_other_inputs() -> TractResult<()> {
         let op = DirectConv::new(
@@ -871,6 +871,15 @@ mod tests {
             Layout::Images { batched: true },
         )?;
         for shape in [&[1, 3, 4, 4][..], &[2, 4, 4]] {
+            let x = Tensor::zero::<f32>(shape)?;
+            let error = op.run(&x).err().context("refused")?.to_string();
+            assert!(error.contains(&format!("{shape:?}")), "{error}");
+        }
+        let rows = Layout::Channels {
+            output_shape: tvec![1, 5],
+        };
+        let op = DirectConv::new(1, 0, &[1.0; 2], &[0.0], (1, 2), rows)?;
+        for shape in [&[3, 5][..], &[2, 4]] {
             let x = Tensor::zero::<f32>(shape)?;
             let error = op.run(&x).err().context("refused")?.to_string();
             assert!(error.contains(&format!("{shape:?}")), "{error}");
