@@ -71,9 +71,8 @@ pub use product::ProductK4;
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::binary::TypedBinOp;
 use tract_onnx::tract_core::ops::cast::Cast;
-use tract_onnx::tract_core::ops::cnn::conv::{Conv, Im2Col};
+use tract_onnx::tract_core::ops::cnn::conv::Im2Col;
 use tract_onnx::tract_core::ops::cnn::{MaxPool, OptMaxPool, PaddingSpec, PoolSpec};
-use tract_onnx::tract_core::ops::einsum::EinSum;
 use tract_onnx::tract_core::ops::element_wise::{ElementWiseMiniOp, ElementWiseOp};
 use tract_onnx::tract_core::ops::math::Sub;
 use tract_onnx::tract_core::ops::matmul::optimized::OptMatMul;
@@ -465,7 +464,8 @@ pub fn substitute(model: &mut TypedModel) -> usize {
 /// Puts [`DirectConv`] in place of tract's `Conv` (f32, 3x3, stride 1,
 /// the size kept, constant weights) and of tract's f32 products of an
 /// input's channels with constant weights (1x1 convolutions, decluttered)
-/// and their bias, in a decluttered `model`, where this CPU has its vector
+/// and their bias, each with the ReLU after it if there is one, in a
+/// decluttered `model`, where this CPU has its vector
 /// tiles (x86-64 with AVX2 and FMA): before tract's code generation,
 /// which makes every convolution a matrix product. Returns how many
 /// convolutions changed.
@@ -476,14 +476,7 @@ pub fn substitute_convolutions(model: &mut TypedModel) -> TractResult<usize> {
     let mut changed = 0;
     for id in 0..model.nodes().len() {
         let node = model.node(id);
-        let replacement = if let Some(conv) = node.op_as::<Conv>() {
-            DirectConv::replacing_conv(model, node, conv).map(|op| (op, OutletId::new(id, 0)))
-        } else if let Some(product) = node.op_as::<EinSum>() {
-            DirectConv::replacing_product(model, node, product)
-        } else {
-            None
-        };
-        let Some((op, replaced)) = replacement else {
+        let Some((op, replaced)) = conv::replacing(model, node) else {
             continue;
         };
         let mut patch = TypedModelPatch::new(format!("{} as DirectConv", node.name));

@@ -37,7 +37,7 @@ use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::binary::TypedBinOp;
 use tract_onnx::tract_core::ops::cnn::conv::{Conv, KernelFormat};
 use tract_onnx::tract_core::ops::einsum::EinSum;
-use tract_onnx::tract_core::ops::math::Add;
+use tract_onnx::tract_core::ops::math::{Add, Max};
 use tract_onnx::tract_core::ops::nn::DataFormat;
 use tract_onnx::tract_core::{as_op, op_as_typed_op, op_out_of_plan};
 
@@ -67,6 +67,9 @@ pub struct DirectConv {
     pub channels_in: usize,
     pub channels_out: usize,
     pub layout: Layout,
+    /// Whether the sums go through max(·, 0) (a ReLU after the
+    /// convolution, as tract computes it: NaN gives 0).
+    pub relu: bool,
     /// `[block][input channel][tap][BLOCK]`, zero past `channels_out`.
     weights: Arc<Vec<f32>>,
     /// One per output channel, zero past `channels_out`.
@@ -206,6 +209,7 @@ impl DirectConv {
             channels_in,
             channels_out,
             layout,
+            relu: false,
             weights: Arc::new(packed),
             bias: Arc::new(padded_bias),
         })
@@ -421,7 +425,13 @@ impl DirectConv {
                         .chunks_exact_mut(width)
                         .zip(sums.chunks_exact(geometry.row))
                     {
-                        ys.copy_from_slice(&sums[..width]);
+                        if self.relu {
+                            for (y, sum) in ys.iter_mut().zip(sums) {
+                                *y = sum.max(0.0);
+                            }
+                        } else {
+                            ys.copy_from_slice(&sums[..width]);
+                        }
                     }
                 }
             }
@@ -460,6 +470,47 @@ impl DirectConv {
     }
 }
 
+/// The convolution for `node` of a decluttered `model` (tract's `Conv`
+/// or the product of a 1x1 one, see [`DirectConv::replacing_conv`] and
+/// [`DirectConv::replacing_product`]), with the outlet it replaces: where
+/// that outlet's one successor is a ReLU (an f32 `Max` with a constant
+/// zero), the ReLU's, the ReLU then the kernel's.
+pub(super) fn replacing(model: &TypedModel, node: &TypedNode) -> Option<(DirectConv, OutletId)> {
+    let (mut op, mut replaced) = if let Some(conv) = node.op_as::<Conv>() {
+        (
+            DirectConv::replacing_conv(model, node, conv)?,
+            OutletId::new(node.id, 0),
+        )
+    } else {
+        DirectConv::replacing_product(model, node, node.op_as::<EinSum>()?)?
+    };
+    if let Some(relu) = relu_after(model, model.node(replaced.node)) {
+        op.relu = true;
+        replaced = OutletId::new(relu, 0);
+    }
+    Some((op, replaced))
+}
+
+/// Where `node`'s output has one successor, an f32 `Max` with a constant
+/// of zeros of length 1 on every axis, into an output of `node`'s shape:
+/// that node.
+fn relu_after(model: &TypedModel, node: &TypedNode) -> Option<usize> {
+    let [successor] = node.outputs.first()?.successors.as_slice() else {
+        return None;
+    };
+    let max = model.node(successor.node);
+    let op = max.op_as::<TypedBinOp>()?;
+    let (shape, values) = constant_input::<f32>(model, max, 1 - successor.slot)?;
+    let output = &node.outputs.first()?.fact;
+    (op.0.is::<Max>()
+        && output.datum_type == f32::datum_type()
+        && max.inputs.len() == 2
+        && shape.iter().all(|&d| d == 1)
+        && values.iter().all(|&v| v == 0.0)
+        && max.outputs.first()?.fact == f32::fact(output.shape.clone()))
+    .then_some(max.id)
+}
+
 /// Where `node`'s output has one successor, an f32 `Add` of a constant
 /// of length 1 on every axis but `channels` (or a scalar), into a sum
 /// of `node`'s output shape: that constant's values and the `Add`'s node.
@@ -477,7 +528,7 @@ fn bias_after(model: &TypedModel, node: &TypedNode, channels: usize) -> Option<(
             .iter()
             .enumerate()
             .all(|(axis, &d)| d == 1 || axis == channels);
-    let same_shape = add.outputs.first()?.fact.shape == output.shape;
+    let same_shape = add.outputs.first()?.fact == f32::fact(output.shape.clone());
     (op.0.is::<Add>()
         && output.datum_type == f32::datum_type()
         && (per_channel || shape.is_empty())
@@ -983,6 +1034,48 @@ mod tests {
                     )?;
                 }
             }
+        }
+        Ok(())
+    }
+
+    /// A ReLU after a 3x3 or a 1x1 convolution (tract's `Max` with a
+    /// constant zero, after the bias) is taken into the kernel, with tract's
+    /// values; a `Max` with another constant is left to tract.
+    #[test]
+    fn takes_the_relu() -> TractResult<()> {
+        let same = PaddingSpec::Explicit(tvec![1, 1], tvec![1, 1]);
+        let cases = [
+            (3, same, 0.0, true),
+            (1, PaddingSpec::Valid, 0.0, true),
+            (
+                3,
+                PaddingSpec::Explicit(tvec![1, 1], tvec![1, 1]),
+                0.5,
+                false,
+            ),
+        ];
+        for (kernel, padding, floor, taken) in cases {
+            let case = format!("{kernel}x{kernel}, max with {floor}");
+            let (mut model, x) =
+                tract_conv(DataFormat::NCHW, &[1, 4, 10, 10], 8, kernel, 1, padding, 1)?;
+            let conv = model.outputs[0];
+            let floor = model.add_const("floor", tensor4(&[[[[floor as f32]]]]))?;
+            let y = model.wire_node(
+                "relu",
+                tract_onnx::tract_core::ops::math::max(),
+                &[conv, floor],
+            )?;
+            model.select_output_outlets(&y)?;
+            let expected = model.clone().into_optimized()?.into_runnable()?;
+            let expected = expected.run(tvec![x.clone().into_tvalue()])?;
+            let mut ours = model.into_decluttered()?;
+            let changed = substitute_convolutions(&mut ours)?;
+            let last = ours.node(ours.outputs[0].node);
+            let relu = last.op_as::<DirectConv>().is_some_and(|op| op.relu);
+            assert_eq!(relu, taken && changed == 1, "{case}: {last}");
+            let got = ours.into_optimized()?.into_runnable()?;
+            let got = got.run(tvec![x.into_tvalue()])?;
+            assert_close(&got[0], &expected[0], &case)?;
         }
         Ok(())
     }
