@@ -37,7 +37,7 @@ use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::binary::TypedBinOp;
 use tract_onnx::tract_core::ops::cnn::conv::{Conv, KernelFormat};
 use tract_onnx::tract_core::ops::einsum::EinSum;
-use tract_onnx::tract_core::ops::math::{Add, Max};
+use tract_onnx::tract_core::ops::math::{Add, Max, Min, Mul};
 use tract_onnx::tract_core::ops::nn::DataFormat;
 use tract_onnx::tract_core::{as_op, op_as_typed_op, op_out_of_plan};
 
@@ -67,9 +67,8 @@ pub struct DirectConv {
     pub channels_in: usize,
     pub channels_out: usize,
     pub layout: Layout,
-    /// Whether the sums go through max(·, 0) (a ReLU after the
-    /// convolution, as tract computes it: NaN gives 0).
-    pub relu: bool,
+    /// What the sums go through on their way out.
+    pub activation: Activation,
     /// `[block][input channel][tap][BLOCK]`, zero past `channels_out`.
     weights: Arc<Vec<f32>>,
     /// One per output channel, zero past `channels_out`.
@@ -77,6 +76,21 @@ pub struct DirectConv {
 }
 
 impl Eq for DirectConv {}
+
+/// The activation a [`DirectConv`] applies to its sums, computed as
+/// tract computes the operators it takes in (NaN gives 0).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Activation {
+    None,
+    /// max(x, 0): tract's `Max` with a constant zero.
+    Relu,
+    /// max(x, 0) + slope · min(x, 0): tract's `Max` and `Min` with a
+    /// constant zero, the `Mul` of the second by a constant, their `Add`
+    /// (a PReLU of one slope, exported as two clips).
+    PRelu {
+        slope: f32,
+    },
+}
 
 /// How a [`DirectConv`]'s input and output are laid out.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -209,7 +223,7 @@ impl DirectConv {
             channels_in,
             channels_out,
             layout,
-            relu: false,
+            activation: Activation::None,
             weights: Arc::new(packed),
             bias: Arc::new(padded_bias),
         })
@@ -425,12 +439,18 @@ impl DirectConv {
                         .chunks_exact_mut(width)
                         .zip(sums.chunks_exact(geometry.row))
                     {
-                        if self.relu {
-                            for (y, sum) in ys.iter_mut().zip(sums) {
-                                *y = sum.max(0.0);
+                        match self.activation {
+                            Activation::None => ys.copy_from_slice(&sums[..width]),
+                            Activation::Relu => {
+                                for (y, sum) in ys.iter_mut().zip(sums) {
+                                    *y = sum.max(0.0);
+                                }
                             }
-                        } else {
-                            ys.copy_from_slice(&sums[..width]);
+                            Activation::PRelu { slope } => {
+                                for (y, sum) in ys.iter_mut().zip(sums) {
+                                    *y = sum.max(0.0) + slope * sum.min(0.0);
+                                }
+                            }
                         }
                     }
                 }
@@ -473,8 +493,9 @@ impl DirectConv {
 /// The convolution for `node` of a decluttered `model` (tract's `Conv`
 /// or the product of a 1x1 one, see [`DirectConv::replacing_conv`] and
 /// [`DirectConv::replacing_product`]), with the outlet it replaces: where
-/// that outlet's one successor is a ReLU (an f32 `Max` with a constant
-/// zero), the ReLU's, the ReLU then the kernel's.
+/// that outlet feeds only a ReLU or a PReLU of one slope (see
+/// [`Activation`]), the activation's output, the activation then the
+/// kernel's.
 pub(super) fn replacing(model: &TypedModel, node: &TypedNode) -> Option<(DirectConv, OutletId)> {
     let (mut op, mut replaced) = if let Some(conv) = node.op_as::<Conv>() {
         (
@@ -484,31 +505,70 @@ pub(super) fn replacing(model: &TypedModel, node: &TypedNode) -> Option<(DirectC
     } else {
         DirectConv::replacing_product(model, node, node.op_as::<EinSum>()?)?
     };
-    if let Some(relu) = relu_after(model, model.node(replaced.node)) {
-        op.relu = true;
-        replaced = OutletId::new(relu, 0);
+    if let Some((activation, last)) = activation_after(model, model.node(replaced.node)) {
+        op.activation = activation;
+        replaced = OutletId::new(last, 0);
     }
     Some((op, replaced))
 }
 
-/// Where `node`'s output has one successor, an f32 `Max` with a constant
-/// of zeros of length 1 on every axis, into an output of `node`'s shape:
-/// that node.
-fn relu_after(model: &TypedModel, node: &TypedNode) -> Option<usize> {
-    let [successor] = node.outputs.first()?.successors.as_slice() else {
-        return None;
-    };
-    let max = model.node(successor.node);
-    let op = max.op_as::<TypedBinOp>()?;
-    let (shape, values) = constant_input::<f32>(model, max, 1 - successor.slot)?;
+/// The activation `node`'s output feeds alone, and its last node: a
+/// ReLU, or a PReLU of one slope.
+fn activation_after(model: &TypedModel, node: &TypedNode) -> Option<(Activation, usize)> {
     let output = &node.outputs.first()?.fact;
-    (op.0.is::<Max>()
-        && output.datum_type == f32::datum_type()
-        && max.inputs.len() == 2
-        && shape.iter().all(|&d| d == 1)
-        && values.iter().all(|&v| v == 0.0)
-        && max.outputs.first()?.fact == f32::fact(output.shape.clone()))
-    .then_some(max.id)
+    if output.datum_type != f32::datum_type() {
+        return None;
+    }
+    let same = f32::fact(output.shape.clone());
+    // The node at `at` if it is the binary `op` of its input there and a
+    // constant of one value, into an f32 output of `node`'s shape; with
+    // that value.
+    let with_constant = |at: &InletId, op: fn(&TypedBinOp) -> bool| {
+        let next = model.node(at.node);
+        let binary = next.op_as::<TypedBinOp>()?;
+        let (shape, values) = constant_input::<f32>(model, next, 1 - at.slot)?;
+        let &[value] = values.as_slice() else {
+            return None;
+        };
+        (op(binary)
+            && next.inputs.len() == 2
+            && shape.iter().all(|&d| d == 1)
+            && next.outputs.first()?.fact == same)
+            .then_some((next, value))
+    };
+    let only = |next: &TypedNode| match next.outputs.first()?.successors.as_slice() {
+        [one] => Some(*one),
+        _ => None,
+    };
+    let is_max: fn(&TypedBinOp) -> bool = |op| op.0.is::<Max>();
+    match node.outputs.first()?.successors.as_slice() {
+        [relu] => {
+            let (max, zero) = with_constant(relu, is_max)?;
+            (zero == 0.0).then_some((Activation::Relu, max.id))
+        }
+        [a, b] => {
+            let (positive, negative) = if with_constant(a, is_max).is_some() {
+                (a, b)
+            } else {
+                (b, a)
+            };
+            let (max, zero) = with_constant(positive, is_max)?;
+            let (min, other_zero) = with_constant(negative, |op| op.0.is::<Min>())?;
+            let (mul, slope) = with_constant(&only(min)?, |op| op.0.is::<Mul>())?;
+            let (from_max, from_mul) = (only(max)?, only(mul)?);
+            let sum = model.node(from_max.node);
+            let adds = sum.op_as::<TypedBinOp>().is_some_and(|op| op.0.is::<Add>());
+            (zero == 0.0
+                && other_zero == 0.0
+                && adds
+                && from_mul.node == sum.id
+                && from_mul.slot != from_max.slot
+                && sum.inputs.len() == 2
+                && sum.outputs.first()?.fact == same)
+                .then_some((Activation::PRelu { slope }, sum.id))
+        }
+        _ => None,
+    }
 }
 
 /// Where `node`'s output has one successor, an f32 `Add` of a constant
@@ -1071,11 +1131,61 @@ mod tests {
             let mut ours = model.into_decluttered()?;
             let changed = substitute_convolutions(&mut ours)?;
             let last = ours.node(ours.outputs[0].node);
-            let relu = last.op_as::<DirectConv>().is_some_and(|op| op.relu);
+            let relu = last
+                .op_as::<DirectConv>()
+                .is_some_and(|op| op.activation == Activation::Relu);
             assert_eq!(relu, taken && changed == 1, "{case}: {last}");
             let got = ours.into_optimized()?.into_runnable()?;
             let got = got.run(tvec![x.into_tvalue()])?;
             assert_close(&got[0], &expected[0], &case)?;
+        }
+        Ok(())
+    }
+
+    /// A PReLU after a convolution as the export writes it (two clips:
+    /// tract's `Max` and `Min` with zero, the second times the slope,
+    /// their sum) is taken into the kernel with tract's values, NaN
+    /// included; without the slope's product (a sum of both clips) it is
+    /// left to tract.
+    #[test]
+    fn takes_the_prelu() -> TractResult<()> {
+        use tract_onnx::tract_core::ops::math::{add, max, min, mul};
+        for with_slope in [true, false] {
+            let case = format!("slope: {with_slope}");
+            let padding = PaddingSpec::Explicit(tvec![1, 1], tvec![1, 1]);
+            let (mut model, x) =
+                tract_conv(DataFormat::NCHW, &[1, 4, 10, 10], 8, 3, 1, padding, 1)?;
+            let conv = model.outputs[0];
+            let zero = model.add_const("zero", tensor4(&[[[[0.0f32]]]]))?;
+            let slope = model.add_const("slope", tensor4(&[[[[0.25f32]]]]))?;
+            let positive = model.wire_node("max", max(), &[conv, zero])?[0];
+            let mut negative = model.wire_node("min", min(), &[conv, zero])?[0];
+            if with_slope {
+                negative = model.wire_node("mul", mul(), &[negative, slope])?[0];
+            }
+            let y = model.wire_node("add", add(), &[positive, negative])?;
+            model.select_output_outlets(&y)?;
+            let mut values = x.clone();
+            values.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?[17] = f32::NAN;
+            for x in [x, values] {
+                let expected = model.clone().into_optimized()?.into_runnable()?;
+                let expected = expected.run(tvec![x.clone().into_tvalue()])?;
+                let mut ours = model.clone().into_decluttered()?;
+                let changed = substitute_convolutions(&mut ours)?;
+                let last = ours.node(ours.outputs[0].node);
+                let prelu = last.op_as::<DirectConv>().map(|op| op.activation);
+                let wanted =
+                    (with_slope && changed == 1).then_some(Activation::PRelu { slope: 0.25 });
+                assert_eq!(prelu, wanted, "{case}: {last}");
+                let got = ours.into_optimized()?.into_runnable()?;
+                let got = got.run(tvec![x.into_tvalue()])?;
+                let (got, expected) = (got[0].try_as_plain_ram()?, expected[0].try_as_plain_ram()?);
+                let (got, expected) = (got.as_slice::<f32>()?, expected.as_slice::<f32>()?);
+                for (i, (a, b)) in got.iter().zip(expected).enumerate() {
+                    let same = (a - b).abs() <= 1e-4 || (a.is_nan() && b.is_nan());
+                    assert!(same, "{case}: value {i}: {a} against tract's {b}");
+                }
+            }
         }
         Ok(())
     }
