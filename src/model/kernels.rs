@@ -464,11 +464,10 @@ pub fn substitute(model: &mut TypedModel) -> usize {
 /// Puts [`DirectConv`] in place of tract's `Conv` (f32, 3x3, stride 1,
 /// the size kept, constant weights) and of tract's f32 products of an
 /// input's channels with constant weights (1x1 convolutions, decluttered)
-/// and their bias, each with the ReLU after it if there is one, in a
-/// decluttered `model`, where this CPU has its vector
-/// tiles (x86-64 with AVX2 and FMA): before tract's code generation,
-/// which makes every convolution a matrix product. Returns how many
-/// convolutions changed.
+/// and their bias, each with the ReLU or PReLU after it if there is one,
+/// in a decluttered `model`, where this CPU has its vector tiles (x86-64
+/// with AVX2 and FMA): before tract's code generation, which makes every
+/// convolution a matrix product. Returns how many convolutions changed.
 pub fn substitute_convolutions(model: &mut TypedModel) -> TractResult<usize> {
     if !conv::runs_here() {
         return Ok(0);

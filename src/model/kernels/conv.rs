@@ -26,6 +26,12 @@
 //! 96 x 96, the grouped points' second layers) each tile's stores, one
 //! value at a time, outweigh its multiply-adds.
 //!
+//! The bias of a 1x1 convolution, and a ReLU or a PReLU of one slope
+//! right after any of them, are applied as the sums are copied out
+//! ([`Activation`]): tract fuses those into its products' tiles, and left
+//! to tract after this kernel each would be one more pass over the
+//! output.
+//!
 //! On aarch64 tract's float products stay: its int8 graphs are the ones
 //! to ship there (docs/MODEL.md), and the portable tile here is slower
 //! than tract's NEON kernels.
@@ -60,15 +66,15 @@ const CHUNK: usize = 64;
 #[derive(Debug, Clone, PartialEq)]
 pub struct DirectConv {
     /// The kernel's side: 3 or 1.
-    pub side: usize,
+    side: usize,
     /// Spacing of the kernel's taps, and the padding on every side (0 for
     /// 1x1).
-    pub dilation: usize,
-    pub channels_in: usize,
-    pub channels_out: usize,
-    pub layout: Layout,
+    dilation: usize,
+    channels_in: usize,
+    channels_out: usize,
+    layout: Layout,
     /// What the sums go through on their way out.
-    pub activation: Activation,
+    activation: Activation,
     /// `[block][input channel][tap][BLOCK]`, zero past `channels_out`.
     weights: Arc<Vec<f32>>,
     /// One per output channel, zero past `channels_out`.
