@@ -899,15 +899,14 @@ mod tests {
         Ok((model, x))
     }
 
+    /// Within 1e-4 of tract's values, NaN where tract has NaN.
     fn assert_close(ours: &Tensor, tract: &Tensor, case: &str) -> TractResult<()> {
         assert_eq!(ours.shape(), tract.shape(), "{case}");
         let (ours, tract) = (ours.try_as_plain_ram()?, tract.try_as_plain_ram()?);
         let (ours, tract) = (ours.as_slice::<f32>()?, tract.as_slice::<f32>()?);
         for (i, (a, b)) in ours.iter().zip(tract).enumerate() {
-            assert!(
-                (a - b).abs() <= 1e-4,
-                "{case}: value {i}: {a} against tract's {b}"
-            );
+            let same = (a - b).abs() <= 1e-4 || (a.is_nan() && b.is_nan());
+            assert!(same, "{case}: value {i}: {a} against tract's {b}");
         }
         Ok(())
     }
@@ -1185,12 +1184,7 @@ mod tests {
                 assert_eq!(prelu, wanted, "{case}: {last}");
                 let got = ours.into_optimized()?.into_runnable()?;
                 let got = got.run(tvec![x.into_tvalue()])?;
-                let (got, expected) = (got[0].try_as_plain_ram()?, expected[0].try_as_plain_ram()?);
-                let (got, expected) = (got.as_slice::<f32>()?, expected.as_slice::<f32>()?);
-                for (i, (a, b)) in got.iter().zip(expected).enumerate() {
-                    let same = (a - b).abs() <= 1e-4 || (a.is_nan() && b.is_nan());
-                    assert!(same, "{case}: value {i}: {a} against tract's {b}");
-                }
+                assert_close(&got[0], &expected[0], &case)?;
             }
         }
         Ok(())
