@@ -5,8 +5,8 @@
 //! max over neighbours on its largest max pool, the patches of its largest
 //! 3x3 convolution (32 channels of 96 x 96) for the int8 dot-product
 //! kernels, the centroids' subtraction on its largest grouping (256
-//! centroids x 32 neighbours x 16 channels), and float convolutions of
-//! its shapes and the paper graph's. Whole graphs with and
+//! centroids x 32 neighbours x 16 channels), float convolutions of its
+//! shapes and the paper graph's, and its last bilinear upsampling. Whole graphs with and
 //! without them: `cargo bench --bench tract`.
 //!
 //! `cargo bench --bench kernels`
@@ -28,6 +28,17 @@ fn tract_and_ours(model: TypedModel) -> TractResult<(Arc<TypedSimplePlan>, Arc<T
     let mut ours = tract.clone();
     assert_eq!(kernels::substitute(&mut ours), 1);
     Ok((tract.into_runnable()?, ours.into_runnable()?))
+}
+
+/// `model` optimised by tract, as tract runs it and with the crate's
+/// substitutes on its decluttered form; with how many nodes those changed.
+fn decluttered_and_ours(
+    model: TypedModel,
+) -> TractResult<(usize, Arc<TypedSimplePlan>, Arc<TypedSimplePlan>)> {
+    let mut ours = model.clone().into_decluttered()?;
+    let changed = kernels::substitute_decluttered(&mut ours)?;
+    let tract = model.into_optimized()?.into_runnable()?;
+    Ok((changed, tract, ours.into_optimized()?.into_runnable()?))
 }
 
 fn quantize(c: &mut Criterion) {
@@ -241,12 +252,7 @@ fn direct_conv(c: &mut Criterion) {
                 model.wire_node("conv", conv, &[x, w, b])
             })
             .and_then(|out| model.select_output_outlets(&out))
-            .and_then(|_| {
-                let mut ours = model.clone().into_decluttered()?;
-                let changed = kernels::substitute_convolutions(&mut ours)?;
-                let tract = model.into_optimized()?.into_runnable()?;
-                Ok((changed, tract, ours.into_optimized()?.into_runnable()?))
-            })
+            .and_then(|_| decluttered_and_ours(model))
             .expect("plans");
         if plans.0 == 0 {
             eprintln!(
@@ -270,12 +276,84 @@ fn direct_conv(c: &mut Criterion) {
     g.finish();
 }
 
+/// The x2 bilinear upsampling (corners aligned) of the edge graph's last
+/// block, 32 channels of 48 x 48, as the export computes it: the
+/// interpolation matrices' two products, tract's dense ones against
+/// [`kernels::SparseProduct`].
+fn sparse_product(c: &mut Criterion) {
+    let (channels, side) = (32, 48);
+    // (2·side, side): PyTorch's source coordinates with corners aligned.
+    let matrix = |transposed: bool| {
+        let (n_in, n_out) = (side, 2 * side);
+        let mut a = vec![0.0f32; n_in * n_out];
+        for o in 0..n_out {
+            let source = o as f32 * (n_in - 1) as f32 / (n_out - 1) as f32;
+            let low = (source.floor() as usize).min(n_in - 1);
+            let high = (low + 1).min(n_in - 1);
+            let frac = source - low as f32;
+            let at = |i: usize| {
+                if transposed {
+                    i * n_out + o
+                } else {
+                    o * n_in + i
+                }
+            };
+            a[at(low)] += 1.0 - frac;
+            a[at(high)] += frac;
+        }
+        let shape = if transposed {
+            [n_in, n_out]
+        } else {
+            [n_out, n_in]
+        };
+        Tensor::from_shape(&shape, &a).expect("matrix")
+    };
+    let shape = [channels, side, side];
+    let xs: Vec<f32> = (0..channels * side * side)
+        .map(|i| ((i * 7919) % 251) as f32 * 0.01)
+        .collect();
+    let input = Tensor::from_shape(&shape, &xs).expect("input");
+    let mut model = TypedModel::default();
+    let plans = model
+        .add_source("x", f32::fact(shape))
+        .and_then(|x| {
+            let rows = model.add_const("a_h", matrix(false))?;
+            let columns = model.add_const("a_w_t", matrix(true))?;
+            let product = |axes: &str| -> TractResult<_> {
+                Ok(tract_onnx::tract_core::ops::einsum::EinSum::new(
+                    axes.parse()?,
+                    f32::datum_type(),
+                ))
+            };
+            let y = model.wire_node("rows", product("mk,bkn->bmn")?, &[rows, x])?;
+            model.wire_node("columns", product("bmk,kn->bmn")?, &[y[0], columns])
+        })
+        .and_then(|out| model.select_output_outlets(&out))
+        .and_then(|_| decluttered_and_ours(model))
+        .expect("plans");
+    if plans.0 != 2 {
+        eprintln!("sparse_product: SparseProduct runs on x86-64 with AVX2 and FMA only");
+        return;
+    }
+    let inputs: TVec<TValue> = tvec!(input.into());
+    let mut g = c.benchmark_group("sparse_product");
+    g.throughput(Throughput::Elements((channels * 4 * side * side) as u64));
+    g.bench_function("tract/upsample32x48x48", |b| {
+        b.iter(|| plans.1.run(inputs.clone()).expect("runs"))
+    });
+    g.bench_function("istnet/upsample32x48x48", |b| {
+        b.iter(|| plans.2.run(inputs.clone()).expect("runs"))
+    });
+    g.finish();
+}
+
 criterion_group!(
     benches,
     quantize,
     max_pool,
     patches,
     sub_repeated,
-    direct_conv
+    direct_conv,
+    sparse_product
 );
 criterion_main!(benches);

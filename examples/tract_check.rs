@@ -2,8 +2,8 @@
 //! beside it (`python -m training.export` and `training.quantize` write
 //! both), prints the largest difference from the expected outputs and
 //! fails beyond the tolerance of the graph's precision. `--runs N` then
-//! runs N more inferences of one object (the vectors' first): cross/insns.sh counts the
-//! instructions of runs under qemu and takes the difference, which leaves
+//! runs N more inferences of one object (the vectors' first) and prints
+//! their median and mean time: cross/insns.sh counts the instructions of runs under qemu and takes the difference, which leaves
 //! instructions per inference without loading and optimisation.
 //! `--tract-alone` times the plan tract makes without the crate's kernels
 //! (`istnet_edge::model::kernels`), for comparison.
@@ -71,13 +71,17 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         };
         let plan = model.into_runnable()?;
         let inputs: TVec<TValue> = one.into_iter().map(TValue::from).collect();
-        let start = Instant::now();
+        let mut times = Vec::with_capacity(runs);
         for _ in 0..runs {
+            let start = Instant::now();
             plan.run(inputs.clone())?;
+            times.push(start.elapsed());
         }
+        times.sort();
+        let mean = times.iter().sum::<std::time::Duration>() / runs as u32;
         println!(
-            "  {runs} more runs of one object: {:.2?} per run",
-            start.elapsed() / runs as u32
+            "  {runs} more runs of one object: median {:.2?}, mean {mean:.2?} per run",
+            times[runs / 2]
         );
     }
     Ok(())

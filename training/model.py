@@ -168,10 +168,17 @@ class PSPNet(nn.Module):
                                    nn.BatchNorm2d(cfg.rgb_feat), nn.PReLU())
 
     def forward(self, x, export_form=False):
+        return self.head(self.trunk(x, export_form), export_form)
+
+    def trunk(self, x, export_form=False):
+        """Everything before the per-pixel head: B, C, S, S."""
         p = self.drop_1(self.psp(self.feats(x), export_form))
         p = self.drop_2(self.up_1(p, export_form))
         p = self.drop_2(self.up_2(p, export_form))
-        p = self.drop_2(self.up_3(p, export_form))
+        return self.drop_2(self.up_3(p, export_form))
+
+    def head(self, p, export_form=False):
+        """The per-pixel head (1x1 convolution, BN, PReLU) of B, C, H, W."""
         conv, bn, prelu = self.final
         return parametric_relu(prelu, bn(conv(p)), export_form)
 
@@ -184,11 +191,29 @@ class RGBExtractor(nn.Module):
         self.model = PSPNet(cfg)
 
     def forward(self, rgb, choose, export_form=False):
+        """Export form: the trunk's features gathered at `choose`, then the
+        per-pixel head on the N picked pixels alone (`head_after_gather`)."""
+        if export_form:
+            return head_after_gather(self.model, rgb, choose)
         f = self.model(rgb, export_form)         # B, C, S, S
-        b, c = f.shape[:2]
-        f = f.reshape(b, c, -1)
-        idx = choose.unsqueeze(1).expand(b, c, choose.shape[1])
-        return torch.gather(f, 2, idx)           # B, C, N
+        return gather_pixels(f, choose)
+
+
+def gather_pixels(f, choose):
+    """B, C, H, W features at the (B, N) flat pixel indices `choose`: B, C, N."""
+    b, c = f.shape[:2]
+    f = f.reshape(b, c, -1)
+    idx = choose.unsqueeze(1).expand(b, c, choose.shape[1])
+    return torch.gather(f, 2, idx)
+
+
+def head_after_gather(psp, rgb, choose):
+    """`gather_pixels(psp(rgb), choose)`, the head applied after the gather:
+    a 1x1 convolution, BN and PReLU act on each pixel alone, so they commute
+    with picking pixels, and run on N pixels instead of S x S (the edge
+    graph's last layer: 512 of 9216)."""
+    picked = gather_pixels(psp.trunk(rgb, export_form=True), choose)   # B, C, N
+    return psp.head(picked.unsqueeze(-1), export_form=True).squeeze(-1)
 
 
 # ------------------------------------------------------------ points ----

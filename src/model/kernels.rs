@@ -2,7 +2,7 @@
 //! value at a time (or, for [`DirectConv`], as products that gather their
 //! operand or store their tiles a value at a time), substituted into an
 //! optimised model by [`substitute`] and into a decluttered one, before
-//! tract's code generation, by [`substitute_convolutions`].
+//! tract's code generation, by [`substitute_decluttered`].
 //!
 //! - [`DirectConv`] for tract's f32 `Conv` with a 3x3 kernel, stride 1
 //!   and the image's size kept (the RGB extractor's convolutions but the
@@ -13,6 +13,11 @@
 //!   the input is copied once into zero-padded planes in which every tap
 //!   is a fixed offset, and tiles of eight output channels by 48
 //!   positions (AVX-512) sum in registers (the `conv` module).
+//! - [`SparseProduct`] for tract's f32 products with a constant matrix of
+//!   at most four nonzero entries per output (the export's bilinear
+//!   resizing, `A_h · x · A_w^T`), on x86 with AVX2 and FMA: tract runs them as dense products (48 terms per value where two are
+//!   nonzero); here each output sums its nonzero entries only (the
+//!   `interpolation` module).
 //! - [`QuantizeU8`] for tract's `QuantizeLinearU8` (every float-to-uint8
 //!   border of an int8 graph): tract rounds each value through a branchy
 //!   bit-level function the compiler cannot vectorise; here the rounding
@@ -48,6 +53,9 @@
 //!   per-channel constants are summed once per product and each tile is
 //!   the same SDOT loop followed by one epilogue in NEON registers and
 //!   8-byte stores (the `product` module).
+//! - [`MeanOverAxis`] for tract's `Reduce<Mean>` of one f32 axis (the
+//!   estimators' means over the points): tract walks an ndarray view per
+//!   output for any axis but the first; here rows are summed as vectors.
 //! - Index round trips: tract types the export's batch offsets of point
 //!   indices as symbolic dimensions (`TDim`), so each gather's int64
 //!   indices are cast to `TDim` and back, even where the offset folded
@@ -59,12 +67,33 @@
 //! `panels` and in `requant`), so a graph's checks against ONNX Runtime
 //! hold unchanged.
 
+/// `EvalOp` for a stateless substitute of one input whose `run(&TValue)`
+/// computes its one output.
+macro_rules! eval_by_run {
+    ($op:ident) => {
+        impl EvalOp for $op {
+            tract_onnx::tract_core::op_out_of_plan!();
+
+            fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+                let input = inputs
+                    .first()
+                    .with_context(|| format!("{}: no input", stringify!($op)))?;
+                Ok(tvec!(self.run(input)?.into_tvalue()))
+            }
+        }
+    };
+}
+
 mod conv;
+mod interpolation;
 mod panels;
 mod product;
 mod requant;
+#[cfg(test)]
+mod testing;
 
 pub use conv::{DirectConv, Layout};
+pub use interpolation::{Contracted, SparseProduct};
 pub use panels::{PackK4, PatchesK4};
 pub use product::ProductK4;
 
@@ -73,11 +102,12 @@ use tract_onnx::tract_core::ops::binary::TypedBinOp;
 use tract_onnx::tract_core::ops::cast::Cast;
 use tract_onnx::tract_core::ops::cnn::conv::Im2Col;
 use tract_onnx::tract_core::ops::cnn::{MaxPool, OptMaxPool, PaddingSpec, PoolSpec};
+use tract_onnx::tract_core::ops::einsum::EinSum;
 use tract_onnx::tract_core::ops::element_wise::{ElementWiseMiniOp, ElementWiseOp};
 use tract_onnx::tract_core::ops::math::Sub;
 use tract_onnx::tract_core::ops::matmul::optimized::OptMatMul;
 use tract_onnx::tract_core::ops::matmul::pack::OptMatMulPack;
-use tract_onnx::tract_core::ops::nn::DataFormat;
+use tract_onnx::tract_core::ops::nn::{DataFormat, Reduce, Reducer};
 use tract_onnx::tract_core::ops::quant::QuantizeLinearU8;
 use tract_onnx::tract_core::{as_op, op_as_typed_op, op_out_of_plan};
 
@@ -312,14 +342,7 @@ impl Op for MaxOverLastAxis {
     op_as_typed_op!();
 }
 
-impl EvalOp for MaxOverLastAxis {
-    op_out_of_plan!();
-
-    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
-        let input = inputs.first().context("MaxOverLastAxis: no input")?;
-        Ok(tvec!(self.run(input)?.into_tvalue()))
-    }
-}
+eval_by_run!(MaxOverLastAxis);
 
 impl TypedOp for MaxOverLastAxis {
     fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
@@ -432,9 +455,108 @@ impl TypedOp for SubRepeated {
     as_op!();
 }
 
+/// The mean of an f32 tensor over one axis, kept with length 1: tract's
+/// `Reduce<Mean>` of one axis, which for any axis but the first walks an
+/// ndarray view per output (0.24 ms for the mean of 512 points' three
+/// coordinates). Here the rows along the axis are summed into the output,
+/// each row a vector addition, or (the last axis) each row into eight
+/// partial sums; then times outputs / inputs, as tract scales them.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct MeanOverAxis {
+    /// The axis the mean is over.
+    pub axis: usize,
+}
+
+impl MeanOverAxis {
+    /// The mean of `x` over [`axis`](Self::axis), into a new tensor of
+    /// `x`'s shape with that axis of length 1.
+    pub fn run(&self, x: &Tensor) -> TractResult<Tensor> {
+        let shape = x.shape();
+        ensure!(
+            self.axis < shape.len() && x.datum_type() == f32::datum_type(),
+            "MeanOverAxis: {:?} of {shape:?}, wanted f32 with an axis {}",
+            x.datum_type(),
+            self.axis
+        );
+        let mut output_shape: TVec<usize> = shape.into();
+        output_shape[self.axis] = 1;
+        let mut out = Tensor::zero::<f32>(&output_shape)?;
+        let (length, inner) = (
+            shape[self.axis],
+            shape[self.axis + 1..].iter().product::<usize>(),
+        );
+        if out.len() == 0 || length == 0 {
+            return Ok(out);
+        }
+        let xs = x.try_as_plain_ram()?;
+        let xs = xs.as_slice::<f32>()?;
+        let mut ys = out.try_as_plain_ram_mut()?;
+        let ys = ys.as_slice_mut::<f32>()?;
+        for (xs, ys) in xs
+            .chunks_exact(length * inner)
+            .zip(ys.chunks_exact_mut(inner))
+        {
+            if inner == 1 {
+                const LANES: usize = 8;
+                let mut lanes = [0.0f32; LANES];
+                let mut chunks = xs.chunks_exact(LANES);
+                for chunk in &mut chunks {
+                    for (lane, x) in lanes.iter_mut().zip(chunk) {
+                        *lane += x;
+                    }
+                }
+                ys[0] = lanes.iter().sum::<f32>() + chunks.remainder().iter().sum::<f32>();
+            } else {
+                for row in xs.chunks_exact(inner) {
+                    for (y, x) in ys.iter_mut().zip(row) {
+                        *y += x;
+                    }
+                }
+            }
+        }
+        let scale = out.len() as f32 / x.len() as f32;
+        let mut ys = out.try_as_plain_ram_mut()?;
+        for y in ys.as_slice_mut::<f32>()? {
+            *y *= scale;
+        }
+        Ok(out)
+    }
+}
+
+impl Op for MeanOverAxis {
+    fn name(&self) -> StaticName {
+        "MeanOverAxis".into()
+    }
+
+    fn info(&self) -> TractResult<Vec<String>> {
+        Ok(vec![format!("axis: {}", self.axis)])
+    }
+
+    op_as_typed_op!();
+}
+
+eval_by_run!(MeanOverAxis);
+
+impl TypedOp for MeanOverAxis {
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        let x = inputs.first().context("MeanOverAxis: no input")?;
+        let mut shape = x.shape.clone();
+        ensure!(
+            self.axis < shape.len(),
+            "MeanOverAxis: axis {} of {shape:?}",
+            self.axis
+        );
+        shape.set(self.axis, 1.to_dim());
+        Ok(tvec!(f32::fact(shape)))
+    }
+
+    as_op!();
+}
+
 /// Puts the crate's kernels in place of the tract operators they replace,
-/// where they apply (f32 input for [`QuantizeU8`], a window over the whole
-/// last axis for [`MaxOverLastAxis`], dot-product panels for
+/// where they apply (f32 input for [`QuantizeU8`] and [`MeanOverAxis`], a
+/// window over the whole last axis for [`MaxOverLastAxis`], dot-product
+/// panels for
 /// [`PatchesK4`] and [`PackK4`], one repeated axis for [`SubRepeated`],
 /// no possible tie for the requantization rule, and then SDOT on this CPU
 /// and a uint8 output for [`ProductK4`]), and skips integer round
@@ -465,27 +587,45 @@ pub fn substitute(model: &mut TypedModel) -> usize {
 /// the size kept, constant weights) and of tract's f32 products of an
 /// input's channels with constant weights (1x1 convolutions, decluttered)
 /// and their bias, each with the ReLU or PReLU after it if there is one,
-/// in a decluttered `model`, where this CPU has its vector tiles (x86-64
-/// with AVX2 and FMA): before tract's code generation, which makes every
-/// convolution a matrix product. Returns how many convolutions changed.
-pub fn substitute_convolutions(model: &mut TypedModel) -> TractResult<usize> {
-    if !conv::runs_here() {
-        return Ok(0);
-    }
+/// where this CPU has its vector tiles (x86-64 with AVX2 and FMA); and
+/// [`SparseProduct`] in place of tract's f32 products with a constant
+/// matrix of at most four nonzero entries per output (the export's
+/// bilinear resizing), on x86-64 with AVX2 and FMA. On a decluttered `model`, before tract's code
+/// generation, which makes every convolution and product a dense matrix
+/// product. Returns how many nodes changed.
+pub fn substitute_decluttered(model: &mut TypedModel) -> TractResult<usize> {
     let mut changed = 0;
     for id in 0..model.nodes().len() {
         let node = model.node(id);
-        let Some((op, replaced)) = conv::replacing(model, node) else {
+        let Some((op, input, replaced)) = decluttered_replacement(model, node) else {
             continue;
         };
-        let mut patch = TypedModelPatch::new(format!("{} as DirectConv", node.name));
-        let input = patch.tap_model(model, node.inputs[0])?;
+        let mut patch = TypedModelPatch::new(format!("{} as {}", node.name, op.name()));
+        let input = patch.tap_model(model, input)?;
         let output = patch.wire_node(&node.name, op, &[input])?[0];
         patch.shunt_outside(model, replaced, output)?;
         patch.apply(model)?;
         changed += 1;
     }
     Ok(changed)
+}
+
+/// The crate's operator for `node` of a decluttered `model`, if it has
+/// one, with the one input it reads and the outlet it replaces.
+fn decluttered_replacement(
+    model: &TypedModel,
+    node: &TypedNode,
+) -> Option<(Box<dyn TypedOp>, OutletId, OutletId)> {
+    if conv::runs_here() {
+        if let Some((op, replaced)) = conv::replacing(model, node) {
+            return Some((Box::new(op), *node.inputs.first()?, replaced));
+        }
+    }
+    let product = node
+        .op_as::<EinSum>()
+        .filter(|_| interpolation::runs_here())?;
+    let (op, input) = SparseProduct::replacing(model, node, product)?;
+    Some((Box::new(op), input, OutletId::new(node.id, 0)))
 }
 
 /// The value of `node`'s input `input` in `model` where it is a constant,
@@ -531,7 +671,13 @@ fn replacement(model: &TypedModel, node: &TypedNode) -> Option<Box<dyn TypedOp>>
         return tie_free.map(|op| Box::new(op) as Box<dyn TypedOp>);
     }
     let input = model.outlet_fact(*node.inputs.first()?).ok()?;
-    if let Some(op) = node.op_as::<TypedBinOp>() {
+    if let Some(reduce) = node.op_as::<Reduce>() {
+        let &[axis] = reduce.axes.as_slice() else {
+            return None;
+        };
+        (reduce.reducer == Reducer::Mean && input.datum_type == f32::datum_type())
+            .then(|| Box::new(MeanOverAxis { axis }) as Box<dyn TypedOp>)
+    } else if let Some(op) = node.op_as::<TypedBinOp>() {
         let b = model.outlet_fact(*node.inputs.get(1)?).ok()?;
         SubRepeated::replacing(op, input, b).map(|op| Box::new(op) as Box<dyn TypedOp>)
     } else if let Some(im2col) = node.op_as::<Im2Col>() {
@@ -621,6 +767,47 @@ mod tests {
                 "scale {scale} zero point {zero_point}"
             );
         }
+        Ok(())
+    }
+
+    /// tract's `Reduce<Mean>` of one axis, optimised, against the
+    /// substitute: every axis of a rank-3 tensor, the export's shapes (512
+    /// points' coordinates, 256 channels of 512 points), rows that are no
+    /// multiple of the eight lanes; and by hand, the mean of 1 to 4.
+    #[test]
+    fn substitute_matches_tract_mean() -> TractResult<()> {
+        let cases: [(&[usize], usize); 7] = [
+            (&[4, 5, 6], 0),
+            (&[4, 5, 6], 1),
+            (&[4, 5, 6], 2),
+            (&[1, 512, 3], 1),
+            (&[256, 512], 1),
+            (&[3, 17], 1),
+            (&[2, 1, 9], 1),
+        ];
+        for (shape, axis) in cases {
+            let n: usize = shape.iter().product();
+            let xs = testing::values(n, 6);
+            let input = Tensor::from_shape(shape, &xs)?;
+            let mut model = TypedModel::default();
+            let source = model.add_source("x", f32::fact(shape))?;
+            let mean = Reduce::new(tvec![axis], Reducer::Mean);
+            let out = model.wire_node("mean", mean, &[source])?;
+            model.select_output_outlets(&out)?;
+            let model = model.into_optimized()?;
+            let want = model
+                .clone()
+                .into_runnable()?
+                .run(tvec!(input.clone().into()))?;
+            let mut ours = model;
+            assert_eq!(substitute(&mut ours), 1, "{shape:?} axis {axis}");
+            let got = ours.into_runnable()?.run(tvec!(input.into()))?;
+            testing::assert_close(&got[0], &want[0], 1e-6, &format!("{shape:?} axis {axis}"))?;
+        }
+        let mean = MeanOverAxis { axis: 0 }.run(&tensor1(&[1.0f32, 2.0, 3.0, 4.0]))?;
+        assert_eq!(mean.try_as_plain_ram()?.as_slice::<f32>()?, [2.5]);
+        let wrong = MeanOverAxis { axis: 1 }.run(&tensor1(&[1.0f32]));
+        assert!(wrong.is_err_and(|e| e.to_string().contains("[1]")));
         Ok(())
     }
 

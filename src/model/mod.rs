@@ -22,7 +22,7 @@ pub fn optimise(onnx: &Path, inputs: &[InferenceFact]) -> TractResult<TypedModel
 }
 
 /// The model this crate runs: `onnx` typed and decluttered, then
-/// [`kernels::substitute_convolutions`], tract's optimisation and
+/// [`kernels::substitute_decluttered`], tract's optimisation and
 /// [`kernels::substitute`]; with how many nodes the crate's kernels
 /// changed.
 pub fn optimise_with_kernels(
@@ -30,7 +30,7 @@ pub fn optimise_with_kernels(
     inputs: &[InferenceFact],
 ) -> TractResult<(TypedModel, usize)> {
     let mut model = declutter(onnx, inputs)?;
-    let convolutions = kernels::substitute_convolutions(&mut model)
+    let convolutions = kernels::substitute_decluttered(&mut model)
         .with_context(|| format!("replacing the convolutions of {}", onnx.display()))?;
     model
         .optimize()

@@ -12,8 +12,9 @@ import torch
 
 from training.config import EDGE, PAPER
 from training.export import export, read_vectors
-from training.model import (ISTNet, SAModuleMSG, bilinear, gather_points,
-                            max_over_neighbours, mean_concat_mlp, parametric_relu)
+from training.model import (ISTNet, PSPNet, SAModuleMSG, bilinear, gather_pixels,
+                            gather_points, head_after_gather, max_over_neighbours,
+                            mean_concat_mlp, parametric_relu)
 from training.summary import example_inputs
 
 
@@ -54,6 +55,29 @@ class Rewrite(unittest.TestCase):
         x = torch.randn(2, 8, 16, 32)
         self.assertTrue(torch.equal(max_over_neighbours(x, export_form=False),
                                     max_over_neighbours(x, export_form=True)))
+
+    def test_head_after_gather_equals_head_then_gather(self):
+        torch.manual_seed(6)
+        psp = PSPNet(EDGE).eval()
+        # BN statistics and a PReLU slope that are not the identity.
+        bn, prelu = psp.final[1], psp.final[2]
+        bn.running_mean.uniform_(-0.5, 0.5)
+        bn.running_var.uniform_(0.5, 2.0)
+        bn.weight.data.uniform_(0.5, 1.5)
+        bn.bias.data.uniform_(-0.5, 0.5)
+        prelu.weight.data.fill_(0.2)
+        s = 32
+        rgb = torch.randn(2, 3, s, s)
+        # Repeated pixels and the corners among them.
+        choose = torch.randint(0, s * s, (2, 50))
+        choose[0, :3] = torch.tensor([0, s * s - 1, 0])
+        with torch.no_grad():
+            a = gather_pixels(psp(rgb), choose)
+            b = head_after_gather(psp, rgb, choose)
+        self.assertEqual(a.shape, b.shape)
+        self.assertLess((a - b).abs().max().item(), 1e-5)
+        # Not vacuous: the head's output varies, some of it below zero.
+        self.assertLess(a.min().item(), -0.01)
 
     def test_first_layer_before_grouping_equals_grouped_layer(self):
         torch.manual_seed(5)

@@ -32,6 +32,12 @@
 //! to tract after this kernel each would be one more pass over the
 //! output.
 //!
+//! A max pool over the whole last axis right after a 1x1 convolution (and
+//! its activation) is taken in too: PointNet++'s max over the K
+//! neighbours of each centroid, `[1, C, M, K]` to `[1, C, M, 1]`, is then
+//! the copy out's max over each run of K sums, and the convolution's
+//! output is never written.
+//!
 //! On aarch64 tract's float products stay: its int8 graphs are the ones
 //! to ship there (docs/MODEL.md), and the portable tile here is slower
 //! than tract's NEON kernels.
@@ -42,10 +48,11 @@ use std::sync::Arc;
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::binary::TypedBinOp;
 use tract_onnx::tract_core::ops::cnn::conv::{Conv, KernelFormat};
+use tract_onnx::tract_core::ops::cnn::{MaxPool, PaddingSpec};
 use tract_onnx::tract_core::ops::einsum::EinSum;
 use tract_onnx::tract_core::ops::math::{Add, Max, Min, Mul};
 use tract_onnx::tract_core::ops::nn::DataFormat;
-use tract_onnx::tract_core::{as_op, op_as_typed_op, op_out_of_plan};
+use tract_onnx::tract_core::{as_op, op_as_typed_op};
 
 use super::constant_input;
 
@@ -54,6 +61,18 @@ const BLOCK: usize = 8;
 
 /// Taps of a 3x3 kernel, the most a convolution here has.
 const MAX_TAPS: usize = 9;
+
+/// Positions per block where a 1x1 convolution's channels are the
+/// contiguous axis (transposed on the way in or out): that many positions'
+/// channels stay in cache while each channel's are copied.
+const POSITIONS: usize = 16;
+
+/// Positions per pass of the tiles in a 1x1 convolution: the planes and
+/// sums of the edge graph's largest (32 to 64 channels at 96 x 96) stay in
+/// the core's cache, where the whole image's (3.5 MB) went to memory and
+/// back. A multiple of every tile, so that only the last span computes
+/// positions past its end.
+const SPAN: usize = 576;
 
 /// Input channels per pass over the positions: 64 channels' planes
 /// around a tile and their weights stay in the core's caches.
@@ -75,6 +94,10 @@ pub struct DirectConv {
     layout: Layout,
     /// What the sums go through on their way out.
     activation: Activation,
+    /// Where a 1x1 convolution's activated sums go through a max over
+    /// each run of this many consecutive positions (PointNet++'s max over
+    /// the K neighbours, taken in), K.
+    pooled: Option<usize>,
     /// `[block][input channel][tap][BLOCK]`, zero past `channels_out`.
     weights: Arc<Vec<f32>>,
     /// One per output channel, zero past `channels_out`.
@@ -98,16 +121,42 @@ pub enum Activation {
     },
 }
 
+impl Activation {
+    /// The activation of one sum.
+    fn apply(self, sum: f32) -> f32 {
+        match self {
+            Activation::None => sum,
+            Activation::Relu => sum.max(0.0),
+            Activation::PRelu { slope } => sum.max(0.0) + slope * sum.min(0.0),
+        }
+    }
+}
+
 /// How a [`DirectConv`]'s input and output are laid out.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Layout {
     /// Images, with a batch axis first (NCHW) or one image (CHW); the
     /// output has the input's shape but for its channels.
     Images { batched: bool },
-    /// One group of channels (any axes before them of length 1), each
-    /// its positions contiguous; the output of `output_shape`, its
-    /// channels likewise.
-    Channels { output_shape: TVec<usize> },
+    /// One group of channels and positions: the channels the first axis
+    /// longer than 1, each its positions contiguous, or, where
+    /// `input_channels_last`, the last such axis, each position its
+    /// channels contiguous; the output of `output_shape`, its channels
+    /// first or (`output_channels_last`) last likewise.
+    Channels {
+        output_shape: TVec<usize>,
+        input_channels_last: bool,
+        output_channels_last: bool,
+    },
+}
+
+/// The positions of one pass of the tiles: `len` from `start` of an
+/// image of `positions` per channel.
+#[derive(Clone, Copy)]
+struct Span {
+    start: usize,
+    len: usize,
+    positions: usize,
 }
 
 /// Where a tile reads and writes, for images of one size.
@@ -142,6 +191,27 @@ impl Geometry {
             plane: positions + offsets[taps - 1],
             offsets,
             taps,
+        }
+    }
+
+    /// Writes the `planes` of `channels` (one per channel, a 1x1
+    /// convolution's positions) from `pixels`, each position's channels
+    /// contiguous: by blocks of positions, each channel's in turn. What
+    /// follows the positions in each plane is left as it was: the sums
+    /// there, up to the last whole tile, are not copied out.
+    fn fill_transposed(&self, planes: &mut [f32], pixels: &[f32], channels: usize) {
+        for (first, pixels) in pixels.chunks(POSITIONS * channels).enumerate() {
+            let first = first * POSITIONS;
+            for (c, plane) in planes
+                .chunks_exact_mut(self.plane)
+                .take(channels)
+                .enumerate()
+            {
+                let plane = &mut plane[first..];
+                for (p, x) in pixels.iter().skip(c).step_by(channels).enumerate() {
+                    plane[p] = *x;
+                }
+            }
         }
     }
 
@@ -230,6 +300,7 @@ impl DirectConv {
             channels_out,
             layout,
             activation: Activation::None,
+            pooled: None,
             weights: Arc::new(packed),
             bias: Arc::new(padded_bias),
         })
@@ -326,28 +397,39 @@ impl DirectConv {
         let (in_channels, _, _) = axes.iter().find(|a| a.1 == Some(1) && a.2.is_none())?;
         let (_, _, out_channels) = axes.iter().find(|a| a.1 == Some(0) && a.0.is_none())?;
         let (in_channels, out_channels) = ((*in_channels)?, (*out_channels)?);
-        let ones_before = |shape: &[usize], axis: usize| shape[..axis].iter().all(|&d| d == 1);
-        // Every other axis: the input's after its channels, in the same
-        // order after the output's; or of length 1 on one side.
+        let ones = |shape: &[usize]| shape.iter().all(|&d| d == 1);
+        // Every other axis: the input's on one side of its channels, in
+        // the same order on one side of the output's; or of length 1.
         let mut after = vec![];
         for &(i, w, o) in &axes {
             match (i, w, o) {
                 (_, Some(_), _) => (),
                 (Some(i), None, _) if shape[i] == 1 => (),
                 (None, None, Some(o)) if output[o] == 1 => (),
-                (Some(i), None, Some(o)) if i > in_channels && o > out_channels => {
-                    after.push((i, o))
-                }
+                (Some(i), None, Some(o)) => after.push((i, o)),
                 _ => return None,
             }
         }
         after.sort();
         let in_order = after.windows(2).all(|w| w[0].1 < w[1].1);
+        // Channels first: only ones before them, positions after; last:
+        // positions before, ones after.
+        let side =
+            |shape: &[usize], channels: usize, positions: &mut dyn Iterator<Item = usize>| {
+                let mut positions = positions.peekable();
+                if ones(&shape[..channels]) && positions.peek().is_none_or(|&p| p > channels) {
+                    positions.all(|p| p > channels).then_some(false)
+                } else if ones(&shape[channels + 1..]) {
+                    positions.all(|p| p < channels).then_some(true)
+                } else {
+                    None
+                }
+            };
+        let input_channels_last = side(shape, in_channels, &mut after.iter().map(|a| a.0))?;
+        let output_channels_last = side(output, out_channels, &mut after.iter().map(|a| a.1))?;
         (in_order
             && shape[in_channels] == channels_in
             && output[out_channels] == channels_out
-            && ones_before(shape, in_channels)
-            && ones_before(output, out_channels)
             && shape.iter().product::<usize>() / channels_in.max(1)
                 == output.iter().product::<usize>() / channels_out.max(1))
         .then_some(())?;
@@ -363,6 +445,8 @@ impl DirectConv {
             (channels_out, channels_in),
             Layout::Channels {
                 output_shape: output.into(),
+                input_channels_last,
+                output_channels_last,
             },
         )
         .ok()?;
@@ -384,85 +468,252 @@ impl DirectConv {
             self.channels_in
         );
         let image = channels * height * width;
-        let output_image = self.channels_out * height * width;
+        let output_image = self.channels_out * height * width / self.pooled.unwrap_or(1);
         if image == 0 || output_image == 0 {
             return Tensor::zero::<f32>(&output_shape);
         }
         // SAFETY: f32 has no invalid bit patterns, and the rows copied out
         // below write every value of every channel of every image.
         let mut output = unsafe { Tensor::uninitialized::<f32>(&output_shape)? };
-        let geometry = Geometry::new(height, width, self.side, self.dilation, kernel.tile);
         let xs = input.try_as_plain_ram()?;
         let xs = xs.as_slice::<f32>()?;
         let mut ys = output.try_as_plain_ram_mut()?;
         let ys = ys.as_slice_mut::<f32>()?;
-        let per_channel = geometry.taps * BLOCK;
+        let positions = height * width;
+        if self.side == 1 && positions < kernel.tile {
+            self.run_narrow(xs, ys, positions);
+            return Ok(output);
+        }
+        // A 1x1 convolution's positions by spans (its planes and sums
+        // stay in the core's cache), an image's all at once.
+        let span = if self.side == 1 {
+            SPAN.min(positions)
+        } else {
+            positions
+        };
+        let geometry = |len: usize| {
+            if self.side == 1 {
+                Geometry::new(1, len, 1, 0, kernel.tile)
+            } else {
+                Geometry::new(height, width, self.side, self.dilation, kernel.tile)
+            }
+        };
+        let full = geometry(span);
+        let per_channel = full.taps * BLOCK;
         let per_block = self.channels_in * per_channel;
         let blocks = self.channels_out.div_ceil(BLOCK);
         SCRATCH.with_borrow_mut(|(planes, sums)| {
-            let planes = grown(planes, channels * geometry.plane);
-            let sums = grown(sums, blocks * BLOCK * geometry.positions);
+            let planes = grown(planes, channels * full.plane);
+            let sums = grown(sums, blocks * BLOCK * full.positions);
             for (xs, ys) in xs
                 .chunks_exact(image)
                 .zip(ys.chunks_exact_mut(output_image))
             {
-                for (xs, plane) in xs
-                    .chunks_exact(height * width)
-                    .zip(planes.chunks_exact_mut(geometry.plane))
-                {
-                    geometry.fill(plane, xs);
-                }
-                // By chunks of input channels, each tile's positions for
-                // every block in turn: the chunk's planes around the tile
-                // and its weights stay in cache.
-                for first in (0..channels).step_by(CHUNK) {
-                    let last = (first + CHUNK).min(channels);
-                    let chunk = &planes[first * geometry.plane..last * geometry.plane];
-                    for start in (0..geometry.positions).step_by(kernel.tile) {
-                        for (block, sums) in sums
-                            .chunks_exact_mut(BLOCK * geometry.positions)
-                            .enumerate()
-                        {
-                            let weights = block * per_block;
-                            (kernel.run)(&Tile {
-                                weights: &self.weights
-                                    [weights + first * per_channel..weights + last * per_channel],
-                                bias: (first == 0)
-                                    .then(|| &self.bias[block * BLOCK..(block + 1) * BLOCK]),
-                                planes: chunk,
-                                geometry: &geometry,
-                                start,
-                                sums: sums.as_mut_ptr(),
-                            });
+                for start in (0..positions).step_by(span) {
+                    let len = span.min(positions - start);
+                    let tail;
+                    let geometry = if len == span {
+                        &full
+                    } else {
+                        tail = geometry(len);
+                        &tail
+                    };
+                    let planes = &mut planes[..channels * geometry.plane];
+                    let sums = &mut sums[..blocks * BLOCK * geometry.positions];
+                    if self.input_channels_last() {
+                        geometry.fill_transposed(
+                            planes,
+                            &xs[start * channels..][..len * channels],
+                            channels,
+                        );
+                    } else {
+                        for (c, plane) in planes.chunks_exact_mut(geometry.plane).enumerate() {
+                            geometry.fill(plane, &xs[c * positions + start..][..len]);
                         }
                     }
-                }
-                for (ys, sums) in ys
-                    .chunks_exact_mut(height * width)
-                    .zip(sums.chunks_exact(geometry.positions))
-                {
-                    for (ys, sums) in ys
-                        .chunks_exact_mut(width)
-                        .zip(sums.chunks_exact(geometry.row))
-                    {
-                        match self.activation {
-                            Activation::None => ys.copy_from_slice(&sums[..width]),
-                            Activation::Relu => {
-                                for (y, sum) in ys.iter_mut().zip(sums) {
-                                    *y = sum.max(0.0);
-                                }
+                    // By chunks of input channels, each tile's positions for
+                    // every block in turn: the chunk's planes around the tile
+                    // and its weights stay in cache.
+                    for first in (0..channels).step_by(CHUNK) {
+                        let last = (first + CHUNK).min(channels);
+                        let chunk = &planes[first * geometry.plane..last * geometry.plane];
+                        for at in (0..geometry.positions).step_by(kernel.tile) {
+                            for (block, sums) in sums
+                                .chunks_exact_mut(BLOCK * geometry.positions)
+                                .enumerate()
+                            {
+                                let weights = block * per_block;
+                                (kernel.run)(&Tile {
+                                    weights: &self.weights[weights + first * per_channel
+                                        ..weights + last * per_channel],
+                                    bias: (first == 0)
+                                        .then(|| &self.bias[block * BLOCK..(block + 1) * BLOCK]),
+                                    planes: chunk,
+                                    geometry,
+                                    start: at,
+                                    sums: sums.as_mut_ptr(),
+                                });
                             }
-                            Activation::PRelu { slope } => {
-                                for (y, sum) in ys.iter_mut().zip(sums) {
-                                    *y = sum.max(0.0) + slope * sum.min(0.0);
-                                }
-                            }
+                        }
+                    }
+                    let out = Span {
+                        start,
+                        len,
+                        positions,
+                    };
+                    // One copy per activation, each its own loop.
+                    match self.activation {
+                        Activation::None => self
+                            .copy_out(ys, sums, geometry, out, |sum| Activation::None.apply(sum)),
+                        Activation::Relu => self
+                            .copy_out(ys, sums, geometry, out, |sum| Activation::Relu.apply(sum)),
+                        Activation::PRelu { slope } => {
+                            self.copy_out(ys, sums, geometry, out, |sum| {
+                                Activation::PRelu { slope }.apply(sum)
+                            })
                         }
                     }
                 }
             }
         });
         Ok(output)
+    }
+
+    /// A 1x1 convolution of fewer `positions` than a tile (the
+    /// estimators' heads, one position): per position and block of output
+    /// channels, eight sums from the bias over the input channels, the
+    /// packed weights one vector per channel, written through the
+    /// activation.
+    fn run_narrow(&self, xs: &[f32], ys: &mut [f32], positions: usize) {
+        let (channels_in, channels_out) = (self.channels_in, self.channels_out);
+        let (input_last, output_last) = match self.layout {
+            Layout::Channels {
+                input_channels_last,
+                output_channels_last,
+                ..
+            } => (input_channels_last, output_channels_last),
+            Layout::Images { .. } => (false, false),
+        };
+        for p in 0..positions {
+            for (block, weights) in self.weights.chunks_exact(channels_in * BLOCK).enumerate() {
+                let mut sums = [0.0; BLOCK];
+                sums.copy_from_slice(&self.bias[block * BLOCK..(block + 1) * BLOCK]);
+                for (i, weights) in weights.chunks_exact(BLOCK).enumerate() {
+                    let x = xs[if input_last {
+                        p * channels_in + i
+                    } else {
+                        i * positions + p
+                    }];
+                    for (sum, w) in sums.iter_mut().zip(weights) {
+                        *sum += w * x;
+                    }
+                }
+                for (lane, sum) in sums.iter().enumerate() {
+                    let o = block * BLOCK + lane;
+                    if o < channels_out {
+                        ys[if output_last {
+                            p * channels_out + o
+                        } else {
+                            o * positions + p
+                        }] = self.activation.apply(*sum);
+                    }
+                }
+            }
+        }
+    }
+
+    /// Whether the input is positions of contiguous channels.
+    fn input_channels_last(&self) -> bool {
+        matches!(
+            self.layout,
+            Layout::Channels {
+                input_channels_last: true,
+                ..
+            }
+        )
+    }
+
+    /// Copies the `sums` of one span of an image (`BLOCK` rows of
+    /// `geometry.positions` per block) through `activation` into the
+    /// image's output `ys`: by channel, each row's sums but the padding;
+    /// where the output's channels are last, by blocks of positions, each
+    /// position's channels in turn.
+    #[inline(always)]
+    fn copy_out(
+        &self,
+        ys: &mut [f32],
+        sums: &[f32],
+        geometry: &Geometry,
+        span: Span,
+        activation: impl Fn(f32) -> f32,
+    ) {
+        let channels = self.channels_out;
+        let Span {
+            start,
+            len,
+            positions,
+        } = span;
+        if let Layout::Channels {
+            output_channels_last: true,
+            ..
+        } = self.layout
+        {
+            let ys = &mut ys[start * channels..(start + len) * channels];
+            for (first, ys) in ys.chunks_mut(POSITIONS * channels).enumerate() {
+                let first = first * POSITIONS;
+                for (o, sums) in sums
+                    .chunks_exact(geometry.positions)
+                    .take(channels)
+                    .enumerate()
+                {
+                    let sums = &sums[first..];
+                    for (p, y) in ys.iter_mut().skip(o).step_by(channels).enumerate() {
+                        *y = activation(sums[p]);
+                    }
+                }
+            }
+            return;
+        }
+        if let Some(k) = self.pooled {
+            // Spans start at whole runs of k (`max_after`); the max as
+            // tract's pool takes it: from f32::MIN, a value replaces the
+            // running maximum only when greater.
+            let runs = positions / k;
+            for (o, sums) in sums
+                .chunks_exact(geometry.positions)
+                .take(channels)
+                .enumerate()
+            {
+                let ys = &mut ys[o * runs + start / k..][..len / k];
+                for (y, run) in ys.iter_mut().zip(sums[..len].chunks_exact(k)) {
+                    *y = run.iter().fold(f32::MIN, |max, &sum| {
+                        let value = activation(sum);
+                        if value > max {
+                            value
+                        } else {
+                            max
+                        }
+                    });
+                }
+            }
+            return;
+        }
+        let width = geometry.width;
+        for (o, sums) in sums
+            .chunks_exact(geometry.positions)
+            .take(channels)
+            .enumerate()
+        {
+            let ys = &mut ys[o * positions + start..][..len];
+            for (ys, sums) in ys
+                .chunks_exact_mut(width)
+                .zip(sums.chunks_exact(geometry.row))
+            {
+                for (y, &sum) in ys.iter_mut().zip(sums) {
+                    *y = activation(sum);
+                }
+            }
+        }
     }
 
     /// Channels, height and width of the images in an input of `shape`
@@ -476,12 +727,15 @@ impl DirectConv {
             (Layout::Images { batched: false }, &[c, h, w]) => {
                 Ok((c, h, w, tvec![self.channels_out, h, w]))
             }
-            (Layout::Channels { output_shape }, _) => {
+            (Layout::Channels { output_shape, .. }, _) => {
                 let values: usize = shape.iter().product();
                 let positions = values / self.channels_in.max(1);
                 let out: usize = output_shape.iter().product();
+                let pooled = positions / self.pooled.unwrap_or(1);
                 ensure!(
-                    positions * self.channels_in == values && positions * self.channels_out == out,
+                    positions * self.channels_in == values
+                        && pooled * self.pooled.unwrap_or(1) == positions
+                        && pooled * self.channels_out == out,
                     "DirectConv: input of shape {shape:?} for {} channels to {output_shape:?}",
                     self.channels_in
                 );
@@ -515,7 +769,59 @@ pub(super) fn replacing(model: &TypedModel, node: &TypedNode) -> Option<(DirectC
         op.activation = activation;
         replaced = OutletId::new(last, 0);
     }
+    if let Some((k, pool)) = max_after(model, model.node(replaced.node), &op) {
+        let Layout::Channels { output_shape, .. } = &mut op.layout else {
+            return None;
+        };
+        if let Some(width) = output_shape.last_mut() {
+            *width = 1;
+        }
+        op.pooled = Some(k);
+        replaced = OutletId::new(pool, 0);
+    }
     Some((op, replaced))
+}
+
+/// Where `node`'s output, that of the 1x1 convolution `op` (channels
+/// first, `[1, C, M, K]`), feeds alone tract's f32 max pool over its whole
+/// last axis (`MaxPool` of NCHW with a (1, K) window, no padding or
+/// indices, into `[1, C, M, 1]`): K and the pool's node. Only where the
+/// positions go by whole runs of K in every span and are at least two
+/// tiles (not the per-position sums of the narrowest products).
+fn max_after(model: &TypedModel, node: &TypedNode, op: &DirectConv) -> Option<(usize, usize)> {
+    let [successor] = node.outputs.first()?.successors.as_slice() else {
+        return None;
+    };
+    let pool = model.node(successor.node);
+    let max = pool.op_as::<MaxPool>()?;
+    let spec = &max.pool_spec;
+    let input = node.outputs.first()?.fact.shape.as_concrete()?;
+    let output = pool.outputs.first()?.fact.shape.as_concrete()?;
+    let &[1, channels, m, k] = input else {
+        return None;
+    };
+    let ones = |v: &Option<TVec<usize>>| v.as_ref().is_none_or(|v| v.iter().all(|&d| d == 1));
+    let channels_first = matches!(
+        op.layout,
+        Layout::Channels {
+            output_channels_last: false,
+            ..
+        }
+    );
+    (channels_first
+        && op.side == 1
+        && channels == op.channels_out
+        && node.outputs.first()?.fact.datum_type == f32::datum_type()
+        && max.with_index_outputs.is_none()
+        && spec.data_format == DataFormat::NCHW
+        && matches!(spec.padding, PaddingSpec::Valid)
+        && ones(&spec.dilations)
+        && spec.kernel_shape.as_slice() == [1, k]
+        && output == [1, channels, m, 1]
+        && k > 0
+        && (SPAN.is_multiple_of(k) || m * k <= SPAN)
+        && m * k >= 2 * 48)
+        .then_some((k, pool.id))
 }
 
 /// The activation `node`'s output feeds alone, and its last node: a
@@ -617,7 +923,7 @@ fn grown(buffer: &mut Vec<f32>, len: usize) -> &mut [f32] {
     &mut buffer[..len]
 }
 
-/// Whether [`substitute_convolutions`](super::substitute_convolutions)
+/// Whether [`substitute_decluttered`](super::substitute_decluttered)
 /// puts [`DirectConv`] in tract's place on this CPU: x86-64 with AVX2 and
 /// FMA (or AVX-512).
 pub(super) fn runs_here() -> bool {
@@ -816,14 +1122,7 @@ impl Op for DirectConv {
     op_as_typed_op!();
 }
 
-impl EvalOp for DirectConv {
-    op_out_of_plan!();
-
-    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
-        let input = inputs.first().context("DirectConv: no input")?;
-        Ok(tvec!(self.run(input)?.into_tvalue()))
-    }
-}
+eval_by_run!(DirectConv);
 
 impl TypedOp for DirectConv {
     fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
@@ -838,7 +1137,7 @@ impl TypedOp for DirectConv {
                 shape.set(channel_axis, self.channels_out.to_dim());
                 shape
             }
-            Layout::Channels { output_shape } => output_shape.iter().collect(),
+            Layout::Channels { output_shape, .. } => output_shape.iter().collect(),
         };
         Ok(tvec!(f32::fact(shape)))
     }
@@ -849,15 +1148,9 @@ impl TypedOp for DirectConv {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::kernels::substitute_convolutions;
-    use tract_onnx::tract_core::ops::cnn::{PaddingSpec, PoolSpec};
-
-    /// Deterministic values in [-1, 1).
-    fn values(n: usize, seed: usize) -> Vec<f32> {
-        (0..n)
-            .map(|i| ((i * 7919 + seed * 104_729) % 2003) as f32 / 1001.5 - 1.0)
-            .collect()
-    }
+    use crate::model::kernels::substitute_decluttered;
+    use crate::model::kernels::testing::{assert_close, values};
+    use tract_onnx::tract_core::ops::cnn::PoolSpec;
 
     /// tract's convolution: a one-node model of `Conv` with constant
     /// weights and bias, and its input.
@@ -899,18 +1192,6 @@ mod tests {
         Ok((model, x))
     }
 
-    /// Within 1e-4 of tract's values, NaN where tract has NaN.
-    fn assert_close(ours: &Tensor, tract: &Tensor, case: &str) -> TractResult<()> {
-        assert_eq!(ours.shape(), tract.shape(), "{case}");
-        let (ours, tract) = (ours.try_as_plain_ram()?, tract.try_as_plain_ram()?);
-        let (ours, tract) = (ours.as_slice::<f32>()?, tract.as_slice::<f32>()?);
-        for (i, (a, b)) in ours.iter().zip(tract).enumerate() {
-            let same = (a - b).abs() <= 1e-4 || (a.is_nan() && b.is_nan());
-            assert!(same, "{case}: value {i}: {a} against tract's {b}");
-        }
-        Ok(())
-    }
-
     /// tract's own convolution (optimised, its im2col product) against
     /// each tile on sizes that are no multiple of the tiles or blocks,
     /// every dilation of the RGB extractor, batched and one image,
@@ -944,7 +1225,7 @@ mod tests {
                 for kernel in tile_kernels() {
                     let tile = kernel.tile;
                     let got = ours.run_with(&x, kernel)?;
-                    assert_close(&got, &expected[0], &format!("{case}, tile {tile}"))?;
+                    assert_close(&got, &expected[0], 1e-4, &format!("{case}, tile {tile}"))?;
                 }
             }
         }
@@ -993,6 +1274,8 @@ mod tests {
         }
         let rows = Layout::Channels {
             output_shape: tvec![1, 5],
+            input_channels_last: false,
+            output_channels_last: false,
         };
         let op = DirectConv::new(1, 0, &[1.0; 2], &[0.0], (1, 2), rows)?;
         for shape in [&[3, 5][..], &[2, 4]] {
@@ -1036,14 +1319,14 @@ mod tests {
             let expected = model.clone().into_optimized()?.into_runnable()?;
             let expected = expected.run(tvec![x.clone().into_tvalue()])?;
             let mut ours = model.into_decluttered()?;
-            let changed = substitute_convolutions(&mut ours)?;
+            let changed = substitute_decluttered(&mut ours)?;
             assert_eq!(changed, usize::from(replaced && runs_here()), "{case}");
             // The bias is the kernel's: nothing after it.
             let last = ours.node(ours.outputs[0].node);
             assert_eq!(last.op_is::<DirectConv>(), changed == 1, "{case}: {last}");
             let got = ours.into_optimized()?.into_runnable()?;
             let got = got.run(tvec![x.into_tvalue()])?;
-            assert_close(&got[0], &expected[0], &case)?;
+            assert_close(&got[0], &expected[0], 1e-4, &case)?;
         }
         Ok(())
     }
@@ -1051,9 +1334,11 @@ mod tests {
     /// tract's f32 product of an input with constant weights `[O, I]`,
     /// optimised, against the 1x1 convolution in its place, on the forms
     /// tract's declutter makes of 1x1 convolutions (a batch axis of 1 or
-    /// none, one to three position axes, channels in one or two chunks);
-    /// forms whose channels are not the first axis or whose positions
-    /// change order are left to tract.
+    /// none, one to three position axes, channels first or last in the
+    /// input and in the output, in one or two chunks, positions in one or
+    /// two spans, fewer than a tile, one); forms whose channels are
+    /// between positions or whose positions change order are left to
+    /// tract.
     #[test]
     fn replaces_products() -> TractResult<()> {
         let cases: &[(&str, &[usize], usize, bool)] = &[
@@ -1062,7 +1347,19 @@ mod tests {
             ("IH,OI->OH", &[40, 33], 9, true),
             ("NIH,OI->OH", &[1, 70, 30], 10, true),
             ("NIH,OI->NOH", &[1, 3, 1000], 17, true),
-            ("HWI,OI->OHW", &[6, 5, 4], 8, false),
+            ("HWI,OI->OHW", &[6, 5, 4], 8, true),
+            ("NHaI,OI->OH", &[1, 37, 1, 20], 9, true),
+            ("NHI,OI->NOH", &[1, 19, 70], 12, true),
+            ("IH,OI->NHO", &[20, 37], 11, true),
+            ("IHW,OI->HWO", &[4, 6, 5], 8, true),
+            ("HWI,OI->HWO", &[7, 5, 3], 10, true),
+            ("HI,OI->OH", &[1000, 20], 9, true),
+            ("IH,OI->HO", &[20, 700], 9, true),
+            ("NI,OI->NO", &[1, 256], 70, true),
+            ("IH,OI->HO", &[20, 3], 10, true),
+            ("HIW,OI->OHW", &[5, 4, 6], 8, false),
+            ("IHW,OI->HOW", &[4, 6, 5], 8, false),
+            ("HWI,OI->WHO", &[6, 5, 4], 8, false),
             ("IHW,OI->OWH", &[4, 6, 5], 8, false),
             ("NIH,OI->NOH", &[2, 4, 6], 8, false),
         ];
@@ -1095,6 +1392,7 @@ mod tests {
                     assert_close(
                         &got,
                         &expected[0],
+                        1e-4,
                         &format!("{expr} on {shape:?}, tile {tile}"),
                     )?;
                 }
@@ -1134,7 +1432,7 @@ mod tests {
             let expected = model.clone().into_optimized()?.into_runnable()?;
             let expected = expected.run(tvec![x.clone().into_tvalue()])?;
             let mut ours = model.into_decluttered()?;
-            let changed = substitute_convolutions(&mut ours)?;
+            let changed = substitute_decluttered(&mut ours)?;
             let last = ours.node(ours.outputs[0].node);
             let relu = last
                 .op_as::<DirectConv>()
@@ -1142,7 +1440,68 @@ mod tests {
             assert_eq!(relu, taken && changed == 1, "{case}: {last}");
             let got = ours.into_optimized()?.into_runnable()?;
             let got = got.run(tvec![x.into_tvalue()])?;
-            assert_close(&got[0], &expected[0], &case)?;
+            assert_close(&got[0], &expected[0], 1e-4, &case)?;
+        }
+        Ok(())
+    }
+
+    /// A max pool over the whole last axis after a 1x1 convolution and
+    /// its ReLU (PointNet++'s max over neighbours) is taken into the kernel
+    /// with tract's values (where this CPU has the kernel's tiles), over
+    /// one span and several; left to tract where
+    /// the positions are too few, where runs of K would straddle spans, or
+    /// where the window is not the whole axis.
+    #[test]
+    fn takes_the_max_over_neighbours() -> TractResult<()> {
+        let cases = [
+            (16, 32, 32, true),
+            (64, 16, 16, true),
+            (20, 20, 20, true),
+            (3, 8, 8, false),
+            (40, 20, 20, false),
+            (16, 32, 16, false),
+        ];
+        for (m, k, window, taken) in cases {
+            let case = format!("{m} x {k}, window {window}");
+            let (mut model, x) = tract_conv(
+                DataFormat::NCHW,
+                &[1, 4, m, k],
+                8,
+                1,
+                1,
+                PaddingSpec::Valid,
+                1,
+            )?;
+            let conv = model.outputs[0];
+            let zero = model.add_const("zero", tensor4(&[[[[0.0f32]]]]))?;
+            let relu = model.wire_node(
+                "relu",
+                tract_onnx::tract_core::ops::math::max(),
+                &[conv, zero],
+            )?;
+            let spec = PoolSpec {
+                data_format: DataFormat::NCHW,
+                kernel_shape: tvec![1, window],
+                padding: PaddingSpec::Valid,
+                dilations: None,
+                strides: Some(tvec![1, window]),
+                input_channels: 8,
+                output_channels: 8,
+            };
+            let y = model.wire_node("max", MaxPool::new(spec, None), &relu)?;
+            model.select_output_outlets(&y)?;
+            let expected = model.clone().into_optimized()?.into_runnable()?;
+            let expected = expected.run(tvec![x.clone().into_tvalue()])?;
+            let mut ours = model.into_decluttered()?;
+            substitute_decluttered(&mut ours)?;
+            let last = ours.node(ours.outputs[0].node);
+            let pooled = last
+                .op_as::<DirectConv>()
+                .is_some_and(|op| op.pooled == Some(k));
+            assert_eq!(pooled, taken && runs_here(), "{case}: {last}");
+            let got = ours.into_optimized()?.into_runnable()?;
+            let got = got.run(tvec![x.into_tvalue()])?;
+            assert_close(&got[0], &expected[0], 1e-4, &case)?;
         }
         Ok(())
     }
@@ -1176,7 +1535,7 @@ mod tests {
                 let expected = model.clone().into_optimized()?.into_runnable()?;
                 let expected = expected.run(tvec![x.clone().into_tvalue()])?;
                 let mut ours = model.clone().into_decluttered()?;
-                let changed = substitute_convolutions(&mut ours)?;
+                let changed = substitute_decluttered(&mut ours)?;
                 let last = ours.node(ours.outputs[0].node);
                 let prelu = last.op_as::<DirectConv>().map(|op| op.activation);
                 let wanted =
@@ -1184,7 +1543,7 @@ mod tests {
                 assert_eq!(prelu, wanted, "{case}: {last}");
                 let got = ours.into_optimized()?.into_runnable()?;
                 let got = got.run(tvec![x.into_tvalue()])?;
-                assert_close(&got[0], &expected[0], &case)?;
+                assert_close(&got[0], &expected[0], 1e-4, &case)?;
             }
         }
         Ok(())

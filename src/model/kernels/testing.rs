@@ -1,0 +1,28 @@
+//! What the kernels' tests share: deterministic inputs and the comparison
+//! with tract's values.
+
+use tract_onnx::prelude::*;
+
+/// Deterministic values in [-1, 1).
+pub(super) fn values(n: usize, seed: usize) -> Vec<f32> {
+    (0..n)
+        .map(|i| ((i * 7919 + seed * 104_729) % 2003) as f32 / 1001.5 - 1.0)
+        .collect()
+}
+
+/// Within `tolerance` of tract's values, NaN where tract has NaN.
+pub(super) fn assert_close(
+    ours: &Tensor,
+    tract: &Tensor,
+    tolerance: f32,
+    case: &str,
+) -> TractResult<()> {
+    assert_eq!(ours.shape(), tract.shape(), "{case}");
+    let (ours, tract) = (ours.try_as_plain_ram()?, tract.try_as_plain_ram()?);
+    let (ours, tract) = (ours.as_slice::<f32>()?, tract.as_slice::<f32>()?);
+    for (i, (a, b)) in ours.iter().zip(tract).enumerate() {
+        let same = (a - b).abs() <= tolerance || (a.is_nan() && b.is_nan());
+        assert!(same, "{case}: value {i}: {a} against tract's {b}");
+    }
+    Ok(())
+}
