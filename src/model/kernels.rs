@@ -91,6 +91,7 @@ mod product;
 mod requant;
 #[cfg(test)]
 mod testing;
+mod transpose;
 
 pub use conv::{DirectConv, Layout};
 pub use interpolation::{Contracted, SparseProduct};

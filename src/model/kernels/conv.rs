@@ -7,16 +7,20 @@
 //! blocks) as a product of the weights with patches it gathers panel by
 //! panel (its lazy im2col): 3.1 ms for the edge graph's largest (32 to 32
 //! channels at 96 x 96), where ONNX Runtime's direct convolution takes
-//! 1.2. Here each input channel is copied once into a zero plane whose
-//! rows are W + d long (d the dilation, also the padding on every side):
-//! the d zeros after a row are the right padding of that row and the left
-//! padding of the next, so every tap of the kernel is one fixed offset
-//! into the plane. Output position q = y·(W + d) + x reads
-//! `plane[q + ky·d·(W + d) + kx·d]` for tap (ky, kx). A tile of eight
-//! output channels by a run of positions is then, per input channel and
-//! tap, eight broadcast weights times unaligned vector loads of the
-//! plane, all sums in registers; the d positions per row that fall in the
-//! padding are computed and dropped when the rows are copied out.
+//! 1.2. Here each input channel is copied once into a plane of its rows
+//! between d·W + d zeros before and as many after (d the dilation, also
+//! the padding on every side), so every tap of the kernel is one fixed
+//! offset into the plane: output position q = y·W + x reads
+//! `plane[q + ky·d·W + kx·d]` for tap (ky, kx), a zero above or below the
+//! image. A tile of eight output channels by a run of positions is then,
+//! per input channel and tap, eight broadcast weights times unaligned
+//! vector loads of the plane, all sums in registers. A tap left or right
+//! of the centre would read, at the image's edge columns, the end of the
+//! row above or the start of the row below: its loads are masked there
+//! (the lanes read zero), by a mask per tile and column of taps. Every
+//! computed position is an output position: padding columns in the
+//! planes, computed and dropped, were a quarter of the positions at 12 x
+//! 12.
 //!
 //! A 1x1 convolution (tract's declutter makes it a product of the weights
 //! `[O, I]` with the input's channels, then an addition of the bias) is
@@ -55,17 +59,13 @@ use tract_onnx::tract_core::ops::nn::DataFormat;
 use tract_onnx::tract_core::{as_op, op_as_typed_op};
 
 use super::constant_input;
+use super::transpose::transpose;
 
 /// Output channels per tile; the weights are stored by blocks of as many.
 const BLOCK: usize = 8;
 
 /// Taps of a 3x3 kernel, the most a convolution here has.
 const MAX_TAPS: usize = 9;
-
-/// Positions per block where a 1x1 convolution's channels are the
-/// contiguous axis (transposed on the way in or out): that many positions'
-/// channels stay in cache while each channel's are copied.
-const POSITIONS: usize = 16;
 
 /// Positions per pass of the tiles in a 1x1 convolution: the planes and
 /// sums of the edge graph's largest (32 to 64 channels at 96 x 96) stay in
@@ -160,10 +160,13 @@ struct Span {
 }
 
 /// Where a tile reads and writes, for images of one size.
+#[derive(Clone, Copy)]
 struct Geometry {
     width: usize,
-    /// Row length in the planes and in the sums: width + dilation.
+    /// Row length in the planes and in the sums: the width, or the width
+    /// and `dilation` zeros of padding (see [`Geometry::new`]).
     row: usize,
+    dilation: usize,
     /// Positions computed per output channel: height · row, rounded up
     /// to whole tiles.
     positions: usize,
@@ -172,26 +175,87 @@ struct Geometry {
     /// Offset of each tap from the position it sums into (the first
     /// `taps`).
     offsets: [usize; MAX_TAPS],
+    /// The column of each tap (kx), which [`Geometry::columns`] masks.
+    columns: [usize; MAX_TAPS],
     taps: usize,
 }
 
+/// Most positions per tile: a tile's masks are bits of a `u64`.
+const MAX_TILE: usize = 64;
+
 impl Geometry {
+    /// The rows are padded (the d zeros after a row its right padding and
+    /// the next row's left, no masks) unless that computes more than 1/8
+    /// more positions than rows of the width alone with masked taps: the
+    /// masked loads cost about that much more (the 3x3 bench at 96 x 96,
+    /// 1.46 against 1.30 ms), the padding a quarter of the positions at
+    /// 12 x 12 and 1 % at 96 x 96.
     fn new(height: usize, width: usize, side: usize, dilation: usize, tile: usize) -> Geometry {
-        let row = width + dilation;
-        let positions = (height * row).div_ceil(tile) * tile;
+        debug_assert!(tile <= MAX_TILE);
+        let whole = |row: usize| (height * row).div_ceil(tile) * tile;
+        let row = if whole(width + dilation) * 8 > whole(width) * 9 {
+            width
+        } else {
+            width + dilation
+        };
+        let positions = whole(row);
         let taps = side * side;
         let mut offsets = [0; MAX_TAPS];
-        for (i, offset) in offsets.iter_mut().enumerate().take(taps) {
-            *offset = (i / side) * dilation * row + (i % side) * dilation;
+        let mut columns = [0; MAX_TAPS];
+        for (i, (offset, column)) in offsets.iter_mut().zip(&mut columns).enumerate().take(taps) {
+            *column = i % side;
+            *offset = (i / side) * dilation * row + *column * dilation;
         }
         Geometry {
             width,
             row,
+            dilation,
             positions,
             plane: positions + offsets[taps - 1],
             offsets,
+            columns,
             taps,
         }
+    }
+
+    /// For the `tile` positions from `start`, which read a pixel of their
+    /// row through a tap of each column (kx = 0, 1, 2): bit p of mask kx
+    /// is set where position start + p does, clear where that tap falls
+    /// in the padding left or right of the image (and would read the
+    /// neighbouring row's pixel).
+    ///
+    /// A 1x1 convolution's positions are one row (`width` of them): its
+    /// masks are all set (`u64::MAX`) where the whole tile lies in the
+    /// row, set below the row's end where the tile reaches past it.
+    /// Padded rows need no masks: all set.
+    fn columns(&self, start: usize, tile: usize) -> [u64; 3] {
+        if self.row > self.width {
+            return [u64::MAX; 3];
+        }
+        if self.taps == 1 {
+            let inside = self.width.saturating_sub(start);
+            return [if inside >= tile {
+                u64::MAX
+            } else {
+                (1 << inside) - 1
+            }; 3];
+        }
+        let (width, d) = (self.width, self.dilation);
+        let mut masks = [0u64; 3];
+        let mut x = start % width;
+        for p in 0..tile {
+            for (kx, mask) in masks.iter_mut().enumerate() {
+                // Column x + (kx - 1)·d inside [0, width).
+                if x + kx * d >= d && x + kx * d < width + d {
+                    *mask |= 1 << p;
+                }
+            }
+            x += 1;
+            if x == width {
+                x = 0;
+            }
+        }
+        masks
     }
 
     /// Writes the `planes` of `channels` (one per channel, a 1x1
@@ -200,19 +264,14 @@ impl Geometry {
     /// follows the positions in each plane is left as it was: the sums
     /// there, up to the last whole tile, are not copied out.
     fn fill_transposed(&self, planes: &mut [f32], pixels: &[f32], channels: usize) {
-        for (first, pixels) in pixels.chunks(POSITIONS * channels).enumerate() {
-            let first = first * POSITIONS;
-            for (c, plane) in planes
-                .chunks_exact_mut(self.plane)
-                .take(channels)
-                .enumerate()
-            {
-                let plane = &mut plane[first..];
-                for (p, x) in pixels.iter().skip(c).step_by(channels).enumerate() {
-                    plane[p] = *x;
-                }
-            }
-        }
+        transpose(
+            pixels,
+            channels,
+            planes,
+            self.plane,
+            pixels.len() / channels,
+            channels,
+        );
     }
 
     fn offsets(&self) -> &[usize] {
@@ -220,18 +279,22 @@ impl Geometry {
     }
 
     /// Writes one channel's `plane`: `pixels` (its rows of `width`) after
-    /// `dilation` rows of zeros and the `dilation` zeros that pad row 0 on
-    /// the left, each row followed by `dilation` zeros, zeros to the end.
+    /// `dilation` rows of zeros and `dilation` zeros more, each row
+    /// followed by its padding (if any), zeros to the end.
     fn fill(&self, plane: &mut [f32], pixels: &[f32]) {
-        let dilation = self.row - self.width;
-        let first = (dilation + 1) * self.row - self.width;
+        let first = self.dilation * (self.row + 1);
         plane[..first].fill(0.0);
-        let rows = plane[first..].chunks_exact_mut(self.row);
         let mut end = first;
-        for (row, pixels) in rows.zip(pixels.chunks_exact(self.width)) {
-            row[..self.width].copy_from_slice(pixels);
-            row[self.width..].fill(0.0);
-            end += self.row;
+        if self.row == self.width {
+            plane[first..first + pixels.len()].copy_from_slice(pixels);
+            end += pixels.len();
+        } else {
+            let rows = plane[first..].chunks_exact_mut(self.row);
+            for (row, pixels) in rows.zip(pixels.chunks_exact(self.width)) {
+                row[..self.width].copy_from_slice(pixels);
+                row[self.width..].fill(0.0);
+                end += self.row;
+            }
         }
         plane[end..].fill(0.0);
     }
@@ -239,12 +302,15 @@ impl Geometry {
 
 /// One tile's kernel: the sums of `BLOCK` output channels (the block's
 /// bias, or the sums already there, plus, over the planes' input channels
-/// and every tap, weight times plane value) at `tile` positions from
-/// `start`, into `sums` (`BLOCK` rows of `positions`).
+/// and every tap, weight times plane value, zero where the tap's column
+/// mask is clear) at `tile` positions from `start`, into `sums` (`BLOCK`
+/// rows of `positions`).
 #[derive(Clone, Copy)]
 struct TileKernel {
     tile: usize,
     run: fn(&Tile),
+    /// [`DirectConv::run_with`] compiled for the tile's instructions.
+    convolve: fn(&DirectConv, &Tensor, TileKernel) -> TractResult<Tensor>,
 }
 
 /// What one tile reads and writes.
@@ -257,6 +323,8 @@ struct Tile<'a> {
     planes: &'a [f32],
     geometry: &'a Geometry,
     start: usize,
+    /// [`Geometry::columns`] of the tile's positions.
+    columns: [u64; 3],
     sums: *mut f32,
 }
 
@@ -455,9 +523,16 @@ impl DirectConv {
 
     /// The convolution of `input` (laid out as the op was made).
     pub fn run(&self, input: &Tensor) -> TractResult<Tensor> {
-        self.run_with(input, tile_kernel())
+        self.run_on(input, tile_kernel())
     }
 
+    /// The convolution with `kernel`'s tiles, the copies in and out
+    /// compiled for the kernel's instructions too.
+    fn run_on(&self, input: &Tensor, kernel: TileKernel) -> TractResult<Tensor> {
+        (kernel.convolve)(self, input, kernel)
+    }
+
+    #[inline(always)]
     fn run_with(&self, input: &Tensor, kernel: TileKernel) -> TractResult<Tensor> {
         let shape = input.shape();
         let (channels, height, width, output_shape) = self.dimensions(shape)?;
@@ -511,33 +586,45 @@ impl DirectConv {
             {
                 for start in (0..positions).step_by(span) {
                     let len = span.min(positions - start);
-                    let tail;
+                    let (tail, read);
                     let geometry = if len == span {
                         &full
                     } else {
                         tail = geometry(len);
                         &tail
                     };
-                    let planes = &mut planes[..channels * geometry.plane];
                     let sums = &mut sums[..blocks * BLOCK * geometry.positions];
-                    if self.input_channels_last() {
-                        geometry.fill_transposed(
-                            planes,
-                            &xs[start * channels..][..len * channels],
-                            channels,
-                        );
+                    let (planes, geometry) = if self.side == 1 && !self.input_channels_last() {
+                        // The input's channels are the planes (the tiles'
+                        // lanes past the span's end masked).
+                        read = Geometry {
+                            plane: positions,
+                            ..*geometry
+                        };
+                        (&xs[start..], &read)
                     } else {
-                        for (c, plane) in planes.chunks_exact_mut(geometry.plane).enumerate() {
-                            geometry.fill(plane, &xs[c * positions + start..][..len]);
+                        let planes = &mut planes[..channels * geometry.plane];
+                        if self.input_channels_last() {
+                            geometry.fill_transposed(
+                                planes,
+                                &xs[start * channels..][..len * channels],
+                                channels,
+                            );
+                        } else {
+                            for (c, plane) in planes.chunks_exact_mut(geometry.plane).enumerate() {
+                                geometry.fill(plane, &xs[c * positions + start..][..len]);
+                            }
                         }
-                    }
+                        (&*planes, geometry)
+                    };
                     // By chunks of input channels, each tile's positions for
                     // every block in turn: the chunk's planes around the tile
                     // and its weights stay in cache.
                     for first in (0..channels).step_by(CHUNK) {
                         let last = (first + CHUNK).min(channels);
-                        let chunk = &planes[first * geometry.plane..last * geometry.plane];
+                        let chunk = &planes[first * geometry.plane..];
                         for at in (0..geometry.positions).step_by(kernel.tile) {
+                            let columns = geometry.columns(at, kernel.tile);
                             for (block, sums) in sums
                                 .chunks_exact_mut(BLOCK * geometry.positions)
                                 .enumerate()
@@ -551,6 +638,7 @@ impl DirectConv {
                                     planes: chunk,
                                     geometry,
                                     start: at,
+                                    columns,
                                     sums: sums.as_mut_ptr(),
                                 });
                             }
@@ -635,14 +723,14 @@ impl DirectConv {
 
     /// Copies the `sums` of one span of an image (`BLOCK` rows of
     /// `geometry.positions` per block) through `activation` into the
-    /// image's output `ys`: by channel, each row's sums but the padding;
-    /// where the output's channels are last, by blocks of positions, each
-    /// position's channels in turn.
+    /// image's output `ys`: by channel, each row's sums to the span's
+    /// end; where the output's channels are last, the sums activated in
+    /// place, then transposed.
     #[inline(always)]
     fn copy_out(
         &self,
         ys: &mut [f32],
-        sums: &[f32],
+        sums: &mut [f32],
         geometry: &Geometry,
         span: Span,
         activation: impl Fn(f32) -> f32,
@@ -658,20 +746,13 @@ impl DirectConv {
             ..
         } = self.layout
         {
-            let ys = &mut ys[start * channels..(start + len) * channels];
-            for (first, ys) in ys.chunks_mut(POSITIONS * channels).enumerate() {
-                let first = first * POSITIONS;
-                for (o, sums) in sums
-                    .chunks_exact(geometry.positions)
-                    .take(channels)
-                    .enumerate()
-                {
-                    let sums = &sums[first..];
-                    for (p, y) in ys.iter_mut().skip(o).step_by(channels).enumerate() {
-                        *y = activation(sums[p]);
-                    }
+            for sums in sums.chunks_exact_mut(geometry.positions).take(channels) {
+                for sum in &mut sums[..len] {
+                    *sum = activation(*sum);
                 }
             }
+            let ys = &mut ys[start * channels..(start + len) * channels];
+            transpose(sums, geometry.positions, ys, channels, channels, len);
             return;
         }
         if let Some(k) = self.pooled {
@@ -686,19 +767,11 @@ impl DirectConv {
             {
                 let ys = &mut ys[o * runs + start / k..][..len / k];
                 for (y, run) in ys.iter_mut().zip(sums[..len].chunks_exact(k)) {
-                    *y = run.iter().fold(f32::MIN, |max, &sum| {
-                        let value = activation(sum);
-                        if value > max {
-                            value
-                        } else {
-                            max
-                        }
-                    });
+                    *y = max_of(run, &activation);
                 }
             }
             return;
         }
-        let width = geometry.width;
         for (o, sums) in sums
             .chunks_exact(geometry.positions)
             .take(channels)
@@ -706,7 +779,7 @@ impl DirectConv {
         {
             let ys = &mut ys[o * positions + start..][..len];
             for (ys, sums) in ys
-                .chunks_exact_mut(width)
+                .chunks_exact_mut(geometry.width)
                 .zip(sums.chunks_exact(geometry.row))
             {
                 for (y, &sum) in ys.iter_mut().zip(sums) {
@@ -923,6 +996,28 @@ fn grown(buffer: &mut Vec<f32>, len: usize) -> &mut [f32] {
     &mut buffer[..len]
 }
 
+/// The maximum of `activation` over `sums` as tract's pool takes it: from
+/// f32::MIN, a value replaces the maximum only when greater (so a NaN
+/// never does). Kept in 16 running maxima (lane i those of the values at
+/// i modulo 16), then over the lanes: the same maximum, but for which of
+/// two zeros of opposite signs it is.
+#[inline(always)]
+fn max_of(sums: &[f32], activation: impl Fn(f32) -> f32) -> f32 {
+    const LANES: usize = 16;
+    let greater = |max: f32, value: f32| if value > max { value } else { max };
+    let mut maxima = [f32::MIN; LANES];
+    let mut chunks = sums.chunks_exact(LANES);
+    for chunk in &mut chunks {
+        for (max, &sum) in maxima.iter_mut().zip(chunk) {
+            *max = greater(*max, activation(sum));
+        }
+    }
+    for &sum in chunks.remainder() {
+        maxima[0] = greater(maxima[0], activation(sum));
+    }
+    maxima.into_iter().fold(f32::MIN, greater)
+}
+
 /// Whether [`substitute_decluttered`](super::substitute_decluttered)
 /// puts [`DirectConv`] in tract's place on this CPU: x86-64 with AVX2 and
 /// FMA (or AVX-512).
@@ -951,6 +1046,10 @@ fn tile_kernels() -> Vec<TileKernel> {
                     // SAFETY: AVX-512F is present (checked above).
                     unsafe { x86::tile_avx512(tile) }
                 },
+                convolve: |conv, input, kernel| {
+                    // SAFETY: as above.
+                    unsafe { x86::convolve_avx512(conv, input, kernel) }
+                },
             });
         }
         if runs_here() {
@@ -959,6 +1058,10 @@ fn tile_kernels() -> Vec<TileKernel> {
                 run: |tile| {
                     // SAFETY: AVX2 and FMA are present (checked above).
                     unsafe { x86::tile_avx2(tile) }
+                },
+                convolve: |conv, input, kernel| {
+                    // SAFETY: as above.
+                    unsafe { x86::convolve_avx2(conv, input, kernel) }
                 },
             });
         }
@@ -973,6 +1076,7 @@ const PORTABLE_TILE: usize = 8;
 const PORTABLE: TileKernel = TileKernel {
     tile: PORTABLE_TILE,
     run: portable_tile,
+    convolve: DirectConv::run_with,
 };
 
 /// The reference tile, in plain Rust.
@@ -988,13 +1092,22 @@ fn portable_tile(tile: &Tile) {
             },
         };
     }
-    for (plane, weights) in tile
-        .planes
-        .chunks_exact(geometry.plane)
-        .zip(tile.weights.chunks_exact(geometry.taps * BLOCK))
-    {
-        for (tap, weights) in geometry.offsets().iter().zip(weights.chunks_exact(BLOCK)) {
-            let xs = &plane[tile.start + tap..tile.start + tap + PORTABLE_TILE];
+    for (channel, weights) in tile.weights.chunks_exact(geometry.taps * BLOCK).enumerate() {
+        let plane = &tile.planes[channel * geometry.plane..];
+        for ((tap, column), weights) in geometry
+            .offsets()
+            .iter()
+            .zip(geometry.columns)
+            .zip(weights.chunks_exact(BLOCK))
+        {
+            let mask = tile.columns[column];
+            let xs: [f32; PORTABLE_TILE] = std::array::from_fn(|p| {
+                if mask & (1 << p) != 0 {
+                    plane[tile.start + tap + p]
+                } else {
+                    0.0
+                }
+            });
             for (sums, w) in sums.iter_mut().zip(weights) {
                 for (sum, x) in sums.iter_mut().zip(xs) {
                     *sum += w * x;
@@ -1017,15 +1130,47 @@ mod x86 {
     //! The tiles in AVX-512 (eight channels by three vectors of 16
     //! positions) and AVX2 (four channels by three vectors of 8, twice):
     //! 24 and 12 sums in registers, one broadcast weight per channel and
-    //! one unaligned load per vector for each input channel and tap.
+    //! one unaligned load per vector for each input channel and tap, the
+    //! taps left and right of the centre and the lanes past a 1x1
+    //! convolution's positions masked (zeroing masked loads, which read
+    //! nothing in the masked lanes).
 
-    use super::{Tile, BLOCK};
+    use super::{DirectConv, Tile, TileKernel, BLOCK, MAX_TAPS};
     use std::arch::x86_64::*;
+    use tract_onnx::tract_core::internal::{Tensor, TractResult};
+
+    /// [`DirectConv::run_with`] in AVX-512.
+    ///
+    /// # Safety
+    /// The CPU has AVX-512F.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn convolve_avx512(
+        conv: &DirectConv,
+        input: &Tensor,
+        kernel: TileKernel,
+    ) -> TractResult<Tensor> {
+        conv.run_with(input, kernel)
+    }
+
+    /// [`DirectConv::run_with`] in AVX2 and FMA.
+    ///
+    /// # Safety
+    /// The CPU has AVX2 and FMA.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn convolve_avx2(
+        conv: &DirectConv,
+        input: &Tensor,
+        kernel: TileKernel,
+    ) -> TractResult<Tensor> {
+        conv.run_with(input, kernel)
+    }
 
     macro_rules! tile {
-        ($name:ident, $feature:literal, $vector:ty, $lanes:literal, $channels:literal,
-         $vectors:literal, $splat:ident, $load:ident, $fmadd:ident, $store:ident) => {
-            /// The block's channels `$channels` at a time.
+        ($name:ident, $body:ident, $feature:literal, $vector:ty, $lanes:literal, $channels:literal,
+         $vectors:literal, $splat:ident, $load:ident, $fmadd:ident, $store:ident,
+         $mask:ty, $mask_of:expr, $masked_load:expr) => {
+            /// The block's channels `$channels` at a time, 1x1 tiles with
+            /// plain loads, 3x3 ones with the tile's column masks.
             ///
             /// # Safety
             /// The CPU has the target feature; `tile` is one of
@@ -1034,12 +1179,35 @@ mod x86 {
             #[target_feature(enable = $feature)]
             pub(super) unsafe fn $name(tile: &Tile) {
                 let geometry = tile.geometry;
+                // SAFETY: as for the body.
+                unsafe {
+                    if tile.columns == [u64::MAX; 3] {
+                        $body(tile, |_, _, at| $load(at));
+                    } else {
+                        let masks: [[$mask; $vectors]; MAX_TAPS] = std::array::from_fn(|t| {
+                            let bits = tile.columns[geometry.columns[t]];
+                            std::array::from_fn(|v| $mask_of(bits >> (v * $lanes)))
+                        });
+                        $body(tile, |t, v, at| $masked_load(masks[t][v], at));
+                    }
+                }
+            }
+
+            /// # Safety
+            /// As for the tile; `load(tap, vector, at)` reads the vector at
+            /// `at`, the `vector`th of the tile, through `tap`.
+            #[target_feature(enable = $feature)]
+            #[inline]
+            unsafe fn $body(tile: &Tile, load: impl Fn(usize, usize, *const f32) -> $vector) {
+                let geometry = tile.geometry;
                 let channels = tile.weights.len() / (geometry.taps * BLOCK);
                 for first in (0..BLOCK).step_by($channels) {
                     // SAFETY: every plane holds `positions` plus the last
                     // tap's offset values, and the tile ends at or before
-                    // `positions`; the weights hold taps · BLOCK per
-                    // channel; the sums BLOCK rows of `positions`.
+                    // `positions`, or (a 1x1 convolution's input read in
+                    // place) holds the positions whose lanes are not
+                    // masked; the weights hold taps · BLOCK per channel;
+                    // the sums BLOCK rows of `positions`.
                     unsafe {
                         let row =
                             |o: usize| tile.sums.add((first + o) * geometry.positions + tile.start);
@@ -1054,10 +1222,10 @@ mod x86 {
                                 .planes
                                 .as_ptr()
                                 .add(channel * geometry.plane + tile.start);
-                            for &tap in geometry.offsets() {
+                            for (t, &tap) in geometry.offsets().iter().enumerate() {
                                 let at = plane.add(tap);
                                 let xs: [$vector; $vectors] =
-                                    std::array::from_fn(|v| $load(at.add(v * $lanes)));
+                                    std::array::from_fn(|v| load(t, v, at.add(v * $lanes)));
                                 for (o, sums) in sums.iter_mut().enumerate() {
                                     let weight = $splat(*w.add(o));
                                     for (sum, x) in sums.iter_mut().zip(xs) {
@@ -1080,6 +1248,7 @@ mod x86 {
 
     tile!(
         tile_avx512,
+        body_avx512,
         "avx512f",
         __m512,
         16,
@@ -1088,10 +1257,14 @@ mod x86 {
         _mm512_set1_ps,
         _mm512_loadu_ps,
         _mm512_fmadd_ps,
-        _mm512_storeu_ps
+        _mm512_storeu_ps,
+        __mmask16,
+        |bits: u64| bits as __mmask16,
+        |mask, at| _mm512_maskz_loadu_ps(mask, at)
     );
     tile!(
         tile_avx2,
+        body_avx2,
         "avx2,fma",
         __m256,
         8,
@@ -1100,7 +1273,15 @@ mod x86 {
         _mm256_set1_ps,
         _mm256_loadu_ps,
         _mm256_fmadd_ps,
-        _mm256_storeu_ps
+        _mm256_storeu_ps,
+        __m256i,
+        // Lane i all ones where bit i is set.
+        |bits: u64| {
+            let lanes = _mm256_setr_epi32(1, 2, 4, 8, 16, 32, 64, 128);
+            let set = _mm256_and_si256(_mm256_set1_epi32(bits as i32 & 0xff), lanes);
+            _mm256_cmpeq_epi32(set, lanes)
+        },
+        |mask, at| _mm256_maskload_ps(at, mask)
     );
 }
 
@@ -1224,12 +1405,31 @@ mod tests {
                 let expected = tract.run(tvec![x.clone().into_tvalue()])?;
                 for kernel in tile_kernels() {
                     let tile = kernel.tile;
-                    let got = ours.run_with(&x, kernel)?;
+                    let got = ours.run_on(&x, kernel)?;
                     assert_close(&got, &expected[0], 1e-4, &format!("{case}, tile {tile}"))?;
                 }
             }
         }
         Ok(())
+    }
+    /// Hand-derived masks: a 3x3 kernel, dilation 2, 4 rows of 5 (20
+    /// positions in tiles of 8 against 28 with padded rows: masked), eight
+    /// positions from 3 (columns 3 4 0 1 2 3 4 0): the left taps read
+    /// nothing in columns 0 and 1, the right ones nothing in 3 and 4; with
+    /// dilation 1 the padded rows (24 positions either way) and no masks;
+    /// a 1x1 convolution of 10 positions, tiles of 8: the second tile's
+    /// first two lanes only.
+    #[test]
+    fn masks_edge_columns_and_the_end() {
+        let geometry = Geometry::new(4, 5, 3, 2, 8);
+        assert_eq!(geometry.row, 5);
+        assert_eq!(geometry.columns(3, 8), [0b0111_0011, 0xff, 0b1001_1100]);
+        let padded = Geometry::new(4, 5, 3, 1, 8);
+        assert_eq!(padded.row, 6);
+        assert_eq!(padded.columns(3, 8), [u64::MAX; 3]);
+        let row = Geometry::new(1, 10, 1, 0, 8);
+        assert_eq!(row.columns(0, 8), [u64::MAX; 3]);
+        assert_eq!(row.columns(8, 8), [0b11; 3]);
     }
 
     /// Hand-derived: one channel of ones, weights of ones, bias 0.5: each
@@ -1248,7 +1448,7 @@ mod tests {
         let x = Tensor::from_shape(&[1, 3, 4], &[1.0f32; 12])?;
         let expected = [4.5, 6.5, 6.5, 4.5, 6.5, 9.5, 9.5, 6.5, 4.5, 6.5, 6.5, 4.5];
         for kernel in tile_kernels() {
-            let y = op.run_with(&x, kernel)?;
+            let y = op.run_on(&x, kernel)?;
             assert_eq!(y.shape(), &[1, 3, 4]);
             assert_eq!(y.try_as_plain_ram()?.as_slice::<f32>()?, &expected);
         }
@@ -1388,7 +1588,7 @@ mod tests {
             if let Some((ours, _)) = ours {
                 for kernel in tile_kernels() {
                     let tile = kernel.tile;
-                    let got = ours.run_with(&x, kernel)?;
+                    let got = ours.run_on(&x, kernel)?;
                     assert_close(
                         &got,
                         &expected[0],
