@@ -74,6 +74,12 @@ const MAX_TAPS: usize = 9;
 /// positions past its end.
 const SPAN: usize = 576;
 
+/// Positions below which a 1x1 convolution is summed per position, not
+/// by tiles (masked past the positions). Per-node timings of the pyramid
+/// pooling's 128 to 128 channels: per position 8, 13, 20 and 60 µs for 1,
+/// 4, 9 and 36 positions, by tiles 23 to 26 µs for 4 to 36.
+const NARROW: usize = 16;
+
 /// Input channels per pass over the positions: 64 channels' planes
 /// around a tile and their weights stay in the core's caches.
 const CHUNK: usize = 64;
@@ -555,7 +561,7 @@ impl DirectConv {
         let mut ys = output.try_as_plain_ram_mut()?;
         let ys = ys.as_slice_mut::<f32>()?;
         let positions = height * width;
-        if self.side == 1 && positions < kernel.tile {
+        if self.side == 1 && positions < NARROW {
             self.run_narrow(xs, ys, positions);
             return Ok(output);
         }
@@ -667,11 +673,11 @@ impl DirectConv {
         Ok(output)
     }
 
-    /// A 1x1 convolution of fewer `positions` than a tile (the
-    /// estimators' heads, one position): per position and block of output
-    /// channels, eight sums from the bias over the input channels, the
-    /// packed weights one vector per channel, written through the
-    /// activation.
+    /// A 1x1 convolution of fewer `positions` than [`NARROW`] (the
+    /// estimators' heads, one position; the pyramid pooling's smaller
+    /// priors): per position and block of output channels, eight sums
+    /// from the bias over the input channels, the packed weights one
+    /// vector per channel, written through the activation.
     fn run_narrow(&self, xs: &[f32], ys: &mut [f32], positions: usize) {
         let (channels_in, channels_out) = (self.channels_in, self.channels_out);
         let (input_last, output_last) = match self.layout {
