@@ -1194,7 +1194,14 @@ mod x86 {
                             let bits = tile.columns[geometry.columns[t]];
                             std::array::from_fn(|v| $mask_of(bits >> (v * $lanes)))
                         });
-                        $body(tile, |t, v, at| $masked_load(masks[t][v], at));
+                        // The centre column's taps read inside the image.
+                        $body(tile, |t, v, at| {
+                            if geometry.columns[t] == 1 {
+                                $load(at)
+                            } else {
+                                $masked_load(masks[t][v], at)
+                            }
+                        });
                     }
                 }
             }
