@@ -6,25 +6,33 @@
 //! their median and mean time: cross/insns.sh counts the instructions of runs under qemu and takes the difference, which leaves
 //! instructions per inference without loading and optimisation.
 //! `--tract-alone` times the plan tract makes without the crate's kernels
-//! (`istnet_edge::model::kernels`), for comparison.
+//! (`istnet_edge::model::kernels`), for comparison. `--profile` then
+//! times every node over N more runs and prints, from each node's fastest
+//! run, the operators' totals and the slowest nodes (set beside ONNX
+//! Runtime's profile of the same graph, `training.profile_onnxruntime`).
 //!
-//! `cargo run --release --example tract_check -- target/models/istnet-edge.onnx [--runs N] [--tract-alone]`
+//! `cargo run --release --example tract_check -- target/models/istnet-edge.onnx [--runs N] [--tract-alone] [--profile]`
 
+use std::collections::BTreeMap;
 use std::path::PathBuf;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use tract_onnx::prelude::*;
+use tract_onnx::tract_core::plan::{self, SimpleState};
 
 #[path = "../tests/support/vectors.rs"]
 mod vectors;
 
-const USAGE: &str =
-    "usage: tract_check MODEL.onnx [--runs N] [--tract-alone] (with MODEL.vectors/ beside it)";
+const USAGE: &str = "usage: tract_check MODEL.onnx [--runs N] [--tract-alone] [--profile] \
+     (with MODEL.vectors/ beside it)";
+
+/// Nodes listed by `--profile`.
+const SLOWEST: usize = 25;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut args = std::env::args().skip(1);
     let onnx = PathBuf::from(args.next().ok_or(USAGE)?);
-    let (mut runs, mut tract_alone) = (0, false);
+    let (mut runs, mut tract_alone, mut profile) = (0, false, false);
     while let Some(arg) = args.next() {
         match arg.as_str() {
             "--runs" => {
@@ -34,6 +42,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                     .map_err(|e| format!("--runs {n}: {e}\n{USAGE}"))?;
             }
             "--tract-alone" => tract_alone = true,
+            "--profile" => profile = true,
             _ => return Err(format!("unknown argument {arg}\n{USAGE}").into()),
         }
     }
@@ -82,6 +91,63 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         println!(
             "  {runs} more runs of one object: median {:.2?}, mean {mean:.2?} per run",
             times[runs / 2]
+        );
+        if profile {
+            print_profile(&plan, &inputs, runs)?;
+        }
+    }
+    Ok(())
+}
+
+/// Times every node of `plan` over `runs` runs of `inputs` and prints,
+/// from each node's fastest run, each operator's total and the slowest
+/// nodes.
+fn print_profile(
+    plan: &Arc<TypedRunnableModel>,
+    inputs: &TVec<TValue>,
+    runs: usize,
+) -> TractResult<()> {
+    let model = plan.model();
+    let mut best = vec![Duration::MAX; model.nodes.len()];
+    let mut state = SimpleState::new(plan)?;
+    for _ in 0..runs {
+        // Zero for the nodes a run does not evaluate (sources, constants).
+        let mut times = vec![Duration::ZERO; model.nodes.len()];
+        state.run_plan_with_eval(inputs.clone(), |context, op_state, node, node_inputs| {
+            let start = Instant::now();
+            let outputs = plan::eval(context, op_state, node, node_inputs);
+            times[node.id] = start.elapsed();
+            outputs
+        })?;
+        for (best, time) in best.iter_mut().zip(times) {
+            *best = (*best).min(time);
+        }
+    }
+    let mut by_operator: BTreeMap<String, (Duration, usize)> = BTreeMap::new();
+    for node in &model.nodes {
+        let entry = by_operator.entry(node.op().name().to_string()).or_default();
+        entry.0 += best[node.id];
+        entry.1 += 1;
+    }
+    let mut operators: Vec<_> = by_operator.into_iter().collect();
+    operators.sort_by_key(|(_, (time, _))| std::cmp::Reverse(*time));
+    println!(
+        "  per node, fastest of {runs} runs: {:.2?} in all",
+        best.iter().sum::<Duration>()
+    );
+    for (name, (time, nodes)) in &operators {
+        println!("  {time:>10.2?} {nodes:>4} x {name}");
+    }
+    let mut nodes: Vec<_> = model.nodes.iter().collect();
+    nodes.sort_by_key(|node| std::cmp::Reverse(best[node.id]));
+    println!("  the {SLOWEST} slowest nodes:");
+    for node in nodes.into_iter().take(SLOWEST) {
+        println!(
+            "  {:>10.2?} {} {} [{}]",
+            best[node.id],
+            node.name,
+            node.op().name(),
+            node.op().info()?.join("; ")
         );
     }
     Ok(())
