@@ -266,9 +266,9 @@ impl Geometry {
 
     /// Writes the `planes` of `channels` (one per channel, a 1x1
     /// convolution's positions) from `pixels`, each position's channels
-    /// contiguous: by blocks of positions, each channel's in turn. What
-    /// follows the positions in each plane is left as it was: the sums
-    /// there, up to the last whole tile, are not copied out.
+    /// contiguous: their transpose. What follows the positions in each
+    /// plane is left as it was: the sums there, up to the last whole
+    /// tile, are not copied out.
     fn fill_transposed(&self, planes: &mut [f32], pixels: &[f32], channels: usize) {
         transpose(
             pixels,
