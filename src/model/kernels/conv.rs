@@ -291,16 +291,11 @@ impl Geometry {
         let first = self.dilation * (self.row + 1);
         plane[..first].fill(0.0);
         let mut end = first;
-        if self.row == self.width {
-            plane[first..first + pixels.len()].copy_from_slice(pixels);
-            end += pixels.len();
-        } else {
-            let rows = plane[first..].chunks_exact_mut(self.row);
-            for (row, pixels) in rows.zip(pixels.chunks_exact(self.width)) {
-                row[..self.width].copy_from_slice(pixels);
-                row[self.width..].fill(0.0);
-                end += self.row;
-            }
+        let rows = plane[first..].chunks_exact_mut(self.row);
+        for (row, pixels) in rows.zip(pixels.chunks_exact(self.width)) {
+            row[..self.width].copy_from_slice(pixels);
+            row[self.width..].fill(0.0);
+            end += self.row;
         }
         plane[end..].fill(0.0);
     }
@@ -580,11 +575,15 @@ impl DirectConv {
             }
         };
         let full = geometry(span);
+        // A 1x1 convolution's input channels are its planes when they are
+        // first (the tiles' lanes past the span's end masked).
+        let in_place = self.side == 1 && !self.input_channels_last();
         let per_channel = full.taps * BLOCK;
         let per_block = self.channels_in * per_channel;
         let blocks = self.channels_out.div_ceil(BLOCK);
         SCRATCH.with_borrow_mut(|(planes, sums)| {
-            let planes = grown(planes, channels * full.plane);
+            // Planes only where the input is copied into them.
+            let planes = grown(planes, if in_place { 0 } else { channels * full.plane });
             let sums = grown(sums, blocks * BLOCK * full.positions);
             for (xs, ys) in xs
                 .chunks_exact(image)
@@ -600,9 +599,7 @@ impl DirectConv {
                         &tail
                     };
                     let sums = &mut sums[..blocks * BLOCK * geometry.positions];
-                    let (planes, geometry) = if self.side == 1 && !self.input_channels_last() {
-                        // The input's channels are the planes (the tiles'
-                        // lanes past the span's end masked).
+                    let (planes, geometry) = if in_place {
                         read = Geometry {
                             plane: positions,
                             ..*geometry
