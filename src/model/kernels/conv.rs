@@ -17,7 +17,11 @@
 //! vector loads of the plane, all sums in registers. A tap left or right
 //! of the centre would read, at the image's edge columns, the end of the
 //! row above or the start of the row below: its loads are masked there
-//! (the lanes read zero), by a mask per tile and column of taps. Every
+//! (the lanes read zero), by a mask per tile and column of taps. A tile
+//! whose positions all lie in the image's first (last) d rows skips the
+//! top (bottom) row of taps, which reads only the zeros above (below)
+//! the image there: at 12 x 12 with dilation 4, two tiles of four rows
+//! in three sum six taps, not nine. Every
 //! computed position is an output position: padding columns in the
 //! planes, computed and dropped, were a quarter of the positions at 12 x
 //! 12.
@@ -47,6 +51,7 @@
 //! than tract's NEON kernels.
 
 use std::cell::RefCell;
+use std::ops::Range;
 use std::sync::Arc;
 
 use tract_onnx::tract_core::internal::*;
@@ -64,8 +69,29 @@ use super::transpose::transpose;
 /// Output channels per tile; the weights are stored by blocks of as many.
 const BLOCK: usize = 8;
 
+/// Side of a 3x3 kernel, the largest here.
+const MAX_SIDE: usize = 3;
+
 /// Taps of a 3x3 kernel, the most a convolution here has.
-const MAX_TAPS: usize = 9;
+const MAX_TAPS: usize = MAX_SIDE * MAX_SIDE;
+
+/// The column (kx) of tap `t` of a kernel of `taps` taps, by rows.
+const fn column_of(t: usize, taps: usize) -> usize {
+    if taps == 1 {
+        0
+    } else {
+        t % MAX_SIDE
+    }
+}
+
+/// The row (ky) of tap `t` of a kernel of `taps` taps, by rows.
+const fn row_of(t: usize, taps: usize) -> usize {
+    if taps == 1 {
+        0
+    } else {
+        t / MAX_SIDE
+    }
+}
 
 /// Positions per pass of the tiles in a 1x1 convolution: the planes and
 /// sums of the edge graph's largest (32 to 64 channels at 96 x 96) stay in
@@ -179,11 +205,10 @@ struct Geometry {
     /// Length of one input channel's plane.
     plane: usize,
     /// Offset of each tap from the position it sums into (the first
-    /// `taps`).
+    /// `taps`), by rows of taps ([`row_of`], [`column_of`]).
     offsets: [usize; MAX_TAPS],
-    /// The column of each tap (kx), which [`Geometry::columns`] masks.
-    columns: [usize; MAX_TAPS],
     taps: usize,
+    height: usize,
 }
 
 /// Most positions per tile: a tile's masks are bits of a `u64`.
@@ -207,10 +232,8 @@ impl Geometry {
         let positions = whole(row);
         let taps = side * side;
         let mut offsets = [0; MAX_TAPS];
-        let mut columns = [0; MAX_TAPS];
-        for (i, (offset, column)) in offsets.iter_mut().zip(&mut columns).enumerate().take(taps) {
-            *column = i % side;
-            *offset = (i / side) * dilation * row + *column * dilation;
+        for (t, offset) in offsets.iter_mut().enumerate().take(taps) {
+            *offset = (row_of(t, taps) * row + column_of(t, taps)) * dilation;
         }
         Geometry {
             width,
@@ -219,8 +242,8 @@ impl Geometry {
             positions,
             plane: positions + offsets[taps - 1],
             offsets,
-            columns,
             taps,
+            height,
         }
     }
 
@@ -262,6 +285,31 @@ impl Geometry {
             }
         }
         masks
+    }
+
+    /// For the `tile` positions from `start`, the taps that read a row
+    /// of the image for any of them: the top row of taps reads only the
+    /// zeros above the image for positions in the first `dilation` rows,
+    /// the bottom row only those below for the last `dilation` rows, and
+    /// a tile that lies in those rows skips them (at 12 x 12 with
+    /// dilation 4, a tile of four rows in two of three). Positions past
+    /// the image's (a tile's tail) need none. The rows of taps skipped
+    /// are the first or the last, so the taps left are a range. (The
+    /// sums are those with the zeros' products, but for weights that are
+    /// not finite.)
+    fn taps_of(&self, start: usize, tile: usize) -> Range<usize> {
+        if self.taps == 1 {
+            return 0..1;
+        }
+        let first = start / self.row;
+        let last = (start + tile).min(self.height * self.row).saturating_sub(1) / self.row;
+        let top = if last >= self.dilation { 0 } else { MAX_SIDE };
+        let bottom = if first + self.dilation < self.height {
+            MAX_TAPS
+        } else {
+            MAX_TAPS - MAX_SIDE
+        };
+        top..bottom
     }
 
     /// Writes the `planes` of `channels` (one per channel, a 1x1
@@ -326,6 +374,8 @@ struct Tile<'a> {
     start: usize,
     /// [`Geometry::columns`] of the tile's positions.
     columns: [u64; 3],
+    /// [`Geometry::taps_of`] the tile's positions: the taps to sum.
+    taps: Range<usize>,
     sums: *mut f32,
 }
 
@@ -628,6 +678,7 @@ impl DirectConv {
                         let chunk = &planes[first * geometry.plane..];
                         for at in (0..geometry.positions).step_by(kernel.tile) {
                             let columns = geometry.columns(at, kernel.tile);
+                            let taps = geometry.taps_of(at, kernel.tile);
                             for (block, sums) in sums
                                 .chunks_exact_mut(BLOCK * geometry.positions)
                                 .enumerate()
@@ -642,6 +693,7 @@ impl DirectConv {
                                     geometry,
                                     start: at,
                                     columns,
+                                    taps: taps.clone(),
                                     sums: sums.as_mut_ptr(),
                                 });
                             }
@@ -1097,13 +1149,16 @@ fn portable_tile(tile: &Tile) {
     }
     for (channel, weights) in tile.weights.chunks_exact(geometry.taps * BLOCK).enumerate() {
         let plane = &tile.planes[channel * geometry.plane..];
-        for ((tap, column), weights) in geometry
+        for (t, (tap, weights)) in geometry
             .offsets()
             .iter()
-            .zip(geometry.columns)
             .zip(weights.chunks_exact(BLOCK))
+            .enumerate()
         {
-            let mask = tile.columns[column];
+            if !tile.taps.contains(&t) {
+                continue;
+            }
+            let mask = tile.columns[column_of(t, geometry.taps)];
             let xs: [f32; PORTABLE_TILE] = std::array::from_fn(|p| {
                 if mask & (1 << p) != 0 {
                     plane[tile.start + tap + p]
@@ -1138,7 +1193,7 @@ mod x86 {
     //! convolution's positions masked (zeroing masked loads, which read
     //! nothing in the masked lanes).
 
-    use super::{DirectConv, Tile, TileKernel, BLOCK, MAX_TAPS};
+    use super::{column_of, DirectConv, Tile, TileKernel, BLOCK, MAX_TAPS};
     use std::arch::x86_64::*;
     use tract_onnx::tract_core::internal::{Tensor, TractResult};
 
@@ -1185,32 +1240,48 @@ mod x86 {
                 // SAFETY: as for the body.
                 unsafe {
                     if tile.columns == [u64::MAX; 3] {
-                        $body(tile, |_, _, at| $load(at));
+                        if geometry.taps == 1 {
+                            $body::<1>(tile, |_, _, at| $load(at));
+                        } else {
+                            $body::<MAX_TAPS>(tile, |_, _, at| $load(at));
+                        }
                     } else {
-                        let masks: [[$mask; $vectors]; MAX_TAPS] = std::array::from_fn(|t| {
-                            let bits = tile.columns[geometry.columns[t]];
+                        let masks: [[$mask; $vectors]; 3] = std::array::from_fn(|column| {
+                            let bits = tile.columns[column];
                             std::array::from_fn(|v| $mask_of(bits >> (v * $lanes)))
                         });
-                        // The centre column's taps read inside the image.
-                        $body(tile, |t, v, at| {
-                            if geometry.columns[t] == 1 {
-                                $load(at)
-                            } else {
-                                $masked_load(masks[t][v], at)
-                            }
-                        });
+                        if geometry.taps == 1 {
+                            $body::<1>(tile, |_, v, at| $masked_load(masks[0][v], at));
+                        } else {
+                            // The centre column's taps read inside the image.
+                            $body::<MAX_TAPS>(tile, |column, v, at| {
+                                if column == 1 {
+                                    $load(at)
+                                } else {
+                                    $masked_load(masks[column][v], at)
+                                }
+                            });
+                        }
                     }
                 }
             }
 
+            /// The tile of a kernel of `TAPS` taps (the geometry's), the
+            /// loops over them unrolled.
+            ///
             /// # Safety
-            /// As for the tile; `load(tap, vector, at)` reads the vector at
-            /// `at`, the `vector`th of the tile, through `tap`.
+            /// As for the tile; `load(column, vector, at)` reads the vector
+            /// at `at`, the `vector`th of the tile, through a tap of
+            /// `column`.
             #[target_feature(enable = $feature)]
             #[inline]
-            unsafe fn $body(tile: &Tile, load: impl Fn(usize, usize, *const f32) -> $vector) {
+            unsafe fn $body<const TAPS: usize>(
+                tile: &Tile,
+                load: impl Fn(usize, usize, *const f32) -> $vector,
+            ) {
                 let geometry = tile.geometry;
-                let channels = tile.weights.len() / (geometry.taps * BLOCK);
+                let channels = tile.weights.len() / (TAPS * BLOCK);
+                let taps = if TAPS == 1 { 0..1 } else { tile.taps.clone() };
                 for first in (0..BLOCK).step_by($channels) {
                     // SAFETY: every plane holds `positions` plus the last
                     // tap's offset values, and the tile ends at or before
@@ -1226,16 +1297,20 @@ mod x86 {
                                 Some(bias) => [$splat(bias[first + o]); $vectors],
                                 None => std::array::from_fn(|v| $load(row(o).add(v * $lanes))),
                             });
-                        let mut w = tile.weights.as_ptr().add(first);
                         for channel in 0..channels {
                             let plane = tile
                                 .planes
                                 .as_ptr()
                                 .add(channel * geometry.plane + tile.start);
-                            for (t, &tap) in geometry.offsets().iter().enumerate() {
-                                let at = plane.add(tap);
+                            let mut w = tile
+                                .weights
+                                .as_ptr()
+                                .add((channel * TAPS + taps.start) * BLOCK + first);
+                            for (t, &offset) in geometry.offsets[taps.clone()].iter().enumerate() {
+                                let at = plane.add(offset);
+                                let column = column_of(taps.start + t, TAPS);
                                 let xs: [$vector; $vectors] =
-                                    std::array::from_fn(|v| load(t, v, at.add(v * $lanes)));
+                                    std::array::from_fn(|v| load(column, v, at.add(v * $lanes)));
                                 for (o, sums) in sums.iter_mut().enumerate() {
                                     let weight = $splat(*w.add(o));
                                     for (sum, x) in sums.iter_mut().zip(xs) {
@@ -1440,6 +1515,24 @@ mod tests {
         let row = Geometry::new(1, 10, 1, 0, 8);
         assert_eq!(row.columns(0, 8), [u64::MAX; 3]);
         assert_eq!(row.columns(8, 8), [0b11; 3]);
+    }
+
+    /// 12 x 12, dilation 4, tiles of two rows: the top row of taps reads
+    /// the image from the fifth row, the bottom one up to the eighth; a
+    /// tile of the last row and the tail past it skips the bottom row.
+    #[test]
+    fn skips_rows_of_taps_outside_the_image() {
+        let geometry = Geometry::new(12, 12, 3, 4, 24);
+        assert_eq!(geometry.row, 12);
+        assert_eq!(geometry.taps_of(0, 24), 3..9);
+        assert_eq!(geometry.taps_of(24, 24), 3..9);
+        assert_eq!(geometry.taps_of(36, 24), 0..9);
+        assert_eq!(geometry.taps_of(84, 24), 0..9);
+        assert_eq!(geometry.taps_of(96, 24), 0..6);
+        assert_eq!(geometry.taps_of(132, 24), 0..6);
+        let small = Geometry::new(3, 12, 3, 4, 24);
+        assert_eq!(small.taps_of(0, 24), 3..6);
+        assert_eq!(Geometry::new(1, 10, 1, 0, 8).taps_of(8, 8), 0..1);
     }
 
     /// Hand-derived: one channel of ones, weights of ones, bias 0.5: each
