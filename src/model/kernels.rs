@@ -12,7 +12,11 @@
 //!   panel, and stores the 1x1 ones' tiles along their strided axis; here
 //!   the input is copied once into zero-padded planes in which every tap
 //!   is a fixed offset, and tiles of eight output channels by 48
-//!   positions (AVX-512) sum in registers (the `conv` module).
+//!   positions (AVX-512) sum in registers (the `conv` module). A 1x1
+//!   convolution over a `Concat`, which tract's declutter splits into one
+//!   product per concatenated input and a chain of additions (the
+//!   estimators' and the pyramid pooling's: 5 products and 5 passes over
+//!   the sums), is one `DirectConv` of the inputs in turn.
 //! - [`SparseProduct`] for tract's f32 products with a constant matrix of
 //!   at most four nonzero entries per output (the export's bilinear
 //!   resizing, `A_h · x · A_w^T`), on x86 with AVX2 and FMA: tract runs them as dense products (48 terms per value where two are
@@ -587,7 +591,9 @@ pub fn substitute(model: &mut TypedModel) -> usize {
 /// Puts [`DirectConv`] in place of tract's `Conv` (f32, 3x3, stride 1,
 /// the size kept, constant weights) and of tract's f32 products of an
 /// input's channels with constant weights (1x1 convolutions, decluttered)
-/// and their bias, each with the ReLU or PReLU after it if there is one,
+/// and their bias (a sum of such products, which is what tract's declutter
+/// makes of a 1x1 convolution over a `Concat`, as one over all their
+/// inputs' channels), each with the ReLU or PReLU after it if there is one,
 /// where this CPU has its vector tiles (x86-64 with AVX2 and FMA); and
 /// [`SparseProduct`] in place of tract's f32 products with a constant
 /// matrix of at most four nonzero entries per output (the export's
@@ -596,14 +602,19 @@ pub fn substitute(model: &mut TypedModel) -> usize {
 /// product. Returns how many nodes changed.
 pub fn substitute_decluttered(model: &mut TypedModel) -> TractResult<usize> {
     let mut changed = 0;
+    // A patch leaves what fed only the outlet it replaced without
+    // consumers: tract's `apply` makes those dummies, which match nothing.
     for id in 0..model.nodes().len() {
         let node = model.node(id);
-        let Some((op, input, replaced)) = decluttered_replacement(model, node) else {
+        let Some((op, inputs, replaced)) = decluttered_replacement(model, node) else {
             continue;
         };
         let mut patch = TypedModelPatch::new(format!("{} as {}", node.name, op.name()));
-        let input = patch.tap_model(model, input)?;
-        let output = patch.wire_node(&node.name, op, &[input])?[0];
+        let inputs = inputs
+            .iter()
+            .map(|input| patch.tap_model(model, *input))
+            .collect::<TractResult<TVec<_>>>()?;
+        let output = patch.wire_node(&node.name, op, &inputs)?[0];
         patch.shunt_outside(model, replaced, output)?;
         patch.apply(model)?;
         changed += 1;
@@ -612,21 +623,21 @@ pub fn substitute_decluttered(model: &mut TypedModel) -> TractResult<usize> {
 }
 
 /// The crate's operator for `node` of a decluttered `model`, if it has
-/// one, with the one input it reads and the outlet it replaces.
+/// one, with the inputs it reads and the outlet it replaces.
 fn decluttered_replacement(
     model: &TypedModel,
     node: &TypedNode,
-) -> Option<(Box<dyn TypedOp>, OutletId, OutletId)> {
+) -> Option<(Box<dyn TypedOp>, TVec<OutletId>, OutletId)> {
     if conv::runs_here() {
-        if let Some((op, replaced)) = conv::replacing(model, node) {
-            return Some((Box::new(op), *node.inputs.first()?, replaced));
+        if let Some(found) = conv::replacing(model, node) {
+            return Some((Box::new(found.op), found.inputs, found.replaced));
         }
     }
     let product = node
         .op_as::<EinSum>()
         .filter(|_| interpolation::runs_here())?;
     let (op, input) = SparseProduct::replacing(model, node, product)?;
-    Some((Box::new(op), input, OutletId::new(node.id, 0)))
+    Some((Box::new(op), tvec![input], OutletId::new(node.id, 0)))
 }
 
 /// The value of `node`'s input `input` in `model` where it is a constant,

@@ -34,6 +34,15 @@
 //! 96 x 96, the grouped points' second layers) each tile's stores, one
 //! value at a time, outweigh its multiply-adds.
 //!
+//! A 1x1 convolution over a `Concat` (the estimators' layers on the
+//! concatenated features, the pyramid pooling's bottleneck) tract's
+//! declutter makes one product per concatenated input, of its slice of
+//! the weights, and a chain of additions: five products of 64 channels
+//! and four passes over the sums for the main estimator's first layer.
+//! Here that sum is one convolution that reads the inputs in turn (its
+//! pieces of the input channels), each chunk of channels within one
+//! input: the same sums, added in another order.
+//!
 //! The bias of a 1x1 convolution, and a ReLU or a PReLU of one slope
 //! right after any of them, are applied as the sums are copied out
 //! ([`Activation`]): tract fuses those into its products' tiles, and left
@@ -122,6 +131,10 @@ pub struct DirectConv {
     /// 1x1).
     dilation: usize,
     channels_in: usize,
+    /// The input channels of each input, `channels_in` in all: a 1x1
+    /// convolution of several inputs is one over their concatenation
+    /// (see [`replacing`]).
+    pieces: TVec<usize>,
     channels_out: usize,
     layout: Layout,
     /// What the sums go through on their way out.
@@ -359,7 +372,7 @@ struct TileKernel {
     tile: usize,
     run: fn(&Tile),
     /// [`DirectConv::run_with`] compiled for the tile's instructions.
-    convolve: fn(&DirectConv, &Tensor, TileKernel) -> TractResult<Tensor>,
+    convolve: fn(&DirectConv, &[&Tensor], TileKernel) -> TractResult<Tensor>,
 }
 
 /// What one tile reads and writes.
@@ -416,6 +429,7 @@ impl DirectConv {
             side,
             dilation,
             channels_in,
+            pieces: tvec![channels_in],
             channels_out,
             layout,
             activation: Activation::None,
@@ -471,143 +485,75 @@ impl DirectConv {
         .ok()
     }
 
-    /// The 1x1 convolution for tract's `product` at `node` of a
-    /// decluttered `model` (what tract's declutter makes of a 1x1
-    /// convolution), if it is f32 weights `[O, I]` times an input whose
-    /// first axis longer than 1 is I, into an output whose first such axis
-    /// is O, the input's other axes following in their order; with the
-    /// outlet it replaces: the product's, or where the product's one
-    /// successor adds a constant per output channel (the convolution's
-    /// bias), that sum's, the bias then the kernel's.
-    pub fn replacing_product(
-        model: &TypedModel,
-        node: &TypedNode,
-        product: &EinSum,
-    ) -> Option<(DirectConv, OutletId)> {
-        let input = model.outlet_fact(*node.inputs.first()?).ok()?;
-        let (weight_shape, weights) = constant_input::<f32>(model, node, 1)?;
-        let output = node.outputs.first()?.fact.shape.as_concrete()?;
-        let shape = input.shape.as_concrete()?;
-        let plain = node.inputs.len() == 2
-            && input.konst.is_none()
-            && input.datum_type == f32::datum_type()
-            && product.operating_dt == f32::datum_type()
-            && product.q_params.is_none();
-        let &[channels_out, channels_in] = weight_shape.as_slice() else {
-            return None;
-        };
-        if !plain {
-            return None;
-        }
-        // Where each axis is: (input, weights, output) positions.
-        let mut axes = vec![];
-        for axis in product.axes.iter_all_axes() {
-            let at = |positions: &TVec<usize>| match positions.as_slice() {
-                [] => Some(None),
-                [p] => Some(Some(*p)),
-                _ => None,
-            };
-            axes.push((
-                at(&axis.inputs[0])?,
-                at(&axis.inputs[1])?,
-                at(&axis.outputs[0])?,
-            ));
-        }
-        let (in_channels, _, _) = axes.iter().find(|a| a.1 == Some(1) && a.2.is_none())?;
-        let (_, _, out_channels) = axes.iter().find(|a| a.1 == Some(0) && a.0.is_none())?;
-        let (in_channels, out_channels) = ((*in_channels)?, (*out_channels)?);
-        let ones = |shape: &[usize]| shape.iter().all(|&d| d == 1);
-        // Every other axis: the input's on one side of its channels, in
-        // the same order on one side of the output's; or of length 1.
-        let mut after = vec![];
-        for &(i, w, o) in &axes {
-            match (i, w, o) {
-                (_, Some(_), _) => (),
-                (Some(i), None, _) if shape[i] == 1 => (),
-                (None, None, Some(o)) if output[o] == 1 => (),
-                (Some(i), None, Some(o)) => after.push((i, o)),
-                _ => return None,
-            }
-        }
-        after.sort();
-        let in_order = after.windows(2).all(|w| w[0].1 < w[1].1);
-        // Channels first: only ones before them, positions after; last:
-        // positions before, ones after.
-        let side =
-            |shape: &[usize], channels: usize, positions: &mut dyn Iterator<Item = usize>| {
-                let mut positions = positions.peekable();
-                if ones(&shape[..channels]) && positions.peek().is_none_or(|&p| p > channels) {
-                    positions.all(|p| p > channels).then_some(false)
-                } else if ones(&shape[channels + 1..]) {
-                    positions.all(|p| p < channels).then_some(true)
-                } else {
-                    None
-                }
-            };
-        let input_channels_last = side(shape, in_channels, &mut after.iter().map(|a| a.0))?;
-        let output_channels_last = side(output, out_channels, &mut after.iter().map(|a| a.1))?;
-        (in_order
-            && shape[in_channels] == channels_in
-            && output[out_channels] == channels_out
-            && shape.iter().product::<usize>() / channels_in.max(1)
-                == output.iter().product::<usize>() / channels_out.max(1))
-        .then_some(())?;
-        let (bias, replaced) = match bias_after(model, node, out_channels) {
-            Some((bias, add)) => (bias, OutletId::new(add, 0)),
-            None => (vec![0.0], OutletId::new(node.id, 0)),
-        };
-        let op = DirectConv::new(
-            1,
-            0,
-            &weights,
-            &bias,
-            (channels_out, channels_in),
-            Layout::Channels {
-                output_shape: output.into(),
-                input_channels_last,
-                output_channels_last,
-            },
-        )
-        .ok()?;
-        Some((op, replaced))
-    }
-
     /// The convolution of `input` (laid out as the op was made).
     pub fn run(&self, input: &Tensor) -> TractResult<Tensor> {
-        self.run_on(input, tile_kernel())
+        self.run_on(&[input], tile_kernel())
+    }
+
+    /// The convolution of `inputs`, one per piece of the input channels
+    /// (a 1x1 convolution over their concatenation), each laid out as the
+    /// op was made.
+    pub fn run_pieces(&self, inputs: &[&Tensor]) -> TractResult<Tensor> {
+        self.run_on(inputs, tile_kernel())
     }
 
     /// The convolution with `kernel`'s tiles, the copies in and out
     /// compiled for the kernel's instructions too.
-    fn run_on(&self, input: &Tensor, kernel: TileKernel) -> TractResult<Tensor> {
-        (kernel.convolve)(self, input, kernel)
+    fn run_on(&self, inputs: &[&Tensor], kernel: TileKernel) -> TractResult<Tensor> {
+        (kernel.convolve)(self, inputs, kernel)
     }
 
     #[inline(always)]
-    fn run_with(&self, input: &Tensor, kernel: TileKernel) -> TractResult<Tensor> {
-        let shape = input.shape();
-        let (channels, height, width, output_shape) = self.dimensions(shape)?;
+    fn run_with(&self, inputs: &[&Tensor], kernel: TileKernel) -> TractResult<Tensor> {
         ensure!(
-            channels == self.channels_in && input.datum_type() == f32::datum_type(),
-            "DirectConv: input {:?} of {shape:?}, wanted f32 with {} channels",
-            input.datum_type(),
-            self.channels_in
+            inputs.len() == self.pieces.len(),
+            "DirectConv: {} inputs, wanted {} (channels {:?})",
+            inputs.len(),
+            self.pieces.len(),
+            self.pieces
         );
-        let image = channels * height * width;
-        let output_image = self.channels_out * height * width / self.pooled.unwrap_or(1);
-        if image == 0 || output_image == 0 {
+        let mut dimensions = None;
+        for (input, &wanted) in inputs.iter().zip(&self.pieces) {
+            let shape = input.shape();
+            let (channels, height, width, output_shape) = self.dimensions(shape, wanted)?;
+            ensure!(
+                channels == wanted
+                    && input.datum_type() == f32::datum_type()
+                    && dimensions
+                        .as_ref()
+                        .is_none_or(|(h, w, _)| (*h, *w) == (height, width)),
+                "DirectConv: input {:?} of {shape:?}, wanted f32 with {wanted} channels{}",
+                input.datum_type(),
+                if self.pieces.len() > 1 {
+                    format!(" and the positions of the first of {:?}", inputs[0].shape())
+                } else {
+                    String::new()
+                }
+            );
+            dimensions.get_or_insert((height, width, output_shape));
+        }
+        let (height, width, output_shape) = dimensions.context("DirectConv: no input")?;
+        let channels = self.channels_in;
+        let positions = height * width;
+        let output_image = self.channels_out * positions / self.pooled.unwrap_or(1);
+        if channels * positions == 0 || output_image == 0 {
             return Tensor::zero::<f32>(&output_shape);
         }
         // SAFETY: f32 has no invalid bit patterns, and the rows copied out
         // below write every value of every channel of every image.
         let mut output = unsafe { Tensor::uninitialized::<f32>(&output_shape)? };
-        let xs = input.try_as_plain_ram()?;
-        let xs = xs.as_slice::<f32>()?;
+        let views = inputs
+            .iter()
+            .map(|input| input.try_as_plain_ram())
+            .collect::<TractResult<TVec<_>>>()?;
+        let xs = views
+            .iter()
+            .map(|view| view.as_slice::<f32>())
+            .collect::<TractResult<TVec<_>>>()?;
         let mut ys = output.try_as_plain_ram_mut()?;
         let ys = ys.as_slice_mut::<f32>()?;
-        let positions = height * width;
         if self.side == 1 && positions < NARROW {
-            self.run_narrow(xs, ys, positions);
+            self.run_narrow(&xs, ys, positions);
             return Ok(output);
         }
         // A 1x1 convolution's positions by spans (its planes and sums
@@ -632,13 +578,12 @@ impl DirectConv {
         let per_block = self.channels_in * per_channel;
         let blocks = self.channels_out.div_ceil(BLOCK);
         SCRATCH.with_borrow_mut(|(planes, sums)| {
-            // Planes only where the input is copied into them.
-            let planes = grown(planes, if in_place { 0 } else { channels * full.plane });
+            // Planes only where the input is copied into them, a piece's
+            // at a time.
+            let largest = self.pieces.iter().max().copied().unwrap_or(0);
+            let planes = grown(planes, if in_place { 0 } else { largest * full.plane });
             let sums = grown(sums, blocks * BLOCK * full.positions);
-            for (xs, ys) in xs
-                .chunks_exact(image)
-                .zip(ys.chunks_exact_mut(output_image))
-            {
+            for (image, ys) in ys.chunks_exact_mut(output_image).enumerate() {
                 for start in (0..positions).step_by(span) {
                     let len = span.min(positions - start);
                     let (tail, read);
@@ -649,55 +594,71 @@ impl DirectConv {
                         &tail
                     };
                     let sums = &mut sums[..blocks * BLOCK * geometry.positions];
-                    let (planes, geometry) = if in_place {
+                    let plane_of = if in_place {
                         read = Geometry {
                             plane: positions,
                             ..*geometry
                         };
-                        (&xs[start..], &read)
+                        &read
                     } else {
-                        let planes = &mut planes[..channels * geometry.plane];
-                        if self.input_channels_last() {
-                            geometry.fill_transposed(
-                                planes,
-                                &xs[start * channels..][..len * channels],
-                                channels,
-                            );
-                        } else {
-                            for (c, plane) in planes.chunks_exact_mut(geometry.plane).enumerate() {
-                                geometry.fill(plane, &xs[c * positions + start..][..len]);
-                            }
-                        }
-                        (&*planes, geometry)
+                        geometry
                     };
-                    // By chunks of input channels, each tile's positions for
-                    // every block in turn: the chunk's planes around the tile
-                    // and its weights stay in cache.
-                    for first in (0..channels).step_by(CHUNK) {
-                        let last = (first + CHUNK).min(channels);
-                        let chunk = &planes[first * geometry.plane..];
-                        for at in (0..geometry.positions).step_by(kernel.tile) {
-                            let columns = geometry.columns(at, kernel.tile);
-                            let taps = geometry.taps_of(at, kernel.tile);
-                            for (block, sums) in sums
-                                .chunks_exact_mut(BLOCK * geometry.positions)
-                                .enumerate()
-                            {
-                                let weights = block * per_block;
-                                (kernel.run)(&Tile {
-                                    weights: &self.weights[weights + first * per_channel
-                                        ..weights + last * per_channel],
-                                    bias: (first == 0)
-                                        .then(|| &self.bias[block * BLOCK..(block + 1) * BLOCK]),
-                                    planes: chunk,
-                                    geometry,
-                                    start: at,
-                                    columns,
-                                    taps: taps.clone(),
-                                    sums: sums.as_mut_ptr(),
-                                });
+                    // Piece by piece, its planes (its channels of this image
+                    // read in place, or copied into the planes), then by
+                    // chunks of its channels each tile's positions for every
+                    // block in turn: the chunk's planes around the tile and
+                    // its weights stay in cache.
+                    let mut offset = 0;
+                    for (xs, &piece) in xs.iter().zip(&self.pieces) {
+                        let xs = &xs[image * piece * positions..][..piece * positions];
+                        let planes = if in_place {
+                            &xs[start..]
+                        } else {
+                            let planes = &mut planes[..piece * geometry.plane];
+                            if self.input_channels_last() {
+                                geometry.fill_transposed(
+                                    planes,
+                                    &xs[start * piece..][..len * piece],
+                                    piece,
+                                );
+                            } else {
+                                for (c, plane) in
+                                    planes.chunks_exact_mut(geometry.plane).enumerate()
+                                {
+                                    geometry.fill(plane, &xs[c * positions + start..][..len]);
+                                }
+                            }
+                            &*planes
+                        };
+                        for first in (0..piece).step_by(CHUNK) {
+                            let chunk = &planes[first * plane_of.plane..];
+                            let last = offset + (first + CHUNK).min(piece);
+                            let first = offset + first;
+                            for at in (0..geometry.positions).step_by(kernel.tile) {
+                                let columns = geometry.columns(at, kernel.tile);
+                                let taps = geometry.taps_of(at, kernel.tile);
+                                for (block, sums) in sums
+                                    .chunks_exact_mut(BLOCK * geometry.positions)
+                                    .enumerate()
+                                {
+                                    let weights = block * per_block;
+                                    (kernel.run)(&Tile {
+                                        weights: &self.weights[weights + first * per_channel
+                                            ..weights + last * per_channel],
+                                        bias: (first == 0).then(|| {
+                                            &self.bias[block * BLOCK..(block + 1) * BLOCK]
+                                        }),
+                                        planes: chunk,
+                                        geometry: plane_of,
+                                        start: at,
+                                        columns,
+                                        taps: taps.clone(),
+                                        sums: sums.as_mut_ptr(),
+                                    });
+                                }
                             }
                         }
+                        offset += piece;
                     }
                     let out = Span {
                         start,
@@ -727,7 +688,7 @@ impl DirectConv {
     /// priors): per position and block of output channels, eight sums
     /// from the bias over the input channels, the packed weights one
     /// vector per channel, written through the activation.
-    fn run_narrow(&self, xs: &[f32], ys: &mut [f32], positions: usize) {
+    fn run_narrow(&self, xs: &[&[f32]], ys: &mut [f32], positions: usize) {
         let (channels_in, channels_out) = (self.channels_in, self.channels_out);
         let (input_last, output_last) = match self.layout {
             Layout::Channels {
@@ -741,14 +702,17 @@ impl DirectConv {
             for (block, weights) in self.weights.chunks_exact(channels_in * BLOCK).enumerate() {
                 let mut sums = [0.0; BLOCK];
                 sums.copy_from_slice(&self.bias[block * BLOCK..(block + 1) * BLOCK]);
-                for (i, weights) in weights.chunks_exact(BLOCK).enumerate() {
-                    let x = xs[if input_last {
-                        p * channels_in + i
-                    } else {
-                        i * positions + p
-                    }];
-                    for (sum, w) in sums.iter_mut().zip(weights) {
-                        *sum += w * x;
+                let mut weights = weights.chunks_exact(BLOCK);
+                for (xs, &piece) in xs.iter().zip(&self.pieces) {
+                    for (i, weights) in weights.by_ref().take(piece).enumerate() {
+                        let x = xs[if input_last {
+                            p * piece + i
+                        } else {
+                            i * positions + p
+                        }];
+                        for (sum, w) in sums.iter_mut().zip(weights) {
+                            *sum += w * x;
+                        }
                     }
                 }
                 for (lane, sum) in sums.iter().enumerate() {
@@ -847,7 +811,11 @@ impl DirectConv {
     /// Channels, height and width of the images in an input of `shape`
     /// (a 1x1 convolution's channels as one row each), and the output's
     /// shape.
-    fn dimensions(&self, shape: &[usize]) -> TractResult<(usize, usize, usize, TVec<usize>)> {
+    fn dimensions(
+        &self,
+        shape: &[usize],
+        channels: usize,
+    ) -> TractResult<(usize, usize, usize, TVec<usize>)> {
         match (&self.layout, shape) {
             (Layout::Images { batched: true }, &[n, c, h, w]) => {
                 Ok((c, h, w, tvec![n, self.channels_out, h, w]))
@@ -857,57 +825,258 @@ impl DirectConv {
             }
             (Layout::Channels { output_shape, .. }, _) => {
                 let values: usize = shape.iter().product();
-                let positions = values / self.channels_in.max(1);
+                let positions = values / channels.max(1);
                 let out: usize = output_shape.iter().product();
                 let pooled = positions / self.pooled.unwrap_or(1);
                 ensure!(
-                    positions * self.channels_in == values
+                    positions * channels == values
                         && pooled * self.pooled.unwrap_or(1) == positions
                         && pooled * self.channels_out == out,
                     "DirectConv: input of shape {shape:?} for {} channels to {output_shape:?}",
-                    self.channels_in
+                    channels
                 );
-                Ok((self.channels_in, 1, positions, output_shape.clone()))
+                Ok((channels, 1, positions, output_shape.clone()))
             }
             (Layout::Images { batched }, _) => bail!(
                 "DirectConv: input of shape {shape:?}, wanted {} with {} channels",
                 if *batched { "NCHW" } else { "CHW" },
-                self.channels_in
+                channels
             ),
         }
     }
 }
 
+/// A 1x1 convolution as tract's declutter leaves it: the product of an
+/// input with constant f32 weights.
+#[derive(Debug, Clone, PartialEq)]
+struct Product {
+    /// `[O, I]`.
+    weights: Vec<f32>,
+    channels_out: usize,
+    channels_in: usize,
+    /// The output's axis of the output channels.
+    out_channels: usize,
+    layout: Layout,
+}
+
+impl Product {
+    /// tract's `product` at `node` of a decluttered `model`, if it is f32
+    /// weights `[O, I]` times an input whose first axis longer than 1 is
+    /// I, into an output whose first such axis is O, the input's other
+    /// axes following in their order.
+    fn of(model: &TypedModel, node: &TypedNode, product: &EinSum) -> Option<Product> {
+        let input = model.outlet_fact(*node.inputs.first()?).ok()?;
+        let (weight_shape, weights) = constant_input::<f32>(model, node, 1)?;
+        let output = node.outputs.first()?.fact.shape.as_concrete()?;
+        let shape = input.shape.as_concrete()?;
+        let plain = node.inputs.len() == 2
+            && input.konst.is_none()
+            && input.datum_type == f32::datum_type()
+            && product.operating_dt == f32::datum_type()
+            && product.q_params.is_none();
+        let &[channels_out, channels_in] = weight_shape.as_slice() else {
+            return None;
+        };
+        if !plain {
+            return None;
+        }
+        // Where each axis is: (input, weights, output) positions.
+        let mut axes = vec![];
+        for axis in product.axes.iter_all_axes() {
+            let at = |positions: &TVec<usize>| match positions.as_slice() {
+                [] => Some(None),
+                [p] => Some(Some(*p)),
+                _ => None,
+            };
+            axes.push((
+                at(&axis.inputs[0])?,
+                at(&axis.inputs[1])?,
+                at(&axis.outputs[0])?,
+            ));
+        }
+        let (in_channels, _, _) = axes.iter().find(|a| a.1 == Some(1) && a.2.is_none())?;
+        let (_, _, out_channels) = axes.iter().find(|a| a.1 == Some(0) && a.0.is_none())?;
+        let (in_channels, out_channels) = ((*in_channels)?, (*out_channels)?);
+        let ones = |shape: &[usize]| shape.iter().all(|&d| d == 1);
+        // Every other axis: the input's on one side of its channels, in
+        // the same order on one side of the output's; or of length 1.
+        let mut after = vec![];
+        for &(i, w, o) in &axes {
+            match (i, w, o) {
+                (_, Some(_), _) => (),
+                (Some(i), None, _) if shape[i] == 1 => (),
+                (None, None, Some(o)) if output[o] == 1 => (),
+                (Some(i), None, Some(o)) => after.push((i, o)),
+                _ => return None,
+            }
+        }
+        after.sort();
+        let in_order = after.windows(2).all(|w| w[0].1 < w[1].1);
+        // Channels first: only ones before them, positions after; last:
+        // positions before, ones after.
+        let side =
+            |shape: &[usize], channels: usize, positions: &mut dyn Iterator<Item = usize>| {
+                let mut positions = positions.peekable();
+                if ones(&shape[..channels]) && positions.peek().is_none_or(|&p| p > channels) {
+                    positions.all(|p| p > channels).then_some(false)
+                } else if ones(&shape[channels + 1..]) {
+                    positions.all(|p| p < channels).then_some(true)
+                } else {
+                    None
+                }
+            };
+        let input_channels_last = side(shape, in_channels, &mut after.iter().map(|a| a.0))?;
+        let output_channels_last = side(output, out_channels, &mut after.iter().map(|a| a.1))?;
+        (in_order
+            && shape[in_channels] == channels_in
+            && output[out_channels] == channels_out
+            && shape.iter().product::<usize>() / channels_in.max(1)
+                == output.iter().product::<usize>() / channels_out.max(1))
+        .then_some(())?;
+        Some(Product {
+            weights,
+            channels_out,
+            channels_in,
+            out_channels,
+            layout: Layout::Channels {
+                output_shape: output.into(),
+                input_channels_last,
+                output_channels_last,
+            },
+        })
+    }
+}
+
+/// A [`DirectConv`] for a decluttered model (see [`replacing`]).
+pub(super) struct Replacement {
+    pub(super) op: DirectConv,
+    /// What it reads, one outlet per piece of its input channels.
+    pub(super) inputs: TVec<OutletId>,
+    /// The outlet it replaces.
+    pub(super) replaced: OutletId,
+}
+
 /// The convolution for `node` of a decluttered `model` (tract's `Conv`
 /// or the product of a 1x1 one, see [`DirectConv::replacing_conv`] and
-/// [`DirectConv::replacing_product`]), with the outlet it replaces: where
-/// that outlet feeds only a ReLU or a PReLU of one slope (see
-/// [`Activation`]), the activation's output, the activation then the
-/// kernel's.
-pub(super) fn replacing(model: &TypedModel, node: &TypedNode) -> Option<(DirectConv, OutletId)> {
-    let (mut op, mut replaced) = if let Some(conv) = node.op_as::<Conv>() {
-        (
-            DirectConv::replacing_conv(model, node, conv)?,
-            OutletId::new(node.id, 0),
-        )
+/// [`Product::of`]), with the outlet it replaces: for a product, the sum
+/// of it and the products added to it (see [`summed_with`]), then that
+/// sum plus the convolution's bias (see [`bias_after`]); where that
+/// outlet feeds only a ReLU or a PReLU of one slope (see [`Activation`]),
+/// the activation's output, the activation then the kernel's.
+pub(super) fn replacing(model: &TypedModel, node: &TypedNode) -> Option<Replacement> {
+    let input = *node.inputs.first()?;
+    let mut found = if let Some(conv) = node.op_as::<Conv>() {
+        Replacement {
+            op: DirectConv::replacing_conv(model, node, conv)?,
+            inputs: tvec![input],
+            replaced: OutletId::new(node.id, 0),
+        }
     } else {
-        DirectConv::replacing_product(model, node, node.op_as::<EinSum>()?)?
+        let product = Product::of(model, node, node.op_as::<EinSum>()?)?;
+        let out_channels = product.out_channels;
+        let (others, sum) = summed_with(model, node, &product);
+        let (bias, replaced) = match bias_after(model, model.node(sum), out_channels) {
+            Some((bias, add)) => (bias, OutletId::new(add, 0)),
+            None => (vec![0.0], OutletId::new(sum, 0)),
+        };
+        let mut inputs = tvec![input];
+        let mut pieces = tvec![product.channels_in];
+        let mut rows: Vec<Vec<f32>> = product
+            .weights
+            .chunks_exact(product.channels_in.max(1))
+            .map(<[f32]>::to_vec)
+            .collect();
+        for (at, other) in &others {
+            inputs.push(*model.node(*at).inputs.first()?);
+            pieces.push(other.channels_in);
+            for (row, more) in rows
+                .iter_mut()
+                .zip(other.weights.chunks_exact(other.channels_in.max(1)))
+            {
+                row.extend_from_slice(more);
+            }
+        }
+        let channels_in = pieces.iter().sum();
+        let weights: Vec<f32> = rows.concat();
+        let mut op = DirectConv::new(
+            1,
+            0,
+            &weights,
+            &bias,
+            (product.channels_out, channels_in),
+            product.layout,
+        )
+        .ok()?;
+        op.pieces = pieces;
+        Replacement {
+            op,
+            inputs,
+            replaced,
+        }
     };
-    if let Some((activation, last)) = activation_after(model, model.node(replaced.node)) {
-        op.activation = activation;
-        replaced = OutletId::new(last, 0);
+    if let Some((activation, last)) = activation_after(model, model.node(found.replaced.node)) {
+        found.op.activation = activation;
+        found.replaced = OutletId::new(last, 0);
     }
-    if let Some((k, pool)) = max_after(model, model.node(replaced.node), &op) {
-        let Layout::Channels { output_shape, .. } = &mut op.layout else {
+    if let Some((k, pool)) = max_after(model, model.node(found.replaced.node), &found.op) {
+        let Layout::Channels { output_shape, .. } = &mut found.op.layout else {
             return None;
         };
         if let Some(width) = output_shape.last_mut() {
             *width = 1;
         }
-        op.pooled = Some(k);
-        replaced = OutletId::new(pool, 0);
+        found.op.pooled = Some(k);
+        found.replaced = OutletId::new(pool, 0);
     }
-    Some((op, replaced))
+    Some(found)
+}
+
+/// The products added to `node`'s `product`, each with its node, and the
+/// node of their sum (`node` itself where there are none): tract's
+/// declutter makes a 1x1 convolution over a `Concat` one product per
+/// concatenated input and the sum of those (`a + b`, then `+ c`, ...),
+/// each product of that input and its slice of the weights. Where
+/// `node`'s one successor is such an `Add` and the other term a product
+/// of the same output, layout and channel axis whose one successor is
+/// that `Add`, the sum is one convolution over the inputs' channels in
+/// turn, and so on up the sums.
+fn summed_with(
+    model: &TypedModel,
+    node: &TypedNode,
+    product: &Product,
+) -> (TVec<(usize, Product)>, usize) {
+    let mut others = tvec![];
+    let mut sum = node.id;
+    let output = &node.outputs[0].fact;
+    loop {
+        let next = (|| {
+            let [successor] = model.node(sum).outputs.first()?.successors.as_slice() else {
+                return None;
+            };
+            let add = model.node(successor.node);
+            let is_add = add.op_as::<TypedBinOp>()?.0.is::<Add>();
+            let term = *add.inputs.get(1 - successor.slot)?;
+            let other = model.node(term.node);
+            let alone = other.outputs.first()?.successors.len() == 1;
+            (is_add
+                && add.inputs.len() == 2
+                && add.outputs.first()?.fact == *output
+                && alone
+                && term.slot == 0)
+                .then_some(())?;
+            let found = Product::of(model, other, other.op_as::<EinSum>()?)?;
+            (found.channels_out == product.channels_out
+                && found.out_channels == product.out_channels
+                && found.layout == product.layout)
+                .then_some((add.id, other.id, found))
+        })();
+        let Some((add, other, found)) = next else {
+            break;
+        };
+        others.push((other, found));
+        sum = add;
+    }
+    (others, sum)
 }
 
 /// Where `node`'s output, that of the 1x1 convolution `op` (channels
@@ -1101,9 +1270,9 @@ fn tile_kernels() -> Vec<TileKernel> {
                     // SAFETY: AVX-512F is present (checked above).
                     unsafe { x86::tile_avx512(tile) }
                 },
-                convolve: |conv, input, kernel| {
+                convolve: |conv, inputs, kernel| {
                     // SAFETY: as above.
-                    unsafe { x86::convolve_avx512(conv, input, kernel) }
+                    unsafe { x86::convolve_avx512(conv, inputs, kernel) }
                 },
             });
         }
@@ -1114,9 +1283,9 @@ fn tile_kernels() -> Vec<TileKernel> {
                     // SAFETY: AVX2 and FMA are present (checked above).
                     unsafe { x86::tile_avx2(tile) }
                 },
-                convolve: |conv, input, kernel| {
+                convolve: |conv, inputs, kernel| {
                     // SAFETY: as above.
-                    unsafe { x86::convolve_avx2(conv, input, kernel) }
+                    unsafe { x86::convolve_avx2(conv, inputs, kernel) }
                 },
             });
         }
@@ -1204,10 +1373,10 @@ mod x86 {
     #[target_feature(enable = "avx512f")]
     pub(super) unsafe fn convolve_avx512(
         conv: &DirectConv,
-        input: &Tensor,
+        inputs: &[&Tensor],
         kernel: TileKernel,
     ) -> TractResult<Tensor> {
-        conv.run_with(input, kernel)
+        conv.run_with(inputs, kernel)
     }
 
     /// [`DirectConv::run_with`] in AVX2 and FMA.
@@ -1217,10 +1386,10 @@ mod x86 {
     #[target_feature(enable = "avx2,fma")]
     pub(super) unsafe fn convolve_avx2(
         conv: &DirectConv,
-        input: &Tensor,
+        inputs: &[&Tensor],
         kernel: TileKernel,
     ) -> TractResult<Tensor> {
-        conv.run_with(input, kernel)
+        conv.run_with(inputs, kernel)
     }
 
     macro_rules! tile {
@@ -1388,7 +1557,14 @@ impl Op for DirectConv {
     op_as_typed_op!();
 }
 
-eval_by_run!(DirectConv);
+impl EvalOp for DirectConv {
+    tract_onnx::tract_core::op_out_of_plan!();
+
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        let inputs: TVec<&Tensor> = inputs.iter().map(|input| &**input).collect();
+        Ok(tvec!(self.run_pieces(&inputs)?.into_tvalue()))
+    }
+}
 
 impl TypedOp for DirectConv {
     fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
@@ -1490,7 +1666,7 @@ mod tests {
                 let expected = tract.run(tvec![x.clone().into_tvalue()])?;
                 for kernel in tile_kernels() {
                     let tile = kernel.tile;
-                    let got = ours.run_on(&x, kernel)?;
+                    let got = ours.run_on(&[&x], kernel)?;
                     assert_close(&got, &expected[0], 1e-4, &format!("{case}, tile {tile}"))?;
                 }
             }
@@ -1551,7 +1727,7 @@ mod tests {
         let x = Tensor::from_shape(&[1, 3, 4], &[1.0f32; 12])?;
         let expected = [4.5, 6.5, 6.5, 4.5, 6.5, 9.5, 9.5, 6.5, 4.5, 6.5, 6.5, 4.5];
         for kernel in tile_kernels() {
-            let y = op.run_on(&x, kernel)?;
+            let y = op.run_on(&[&x], kernel)?;
             assert_eq!(y.shape(), &[1, 3, 4]);
             assert_eq!(y.try_as_plain_ram()?.as_slice::<f32>()?, &expected);
         }
@@ -1684,14 +1860,12 @@ mod tests {
             let x = Tensor::from_shape(shape, &values(shape.iter().product(), 5))?;
             let expected = model.clone().into_optimized()?.into_runnable()?;
             let expected = expected.run(tvec![x.clone().into_tvalue()])?;
-            let node = &model.nodes()[2];
-            let product = node.op_as::<EinSum>().context("an EinSum")?;
-            let ours = DirectConv::replacing_product(&model, node, product);
+            let ours = replacing(&model, &model.nodes()[2]).map(|found| found.op);
             assert_eq!(ours.is_some(), replaced, "{expr} on {shape:?}");
-            if let Some((ours, _)) = ours {
+            if let Some(ours) = ours {
                 for kernel in tile_kernels() {
                     let tile = kernel.tile;
-                    let got = ours.run_on(&x, kernel)?;
+                    let got = ours.run_on(&[&x], kernel)?;
                     assert_close(
                         &got,
                         &expected[0],
@@ -1707,6 +1881,78 @@ mod tests {
     /// A ReLU after a 3x3 or a 1x1 convolution (tract's `Max` with a
     /// constant zero, after the bias) is taken into the kernel, with tract's
     /// values; a `Max` with another constant is left to tract.
+    /// A 1x1 convolution over a `Concat` (the estimators' inputs), which
+    /// tract's declutter makes one product per concatenated input and their
+    /// sum: one convolution of the three inputs, by spans of tiles (9 x 9
+    /// positions, a piece of more than a chunk of channels) and per
+    /// position (2 x 3), every tile this CPU has.
+    #[test]
+    fn takes_the_sum_over_a_concat() -> TractResult<()> {
+        let pieces = [40, 24, 70];
+        for [height, width] in [[9, 9], [2, 3]] {
+            let case = format!("{pieces:?} channels at {height} x {width}");
+            let channels_in = pieces.iter().sum();
+            let (mut model, _) = tract_conv(
+                DataFormat::NCHW,
+                &[1, channels_in, height, width],
+                12,
+                1,
+                1,
+                PaddingSpec::Valid,
+                1,
+            )?;
+            let conv = model.outputs[0].node;
+            let mut xs = tvec![];
+            let mut sources = tvec![];
+            for (k, &channels) in pieces.iter().enumerate() {
+                let shape = [1, channels, height, width];
+                sources.push(model.add_source(format!("x{k}"), f32::fact(shape))?);
+                xs.push(Tensor::from_shape(
+                    &shape,
+                    &values(channels * height * width, k + 6),
+                )?);
+            }
+            let concat = model.wire_node(
+                "concat",
+                tract_onnx::tract_core::ops::array::TypedConcat { axis: 1 },
+                &sources,
+            )?;
+            model.add_edge(concat[0], InletId::new(conv, 0))?;
+            let zero = model.add_const("zero", tensor4(&[[[[0.0f32]]]]))?;
+            let relu = model.wire_node(
+                "relu",
+                tract_onnx::tract_core::ops::math::max(),
+                &[model.outputs[0], zero],
+            )?;
+            model.select_output_outlets(&relu)?;
+            model.set_input_outlets(&sources)?;
+            let model = model.into_decluttered()?;
+            let inputs: TVec<TValue> = xs.iter().map(|x| x.clone().into_tvalue()).collect();
+            let expected = model.clone().into_optimized()?.into_runnable()?;
+            let expected = expected.run(inputs.clone())?;
+            let mut ours = model;
+            let changed = substitute_decluttered(&mut ours)?;
+            let last = ours.node(ours.outputs[0].node);
+            let op = last
+                .op_as::<DirectConv>()
+                .context(format!("{case}: {last}"))?;
+            assert_eq!(
+                (changed, op.pieces.as_slice(), op.activation),
+                (1, pieces.as_slice(), Activation::Relu),
+                "{case}"
+            );
+            let xs: TVec<&Tensor> = xs.iter().collect();
+            for kernel in tile_kernels() {
+                let tile = kernel.tile;
+                let got = op.run_on(&xs, kernel)?;
+                assert_close(&got, &expected[0], 1e-4, &format!("{case}, tile {tile}"))?;
+            }
+            let got = ours.into_optimized()?.into_runnable()?.run(inputs)?;
+            assert_close(&got[0], &expected[0], 1e-4, &case)?;
+        }
+        Ok(())
+    }
+
     #[test]
     fn takes_the_relu() -> TractResult<()> {
         let same = PaddingSpec::Explicit(tvec![1, 1], tvec![1, 1]);
