@@ -2,7 +2,8 @@
 //! operators they replace, in the same run: quantization on the size of
 //! the largest float-to-uint8 border of the edge graph before the
 //! first-layer rewrite (64 channels of 256 centroids x 32 neighbours), the
-//! max over neighbours on its largest max pool, the patches of its largest
+//! max over neighbours on its largest max pool, the ResNet stem's max pool
+//! (3x3, stride 2, 32 channels of 48 x 48), the patches of its largest
 //! 3x3 convolution (32 channels of 96 x 96) for the int8 dot-product
 //! kernels, the centroids' subtraction on its largest grouping (256
 //! centroids x 32 neighbours x 16 channels), float convolutions of its
@@ -16,7 +17,7 @@ use istnet_edge::model::kernels;
 use tract_linalg::pack::PackedI8K4;
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::ops::cnn::conv::{Conv, Im2Col, KernelFormat};
-use tract_onnx::tract_core::ops::cnn::{PaddingSpec, PoolSpec};
+use tract_onnx::tract_core::ops::cnn::{MaxPool, PaddingSpec, PoolSpec};
 use tract_onnx::tract_core::ops::element_wise::ElementWiseMiniOp;
 use tract_onnx::tract_core::ops::nn::DataFormat;
 use tract_onnx::tract_core::ops::quant::QuantizeLinearU8;
@@ -99,6 +100,45 @@ fn max_pool(c: &mut Criterion) {
             b.iter(|| plans.1.run(inputs.clone()).expect("runs"))
         });
     }
+    g.finish();
+}
+
+/// The ResNet stem's max pool (3x3, stride 2, padding 1) on the edge
+/// graph's 32 channels of 48 x 48, tract's against [`kernels::WindowMax`].
+fn window_max(c: &mut Criterion) {
+    let shape = [1, 32, 48, 48];
+    let values: Vec<f32> = (0..shape.iter().product::<usize>())
+        .map(|i| ((i * 7919) % 251) as f32 - 125.0)
+        .collect();
+    let input = Tensor::from_shape(&shape, &values).expect("input");
+    let pool = MaxPool {
+        pool_spec: PoolSpec {
+            data_format: DataFormat::NCHW,
+            kernel_shape: tvec![3, 3],
+            padding: PaddingSpec::Explicit(tvec![1, 1], tvec![1, 1]),
+            dilations: None,
+            strides: Some(tvec![2, 2]),
+            input_channels: 32,
+            output_channels: 32,
+        },
+        with_index_outputs: None,
+    };
+    let mut model = TypedModel::default();
+    let plans = model
+        .add_source("x", f32::fact(shape))
+        .and_then(|x| model.wire_node("pool", pool, &[x]))
+        .and_then(|out| model.select_output_outlets(&out))
+        .and_then(|_| tract_and_ours(model))
+        .expect("plans");
+    let inputs: TVec<TValue> = tvec!(input.into());
+    let mut g = c.benchmark_group("window_max");
+    g.throughput(Throughput::Elements(values.len() as u64));
+    g.bench_function("tract/3x3s2at48x48", |b| {
+        b.iter(|| plans.0.run(inputs.clone()).expect("runs"))
+    });
+    g.bench_function("istnet/3x3s2at48x48", |b| {
+        b.iter(|| plans.1.run(inputs.clone()).expect("runs"))
+    });
     g.finish();
 }
 
@@ -351,6 +391,7 @@ criterion_group!(
     benches,
     quantize,
     max_pool,
+    window_max,
     patches,
     sub_repeated,
     direct_conv,

@@ -36,6 +36,10 @@
 //!   through its generic patch loop; here float rows are read in eight
 //!   lanes at once, integer rows of the export's lengths with vector
 //!   maxima.
+//! - [`WindowMax`] for tract's other f32 `OptMaxPool`s of NCHW images
+//!   (the ResNet stem's 3x3, stride 2): tract walks each window one value
+//!   at a time; here output rows are maxima of whole input rows, then of
+//!   each window's columns (the `pool` module).
 //! - [`SubRepeated`] for tract's `Sub` where the second operand is
 //!   repeated along one axis of the first (PointNet++'s grouped features
 //!   minus their centroid's, after the first-layer rewrite): tract walks
@@ -91,6 +95,7 @@ macro_rules! eval_by_run {
 mod conv;
 mod interpolation;
 mod panels;
+mod pool;
 mod product;
 mod requant;
 #[cfg(test)]
@@ -100,6 +105,7 @@ mod transpose;
 pub use conv::{DirectConv, Layout};
 pub use interpolation::{Contracted, SparseProduct};
 pub use panels::{PackK4, PatchesK4};
+pub use pool::WindowMax;
 pub use product::ProductK4;
 
 use tract_onnx::tract_core::internal::*;
@@ -708,8 +714,11 @@ fn replacement(model: &TypedModel, node: &TypedNode) -> Option<Box<dyn TypedOp>>
             .then(|| Box::new(ElementWiseOp(Box::new(kernel), op.1)) as Box<dyn TypedOp>)
     } else {
         let pool = node.op_as::<OptMaxPool>()?;
-        MaxOverLastAxis::replaces(pool, input)
-            .then(|| Box::new(MaxOverLastAxis) as Box<dyn TypedOp>)
+        if MaxOverLastAxis::replaces(pool, input) {
+            Some(Box::new(MaxOverLastAxis))
+        } else {
+            WindowMax::replacing(pool, input).map(|op| Box::new(op) as Box<dyn TypedOp>)
+        }
     }
 }
 
