@@ -1,6 +1,6 @@
 //! f32 convolutions of stride 1, 3x3 that keep the image's size and 1x1,
-//! computed directly on x86 instead of as tract's matrix products:
-//! [`DirectConv`].
+//! and the strided ones of an image's few channels, computed directly on
+//! x86 instead of as tract's matrix products: [`DirectConv`].
 //!
 //! tract 0.23 runs every 3x3 convolution of the RGB extractor but the
 //! strided ones (the ResNet blocks, the dilated ones, the upsampling
@@ -48,6 +48,14 @@
 //! ([`Activation`]): tract fuses those into its products' tiles, and left
 //! to tract after this kernel each would be one more pass over the
 //! output.
+//!
+//! A strided convolution of few input channels (the ResNet stem's 7x7,
+//! stride 2, on the RGB crop) is a 1x1 convolution of its windows
+//! ([`Patches`]): per span of output positions, each window offset of
+//! each channel is one plane, copied from the rows' phases (every second
+//! pixel, for stride 2), and the 1x1 tiles sum them. tract gathers those
+//! windows panel by panel for its product, after a pass that pads the
+//! image: 396 µs for the edge graph's stem, here 237 (ONNX Runtime: 163).
 //!
 //! A max pool over the whole last axis right after a 1x1 convolution (and
 //! its activation) is taken in too: PointNet++'s max over the K
@@ -115,9 +123,45 @@ const SPAN: usize = 576;
 /// 4, 9 and 36 positions, by tiles 23 to 26 µs for 4 to 36.
 const NARROW: usize = 16;
 
+/// Most input channels of a strided convolution computed by its windows
+/// ([`Patches`]): an image's (the ResNet stem's 7x7, stride 2, on RGB:
+/// 237 µs against tract's 396 with its padding). With more channels
+/// tract's own product is as fast (the first strided 3x3 of the ResNet,
+/// 32 to 64 channels at 24 x 24: 76 against 71 µs).
+const PATCHES_CHANNELS: usize = 4;
+
 /// Input channels per pass over the positions: 64 channels' planes
 /// around a tile and their weights stay in the core's caches.
 const CHUNK: usize = 64;
+
+/// `out` from `values` of the same length (an output row's worth), by
+/// vectors of 16 inline: `copy_from_slice`'s call to `memcpy` costs more
+/// than such a copy.
+fn copy_short(out: &mut [f32], values: &[f32]) {
+    let (chunks, rest) = out.as_chunks_mut::<16>();
+    let (whole, tail) = values.as_chunks::<16>();
+    for (out, values) in chunks.iter_mut().zip(whole) {
+        *out = *values;
+    }
+    for (out, &value) in rest.iter_mut().zip(tail) {
+        *out = value;
+    }
+}
+
+/// `out` from every `STRIDE`th value of `line`: the stride a constant,
+/// the loop's loads are vector loads and shuffles.
+fn strided_copy<const STRIDE: usize>(out: &mut [f32], line: &[f32]) {
+    let (chunks, rest) = line.as_chunks::<STRIDE>();
+    let whole = chunks.len().min(out.len());
+    let (inside, last) = out.split_at_mut(whole);
+    for (value, pixels) in inside.iter_mut().zip(chunks) {
+        *value = pixels[0];
+    }
+    // The last read where the line ends within its chunk.
+    if let (Some(value), Some(&pixel)) = (last.first_mut(), rest.first()) {
+        *value = pixel;
+    }
+}
 
 /// A convolution of f32 values, stride 1, one group, with a bias per
 /// output channel: 3x3 on NCHW (or CHW) images, padded by its dilation on
@@ -193,6 +237,112 @@ pub enum Layout {
         input_channels_last: bool,
         output_channels_last: bool,
     },
+    /// Images with a batch axis first (NCHW) or one image (CHW) whose
+    /// convolution's windows are the input channels of a 1x1 one: the
+    /// output has the patches' positions, its channels first.
+    Patches(Patches),
+}
+
+/// The windows of a convolution of any kernel, stride and padding (the
+/// ResNet stem's 7x7, stride 2, padding 3) on images of one size, as the
+/// input channels (input channel, ky, kx: the OIHW weights' order) of a
+/// 1x1 convolution over the output positions: each span's are written
+/// into the planes (zero where a window reaches into the padding), and
+/// the 1x1 tiles sum them.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Patches {
+    batched: bool,
+    channels: usize,
+    kernel: [usize; 2],
+    stride: [usize; 2],
+    /// Rows above and columns left of the image in the windows of output
+    /// (0, 0).
+    before: [usize; 2],
+    /// Input height and width.
+    input: [usize; 2],
+    /// Output height and width.
+    output: [usize; 2],
+}
+
+impl Patches {
+    /// Channels, height and width of the images.
+    fn image(&self) -> [usize; 3] {
+        [self.channels, self.input[0], self.input[1]]
+    }
+
+    /// Writes the `planes` (one per window offset of each channel, the
+    /// positions `start..start + len` of the output) from one image's
+    /// `pixels`. What follows the positions in each plane is left as it
+    /// was, as for [`Geometry::fill_transposed`].
+    ///
+    /// Output column x reads, at window column kx, column x·s + kx of
+    /// the row padded by `before` zeros: value x + kx / s of the padded
+    /// row's phase kx mod s (its every s-th value from kx mod s). With
+    /// the phases of the rows the span reads written once (`phases`, by
+    /// channel, row and phase), each plane's run of an output row is one
+    /// copy.
+    fn fill(&self, planes: &mut [f32], plane: usize, pixels: &[f32], start: usize, len: usize) {
+        let [height, width] = self.input;
+        let [kh, kw] = self.kernel;
+        let [sy, sx] = self.stride;
+        let columns = self.output[1];
+        // Values per phase an output row reads.
+        let reach = columns + (kw - 1) / sx;
+        let (first_row, last_row) = (start / columns, (start + len - 1) / columns);
+        // Input rows of the span's windows, padding included.
+        let (top, bottom) = (first_row * sy, last_row * sy + kh);
+        let rows = bottom - top;
+        PHASES.with_borrow_mut(|phases| {
+            let phases = grown(phases, self.channels * rows * sx * reach);
+            for (c, phases) in phases.chunks_exact_mut(rows * sx * reach).enumerate() {
+                for (r, phases) in phases.chunks_exact_mut(sx * reach).enumerate() {
+                    let y = (top + r)
+                        .checked_sub(self.before[0])
+                        .filter(|&y| y < height);
+                    let Some(y) = y else {
+                        phases.fill(0.0);
+                        continue;
+                    };
+                    let line = &pixels[(c * height + y) * width..][..width];
+                    for (phase, values) in phases.chunks_exact_mut(reach).enumerate() {
+                        // Padded column j·s + phase is pixel j·s + phase - before.
+                        let inside = |j: usize| (j * sx + phase).saturating_sub(self.before[1]);
+                        let first = (self.before[1].saturating_sub(phase))
+                            .div_ceil(sx)
+                            .min(reach);
+                        let end = (width + self.before[1])
+                            .saturating_sub(phase)
+                            .div_ceil(sx)
+                            .clamp(first, reach);
+                        values[..first].fill(0.0);
+                        values[end..].fill(0.0);
+                        let (out, line) = (&mut values[first..end], &line[inside(first)..]);
+                        match sx {
+                            1 => out.copy_from_slice(&line[..out.len()]),
+                            2 => strided_copy::<2>(out, line),
+                            _ => {
+                                for (value, &pixel) in out.iter_mut().zip(line.iter().step_by(sx)) {
+                                    *value = pixel;
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+            for (row, plane) in planes.chunks_exact_mut(plane).enumerate() {
+                let (c, ky, kx) = (row / (kh * kw), row / kw % kh, row % kw);
+                let (phase, shift) = (kx % sx, kx / sx);
+                // The span's runs of output rows, from its first position.
+                let (mut q, mut y, mut x) = (0, first_row, start % columns);
+                while q < len {
+                    let n = (columns - x).min(len - q);
+                    let line = ((c * rows + y * sy + ky - top) * sx + phase) * reach;
+                    copy_short(&mut plane[q..q + n], &phases[line + x + shift..][..n]);
+                    (q, y, x) = (q + n, y + 1, 0);
+                }
+            }
+        });
+    }
 }
 
 /// The positions of one pass of the tiles: `len` from `start` of an
@@ -441,7 +591,10 @@ impl DirectConv {
 
     /// The convolution for tract's `conv` at `node` of a decluttered
     /// `model`, if it is one this kernel computes and its weights and bias
-    /// are constants.
+    /// are constants: f32, one group, NCHW or CHW, either 3x3 of stride 1
+    /// padded by its dilation (the image's size kept), or strided, not
+    /// dilated and of at most [`PATCHES_CHANNELS`] input channels (by its
+    /// windows, [`Patches`]).
     pub fn replacing_conv(model: &TypedModel, node: &TypedNode, conv: &Conv) -> Option<DirectConv> {
         let input = model.outlet_fact(*node.inputs.first()?).ok()?;
         let spec = &conv.pool_spec;
@@ -450,39 +603,73 @@ impl DirectConv {
             DataFormat::CHW => false,
             _ => return None,
         };
-        let dilation = spec.dilation(0);
         let plain = conv.q_params.is_none()
             && conv.group == 1
             && conv.kernel_fmt == KernelFormat::OIHW
             && input.datum_type == f32::datum_type()
-            && node.inputs.len() == 3
-            && spec.kernel_shape.as_slice() == [3, 3]
-            && spec.strides().iter().all(|&s| s == 1)
-            && spec.dilations().iter().all(|&d| d == dilation);
+            && node.inputs.len() == 3;
         let shape = input.shape.as_concrete()?;
         let image = spec.data_format.shape(shape).ok()?;
-        let keeps_size = spec
-            .computed_padding(image.hw_dims())
-            .iter()
-            .all(|d| d.pad_before == dilation && d.pad_after == dilation);
-        if !plain || !keeps_size {
-            return None;
-        }
         let (weight_shape, weights) = constant_input::<f32>(model, node, 1)?;
         let (_, bias) = constant_input::<f32>(model, node, 2)?;
-        let [channels_out, channels_in, 3, 3] = weight_shape.as_slice() else {
+        let &[channels_out, channels_in, kh, kw] = weight_shape.as_slice() else {
             return None;
         };
-        (*channels_in == *image.c()).then_some(())?;
-        DirectConv::new(
-            3,
-            dilation,
-            &weights,
-            &bias,
-            (*channels_out, *channels_in),
-            Layout::Images { batched },
-        )
-        .ok()
+        if !plain || channels_in != *image.c() {
+            return None;
+        }
+        let padding = spec.computed_padding(image.hw_dims());
+        let dilation = spec.dilation(0);
+        let keeps_size = padding
+            .iter()
+            .all(|d| d.pad_before == dilation && d.pad_after == dilation);
+        let [height, width] = image.hw_dims() else {
+            return None;
+        };
+        if [kh, kw] == [3, 3]
+            && spec.strides().iter().all(|&s| s == 1)
+            && spec.dilations().iter().all(|&d| d == dilation)
+            && keeps_size
+        {
+            DirectConv::new(
+                3,
+                dilation,
+                &weights,
+                &bias,
+                (channels_out, channels_in),
+                Layout::Images { batched },
+            )
+            .ok()
+        } else if spec.strides().iter().any(|&s| s > 1)
+            && spec.dilations().iter().all(|&d| d == 1)
+            && channels_in <= PATCHES_CHANNELS
+        {
+            let &[stride_y, stride_x] = spec.strides().as_ref() else {
+                return None;
+            };
+            let [rows, columns] = [&padding[0], &padding[1]];
+            let patches = Patches {
+                batched,
+                channels: channels_in,
+                kernel: [kh, kw],
+                stride: [stride_y, stride_x],
+                before: [rows.pad_before, columns.pad_before],
+                input: [*height, *width],
+                output: [rows.convoluted, columns.convoluted],
+            };
+            (rows.convoluted * columns.convoluted >= NARROW).then_some(())?;
+            DirectConv::new(
+                1,
+                0,
+                &weights,
+                &bias,
+                (channels_out, channels_in * kh * kw),
+                Layout::Patches(patches),
+            )
+            .ok()
+        } else {
+            None
+        }
     }
 
     /// The convolution of `input` (laid out as the op was made).
@@ -552,7 +739,7 @@ impl DirectConv {
             .collect::<TractResult<TVec<_>>>()?;
         let mut ys = output.try_as_plain_ram_mut()?;
         let ys = ys.as_slice_mut::<f32>()?;
-        if self.side == 1 && positions < NARROW {
+        if matches!(self.layout, Layout::Channels { .. }) && positions < NARROW {
             self.run_narrow(&xs, ys, positions);
             return Ok(output);
         }
@@ -573,7 +760,13 @@ impl DirectConv {
         let full = geometry(span);
         // A 1x1 convolution's input channels are its planes when they are
         // first (the tiles' lanes past the span's end masked).
-        let in_place = self.side == 1 && !self.input_channels_last();
+        let in_place = matches!(
+            self.layout,
+            Layout::Channels {
+                input_channels_last: false,
+                ..
+            }
+        );
         let per_channel = full.taps * BLOCK;
         let per_block = self.channels_in * per_channel;
         let blocks = self.channels_out.div_ceil(BLOCK);
@@ -583,6 +776,7 @@ impl DirectConv {
             let largest = self.pieces.iter().max().copied().unwrap_or(0);
             let planes = grown(planes, if in_place { 0 } else { largest * full.plane });
             let sums = grown(sums, blocks * BLOCK * full.positions);
+            let images = ys.len() / output_image;
             for (image, ys) in ys.chunks_exact_mut(output_image).enumerate() {
                 for start in (0..positions).step_by(span) {
                     let len = span.min(positions - start);
@@ -610,12 +804,15 @@ impl DirectConv {
                     // its weights stay in cache.
                     let mut offset = 0;
                     for (xs, &piece) in xs.iter().zip(&self.pieces) {
-                        let xs = &xs[image * piece * positions..][..piece * positions];
+                        let per_image = xs.len() / images;
+                        let xs = &xs[image * per_image..][..per_image];
                         let planes = if in_place {
                             &xs[start..]
                         } else {
                             let planes = &mut planes[..piece * geometry.plane];
-                            if self.input_channels_last() {
+                            if let Layout::Patches(patches) = &self.layout {
+                                patches.fill(planes, geometry.plane, xs, start, len);
+                            } else if self.input_channels_last() {
                                 geometry.fill_transposed(
                                     planes,
                                     &xs[start * piece..][..len * piece],
@@ -696,7 +893,7 @@ impl DirectConv {
                 output_channels_last,
                 ..
             } => (input_channels_last, output_channels_last),
-            Layout::Images { .. } => (false, false),
+            Layout::Images { .. } | Layout::Patches(_) => (false, false),
         };
         for p in 0..positions {
             for (block, weights) in self.weights.chunks_exact(channels_in * BLOCK).enumerate() {
@@ -836,6 +1033,24 @@ impl DirectConv {
                     channels
                 );
                 Ok((channels, 1, positions, output_shape.clone()))
+            }
+            (Layout::Patches(patches), _) => {
+                let [kh, kw] = patches.kernel;
+                let [rows, columns] = patches.output;
+                let (output_shape, c) = match (patches.batched, shape) {
+                    (true, &[n, c, h, w]) if [c, h, w] == patches.image() => {
+                        (tvec![n, self.channels_out, rows, columns], c)
+                    }
+                    (false, &[c, h, w]) if [c, h, w] == patches.image() => {
+                        (tvec![self.channels_out, rows, columns], c)
+                    }
+                    _ => bail!(
+                        "DirectConv: input of shape {shape:?}, wanted {} of {:?}",
+                        if patches.batched { "NCHW" } else { "CHW" },
+                        patches.image()
+                    ),
+                };
+                Ok((c * kh * kw, 1, rows * columns, output_shape))
             }
             (Layout::Images { batched }, _) => bail!(
                 "DirectConv: input of shape {shape:?}, wanted {} with {} channels",
@@ -1207,6 +1422,9 @@ fn bias_after(model: &TypedModel, node: &TypedNode, channels: usize) -> Option<(
 }
 
 thread_local! {
+    /// The phases of the rows a span of [`Patches`] reads.
+    static PHASES: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+
     /// The planes and sums of the convolutions this thread runs, reused
     /// from one to the next (grown to the largest).
     static SCRATCH: RefCell<(Vec<f32>, Vec<f32>)> = const { RefCell::new((Vec::new(), Vec::new())) };
@@ -1545,8 +1763,37 @@ impl Op for DirectConv {
     }
 
     fn info(&self) -> TractResult<Vec<String>> {
+        let layout = match &self.layout {
+            Layout::Images { .. } => String::new(),
+            Layout::Patches(patches) => format!(
+                ", windows of {:?}, stride {:?}, {:?} to {:?}",
+                patches.kernel, patches.stride, patches.input, patches.output
+            ),
+            Layout::Channels {
+                input_channels_last,
+                output_channels_last,
+                ..
+            } => format!(
+                ", channels {} to {}",
+                if *input_channels_last {
+                    "last"
+                } else {
+                    "first"
+                },
+                if *output_channels_last {
+                    "last"
+                } else {
+                    "first"
+                }
+            ),
+        };
+        let pieces = if self.pieces.len() > 1 {
+            format!(", inputs of {:?}", self.pieces)
+        } else {
+            String::new()
+        };
         Ok(vec![format!(
-            "{side}x{side}, {} to {} channels, dilation {}",
+            "{side}x{side}, {} to {} channels, dilation {}{layout}{pieces}",
             self.channels_in,
             self.channels_out,
             self.dilation,
@@ -1580,6 +1827,21 @@ impl TypedOp for DirectConv {
                 shape
             }
             Layout::Channels { output_shape, .. } => output_shape.iter().collect(),
+            Layout::Patches(patches) => {
+                let [rows, columns] = patches.output;
+                let mut shape: TVec<TDim> = tvec![];
+                if patches.batched {
+                    shape.push(
+                        input
+                            .shape
+                            .first()
+                            .context("DirectConv: input rank 0")?
+                            .clone(),
+                    );
+                }
+                shape.extend([self.channels_out, rows, columns].map(|d| d.to_dim()));
+                shape.into()
+            }
         };
         Ok(tvec!(f32::fact(shape)))
     }
@@ -1634,6 +1896,103 @@ mod tests {
         Ok((model, x))
     }
 
+    /// tract's own strided convolutions against each tile by their
+    /// windows: the stem's 7x7 with stride 2 and padding 3, 3x3 with
+    /// "same" (more padding after than before) and no padding, batched
+    /// and one image, odd sizes, and more output positions than a span
+    /// (the second span starting within a row); refused with more input
+    /// channels than [`PATCHES_CHANNELS`] or a dilation.
+    #[test]
+    fn matches_tract_strided_conv() -> TractResult<()> {
+        let explicit = |p: usize| PaddingSpec::Explicit(tvec![p, p], tvec![p, p]);
+        let cases = [
+            (
+                DataFormat::NCHW,
+                &[1, 3, 20, 22][..],
+                9,
+                7,
+                explicit(3),
+                1,
+                true,
+            ),
+            (
+                DataFormat::NCHW,
+                &[2, 3, 13, 9],
+                8,
+                3,
+                PaddingSpec::SameUpper,
+                1,
+                true,
+            ),
+            (
+                DataFormat::CHW,
+                &[4, 12, 17],
+                5,
+                3,
+                PaddingSpec::Valid,
+                1,
+                true,
+            ),
+            (
+                DataFormat::NCHW,
+                &[1, 3, 70, 40],
+                16,
+                7,
+                explicit(3),
+                1,
+                true,
+            ),
+            (
+                DataFormat::NCHW,
+                &[1, 5, 20, 22],
+                8,
+                3,
+                explicit(1),
+                1,
+                false,
+            ),
+            (
+                DataFormat::NCHW,
+                &[1, 3, 20, 22],
+                8,
+                3,
+                explicit(2),
+                2,
+                false,
+            ),
+        ];
+        for (format, shape, channels_out, kernel, padding, dilation, replaced) in cases {
+            let case = format!("{shape:?} to {channels_out}, {kernel}x{kernel}, {padding:?}");
+            let (model, x) = tract_conv(format, shape, channels_out, kernel, 2, padding, dilation)?;
+            let node = &model.nodes()[3];
+            let conv = node.op_as::<Conv>().context("a Conv")?;
+            let ours = DirectConv::replacing_conv(&model, node, conv);
+            assert_eq!(ours.is_some(), replaced, "{case}");
+            if let Some(ours) = ours {
+                matches_every_tile(&ours, model, &x, &case)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// `ours` on `x` by every tile this CPU has against tract's optimised
+    /// `model` (one input).
+    fn matches_every_tile(
+        ours: &DirectConv,
+        model: TypedModel,
+        x: &Tensor,
+        case: &str,
+    ) -> TractResult<()> {
+        let tract = model.into_optimized()?.into_runnable()?;
+        let expected = tract.run(tvec![x.clone().into_tvalue()])?;
+        for kernel in tile_kernels() {
+            let tile = kernel.tile;
+            let got = ours.run_on(&[x], kernel)?;
+            assert_close(&got, &expected[0], 1e-4, &format!("{case}, tile {tile}"))?;
+        }
+        Ok(())
+    }
+
     /// tract's own convolution (optimised, its im2col product) against
     /// each tile on sizes that are no multiple of the tiles or blocks,
     /// every dilation of the RGB extractor, batched and one image,
@@ -1662,13 +2021,7 @@ mod tests {
                 let node = &model.nodes()[3];
                 let conv = node.op_as::<Conv>().context("a Conv")?;
                 let ours = DirectConv::replacing_conv(&model, node, conv).context(case.clone())?;
-                let tract = model.into_optimized()?.into_runnable()?;
-                let expected = tract.run(tvec![x.clone().into_tvalue()])?;
-                for kernel in tile_kernels() {
-                    let tile = kernel.tile;
-                    let got = ours.run_on(&[&x], kernel)?;
-                    assert_close(&got, &expected[0], 1e-4, &format!("{case}, tile {tile}"))?;
-                }
+                matches_every_tile(&ours, model, &x, &case)?;
             }
         }
         Ok(())
@@ -1778,7 +2131,8 @@ mod tests {
         let cases = [
             (3, 1, same(1), 1, true),
             (3, 1, same(2), 2, true),
-            (3, 2, same(1), 1, false),
+            // Four channels: by its windows.
+            (3, 2, same(1), 1, true),
             (1, 1, PaddingSpec::Valid, 1, true),
             (1, 2, PaddingSpec::Valid, 1, true),
             (3, 1, PaddingSpec::Valid, 1, false),
