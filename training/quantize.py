@@ -13,9 +13,11 @@ Runtime's outputs of the quantized graph, which tract is checked against.
 
 Recipes (all QOperator format: QLinearConv and QLinearMatMul are standard
 ONNX operators tract implements; uint8 activations, int8 weights):
-  fast          1x1 convolutions with at least 64 input channels, per-tensor
-                scales, and the operators that only move uint8 values
-                (ReLU folded in, max pool, gathers, reshapes) between them
+  fast          the per-point 1x1 convolutions (Conv1d: the implicit
+                transformation's and the estimators') with at least 64
+                input channels, per-tensor scales, and the operators that
+                only move uint8 values (ReLU folded in, max pool, gathers,
+                reshapes) between them
   all-conv      every convolution, per tensor, no pass-through operators
   per-channel   every convolution, per-channel weight scales
 and, for the record of what was tried (docs/MODEL.md):
@@ -118,8 +120,13 @@ def excluded_convolutions(model, recipe):
     """Names of the convolutions the recipe keeps in float: with
     `only_pointwise`, every kernel larger than 1 (tract quantizes those
     through an explicit im2col copy that costs more than the int8 product
-    saves) and every 1x1 with fewer than MIN_INPUT_CHANNELS inputs (too
-    little work per value to pay for requantization)."""
+    saves), every 1x1 with fewer than MIN_INPUT_CHANNELS inputs (too
+    little work per value to pay for requantization), and every 2-D one
+    (the ResNet's, the pyramid pooling's, PointNet++'s): on x86 the crate's
+    float convolution runs those faster than tract's int8 product (the
+    pyramid pooling's bottleneck 0.19 against 0.29 ms, layer4's 1x1 0.03
+    against 0.25), where on the 512 points' Conv1d the int8 product wins
+    (the pose estimator's 256 to 256: 0.33 against 0.50 ms)."""
     if not recipe.only_pointwise:
         return []
     weights = {w.name: list(w.dims) for w in model.graph.initializer}
@@ -128,7 +135,8 @@ def excluded_convolutions(model, recipe):
         if node.op_type != "Conv":
             continue
         dims = weights.get(node.input[1])
-        if dims is None or any(k != 1 for k in dims[2:]) or dims[1] < MIN_INPUT_CHANNELS:
+        if (dims is None or len(dims) != 3 or any(k != 1 for k in dims[2:])
+                or dims[1] < MIN_INPUT_CHANNELS):
             keep.append(node.name)
     return keep
 

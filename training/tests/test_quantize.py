@@ -32,17 +32,20 @@ class Quantize(unittest.TestCase):
         domains = {n.domain for n in self.model.graph.node}
         self.assertLessEqual(domains, {"", "ai.onnx"})
 
-    def test_fast_recipe_quantizes_wide_pointwise_convolutions_only(self):
+    def test_fast_recipe_quantizes_wide_per_point_convolutions_only(self):
         weights = {w.name: list(w.dims) for w in self.model.graph.initializer}
-        ops = Counter(n.op_type for n in self.model.graph.node)
-        self.assertGreater(ops["QLinearConv"], 20)
-        for n in self.model.graph.node:
-            if n.op_type == "QLinearConv":
-                dims = weights[n.input[3]]  # x, x_scale, x_zero_point, w, ...
-                self.assertEqual(dims[2:], [1] * (len(dims) - 2), n.name)
-                self.assertGreaterEqual(dims[1], MIN_INPUT_CHANNELS, n.name)
-        float_convs = [n for n in self.model.graph.node if n.op_type == "Conv"]
-        self.assertTrue(any(weights[n.input[1]][2:] == [3, 3] for n in float_convs))
+        quantized = [n for n in self.model.graph.node if n.op_type == "QLinearConv"]
+        self.assertGreaterEqual(len(quantized), 10)
+        for n in quantized:
+            dims = weights[n.input[3]]  # x, x_scale, x_zero_point, w, ...
+            self.assertEqual(dims[2:], [1], n.name)
+            self.assertGreaterEqual(dims[1], MIN_INPUT_CHANNELS, n.name)
+        float_convs = [weights[n.input[1]] for n in self.model.graph.node if n.op_type == "Conv"]
+        self.assertTrue(any(dims[2:] == [3, 3] for dims in float_convs))
+        self.assertTrue(any(dims[2:] == [1, 1] and dims[1] >= MIN_INPUT_CHANNELS
+                            for dims in float_convs))
+        self.assertFalse(any(dims[2:] == [1] and dims[1] >= MIN_INPUT_CHANNELS
+                             for dims in float_convs))
 
     def test_metadata(self):
         meta = {p.key: p.value for p in self.model.metadata_props}

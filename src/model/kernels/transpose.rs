@@ -26,6 +26,8 @@ pub(super) fn transpose(
             && dst.len() >= (columns - 1) * dst_stride + rows,
         "transpose: {rows} x {columns} block past a buffer"
     );
+    // Set by the AVX blocks only, where the target has them.
+    #[cfg_attr(not(target_arch = "x86_64"), allow(unused_mut))]
     let (mut rows_done, mut columns_done) = (0, 0);
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx") {
