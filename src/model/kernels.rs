@@ -102,7 +102,7 @@ mod requant;
 mod testing;
 mod transpose;
 
-pub use conv::{DirectConv, Layout};
+pub use conv::{DirectConv, Layout, Patches};
 pub use interpolation::{Contracted, SparseProduct};
 pub use panels::{PackK4, PatchesK4};
 pub use pool::WindowMax;

@@ -163,10 +163,12 @@ fn strided_copy<const STRIDE: usize>(out: &mut [f32], line: &[f32]) {
     }
 }
 
-/// A convolution of f32 values, stride 1, one group, with a bias per
-/// output channel: 3x3 on NCHW (or CHW) images, padded by its dilation on
-/// every side (so the output has the input's height and width), or 1x1
-/// on channels of contiguous positions.
+/// A convolution of f32 values, one group, with a bias per output
+/// channel: 3x3 of stride 1 on NCHW (or CHW) images, padded by its
+/// dilation on every side (so the output has the input's height and
+/// width), 1x1 on channels of contiguous positions (of one input or
+/// several, concatenated), or 1x1 on a strided convolution's windows
+/// ([`Patches`]).
 #[derive(Debug, Clone, PartialEq)]
 pub struct DirectConv {
     /// The kernel's side: 3 or 1.
@@ -593,7 +595,7 @@ impl DirectConv {
     /// `model`, if it is one this kernel computes and its weights and bias
     /// are constants: f32, one group, NCHW or CHW, either 3x3 of stride 1
     /// padded by its dilation (the image's size kept), or strided, not
-    /// dilated and of at most [`PATCHES_CHANNELS`] input channels (by its
+    /// dilated and of at most `PATCHES_CHANNELS` (4) input channels (by its
     /// windows, [`Patches`]).
     pub fn replacing_conv(model: &TypedModel, node: &TypedNode, conv: &Conv) -> Option<DirectConv> {
         let input = model.outlet_fact(*node.inputs.first()?).ok()?;
