@@ -2286,15 +2286,14 @@ mod tests {
             let inputs: TVec<TValue> = xs.iter().map(|x| x.clone().into_tvalue()).collect();
             let expected = model.clone().into_optimized()?.into_runnable()?;
             let expected = expected.run(inputs.clone())?;
-            let mut ours = model;
-            let changed = substitute_decluttered(&mut ours)?;
-            let last = ours.node(ours.outputs[0].node);
-            let op = last
-                .op_as::<DirectConv>()
-                .context(format!("{case}: {last}"))?;
+            // The chain's first product (on every target; substituted where
+            // the tiles run).
+            let first = model.nodes().iter().find(|node| node.op_is::<EinSum>());
+            let found = replacing(&model, first.context("a product")?).context(case.clone())?;
+            let op = found.op;
             assert_eq!(
-                (changed, op.pieces.as_slice(), op.activation),
-                (1, pieces.as_slice(), Activation::Relu),
+                (op.pieces.as_slice(), op.activation, found.inputs.len()),
+                (pieces.as_slice(), Activation::Relu, pieces.len()),
                 "{case}"
             );
             let xs: TVec<&Tensor> = xs.iter().collect();
@@ -2303,6 +2302,11 @@ mod tests {
                 let got = op.run_on(&xs, kernel)?;
                 assert_close(&got, &expected[0], 1e-4, &format!("{case}, tile {tile}"))?;
             }
+            let mut ours = model;
+            let changed = substitute_decluttered(&mut ours)?;
+            assert_eq!(changed, usize::from(runs_here()), "{case}");
+            let last = ours.node(ours.outputs[0].node);
+            assert_eq!(last.op_is::<DirectConv>(), runs_here(), "{case}: {last}");
             let got = ours.into_optimized()?.into_runnable()?.run(inputs)?;
             assert_close(&got[0], &expected[0], 1e-4, &case)?;
         }
