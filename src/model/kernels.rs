@@ -98,6 +98,7 @@ mod panels;
 mod pool;
 mod product;
 mod requant;
+mod strided;
 #[cfg(test)]
 mod testing;
 mod transpose;

@@ -81,6 +81,7 @@ use tract_onnx::tract_core::ops::nn::DataFormat;
 use tract_onnx::tract_core::{as_op, op_as_typed_op};
 
 use super::constant_input;
+use super::strided;
 use super::transpose::transpose;
 
 /// Output channels per tile; the weights are stored by blocks of as many.
@@ -145,21 +146,6 @@ fn copy_short(out: &mut [f32], values: &[f32]) {
     }
     for (out, &value) in rest.iter_mut().zip(tail) {
         *out = value;
-    }
-}
-
-/// `out` from every `STRIDE`th value of `line`: the stride a constant,
-/// the loop's loads are vector loads and shuffles.
-fn strided_copy<const STRIDE: usize>(out: &mut [f32], line: &[f32]) {
-    let (chunks, rest) = line.as_chunks::<STRIDE>();
-    let whole = chunks.len().min(out.len());
-    let (inside, last) = out.split_at_mut(whole);
-    for (value, pixels) in inside.iter_mut().zip(chunks) {
-        *value = pixels[0];
-    }
-    // The last read where the line ends within its chunk.
-    if let (Some(value), Some(&pixel)) = (last.first_mut(), rest.first()) {
-        *value = pixel;
     }
 }
 
@@ -308,26 +294,13 @@ impl Patches {
                     let line = &pixels[(c * height + y) * width..][..width];
                     for (phase, values) in phases.chunks_exact_mut(reach).enumerate() {
                         // Padded column j·s + phase is pixel j·s + phase - before.
-                        let inside = |j: usize| (j * sx + phase).saturating_sub(self.before[1]);
-                        let first = (self.before[1].saturating_sub(phase))
-                            .div_ceil(sx)
-                            .min(reach);
-                        let end = (width + self.before[1])
-                            .saturating_sub(phase)
-                            .div_ceil(sx)
-                            .clamp(first, reach);
-                        values[..first].fill(0.0);
-                        values[end..].fill(0.0);
-                        let (out, line) = (&mut values[first..end], &line[inside(first)..]);
-                        match sx {
-                            1 => out.copy_from_slice(&line[..out.len()]),
-                            2 => strided_copy::<2>(out, line),
-                            _ => {
-                                for (value, &pixel) in out.iter_mut().zip(line.iter().step_by(sx)) {
-                                    *value = pixel;
-                                }
-                            }
-                        }
+                        let inside = strided::inside(sx, self.before[1], width, phase, reach);
+                        values[..inside.start].fill(0.0);
+                        values[inside.end..].fill(0.0);
+                        let first = (inside.start * sx + phase).saturating_sub(self.before[1]);
+                        strided::each(&mut values[inside], &line[first..], sx, |value, pixel| {
+                            *value = pixel;
+                        });
                     }
                 }
             }

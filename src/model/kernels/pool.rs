@@ -21,6 +21,8 @@
 use std::cell::RefCell;
 use std::ops::Range;
 
+use super::strided;
+
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::cnn::{OptMaxPool, PoolSpec};
 use tract_onnx::tract_core::ops::nn::DataFormat;
@@ -98,21 +100,6 @@ impl WindowMax {
         first.min(self.input[0])..end.min(self.input[0])
     }
 
-    /// The output columns whose window's column `k` lies inside the
-    /// image: x with 0 <= x·stride + k - before < width.
-    fn outputs_reading(&self, k: usize) -> Range<usize> {
-        let (stride, before, width) = (self.stride[1], self.before[1], self.input[1]);
-        let first = before
-            .saturating_sub(k)
-            .div_ceil(stride)
-            .min(self.output[1]);
-        let end = (width + before)
-            .checked_sub(k)
-            .map_or(0, |inside| inside.div_ceil(stride))
-            .min(self.output[1]);
-        first..end.max(first)
-    }
-
     /// The pool of `input`, `[N, C, H, W]` f32 of the size it was made for.
     pub fn run(&self, input: &Tensor) -> TractResult<Tensor> {
         let shape = input.shape();
@@ -151,43 +138,20 @@ impl WindowMax {
                     }
                     pooled.fill(f32::MIN);
                     for k in 0..self.window[1] {
-                        let outputs = self.outputs_reading(k);
+                        let (stride, before) = (self.stride[1], self.before[1]);
+                        let outputs = strided::inside(stride, before, width, k, columns);
                         if outputs.is_empty() {
                             continue;
                         }
-                        let first = outputs.start * self.stride[1] + k - self.before[1];
-                        let (maxima, row) = (&mut pooled[outputs], &row[first..]);
-                        match self.stride[1] {
-                            1 => strided_maxima::<1>(maxima, row),
-                            2 => strided_maxima::<2>(maxima, row),
-                            stride => {
-                                for (max, &v) in maxima.iter_mut().zip(row.iter().step_by(stride)) {
-                                    *max = if v > *max { v } else { *max };
-                                }
-                            }
-                        }
+                        let first = outputs.start * stride + k - before;
+                        strided::each(&mut pooled[outputs], &row[first..], stride, |max, v| {
+                            *max = if v > *max { v } else { *max };
+                        });
                     }
                 }
             }
         });
         Ok(output)
-    }
-}
-
-/// Each of `maxima` replaced by the value of `row` `STRIDE` times further
-/// on where that is greater: the stride a constant, the loop's loads are
-/// vector loads and shuffles.
-fn strided_maxima<const STRIDE: usize>(maxima: &mut [f32], row: &[f32]) {
-    let (chunks, rest) = row.as_chunks::<STRIDE>();
-    let whole = chunks.len().min(maxima.len());
-    let (inside, last) = maxima.split_at_mut(whole);
-    for (max, values) in inside.iter_mut().zip(chunks) {
-        let v = values[0];
-        *max = if v > *max { v } else { *max };
-    }
-    // The last read where the row ends within its chunk.
-    if let (Some(max), Some(&v)) = (last.first_mut(), rest.first()) {
-        *max = if v > *max { v } else { *max };
     }
 }
 
