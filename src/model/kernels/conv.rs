@@ -24,7 +24,11 @@
 //! in three sum six taps, not nine. Every
 //! computed position is an output position: padding columns in the
 //! planes, computed and dropped, were a quarter of the positions at 12 x
-//! 12.
+//! 12. A large image's planes and sums outgrow the core's L2 (2.4 MB for
+//! 32 to 32 channels at 96 x 96): its positions go by bands of whole
+//! tiles, each band's planes their window of the image's (the rows a
+//! band's taps read above and below it included) and its sums copied
+//! out before the next band's.
 //!
 //! A 1x1 convolution (tract's declutter makes it a product of the weights
 //! `[O, I]` with the input's channels, then an addition of the bias) is
@@ -131,6 +135,13 @@ const NARROW: usize = 16;
 /// 32 to 64 channels at 24 x 24: 76 against 71 µs).
 const PATCHES_CHANNELS: usize = 4;
 
+/// Bytes of a 3x3 convolution's planes and sums per band of its
+/// positions, a quarter of this core's L2: the edge graph's largest (32
+/// to 32 channels at 96 x 96, 2.4 MB of planes and sums) in five bands,
+/// 1.19 → 1.12 ms (the paper graph's 64 to 64 at 192 x 192: 23.2 → 19.5
+/// ms); bands of 256 KB to 1 MB alike.
+const BAND: usize = 512 << 10;
+
 /// Input channels per pass over the positions: 64 channels' planes
 /// around a tile and their weights stay in the core's caches.
 const CHUNK: usize = 64;
@@ -179,6 +190,9 @@ pub struct DirectConv {
     weights: Arc<Vec<f32>>,
     /// One per output channel, zero past `channels_out`.
     bias: Arc<Vec<f32>>,
+    /// Bytes of a 3x3 convolution's planes and sums per band of its
+    /// positions: [`BAND`] but in tests.
+    band: usize,
 }
 
 impl Eq for DirectConv {}
@@ -325,7 +339,6 @@ impl Patches {
 #[derive(Clone, Copy)]
 struct Span {
     start: usize,
-    len: usize,
     positions: usize,
 }
 
@@ -347,6 +360,10 @@ struct Geometry {
     offsets: [usize; MAX_TAPS],
     taps: usize,
     height: usize,
+    /// The image's position of this geometry's first: 0 but in a band
+    /// ([`Geometry::band`]); `positions` and `plane` are the band's, the
+    /// rest the image's.
+    from: usize,
 }
 
 /// Most positions per tile: a tile's masks are bits of a `u64`.
@@ -382,6 +399,19 @@ impl Geometry {
             offsets,
             taps,
             height,
+            from: 0,
+        }
+    }
+
+    /// The band of `len` of this image's positions from `from`, a
+    /// multiple of the tile: its planes are their window of the image's
+    /// ([`Geometry::fill`]), its sums those positions'.
+    fn band(&self, from: usize, len: usize) -> Geometry {
+        Geometry {
+            positions: len,
+            plane: len + self.offsets[self.taps - 1],
+            from,
+            ..*self
         }
     }
 
@@ -409,7 +439,7 @@ impl Geometry {
         }
         let (width, d) = (self.width, self.dilation);
         let mut masks = [0u64; 3];
-        let mut x = start % width;
+        let mut x = (self.from + start) % width;
         for p in 0..tile {
             for (kx, mask) in masks.iter_mut().enumerate() {
                 // Column x + (kx - 1)·d inside [0, width).
@@ -439,6 +469,7 @@ impl Geometry {
         if self.taps == 1 {
             return 0..1;
         }
+        let start = self.from + start;
         let first = start / self.row;
         let last = (start + tile).min(self.height * self.row).saturating_sub(1) / self.row;
         let top = if last >= self.dilation { 0 } else { MAX_SIDE };
@@ -470,20 +501,34 @@ impl Geometry {
         &self.offsets[..self.taps]
     }
 
-    /// Writes one channel's `plane`: `pixels` (its rows of `width`) after
-    /// `dilation` rows of zeros and `dilation` zeros more, each row
-    /// followed by its padding (if any), zeros to the end.
+    /// Writes one channel's `plane`, from the image's `pixels` (its rows
+    /// of `width`): the image's plane is those rows after `dilation` rows
+    /// of zeros and `dilation` zeros more, each row followed by its
+    /// padding (if any), zeros past the last; a band's, that plane's
+    /// values from the band's first position.
     fn fill(&self, plane: &mut [f32], pixels: &[f32]) {
-        let first = self.dilation * (self.row + 1);
-        plane[..first].fill(0.0);
-        let mut end = first;
-        let rows = plane[first..].chunks_exact_mut(self.row);
-        for (row, pixels) in rows.zip(pixels.chunks_exact(self.width)) {
-            row[..self.width].copy_from_slice(pixels);
-            row[self.width..].fill(0.0);
-            end += self.row;
+        let (row, width) = (self.row, self.width);
+        // Where the image's first row starts in the image's plane, and
+        // where the band's plane starts and ends there.
+        let first = self.dilation * (row + 1);
+        let (start, end) = (self.from, self.from + plane.len());
+        let before = first.saturating_sub(start).min(plane.len());
+        plane[..before].fill(0.0);
+        let mut at = start.max(first);
+        while at < end {
+            let y = (at - first) / row;
+            let x = (at - first) % row;
+            let n = (row - x).min(end - at);
+            let out = &mut plane[at - start..][..n];
+            if y >= self.height {
+                plane[at - start..].fill(0.0);
+                break;
+            }
+            let inside = width.saturating_sub(x).min(n);
+            out[..inside].copy_from_slice(&pixels[y * width + x..][..inside]);
+            out[inside..].fill(0.0);
+            at += n;
         }
-        plane[end..].fill(0.0);
     }
 }
 
@@ -561,6 +606,7 @@ impl DirectConv {
             pooled: None,
             weights: Arc::new(packed),
             bias: Arc::new(padded_bias),
+            band: BAND,
         })
     }
 
@@ -718,21 +764,26 @@ impl DirectConv {
             self.run_narrow(&xs, ys, positions);
             return Ok(output);
         }
-        // A 1x1 convolution's positions by spans (its planes and sums
-        // stay in the core's cache), an image's all at once.
-        let span = if self.side == 1 {
-            SPAN.min(positions)
+        // A 1x1 convolution's positions by spans, each its own row; a 3x3
+        // one's by bands of whole tiles of the image's: either's planes
+        // and sums stay in the core's cache.
+        let image = Geometry::new(height, width, self.side, self.dilation, kernel.tile);
+        let blocks = self.channels_out.div_ceil(BLOCK);
+        let (span, extent) = if self.side == 1 {
+            (SPAN.min(positions), positions)
         } else {
-            positions
+            let per_tile = kernel.tile * (self.channels_in + blocks * BLOCK) * size_of::<f32>();
+            let tiles = (self.band / per_tile).max(1);
+            ((tiles * kernel.tile).min(image.positions), image.positions)
         };
-        let geometry = |len: usize| {
+        let geometry = |from: usize, len: usize| {
             if self.side == 1 {
                 Geometry::new(1, len, 1, 0, kernel.tile)
             } else {
-                Geometry::new(height, width, self.side, self.dilation, kernel.tile)
+                image.band(from, len)
             }
         };
-        let full = geometry(span);
+        let full = geometry(0, span);
         // A 1x1 convolution's input channels are its planes when they are
         // first (the tiles' lanes past the span's end masked).
         let in_place = matches!(
@@ -744,24 +795,25 @@ impl DirectConv {
         );
         let per_channel = full.taps * BLOCK;
         let per_block = self.channels_in * per_channel;
-        let blocks = self.channels_out.div_ceil(BLOCK);
-        SCRATCH.with_borrow_mut(|(planes, sums)| {
+        // The buffers are taken out of the thread's for the run, not used
+        // in a closure handed to it: such a closure is compiled once, for
+        // the baseline CPU (SSE2), where this body is compiled with each
+        // tile's instructions (the copy out's activation and max among
+        // them).
+        let (mut planes, mut sums) = SCRATCH.take();
+        {
             // Planes only where the input is copied into them, a piece's
             // at a time.
             let largest = self.pieces.iter().max().copied().unwrap_or(0);
-            let planes = grown(planes, if in_place { 0 } else { largest * full.plane });
-            let sums = grown(sums, blocks * BLOCK * full.positions);
+            let planes = grown(&mut planes, if in_place { 0 } else { largest * full.plane });
+            let sums = grown(&mut sums, blocks * BLOCK * full.positions);
             let images = ys.len() / output_image;
             for (image, ys) in ys.chunks_exact_mut(output_image).enumerate() {
-                for start in (0..positions).step_by(span) {
-                    let len = span.min(positions - start);
-                    let (tail, read);
-                    let geometry = if len == span {
-                        &full
-                    } else {
-                        tail = geometry(len);
-                        &tail
-                    };
+                for start in (0..extent).step_by(span) {
+                    let len = span.min(extent - start);
+                    let band = geometry(start, len);
+                    let read;
+                    let geometry = &band;
                     let sums = &mut sums[..blocks * BLOCK * geometry.positions];
                     let plane_of = if in_place {
                         read = Geometry {
@@ -794,10 +846,16 @@ impl DirectConv {
                                     piece,
                                 );
                             } else {
+                                // A 1x1 span's pixels, or the 3x3 band's image.
+                                let (from, len) = if self.side == 1 {
+                                    (start, len)
+                                } else {
+                                    (0, positions)
+                                };
                                 for (c, plane) in
                                     planes.chunks_exact_mut(geometry.plane).enumerate()
                                 {
-                                    geometry.fill(plane, &xs[c * positions + start..][..len]);
+                                    geometry.fill(plane, &xs[c * positions + from..][..len]);
                                 }
                             }
                             &*planes
@@ -832,9 +890,10 @@ impl DirectConv {
                         }
                         offset += piece;
                     }
+                    // The output's position of the geometry's first: a
+                    // band's positions are the image's.
                     let out = Span {
-                        start,
-                        len,
+                        start: if self.side == 1 { start } else { 0 },
                         positions,
                     };
                     // One copy per activation, each its own loop.
@@ -851,7 +910,8 @@ impl DirectConv {
                     }
                 }
             }
-        });
+        }
+        SCRATCH.set((planes, sums));
         Ok(output)
     }
 
@@ -927,11 +987,9 @@ impl DirectConv {
         activation: impl Fn(f32) -> f32,
     ) {
         let channels = self.channels_out;
-        let Span {
-            start,
-            len,
-            positions,
-        } = span;
+        let Span { start, positions } = span;
+        // A 1x1 convolution's span is its geometry's one row.
+        let len = geometry.width;
         if let Layout::Channels {
             output_channels_last: true,
             ..
@@ -963,19 +1021,34 @@ impl DirectConv {
             }
             return;
         }
+        // The image's positions the sums are of, to the image's end (a
+        // band's last tile reaches past it).
+        let (row, width, from) = (geometry.row, geometry.width, geometry.from);
+        let end = (from + geometry.positions).min(geometry.height * row);
         for (o, sums) in sums
             .chunks_exact(geometry.positions)
             .take(channels)
             .enumerate()
         {
-            let ys = &mut ys[o * positions + start..][..len];
-            for (ys, sums) in ys
-                .chunks_exact_mut(geometry.width)
-                .zip(sums.chunks_exact(geometry.row))
-            {
-                for (y, &sum) in ys.iter_mut().zip(sums) {
+            let ys = &mut ys[o * positions + start..];
+            if row == width {
+                // One run: a 1x1 convolution's span, or unpadded rows.
+                for (y, &sum) in ys[from..end].iter_mut().zip(sums) {
                     *y = activation(sum);
                 }
+                continue;
+            }
+            // Each row's run, its padding dropped.
+            let mut at = from;
+            while at < end {
+                let (y, x) = (at / row, at % row);
+                let n = (row - x).min(end - at);
+                let inside = width.saturating_sub(x).min(n);
+                let ys = &mut ys[y * width + x..][..inside];
+                for (y, &sum) in ys.iter_mut().zip(&sums[at - from..]) {
+                    *y = activation(sum);
+                }
+                at += n;
             }
         }
     }
@@ -1996,7 +2069,20 @@ mod tests {
                 let node = &model.nodes()[3];
                 let conv = node.op_as::<Conv>().context("a Conv")?;
                 let ours = DirectConv::replacing_conv(&model, node, conv).context(case.clone())?;
-                matches_every_tile(&ours, model, &x, &case)?;
+                matches_every_tile(&ours, model.clone(), &x, &case)?;
+                // Bands of one tile and of a few (most ending within a row).
+                for band in [1, 20_000] {
+                    let banded = DirectConv {
+                        band,
+                        ..ours.clone()
+                    };
+                    matches_every_tile(
+                        &banded,
+                        model.clone(),
+                        &x,
+                        &format!("{case}, band {band}"),
+                    )?;
+                }
             }
         }
         Ok(())
