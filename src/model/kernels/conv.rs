@@ -340,6 +340,8 @@ impl Patches {
 struct Span {
     start: usize,
     positions: usize,
+    /// The tile's [`TileKernel::max_runs`].
+    max_runs: fn(&[f32], usize, &mut [f32], Activation) -> usize,
 }
 
 /// Where a tile reads and writes, for images of one size.
@@ -543,6 +545,11 @@ struct TileKernel {
     run: fn(&Tile),
     /// [`DirectConv::run_with`] compiled for the tile's instructions.
     convolve: fn(&DirectConv, &[&Tensor], TileKernel) -> TractResult<Tensor>,
+    /// The max over each run of `k` activated sums ([`max_of`]) of the
+    /// first whole groups of runs it takes at once, into `ys`: how many
+    /// it wrote (none where it takes no such `k`; the rest by
+    /// [`max_of`]).
+    max_runs: fn(sums: &[f32], k: usize, ys: &mut [f32], Activation) -> usize,
 }
 
 /// What one tile reads and writes.
@@ -895,6 +902,7 @@ impl DirectConv {
                     let out = Span {
                         start: if self.side == 1 { start } else { 0 },
                         positions,
+                        max_runs: kernel.max_runs,
                     };
                     // One copy per activation, each its own loop.
                     match self.activation {
@@ -987,7 +995,11 @@ impl DirectConv {
         activation: impl Fn(f32) -> f32,
     ) {
         let channels = self.channels_out;
-        let Span { start, positions } = span;
+        let Span {
+            start,
+            positions,
+            max_runs,
+        } = span;
         // A 1x1 convolution's span is its geometry's one row.
         let len = geometry.width;
         if let Layout::Channels {
@@ -1015,7 +1027,11 @@ impl DirectConv {
                 .enumerate()
             {
                 let ys = &mut ys[o * runs + start / k..][..len / k];
-                for (y, run) in ys.iter_mut().zip(sums[..len].chunks_exact(k)) {
+                let done = max_runs(&sums[..len], k, ys, self.activation);
+                for (y, run) in ys[done..]
+                    .iter_mut()
+                    .zip(sums[done * k..len].chunks_exact(k))
+                {
                     *y = max_of(run, &activation);
                 }
             }
@@ -1540,6 +1556,10 @@ fn tile_kernels() -> Vec<TileKernel> {
                     // SAFETY: as above.
                     unsafe { x86::convolve_avx512(conv, inputs, kernel) }
                 },
+                max_runs: |sums, k, ys, activation| {
+                    // SAFETY: as above.
+                    unsafe { x86::max_runs_avx512(sums, k, ys, activation) }
+                },
             });
         }
         if runs_here() {
@@ -1553,6 +1573,7 @@ fn tile_kernels() -> Vec<TileKernel> {
                     // SAFETY: as above.
                     unsafe { x86::convolve_avx2(conv, inputs, kernel) }
                 },
+                max_runs: |_, _, _, _| 0,
             });
         }
     }
@@ -1567,6 +1588,7 @@ const PORTABLE: TileKernel = TileKernel {
     tile: PORTABLE_TILE,
     run: portable_tile,
     convolve: DirectConv::run_with,
+    max_runs: |_, _, _, _| 0,
 };
 
 /// The reference tile, in plain Rust.
@@ -1628,7 +1650,7 @@ mod x86 {
     //! convolution's positions masked (zeroing masked loads, which read
     //! nothing in the masked lanes).
 
-    use super::{column_of, DirectConv, Tile, TileKernel, BLOCK, MAX_TAPS};
+    use super::{column_of, Activation, DirectConv, Tile, TileKernel, BLOCK, MAX_TAPS};
     use std::arch::x86_64::*;
     use tract_onnx::tract_core::internal::{Tensor, TractResult};
 
@@ -1656,6 +1678,94 @@ mod x86 {
         kernel: TileKernel,
     ) -> TractResult<Tensor> {
         conv.run_with(inputs, kernel)
+    }
+
+    /// [`TileKernel::max_runs`](super::TileKernel) in AVX-512, for runs
+    /// of a multiple of 16: per run, 16 running maxima of its activated
+    /// sums (lane i those at i modulo 16, from `f32::MIN`, each replaced
+    /// only by a greater value: `vmaxps` with the value first), then 16
+    /// runs' maxima at once, halving each run's lanes four times across
+    /// pairs of runs (their vectors' halves, then quarters, shuffled
+    /// together), one store of 16 outputs. A run's maximum is
+    /// [`max_of`](super::max_of)'s, but for which of two zeros of
+    /// opposite signs it is.
+    ///
+    /// # Safety
+    /// The CPU has AVX-512F.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn max_runs_avx512(
+        sums: &[f32],
+        k: usize,
+        ys: &mut [f32],
+        activation: Activation,
+    ) -> usize {
+        const LANES: usize = 16;
+        if k == 0 || !k.is_multiple_of(LANES) {
+            return 0;
+        }
+        let zero = _mm512_setzero_ps();
+        let slope = _mm512_set1_ps(match activation {
+            Activation::PRelu { slope } => slope,
+            _ => 0.0,
+        });
+        // As `Activation::apply`: `vmaxps` and `vminps` give their second
+        // operand, 0, for a NaN, as f32::max and f32::min do.
+        let activate = |v: __m512| match activation {
+            Activation::None => v,
+            Activation::Relu => _mm512_max_ps(v, zero),
+            Activation::PRelu { .. } => _mm512_add_ps(
+                _mm512_max_ps(v, zero),
+                _mm512_mul_ps(slope, _mm512_min_ps(v, zero)),
+            ),
+        };
+        // Output lane r of the last halving holds run 4 (r % 4) + r / 4.
+        let order = _mm512_setr_epi32(0, 4, 8, 12, 1, 5, 9, 13, 2, 6, 10, 14, 3, 7, 11, 15);
+        let groups = sums.chunks_exact(LANES * k).zip(ys.chunks_exact_mut(LANES));
+        let mut done = 0;
+        for (runs, ys) in groups {
+            let mut maxima: [__m512; LANES] = std::array::from_fn(|r| {
+                let mut max = _mm512_set1_ps(f32::MIN);
+                for values in runs[r * k..(r + 1) * k].chunks_exact(LANES) {
+                    // SAFETY: `values` holds 16 values.
+                    let v = activate(unsafe { _mm512_loadu_ps(values.as_ptr()) });
+                    max = _mm512_max_ps(v, max);
+                }
+                max
+            });
+            // Pairs of runs: halves of 256 bits, then quarters of 128, then
+            // pairs and single values within the quarters.
+            let mut n = LANES;
+            for level in 0..4 {
+                n /= 2;
+                for i in 0..n {
+                    let (a, b) = (maxima[2 * i], maxima[2 * i + 1]);
+                    let (low, high) = match level {
+                        0 => (
+                            _mm512_shuffle_f32x4::<0x44>(a, b),
+                            _mm512_shuffle_f32x4::<0xEE>(a, b),
+                        ),
+                        1 => (
+                            _mm512_shuffle_f32x4::<0x88>(a, b),
+                            _mm512_shuffle_f32x4::<0xDD>(a, b),
+                        ),
+                        2 => (
+                            _mm512_shuffle_ps::<0x44>(a, b),
+                            _mm512_shuffle_ps::<0xEE>(a, b),
+                        ),
+                        _ => (
+                            _mm512_shuffle_ps::<0x88>(a, b),
+                            _mm512_shuffle_ps::<0xDD>(a, b),
+                        ),
+                    };
+                    maxima[i] = _mm512_max_ps(low, high);
+                }
+            }
+            let max = _mm512_permutexvar_ps(order, maxima[0]);
+            // SAFETY: `ys` holds 16 values.
+            unsafe { _mm512_storeu_ps(ys.as_mut_ptr(), max) };
+            done += LANES;
+        }
+        done
     }
 
     macro_rules! tile {
@@ -1840,8 +1950,12 @@ impl Op for DirectConv {
         } else {
             String::new()
         };
+        let pooled = self
+            .pooled
+            .map(|k| format!(", max over runs of {k}"))
+            .unwrap_or_default();
         Ok(vec![format!(
-            "{side}x{side}, {} to {} channels, dilation {}{layout}{pieces}",
+            "{side}x{side}, {} to {} channels, dilation {}{layout}{pieces}{pooled}",
             self.channels_in,
             self.channels_out,
             self.dilation,
@@ -2413,12 +2527,14 @@ mod tests {
         Ok(())
     }
 
-    /// A max pool over the whole last axis after a 1x1 convolution and
-    /// its ReLU (PointNet++'s max over neighbours) is taken into the kernel
-    /// with tract's values (where this CPU has the kernel's tiles), over
-    /// one span and several; left to tract where
-    /// the positions are too few, where runs of K would straddle spans, or
-    /// where the window is not the whole axis.
+    /// A max pool over the whole last axis after a 1x1 convolution, with
+    /// its ReLU or without (PointNet++'s max over neighbours), is taken
+    /// into the kernel with tract's values (where this CPU has the
+    /// kernel's tiles), over one span and several, runs of 16 and 32 (by
+    /// groups of 16 runs and one at a time) and of 20, a NaN last in the first
+    /// run's input (never the maximum; 0 after the ReLU); left to tract
+    /// where the positions are too few, where runs of K would straddle
+    /// spans, or where the window is not the whole axis.
     #[test]
     fn takes_the_max_over_neighbours() -> TractResult<()> {
         let cases = [
@@ -2429,9 +2545,12 @@ mod tests {
             (40, 20, 20, false),
             (16, 32, 16, false),
         ];
-        for (m, k, window, taken) in cases {
-            let case = format!("{m} x {k}, window {window}");
-            let (mut model, x) = tract_conv(
+        for ((m, k, window, taken), relu) in cases
+            .into_iter()
+            .flat_map(|case| [(case, true), (case, false)])
+        {
+            let case = format!("{m} x {k}, window {window}, ReLU {relu}");
+            let (mut model, mut x) = tract_conv(
                 DataFormat::NCHW,
                 &[1, 4, m, k],
                 8,
@@ -2440,13 +2559,18 @@ mod tests {
                 PaddingSpec::Valid,
                 1,
             )?;
+            x.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?[k - 1] = f32::NAN;
             let conv = model.outputs[0];
             let zero = model.add_const("zero", tensor4(&[[[[0.0f32]]]]))?;
-            let relu = model.wire_node(
-                "relu",
-                tract_onnx::tract_core::ops::math::max(),
-                &[conv, zero],
-            )?;
+            let activated = if relu {
+                model.wire_node(
+                    "relu",
+                    tract_onnx::tract_core::ops::math::max(),
+                    &[conv, zero],
+                )?
+            } else {
+                tvec![conv]
+            };
             let spec = PoolSpec {
                 data_format: DataFormat::NCHW,
                 kernel_shape: tvec![1, window],
@@ -2456,7 +2580,7 @@ mod tests {
                 input_channels: 8,
                 output_channels: 8,
             };
-            let y = model.wire_node("max", MaxPool::new(spec, None), &relu)?;
+            let y = model.wire_node("max", MaxPool::new(spec, None), &activated)?;
             model.select_output_outlets(&y)?;
             let expected = model.clone().into_optimized()?.into_runnable()?;
             let expected = expected.run(tvec![x.clone().into_tvalue()])?;
