@@ -58,6 +58,12 @@ pub struct SparseProduct {
     /// then output: eight outputs' e-th entries are one vector.
     indices: Vec<i32>,
     values: Vec<f32>,
+    /// For [`Contracted::Columns`] in AVX-512, per whole run of 16
+    /// outputs, the first of the 16 inputs all its entries read (every
+    /// bilinear resizing's runs read at most 16): one load of those and a
+    /// permutation per entry, not a gather. None where a run reads more
+    /// (or there is no whole run).
+    firsts: Option<Vec<usize>>,
     /// The output's shape where it is not x's with O on the contracted
     /// axis but has axes of length 1 added or dropped (tract's `bmk,kn->abmn`).
     shape: Option<TVec<usize>>,
@@ -97,6 +103,9 @@ impl SparseProduct {
                 values[e * outputs + o] = value;
             }
         }
+        let firsts = (contracted == Contracted::Columns)
+            .then(|| windows(&indices, outputs, width, length))
+            .flatten();
         Some(SparseProduct {
             contracted,
             length,
@@ -104,6 +113,7 @@ impl SparseProduct {
             width,
             indices,
             values,
+            firsts,
             shape: None,
         })
     }
@@ -233,11 +243,16 @@ impl SparseProduct {
         let ys = ys.as_slice_mut::<f32>()?;
         #[cfg(target_arch = "x86_64")]
         if runs_here() {
-            // SAFETY: this CPU has AVX2 and FMA (`runs_here`).
-            unsafe { self.sum_avx2(xs, ys, row) };
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                // SAFETY: this CPU has AVX-512F, AVX2 and FMA.
+                unsafe { self.sum_avx512(xs, ys, row) };
+            } else {
+                // SAFETY: this CPU has AVX2 and FMA (`runs_here`).
+                unsafe { self.sum_avx2(xs, ys, row) };
+            }
             return Ok(output);
         }
-        self.sum::<false>(xs, ys, row);
+        self.sum::<false, false>(xs, ys, row);
         Ok(output)
     }
 
@@ -254,21 +269,32 @@ impl SparseProduct {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn sum_avx2(&self, xs: &[f32], ys: &mut [f32], row: usize) {
-        self.sum::<true>(xs, ys, row)
+        self.sum::<true, false>(xs, ys, row)
+    }
+
+    /// [`sum`](Self::sum) compiled for AVX-512F, AVX2 and FMA: the
+    /// columns' whole runs of 16 outputs by permutations of 16 inputs
+    /// ([`SparseProduct::firsts`]), the rest as in AVX2.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx2,fma")]
+    unsafe fn sum_avx512(&self, xs: &[f32], ys: &mut [f32], row: usize) {
+        self.sum::<true, true>(xs, ys, row)
     }
 
     /// The outputs `ys` of the inputs `xs`, the contracted axis's indices
     /// `row` values apart (1 for [`Contracted::Columns`]); with AVX2's
-    /// gathers where `AVX2` (inlined in [`sum_avx2`](Self::sum_avx2)).
+    /// gathers where `AVX2`, AVX-512's permutations where `AVX512`
+    /// (inlined in [`sum_avx2`](Self::sum_avx2) and
+    /// [`sum_avx512`](Self::sum_avx512)).
     #[inline(always)]
-    fn sum<const AVX2: bool>(&self, xs: &[f32], ys: &mut [f32], row: usize) {
+    fn sum<const AVX2: bool, const AVX512: bool>(&self, xs: &[f32], ys: &mut [f32], row: usize) {
         let outputs = self.outputs;
         for (xs, ys) in xs
             .chunks_exact(self.length * row)
             .zip(ys.chunks_exact_mut(outputs * row))
         {
             if row == 1 {
-                self.columns::<AVX2>(xs, ys);
+                self.columns::<AVX2, AVX512>(xs, ys);
                 continue;
             }
             for (o, ys) in ys.chunks_exact_mut(row).enumerate() {
@@ -288,16 +314,48 @@ impl SparseProduct {
     }
 
     /// One row `ys` of a [`Contracted::Columns`] product of the row `xs`
-    /// (of the contracted length): where `AVX2`, eight outputs at a time,
-    /// each entry a gather of eight inputs.
+    /// (of the contracted length): where `AVX512` and the runs allow,
+    /// 16 outputs at a time, each entry a permutation of the 16 inputs
+    /// the run reads; then, where `AVX2`, eight outputs at a time, each
+    /// entry a gather of eight inputs.
     #[inline(always)]
-    fn columns<const AVX2: bool>(&self, xs: &[f32], ys: &mut [f32]) {
+    fn columns<const AVX2: bool, const AVX512: bool>(&self, xs: &[f32], ys: &mut [f32]) {
         let (outputs, xs) = (self.outputs, &xs[..self.length]);
         #[cfg(target_arch = "x86_64")]
         let first = {
             use std::arch::x86_64::*;
-            let whole = if AVX2 { outputs / 8 * 8 } else { 0 };
-            for (start, ys) in (0..whole).step_by(8).zip(ys.chunks_exact_mut(8)) {
+            let mut done = 0;
+            if let (true, Some(firsts)) = (AVX512, &self.firsts) {
+                for (run, &first) in firsts.iter().enumerate() {
+                    let start = run * 16;
+                    // SAFETY: AVX-512F is enabled where this is inlined
+                    // with `AVX512` (`sum_avx512`); the load reads the
+                    // inputs from `first` below `length` (the lanes past
+                    // it zero), every index of the run's entries is below
+                    // first + 16 (`windows`), and `start + 16 <= outputs`;
+                    // `ys` holds `outputs` values.
+                    unsafe {
+                        let inside = (self.length - first).min(16);
+                        let window = _mm512_maskz_loadu_ps(
+                            ((1u32 << inside) - 1) as __mmask16,
+                            xs.as_ptr().add(first),
+                        );
+                        let base = _mm512_set1_epi32(first as i32);
+                        let mut sum = _mm512_setzero_ps();
+                        for e in 0..self.width {
+                            let at = e * outputs + start;
+                            let k = _mm512_loadu_si512(self.indices.as_ptr().add(at).cast());
+                            let x = _mm512_permutexvar_ps(_mm512_sub_epi32(k, base), window);
+                            let value = _mm512_loadu_ps(self.values.as_ptr().add(at));
+                            sum = _mm512_fmadd_ps(x, value, sum);
+                        }
+                        _mm512_storeu_ps(ys.as_mut_ptr().add(start), sum);
+                    }
+                }
+                done = firsts.len() * 16;
+            }
+            let whole = if AVX2 { outputs / 8 * 8 } else { done };
+            for (start, ys) in (done..whole).step_by(8).zip(ys[done..].chunks_exact_mut(8)) {
                 // SAFETY: AVX2 and FMA are enabled where this is inlined
                 // with `AVX2` (`sum_avx2`); every index is below `length`, the length
                 // of `xs`; `start + 8 <= outputs`, so each entry's eight
@@ -328,6 +386,25 @@ impl SparseProduct {
             *y = sum;
         }
     }
+}
+
+/// [`SparseProduct::firsts`] of a product's `indices` (`width` entries
+/// of `outputs`, below `length`): per whole run of 16 outputs, the
+/// first of 16 inputs (or of all, where fewer) that hold every index its
+/// entries read; none where some run's do not fit in 16, or where there
+/// are fewer than 16 outputs.
+fn windows(indices: &[i32], outputs: usize, width: usize, length: usize) -> Option<Vec<usize>> {
+    if outputs < 16 {
+        return None;
+    }
+    (0..outputs / 16)
+        .map(|run| {
+            let read = (0..width).flat_map(|e| &indices[e * outputs + run * 16..][..16]);
+            let (low, high) = read.fold((i32::MAX, 0), |(low, high), &k| (low.min(k), high.max(k)));
+            let first = usize::try_from(low).ok()?.min(length.saturating_sub(16));
+            (usize::try_from(high).ok()? < first + 16).then_some(first)
+        })
+        .collect()
 }
 
 /// Whether [`substitute_decluttered`](super::substitute_decluttered) puts
@@ -438,8 +515,8 @@ mod tests {
         Ok((model, Tensor::from_shape(shape, &values(n, 1))?))
     }
 
-    /// The paths this CPU runs: the portable one, and AVX2's where it
-    /// has them.
+    /// The paths this CPU runs: the portable one, AVX2's where it has
+    /// them and (the run's) AVX-512's where it has those.
     fn paths(op: &SparseProduct, x: &Tensor) -> TractResult<Vec<Tensor>> {
         let mut outputs = vec![];
         let (xs, row) = (
@@ -452,17 +529,27 @@ mod tests {
         let shape = op.shape.clone().unwrap_or(shape);
         let mut portable = Tensor::zero::<f32>(&shape)?;
         let mut ys = portable.try_as_plain_ram_mut()?;
-        op.sum::<false>(xs.as_slice::<f32>()?, ys.as_slice_mut::<f32>()?, row);
+        op.sum::<false, false>(xs.as_slice::<f32>()?, ys.as_slice_mut::<f32>()?, row);
         outputs.push(portable);
+        #[cfg(target_arch = "x86_64")]
+        if runs_here() {
+            let mut avx2 = Tensor::zero::<f32>(&shape)?;
+            let mut ys = avx2.try_as_plain_ram_mut()?;
+            // SAFETY: this CPU has AVX2 and FMA (`runs_here`).
+            unsafe { op.sum_avx2(xs.as_slice::<f32>()?, ys.as_slice_mut::<f32>()?, row) };
+            outputs.push(avx2);
+        }
         outputs.push(op.run(x)?);
         Ok(outputs)
     }
 
     /// tract's dense products against both paths, every orientation of
     /// the matrix and of its axes in the product, bilinear matrices (the
-    /// export's, corners aligned or not, up and down) and scattered ones
-    /// with zero to four entries per output, lengths no multiple of the
-    /// eight lanes, ranks 1 to 4.
+    /// export's, corners aligned or not, up and down, the last upsampling's
+    /// 48 to 96) and scattered ones with zero to four entries per output,
+    /// lengths no multiple of the eight lanes, ranks 1 to 4; the x2
+    /// resizings' columns by windows of 16 inputs where they have 16
+    /// outputs, the scattered ones not.
     #[test]
     fn matches_tract_products() -> TractResult<()> {
         // (axes, matrix slot, whether the matrix is stored [O, K],
@@ -481,8 +568,9 @@ mod tests {
             ("abkn,mk->bmn", 1, true, &[1, 3, 0, 5]),
             ("bmk,kn->bmnc", 1, false, &[2, 4, 0]),
         ];
-        let matrices: [(&str, usize, usize, Vec<f32>); 5] = [
+        let matrices: [(&str, usize, usize, Vec<f32>); 6] = [
             ("x2 corners", 24, 12, bilinear(12, 24, true)),
+            ("x2 corners, 48 to 96", 96, 48, bilinear(48, 96, true)),
             ("x2", 19, 9, bilinear(9, 19, false)),
             ("down", 5, 12, bilinear(12, 5, false)),
             ("from 1", 6, 1, bilinear(1, 6, false)),
@@ -509,6 +597,11 @@ mod tests {
                 let (ours, input) =
                     SparseProduct::replacing(&model, node, einsum).context(case.clone())?;
                 assert_eq!(input, node.inputs[1 - slot], "{case}");
+                // The x2 resizings' columns by windows of 16 inputs.
+                let windows = ours.contracted == Contracted::Columns
+                    && name.starts_with("x2")
+                    && outputs >= 16;
+                assert_eq!(ours.firsts.is_some(), windows, "{case}");
                 let tract = model.into_optimized()?.into_runnable()?;
                 let expected = tract.run(tvec![x.clone().into_tvalue()])?;
                 for got in paths(&ours, &x)? {
