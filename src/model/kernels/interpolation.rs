@@ -274,7 +274,8 @@ impl SparseProduct {
 
     /// [`sum`](Self::sum) compiled for AVX-512F, AVX2 and FMA: the
     /// columns' whole runs of 16 outputs by permutations of 16 inputs
-    /// ([`SparseProduct::firsts`]), the rest as in AVX2.
+    /// ([`SparseProduct::firsts`]), the rest as in AVX2; the rows by
+    /// vectors of 16 ([`rows_avx512`](Self::rows_avx512)).
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f,avx2,fma")]
     unsafe fn sum_avx512(&self, xs: &[f32], ys: &mut [f32], row: usize) {
@@ -297,6 +298,13 @@ impl SparseProduct {
                 self.columns::<AVX2, AVX512>(xs, ys);
                 continue;
             }
+            #[cfg(target_arch = "x86_64")]
+            if AVX512 {
+                // SAFETY: AVX-512F is enabled where this is inlined with
+                // `AVX512` (`sum_avx512`).
+                unsafe { self.rows_avx512(xs, ys, row) };
+                continue;
+            }
             for (o, ys) in ys.chunks_exact_mut(row).enumerate() {
                 ys.fill(0.0);
                 for e in 0..self.width {
@@ -309,6 +317,44 @@ impl SparseProduct {
                         *y = x.mul_add(value, *y);
                     }
                 }
+            }
+        }
+    }
+
+    /// The output rows `ys` of a [`Contracted::Rows`] product of the
+    /// rows `xs` (`row` values each) in AVX-512: each output row 16
+    /// values at a time (the last vector masked), its entries' input rows
+    /// multiplied and added in registers from zero, one store: the sums
+    /// of the portable loop, without its passes over the output row.
+    ///
+    /// # Safety
+    /// The CPU has AVX-512F.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    unsafe fn rows_avx512(&self, xs: &[f32], ys: &mut [f32], row: usize) {
+        use std::arch::x86_64::*;
+        let outputs = self.outputs;
+        for (o, ys) in ys.chunks_exact_mut(row).enumerate() {
+            for start in (0..row).step_by(16) {
+                let lanes = (row - start).min(16);
+                let mask = ((1u32 << lanes) - 1) as __mmask16;
+                let mut sum = _mm512_setzero_ps();
+                for e in 0..self.width {
+                    let (k, value) = (self.indices[e * outputs + o], self.values[e * outputs + o]);
+                    if value == 0.0 {
+                        continue;
+                    }
+                    let x = &xs[k as usize * row + start..][..lanes];
+                    // SAFETY: the masked load reads the `lanes` values of
+                    // `x` alone.
+                    let x = unsafe { _mm512_maskz_loadu_ps(mask, x.as_ptr()) };
+                    sum = _mm512_fmadd_ps(x, _mm512_set1_ps(value), sum);
+                }
+                let ys = &mut ys[start..][..lanes];
+                // SAFETY: the masked store writes the `lanes` values of
+                // `ys` alone.
+                unsafe { _mm512_mask_storeu_ps(ys.as_mut_ptr(), mask, sum) };
             }
         }
     }
@@ -547,7 +593,8 @@ mod tests {
     /// the matrix and of its axes in the product, bilinear matrices (the
     /// export's, corners aligned or not, up and down, the last upsampling's
     /// 48 to 96) and scattered ones with zero to four entries per output,
-    /// lengths no multiple of the eight lanes, ranks 1 to 4; the x2
+    /// lengths no multiple of the eight lanes, rows of one vector of 16
+    /// and of three, ranks 1 to 4; the x2
     /// resizings' columns by windows of 16 inputs where they have 16
     /// outputs, the scattered ones not.
     #[test]
@@ -558,6 +605,7 @@ mod tests {
             ("mk,bkn->bmn", 0, true, &[3, 0, 13]),
             ("km,bkn->bmn", 0, false, &[2, 0, 9]),
             ("bkn,mk->bmn", 1, true, &[1, 0, 16]),
+            ("mk,bkn->bmn", 0, true, &[2, 0, 37]),
             ("mk,kn->mn", 0, true, &[0, 5]),
             ("bmk,kn->bmn", 1, false, &[3, 7, 0]),
             ("bmk,nk->bmn", 1, true, &[2, 5, 0]),
