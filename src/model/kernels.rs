@@ -40,6 +40,11 @@
 //!   (the ResNet stem's 3x3, stride 2): tract walks each window one value
 //!   at a time; here output rows are maxima of whole input rows, then of
 //!   each window's columns (the `pool` module).
+//! - [`ElementGather`] for tract's `GatherElements` of f32 data (the
+//!   chosen pixels' features, each point's category's coordinates):
+//!   tract looks values up one at a time through a growing vector or
+//!   ndarray's coordinates; here each row of indices reads one row of the
+//!   data (the `gather` module).
 //! - [`SubRepeated`] for tract's `Sub` where the second operand is
 //!   repeated along one axis of the first (PointNet++'s grouped features
 //!   minus their centroid's, after the first-layer rewrite): tract walks
@@ -92,7 +97,29 @@ macro_rules! eval_by_run {
     };
 }
 
+/// `EvalOp` for a stateless substitute of two inputs whose
+/// `run(&TValue, &TValue)` computes its one output.
+macro_rules! eval_by_run_of_two {
+    ($op:ident) => {
+        impl EvalOp for $op {
+            tract_onnx::tract_core::op_out_of_plan!();
+
+            fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+                let (Some(a), Some(b)) = (inputs.first(), inputs.get(1)) else {
+                    bail!(
+                        "{}: two inputs wanted, {} given",
+                        stringify!($op),
+                        inputs.len()
+                    );
+                };
+                Ok(tvec!(self.run(a, b)?.into_tvalue()))
+            }
+        }
+    };
+}
+
 mod conv;
+mod gather;
 mod interpolation;
 mod panels;
 mod pool;
@@ -104,12 +131,14 @@ mod testing;
 mod transpose;
 
 pub use conv::{DirectConv, Layout, Patches};
+pub use gather::ElementGather;
 pub use interpolation::{Contracted, SparseProduct};
 pub use panels::{PackK4, PatchesK4};
 pub use pool::WindowMax;
 pub use product::ProductK4;
 
 use tract_onnx::tract_core::internal::*;
+use tract_onnx::tract_core::ops::array::GatherElements;
 use tract_onnx::tract_core::ops::binary::TypedBinOp;
 use tract_onnx::tract_core::ops::cast::Cast;
 use tract_onnx::tract_core::ops::cnn::conv::Im2Col;
@@ -121,7 +150,7 @@ use tract_onnx::tract_core::ops::matmul::optimized::OptMatMul;
 use tract_onnx::tract_core::ops::matmul::pack::OptMatMulPack;
 use tract_onnx::tract_core::ops::nn::{DataFormat, Reduce, Reducer};
 use tract_onnx::tract_core::ops::quant::QuantizeLinearU8;
-use tract_onnx::tract_core::{as_op, op_as_typed_op, op_out_of_plan};
+use tract_onnx::tract_core::{as_op, op_as_typed_op};
 
 /// `round(x · multiplier) + zero_point`, saturated to `0..=255`, of f32
 /// values: ONNX QuantizeLinear to uint8, `multiplier` being 1/scale.
@@ -447,16 +476,7 @@ impl Op for SubRepeated {
     op_as_typed_op!();
 }
 
-impl EvalOp for SubRepeated {
-    op_out_of_plan!();
-
-    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
-        let (Some(a), Some(b)) = (inputs.first(), inputs.get(1)) else {
-            bail!("SubRepeated: two inputs wanted, {} given", inputs.len());
-        };
-        Ok(tvec!(self.run(a, b)?.into_tvalue()))
-    }
-}
+eval_by_run_of_two!(SubRepeated);
 
 impl TypedOp for SubRepeated {
     fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
@@ -566,7 +586,8 @@ impl TypedOp for MeanOverAxis {
 }
 
 /// Puts the crate's kernels in place of the tract operators they replace,
-/// where they apply (f32 input for [`QuantizeU8`] and [`MeanOverAxis`], a
+/// where they apply (f32 input for [`QuantizeU8`] and [`MeanOverAxis`],
+/// f32 data for [`ElementGather`], a
 /// window over the whole last axis for [`MaxOverLastAxis`], dot-product
 /// panels for
 /// [`PatchesK4`] and [`PackK4`], one repeated axis for [`SubRepeated`],
@@ -699,6 +720,8 @@ fn replacement(model: &TypedModel, node: &TypedNode) -> Option<Box<dyn TypedOp>>
     } else if let Some(op) = node.op_as::<TypedBinOp>() {
         let b = model.outlet_fact(*node.inputs.get(1)?).ok()?;
         SubRepeated::replacing(op, input, b).map(|op| Box::new(op) as Box<dyn TypedOp>)
+    } else if let Some(op) = node.op_as::<GatherElements>() {
+        ElementGather::replacing(op, input).map(|op| Box::new(op) as Box<dyn TypedOp>)
     } else if let Some(im2col) = node.op_as::<Im2Col>() {
         let output = &node.outputs.first()?.fact;
         PatchesK4::replacing(im2col, input, output).map(|op| Box::new(op) as Box<dyn TypedOp>)
