@@ -12,7 +12,7 @@ import numpy as np
 import onnx
 
 from training.export import export
-from training.quantize import MIN_INPUT_CHANNELS, float_differences, quantize
+from training.quantize import MIN_WEIGHTS, float_differences, output_steps, quantize
 from training.tests.test_export import run_onnx
 
 
@@ -32,19 +32,22 @@ class Quantize(unittest.TestCase):
         domains = {n.domain for n in self.model.graph.node}
         self.assertLessEqual(domains, {"", "ai.onnx"})
 
-    def test_fast_recipe_quantizes_wide_per_point_convolutions_only(self):
+    def test_fast_recipe_quantizes_the_widest_per_point_convolutions_only(self):
         weights = {w.name: list(w.dims) for w in self.model.graph.initializer}
         quantized = [n for n in self.model.graph.node if n.op_type == "QLinearConv"]
-        self.assertGreaterEqual(len(quantized), 10)
+        # The pose estimator's 256 to 256 and 320 to 128, the implicit
+        # transformation's 192 to 192.
+        self.assertGreaterEqual(len(quantized), 3)
         for n in quantized:
             dims = weights[n.input[3]]  # x, x_scale, x_zero_point, w, ...
             self.assertEqual(dims[2:], [1], n.name)
-            self.assertGreaterEqual(dims[1], MIN_INPUT_CHANNELS, n.name)
+            self.assertGreaterEqual(dims[0] * dims[1], MIN_WEIGHTS, n.name)
         float_convs = [weights[n.input[1]] for n in self.model.graph.node if n.op_type == "Conv"]
         self.assertTrue(any(dims[2:] == [3, 3] for dims in float_convs))
-        self.assertTrue(any(dims[2:] == [1, 1] and dims[1] >= MIN_INPUT_CHANNELS
+        self.assertTrue(any(dims[2:] == [1, 1] and dims[0] * dims[1] >= MIN_WEIGHTS
                             for dims in float_convs))
-        self.assertFalse(any(dims[2:] == [1] and dims[1] >= MIN_INPUT_CHANNELS
+        self.assertTrue(any(dims[2:] == [1] for dims in float_convs))
+        self.assertFalse(any(dims[2:] == [1] and dims[0] * dims[1] >= MIN_WEIGHTS
                              for dims in float_convs))
 
     def test_metadata(self):
@@ -61,8 +64,29 @@ class Quantize(unittest.TestCase):
             self.assertLess(np.abs(got - want).max(), 1e-6, name)
         manifest = json.loads((vectors / "manifest.json").read_text())
         steps = {m["name"]: m.get("step") for m in manifest["outputs"]}
-        # The world coordinates come from a dequantized convolution output.
-        self.assertGreater(steps["nocs"], 0)
+        # The recipe's last quantized layers feed float ones: no output
+        # comes from a dequantized tensor.
+        self.assertEqual(steps, {"rotation": None, "translation": None, "size": None,
+                                 "nocs": None})
+
+    def test_output_steps_by_hand(self):
+        # a: uint8 values dequantized at a step of 0.5, then transposed;
+        # b: a float ReLU; c: dequantized with a scale per channel.
+        h = onnx.helper
+        graph = h.make_graph(
+            [h.make_node("DequantizeLinear", ["x", "half", "zero"], ["dx"]),
+             h.make_node("Transpose", ["dx"], ["a"]),
+             h.make_node("Relu", ["y"], ["b"]),
+             h.make_node("DequantizeLinear", ["x", "scales", "zeros"], ["c"], axis=1)],
+            "steps",
+            [h.make_tensor_value_info("x", onnx.TensorProto.UINT8, [2, 2]),
+             h.make_tensor_value_info("y", onnx.TensorProto.FLOAT, [2])],
+            [h.make_tensor_value_info(n, onnx.TensorProto.FLOAT, None) for n in "abc"],
+            [h.make_tensor("half", onnx.TensorProto.FLOAT, [], [0.5]),
+             h.make_tensor("zero", onnx.TensorProto.UINT8, [], [0]),
+             h.make_tensor("scales", onnx.TensorProto.FLOAT, [2], [0.5, 0.25]),
+             h.make_tensor("zeros", onnx.TensorProto.UINT8, [2], [0, 0])])
+        self.assertEqual(output_steps(h.make_model(graph)), {"a": 0.5})
 
     def test_close_to_the_float_model(self):
         # Random weights: a bound on the recipe's rounding, not accuracy.
