@@ -138,8 +138,9 @@ const PATCHES_CHANNELS: usize = 4;
 /// Bytes of a 3x3 convolution's planes and sums per band of its
 /// positions, a quarter of this core's L2: the edge graph's largest (32
 /// to 32 channels at 96 x 96, 2.4 MB of planes and sums) in five bands,
-/// 1.19 → 1.12 ms (the paper graph's 64 to 64 at 192 x 192: 23.2 → 19.5
-/// ms); bands of 256 KB to 1 MB alike.
+/// 1.35 → 1.24 ms (`cargo bench --bench kernels -- direct_conv`; the
+/// paper graph's 64 to 64 at 192 x 192: 29.2 → 21.8 ms); bands of 256 KB
+/// to 1 MB alike.
 const BAND: usize = 512 << 10;
 
 /// Input channels per pass over the positions: 64 channels' planes
