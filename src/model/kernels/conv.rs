@@ -335,14 +335,13 @@ impl Patches {
     }
 }
 
-/// The positions of one pass of the tiles: `len` from `start` of an
-/// image of `positions` per channel.
+/// Where one pass of the tiles goes in the output: the output position
+/// of its geometry's first (a 1x1 span's start; 0 for a band, whose
+/// positions are the image's), in an image of `positions` per channel.
 #[derive(Clone, Copy)]
 struct Span {
     start: usize,
     positions: usize,
-    /// The tile's [`TileKernel::max_runs`].
-    max_runs: fn(&[f32], usize, &mut [f32], Activation) -> usize,
 }
 
 /// Where a tile reads and writes, for images of one size.
@@ -903,16 +902,17 @@ impl DirectConv {
                     let out = Span {
                         start: if self.side == 1 { start } else { 0 },
                         positions,
-                        max_runs: kernel.max_runs,
                     };
                     // One copy per activation, each its own loop.
                     match self.activation {
-                        Activation::None => self
-                            .copy_out(ys, sums, geometry, out, |sum| Activation::None.apply(sum)),
-                        Activation::Relu => self
-                            .copy_out(ys, sums, geometry, out, |sum| Activation::Relu.apply(sum)),
+                        Activation::None => self.copy_out(ys, sums, geometry, out, kernel, |sum| {
+                            Activation::None.apply(sum)
+                        }),
+                        Activation::Relu => self.copy_out(ys, sums, geometry, out, kernel, |sum| {
+                            Activation::Relu.apply(sum)
+                        }),
                         Activation::PRelu { slope } => {
-                            self.copy_out(ys, sums, geometry, out, |sum| {
+                            self.copy_out(ys, sums, geometry, out, kernel, |sum| {
                                 Activation::PRelu { slope }.apply(sum)
                             })
                         }
@@ -985,7 +985,8 @@ impl DirectConv {
     /// `geometry.positions` per block) through `activation` into the
     /// image's output `ys`: by channel, each row's sums to the span's
     /// end; where the output's channels are last, the sums activated in
-    /// place, then transposed.
+    /// place, then transposed; a max over runs taken in, by the tile
+    /// `kernel`'s [`TileKernel::max_runs`] where it takes them.
     #[inline(always)]
     fn copy_out(
         &self,
@@ -993,14 +994,11 @@ impl DirectConv {
         sums: &mut [f32],
         geometry: &Geometry,
         span: Span,
+        kernel: TileKernel,
         activation: impl Fn(f32) -> f32,
     ) {
         let channels = self.channels_out;
-        let Span {
-            start,
-            positions,
-            max_runs,
-        } = span;
+        let Span { start, positions } = span;
         // A 1x1 convolution's span is its geometry's one row.
         let len = geometry.width;
         if let Layout::Channels {
@@ -1028,7 +1026,7 @@ impl DirectConv {
                 .enumerate()
             {
                 let ys = &mut ys[o * runs + start / k..][..len / k];
-                let done = max_runs(&sums[..len], k, ys, self.activation);
+                let done = (kernel.max_runs)(&sums[..len], k, ys, self.activation);
                 for (y, run) in ys[done..]
                     .iter_mut()
                     .zip(sums[done * k..len].chunks_exact(k))

@@ -34,14 +34,14 @@ impl ElementGather {
     /// its position where one is outside `axis`, or where the shapes do
     /// not fit.
     pub fn run(&self, data: &Tensor, indices: &Tensor) -> TractResult<Tensor> {
-        let (shape, at) = (data.shape(), indices.shape());
+        let (shape, index_shape) = (data.shape(), indices.shape());
         let axis = self.axis;
         ensure!(
             data.datum_type() == f32::datum_type()
-                && at.len() == shape.len()
+                && index_shape.len() == shape.len()
                 && axis < shape.len()
-                && at.iter().zip(shape).enumerate().all(|(i, (&n, &d))| i == axis || n <= d),
-            "ElementGather: {:?} data of {shape:?} at indices of {at:?} on axis {axis}, wanted f32 of \
+                && index_shape.iter().zip(shape).enumerate().all(|(i, (&n, &d))| i == axis || n <= d),
+            "ElementGather: {:?} data of {shape:?} at indices of {index_shape:?} on axis {axis}, wanted f32 of \
              the same rank, the indices no longer off the axis",
             data.datum_type()
         );
@@ -50,12 +50,12 @@ impl ElementGather {
         let indices = indices.as_slice::<i64>()?;
         let xs = data.try_as_plain_ram()?;
         let xs = xs.as_slice::<f32>()?;
-        let mut output = Tensor::zero::<f32>(at)?;
+        let mut output = Tensor::zero::<f32>(index_shape)?;
         let mut ys = output.try_as_plain_ram_mut()?;
         let ys = ys.as_slice_mut::<f32>()?;
         let rank = shape.len();
         let last = rank - 1;
-        let (row, length) = (at[last], shape[axis] as i64);
+        let (row, length) = (index_shape[last], shape[axis] as i64);
         if ys.is_empty() {
             return Ok(output);
         }
@@ -96,11 +96,11 @@ impl ElementGather {
                     offset += strides[i];
                 }
                 coordinates[i] += 1;
-                if coordinates[i] < at[i] {
+                if coordinates[i] < index_shape[i] {
                     break;
                 }
                 if i != axis {
-                    offset -= strides[i] * at[i];
+                    offset -= strides[i] * index_shape[i];
                 }
                 coordinates[i] = 0;
             }
