@@ -6,8 +6,10 @@
 //! (3x3, stride 2, 32 channels of 48 x 48), the patches of its largest
 //! 3x3 convolution (32 channels of 96 x 96) for the int8 dot-product
 //! kernels, the centroids' subtraction on its largest grouping (256
-//! centroids x 32 neighbours x 16 channels), float convolutions of its
-//! shapes and the paper graph's, and its last bilinear upsampling. Whole graphs with and
+//! centroids x 32 neighbours x 16 channels), its largest interpolation of
+//! features (128 channels of 256 points at 3 of them for each of 512),
+//! float convolutions of its shapes and the paper graph's, and its last
+//! bilinear upsampling. Whole graphs with and
 //! without them: `cargo bench --bench tract`.
 //!
 //! `cargo bench --bench kernels`
@@ -16,10 +18,12 @@ use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use istnet_edge::model::kernels;
 use tract_linalg::pack::PackedI8K4;
 use tract_onnx::prelude::*;
+use tract_onnx::tract_core::ops::array::Gather;
+use tract_onnx::tract_core::ops::change_axes::AxisOp;
 use tract_onnx::tract_core::ops::cnn::conv::{Conv, Im2Col, KernelFormat};
 use tract_onnx::tract_core::ops::cnn::{MaxPool, PaddingSpec, PoolSpec};
 use tract_onnx::tract_core::ops::element_wise::ElementWiseMiniOp;
-use tract_onnx::tract_core::ops::nn::DataFormat;
+use tract_onnx::tract_core::ops::nn::{DataFormat, Reduce, Reducer};
 use tract_onnx::tract_core::ops::quant::QuantizeLinearU8;
 
 /// `model` optimised by tract, as tract runs it and with the one
@@ -233,6 +237,57 @@ fn sub_repeated(c: &mut Criterion) {
     g.finish();
 }
 
+/// tract's `Gather` of feature rows, product with the weights and sum
+/// over the three neighbours (the edge graph's largest feature
+/// propagation: 128 channels of 256 points for each of 512), as tract
+/// optimises the decluttered model and with [`kernels::WeightedGather`].
+fn weighted_gather(c: &mut Criterion) {
+    let (m, channels, n, k) = (256, 128, 512, 3);
+    let data: Vec<f32> = (0..m * channels).map(|i| (i % 97) as f32 * 0.1).collect();
+    let at: Vec<i64> = (0..n * k).map(|i| ((i * 7919) % m) as i64).collect();
+    let weights: Vec<f32> = (0..n * k).map(|i| (i % 3) as f32 * 0.25).collect();
+    let mut model = TypedModel::default();
+    let plans = model
+        .add_source("data", f32::fact([1, m, channels]))
+        .and_then(|x| Ok((x, model.add_source("indices", i64::fact([n * k]))?)))
+        .and_then(|(x, at)| model.wire_node("gather", Gather::new(1), &[x, at]))
+        .and_then(|rows| {
+            let split = AxisOp::Reshape(1, tvec![(n * k).to_dim()], tvec![n.to_dim(), k.to_dim()]);
+            model.wire_node("split", split, &rows)
+        })
+        .and_then(|rows| Ok((rows, model.add_source("weights", f32::fact([1, n, k, 1]))?)))
+        .and_then(|(rows, w)| {
+            model.wire_node(
+                "product",
+                tract_onnx::tract_core::ops::math::mul(),
+                &[rows[0], w],
+            )
+        })
+        .and_then(|p| model.wire_node("sum", Reduce::new(tvec![2], Reducer::Sum), &p))
+        .and_then(|out| model.select_output_outlets(&out))
+        .and_then(|_| decluttered_and_ours(model))
+        .expect("plans");
+    assert_eq!(plans.0, 1, "the interpolation replaced");
+    let inputs: TVec<TValue> = tvec!(
+        Tensor::from_shape(&[1, m, channels], &data)
+            .expect("data")
+            .into(),
+        Tensor::from_shape(&[n * k], &at).expect("indices").into(),
+        Tensor::from_shape(&[1, n, k, 1], &weights)
+            .expect("weights")
+            .into()
+    );
+    let mut g = c.benchmark_group("weighted_gather");
+    g.throughput(Throughput::Elements((n * k * channels) as u64));
+    g.bench_function("tract", |b| {
+        b.iter(|| plans.1.run(inputs.clone()).expect("runs"))
+    });
+    g.bench_function("istnet", |b| {
+        b.iter(|| plans.2.run(inputs.clone()).expect("runs"))
+    });
+    g.finish();
+}
+
 /// tract's float convolutions of stride 1 (3x3 keeping the size, 1x1) as
 /// one-node plans, and the same models with [`kernels::DirectConv`] in
 /// their place, on the edge graph's shapes: the last upsampling block (32
@@ -394,6 +449,7 @@ criterion_group!(
     window_max,
     patches,
     sub_repeated,
+    weighted_gather,
     direct_conv,
     sparse_product
 );

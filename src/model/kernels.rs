@@ -16,7 +16,9 @@
 //!   convolution over a `Concat`, which tract's declutter splits into one
 //!   product per concatenated input and a chain of additions (the
 //!   estimators' and the pyramid pooling's: 5 products and 5 passes over
-//!   the sums), is one `DirectConv` of the inputs in turn.
+//!   the sums), is one `DirectConv` of the inputs in turn; an `Add` of
+//!   another input after it (a ResNet shortcut) is taken in before its
+//!   activation.
 //! - [`SparseProduct`] for tract's f32 products with a constant matrix of
 //!   at most four nonzero entries per output (the export's bilinear
 //!   resizing, `A_h · x · A_w^T`), on x86 with AVX2 and FMA: tract runs them as dense products (48 terms per value where two are
@@ -45,6 +47,12 @@
 //!   tract looks values up one at a time through a growing vector or
 //!   ndarray's coordinates; here each row of indices reads one row of the
 //!   data (the `gather` module).
+//! - [`WeightedGather`] for PointNet++'s interpolation of features (a
+//!   `Gather` of rows, their products with one weight each and the sum
+//!   over the three neighbours, decluttered): tract copies every row out
+//!   with a `memcpy` call and makes two more passes over the copies;
+//!   here each output row is summed from the data's rows in place, in
+//!   tract's order (the `gather` module).
 //! - [`SubRepeated`] for tract's `Sub` where the second operand is
 //!   repeated along one axis of the first (PointNet++'s grouped features
 //!   minus their centroid's, after the first-layer rewrite): tract walks
@@ -131,7 +139,7 @@ mod testing;
 mod transpose;
 
 pub use conv::{DirectConv, Layout, Patches};
-pub use gather::ElementGather;
+pub use gather::{ElementGather, WeightedGather};
 pub use interpolation::{Contracted, SparseProduct};
 pub use panels::{PackK4, PatchesK4};
 pub use pool::WindowMax;
@@ -426,7 +434,10 @@ impl SubRepeated {
         );
         let row: usize = shape[axis + 1..].iter().product();
         let repeats = shape[axis];
-        let mut out = Tensor::zero::<f32>(shape)?;
+        // SAFETY: f32 has no invalid bit patterns, and the rows below
+        // write every value (`a` is whole blocks of `repeats` rows, `b`
+        // one row per block).
+        let mut out = unsafe { Tensor::uninitialized::<f32>(shape)? };
         let (xs, ys) = (a.try_as_plain_ram()?, b.try_as_plain_ram()?);
         let (xs, ys) = (xs.as_slice::<f32>()?, ys.as_slice::<f32>()?);
         let mut zs = out.try_as_plain_ram_mut()?;
@@ -621,11 +632,15 @@ pub fn substitute(model: &mut TypedModel) -> usize {
 /// input's channels with constant weights (1x1 convolutions, decluttered)
 /// and their bias (a sum of such products, which is what tract's declutter
 /// makes of a 1x1 convolution over a `Concat`, as one over all their
-/// inputs' channels), each with the ReLU or PReLU after it if there is one,
+/// inputs' channels), each with the `Add` of another input (of its
+/// output's shape, or one value per channel) and the ReLU or PReLU after
+/// it if there are,
 /// where this CPU has its vector tiles (x86-64 with AVX2 and FMA); and
 /// [`SparseProduct`] in place of tract's f32 products with a constant
 /// matrix of at most four nonzero entries per output (the export's
-/// bilinear resizing), on x86-64 with AVX2 and FMA. On a decluttered `model`, before tract's code
+/// bilinear resizing), on x86-64 with AVX2 and FMA; and, on every CPU,
+/// [`WeightedGather`] in place of a `Gather` of rows, their products
+/// with weights and the sum over the neighbours. On a decluttered `model`, before tract's code
 /// generation, which makes every convolution and product a dense matrix
 /// product. Returns how many nodes changed.
 pub fn substitute_decluttered(model: &mut TypedModel) -> TractResult<usize> {
@@ -656,6 +671,9 @@ fn decluttered_replacement(
     model: &TypedModel,
     node: &TypedNode,
 ) -> Option<(Box<dyn TypedOp>, TVec<OutletId>, OutletId)> {
+    if let Some(found) = WeightedGather::replacing(model, node) {
+        return Some((Box::new(found.op), found.inputs, found.replaced));
+    }
     if conv::runs_here() {
         if let Some(found) = conv::replacing(model, node) {
             return Some((Box::new(found.op), found.inputs, found.replaced));

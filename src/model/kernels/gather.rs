@@ -1,4 +1,7 @@
-//! tract's `GatherElements` of f32 data by rows: [`ElementGather`].
+//! tract's `GatherElements` of f32 data by rows: [`ElementGather`]; and
+//! PointNet++'s interpolation, a `Gather` of rows, their products with
+//! weights and the sum over the neighbours, as one pass:
+//! [`WeightedGather`].
 //!
 //! The export gathers the RGB trunk's features at the chosen pixels
 //! (`[1, C, S·S]` at `[1, C, N]` indices) and each point's category's
@@ -12,7 +15,10 @@
 //! (the chosen pixels' reads are misses): 65-72 and 7 µs.
 
 use tract_onnx::tract_core::internal::*;
-use tract_onnx::tract_core::ops::array::GatherElements;
+use tract_onnx::tract_core::ops::array::{Gather, GatherElements};
+use tract_onnx::tract_core::ops::binary::TypedBinOp;
+use tract_onnx::tract_core::ops::math::Mul;
+use tract_onnx::tract_core::ops::nn::{Reduce, Reducer};
 
 /// For every coordinate of `indices` (i64, or an integer type cast to
 /// it), the f32 data at that coordinate with `axis` replaced by the
@@ -150,6 +156,296 @@ impl TypedOp for ElementGather {
     as_op!();
 }
 
+/// For each of N points, the sum over its K neighbours of a weight times
+/// the neighbour's row of the data: `out[.., n, 0, ..] = Σ_k w[.., n, k]
+/// · data[.., index[n·K + k], ..]`, the rows along `axis`. PointNet++'s
+/// feature propagation (the export's `three_interpolate`, K = 3): tract
+/// runs it as a `Gather` that copies each row out (a `memcpy` call per
+/// row), a product of the copies with the weights broadcast along the
+/// rows, and a sum over the neighbours through ndarray, each a pass over
+/// `N·K` rows (the edge graph's four: 0.25 ms per node summed). Here each
+/// output row is summed from the data's rows in place: the largest (128
+/// channels of 256 points for each of 512), `cargo bench --bench kernels
+/// -- weighted_gather`, 94 µs in tract, 17 here. The products and their sum are
+/// tract's, in its order (each product rounded, then added from zero,
+/// neighbour by neighbour), so the values are the same.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct WeightedGather {
+    /// The data's axis of rows, which the output has as `[N, 1]`.
+    pub axis: usize,
+    /// Neighbours per point.
+    pub neighbours: usize,
+}
+
+/// What [`WeightedGather`] replaces in a decluttered model: the op, its
+/// inputs (data, indices, weights) and the sum's outlet.
+pub(super) struct Weighted {
+    pub op: WeightedGather,
+    pub inputs: TVec<OutletId>,
+    pub replaced: OutletId,
+}
+
+impl WeightedGather {
+    /// Where `node` is tract's sum over the neighbours' axis of a product
+    /// of gathered f32 rows, the gathered axis split into `[N, K]`, with
+    /// weights of one value per row (`[.., N, K, 1, ..]`), and neither the
+    /// rows nor their products read elsewhere: the kernel for the whole.
+    pub(super) fn replacing(model: &TypedModel, node: &TypedNode) -> Option<Weighted> {
+        let reduce = node.op_as::<Reduce>()?;
+        let &[summed] = reduce.axes.as_slice() else {
+            return None;
+        };
+        let single = |outlet: OutletId| {
+            let node = model.node(outlet.node);
+            (node.outputs.get(outlet.slot)?.successors.len() == 1).then_some(node)
+        };
+        let product = single(*node.inputs.first()?)?;
+        let is_mul = product
+            .op_as::<TypedBinOp>()
+            .is_some_and(|op| op.0.is::<Mul>());
+        if reduce.reducer != Reducer::Sum || !is_mul || summed == 0 {
+            return None;
+        }
+        // The product's operands either way round: the split rows, the
+        // weights.
+        let operands = [*product.inputs.first()?, *product.inputs.get(1)?];
+        operands.iter().enumerate().find_map(|(i, &rows)| {
+            let weights = operands[1 - i];
+            let split = single(rows)?;
+            let AxisOp::Reshape(axis, from, to) = split.op_as::<AxisOp>()? else {
+                return None;
+            };
+            let gather = single(*split.inputs.first()?)?;
+            let op = gather.op_as::<Gather>()?;
+            let (data, indices) = (*gather.inputs.first()?, *gather.inputs.get(1)?);
+            let data_fact = model.outlet_fact(data).ok()?;
+            let shape = data_fact.shape.as_concrete()?;
+            let index_count = model.outlet_fact(indices).ok()?.shape.as_concrete()?;
+            let (&[length], [points, neighbours]) = (index_count, to.as_slice()) else {
+                return None;
+            };
+            let neighbours = neighbours.to_usize().ok()?;
+            let wanted: TVec<usize> = shape[..op.axis]
+                .iter()
+                .copied()
+                .chain([points.to_usize().ok()?, neighbours])
+                .chain(shape[op.axis + 1..].iter().map(|_| 1))
+                .collect();
+            let fits = data_fact.datum_type == f32::datum_type()
+                && op.output_type.is_none()
+                && *axis == op.axis
+                && summed == op.axis + 1
+                && from.as_slice() == [length.to_dim()]
+                && model.outlet_fact(weights).ok()?.shape.as_concrete()? == wanted.as_slice()
+                && model.outlet_fact(weights).ok()?.datum_type == f32::datum_type();
+            fits.then(|| Weighted {
+                op: WeightedGather {
+                    axis: op.axis,
+                    neighbours,
+                },
+                inputs: tvec![data, indices, weights],
+                replaced: OutletId::new(node.id, 0),
+            })
+        })
+    }
+
+    /// The weighted sums of `data`'s rows at `indices` (N·K of them, of
+    /// an integer type; negative ones counted from the end of the axis)
+    /// with `weights` (`[.., N, K, 1, ..]`); an error naming the index
+    /// and its position where one is outside the axis, or where the
+    /// shapes do not fit.
+    pub fn run(&self, data: &Tensor, indices: &Tensor, weights: &Tensor) -> TractResult<Tensor> {
+        let (axis, k) = (self.axis, self.neighbours);
+        let shape = data.shape();
+        let count = indices.len();
+        let points = count / k.max(1);
+        let outer: usize = shape.get(..axis).map_or(0, |s| s.iter().product());
+        let inner: usize = shape.get(axis + 1..).map_or(0, |s| s.iter().product());
+        ensure!(
+            data.datum_type() == f32::datum_type()
+                && weights.datum_type() == f32::datum_type()
+                && axis < shape.len()
+                && indices.rank() == 1
+                && k > 0
+                && count.is_multiple_of(k)
+                && weights.len() == outer * count,
+            "WeightedGather: {:?} data of {shape:?} at indices of {:?} with {:?} weights of {:?} on axis \
+             {axis}, wanted f32 data, {k} neighbours per point and one f32 weight per index",
+            data.datum_type(),
+            indices.shape(),
+            weights.datum_type(),
+            weights.shape()
+        );
+        let mut output_shape: TVec<usize> = shape.into();
+        output_shape[axis] = points;
+        output_shape.insert(axis + 1, 1);
+        // SAFETY: f32 has no invalid bit patterns, and every output row
+        // is written from its first neighbour's on.
+        let mut output = unsafe { Tensor::uninitialized::<f32>(&output_shape)? };
+        let indices = indices.cast_to::<i64>()?;
+        let indices = indices.try_as_plain_ram()?;
+        let indices = indices.as_slice::<i64>()?;
+        let length = shape[axis];
+        let xs = data.try_as_plain_ram()?;
+        let xs = xs.as_slice::<f32>()?;
+        let ws = weights.try_as_plain_ram()?;
+        let ws = ws.as_slice::<f32>()?;
+        let mut ys = output.try_as_plain_ram_mut()?;
+        let ys = ys.as_slice_mut::<f32>()?;
+        let rows = Rows {
+            indices,
+            length,
+            inner,
+            neighbours: k,
+            axis,
+        };
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: this CPU has AVX-512F.
+            unsafe { rows.sum_avx512(xs, ws, ys)? };
+            return Ok(output);
+        }
+        rows.sum(xs, ws, ys)?;
+        Ok(output)
+    }
+}
+
+/// A [`WeightedGather`]'s indices into the data's rows of `inner`
+/// values, `length` of them along `axis`.
+struct Rows<'a> {
+    indices: &'a [i64],
+    length: usize,
+    inner: usize,
+    neighbours: usize,
+    axis: usize,
+}
+
+impl Rows<'_> {
+    /// The row of the `i`th index; an error naming it where it is outside
+    /// the axis.
+    fn row(&self, i: usize) -> TractResult<usize> {
+        let (index, length, k) = (self.indices[i], self.length, self.neighbours);
+        let at = if index < 0 {
+            index + length as i64
+        } else {
+            index
+        };
+        usize::try_from(at)
+            .ok()
+            .filter(|&at| at < length)
+            .with_context(|| {
+                format!(
+                    "WeightedGather: index {index} at [{i}] (point {}, neighbour {}) outside axis {} \
+                     of length {length}",
+                    i / k,
+                    i % k,
+                    self.axis
+                )
+            })
+    }
+
+    /// [`sum`](Self::sum) compiled for AVX-512F: the rows 16 values at a
+    /// time.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn sum_avx512(&self, xs: &[f32], ws: &[f32], ys: &mut [f32]) -> TractResult<()> {
+        self.sum(xs, ws, ys)
+    }
+
+    /// Each output row `ys` of `inner` values, for every block of the
+    /// data `xs` before the axis: its neighbours' rows times their
+    /// weights `ws`, summed from zero in the neighbours' order (inlined
+    /// in [`sum_avx512`](Self::sum_avx512)).
+    #[inline(always)]
+    fn sum(&self, xs: &[f32], ws: &[f32], ys: &mut [f32]) -> TractResult<()> {
+        let (inner, k, count) = (self.inner, self.neighbours, self.indices.len());
+        if inner == 0 || self.length == 0 {
+            // No rows to read: no output, or an index outside the axis.
+            return if count > 0 && inner > 0 {
+                self.row(0).map(|_| ())
+            } else {
+                Ok(())
+            };
+        }
+        for ((xs, ws), ys) in xs
+            .chunks_exact(self.length * inner)
+            .zip(ws.chunks_exact(count))
+            .zip(ys.chunks_exact_mut(count / k * inner))
+        {
+            for (point, (ys, ws)) in ys
+                .chunks_exact_mut(inner)
+                .zip(ws.chunks_exact(k))
+                .enumerate()
+            {
+                for (j, &w) in ws.iter().enumerate() {
+                    let xs = &xs[self.row(point * k + j)? * inner..][..inner];
+                    // tract's sum starts from zero.
+                    if j == 0 {
+                        for (y, x) in ys.iter_mut().zip(xs) {
+                            *y = 0.0 + w * x;
+                        }
+                    } else {
+                        for (y, x) in ys.iter_mut().zip(xs) {
+                            *y += w * x;
+                        }
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+impl Op for WeightedGather {
+    fn name(&self) -> StaticName {
+        "WeightedGather".into()
+    }
+
+    fn info(&self) -> TractResult<Vec<String>> {
+        Ok(vec![format!(
+            "axis: {}, {} neighbours",
+            self.axis, self.neighbours
+        )])
+    }
+
+    op_as_typed_op!();
+}
+
+impl EvalOp for WeightedGather {
+    tract_onnx::tract_core::op_out_of_plan!();
+
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        let [data, indices, weights] = inputs.as_slice() else {
+            bail!(
+                "WeightedGather: three inputs wanted, {} given",
+                inputs.len()
+            );
+        };
+        Ok(tvec!(self.run(data, indices, weights)?.into_tvalue()))
+    }
+}
+
+impl TypedOp for WeightedGather {
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        let (Some(data), Some(indices)) = (inputs.first(), inputs.get(1)) else {
+            bail!("WeightedGather: data and indices wanted");
+        };
+        let mut shape = data.shape.to_tvec();
+        ensure!(
+            self.axis < shape.len() && indices.rank() == 1 && self.neighbours > 0,
+            "WeightedGather: axis {} of {:?} at indices of {:?}",
+            self.axis,
+            data.shape,
+            indices.shape
+        );
+        shape[self.axis] = indices.shape[0].clone() / self.neighbours;
+        shape.insert(self.axis + 1, 1.to_dim());
+        Ok(tvec!(f32::fact(shape)))
+    }
+
+    as_op!();
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -229,6 +525,147 @@ mod tests {
         assert!(ElementGather { axis: 1 }.run(&data, &longer).is_err());
         let flat = Tensor::from_shape(&[2], &[0i64, 0])?;
         assert!(ElementGather { axis: 1 }.run(&data, &flat).is_err());
+        Ok(())
+    }
+
+    /// tract's `Gather` of rows on `axis` of `data`, split into
+    /// `[N, K]`, times `weights` (first or second operand), summed over
+    /// the neighbours, as a decluttered model of three sources.
+    fn interpolation(
+        data: &Tensor,
+        axis: usize,
+        indices: &Tensor,
+        weights: &Tensor,
+        weights_first: bool,
+        summed: usize,
+    ) -> TractResult<TypedModel> {
+        let mut model = TypedModel::default();
+        let x = model.add_source("data", f32::fact(data.shape()))?;
+        let at = model.add_source("indices", i64::fact(indices.shape()))?;
+        let w = model.add_source("weights", f32::fact(weights.shape()))?;
+        let rows = model.wire_node("gather", Gather::new(axis), &[x, at])?;
+        let (n, k) = (weights.shape()[axis], weights.shape()[axis + 1]);
+        let split = AxisOp::Reshape(axis, tvec![(n * k).to_dim()], tvec![n.to_dim(), k.to_dim()]);
+        let rows = model.wire_node("split", split, &rows)?;
+        let operands = if weights_first {
+            [w, rows[0]]
+        } else {
+            [rows[0], w]
+        };
+        let product = model.wire_node(
+            "product",
+            tract_onnx::tract_core::ops::math::mul(),
+            &operands,
+        )?;
+        let sum = model.wire_node("sum", Reduce::new(tvec![summed], Reducer::Sum), &product)?;
+        model.select_output_outlets(&sum)?;
+        model.into_decluttered()
+    }
+
+    /// Runs `model` on the three inputs, as tract optimises it and with
+    /// the crate's substitutes; with how many nodes those changed.
+    fn tract_and_ours(
+        model: TypedModel,
+        inputs: [&Tensor; 3],
+    ) -> TractResult<(usize, Tensor, Tensor)> {
+        let inputs: TVec<TValue> = inputs.iter().map(|t| (*t).clone().into_tvalue()).collect();
+        let tract = model
+            .clone()
+            .into_optimized()?
+            .into_runnable()?
+            .run(inputs.clone())?;
+        let mut ours = model;
+        let changed = crate::model::kernels::substitute_decluttered(&mut ours)?;
+        let ours = ours.into_optimized()?.into_runnable()?.run(inputs)?;
+        Ok((
+            changed,
+            tract[0].clone().into_tensor(),
+            ours[0].clone().into_tensor(),
+        ))
+    }
+
+    /// tract's values, bit for bit, through the substitute: the edge
+    /// graph's pattern (`[1, M, C]` rows on axis 1, three neighbours),
+    /// the weights the first operand, two batches, rank 2 on the first
+    /// axis, rows of several inner axes, four neighbours and negative
+    /// indices; untouched where the weights vary along a row or the sum
+    /// is over another axis.
+    #[test]
+    fn matches_tract_interpolation() -> TractResult<()> {
+        let cases: &[(&[usize], usize, usize, usize, bool)] = &[
+            (&[1, 10, 20], 1, 7, 3, false),
+            (&[1, 10, 20], 1, 7, 3, true),
+            (&[2, 9, 33], 1, 5, 3, false),
+            (&[12, 17], 0, 6, 4, false),
+            (&[1, 8, 5, 3], 1, 4, 3, true),
+        ];
+        for &(shape, axis, n, k, weights_first) in cases {
+            let case =
+                format!("{shape:?} on axis {axis}, {n} x {k}, weights first {weights_first}");
+            let size: usize = shape.iter().product();
+            let data = Tensor::from_shape(shape, &values(size, 1))?;
+            let at = indices(&[n * k], shape[axis])?;
+            let weight_shape: TVec<usize> = shape[..axis]
+                .iter()
+                .copied()
+                .chain([n, k])
+                .chain(shape[axis + 1..].iter().map(|_| 1))
+                .collect();
+            let count = weight_shape.iter().product();
+            let weights = Tensor::from_shape(&weight_shape, &values(count, 2))?;
+            let model = interpolation(&data, axis, &at, &weights, weights_first, axis + 1)?;
+            let (changed, tract, ours) = tract_and_ours(model, [&data, &at, &weights])?;
+            assert_eq!(changed, 1, "{case}");
+            assert_eq!(ours, tract, "{case}");
+        }
+        let data = Tensor::from_shape(&[1, 6, 4], &values(24, 3))?;
+        let at = indices(&[6], 6)?;
+        let along = Tensor::from_shape(&[1, 3, 2, 4], &values(24, 4))?;
+        let model = interpolation(&data, 1, &at, &along, false, 2)?;
+        let (changed, tract, ours) = tract_and_ours(model, [&data, &at, &along])?;
+        assert_eq!((changed, &ours), (0, &tract), "weights along the rows");
+        let weights = Tensor::from_shape(&[1, 3, 2, 1], &values(6, 5))?;
+        let other_axis = Reduce::new(tvec![1], Reducer::Sum);
+        let mut model = interpolation(&data, 1, &at, &weights, false, 2)?;
+        let sum = model.output_outlets()?[0].node;
+        model.node_mut(sum).op = Box::new(other_axis);
+        let (changed, _, _) = tract_and_ours(model, [&data, &at, &weights])?;
+        assert_eq!(changed, 0, "the sum over the points");
+        Ok(())
+    }
+
+    /// Hand-derived: rows (1, 2), (3, 4), (5, 6) at (2, 0) and (-2, 1)
+    /// with weights (0.5, 2), (1, -1): (4.5, 7) and (0, 0); an index of 3
+    /// or -4 names itself, its position, point and neighbour; indices not
+    /// a multiple of the neighbours, or weights short of one per index,
+    /// are refused.
+    #[test]
+    fn interpolates_by_hand_and_refuses_what_is_outside() -> TractResult<()> {
+        let op = WeightedGather {
+            axis: 0,
+            neighbours: 2,
+        };
+        let data = Tensor::from_shape(&[3, 2], &[1.0f32, 2.0, 3.0, 4.0, 5.0, 6.0])?;
+        let weights = Tensor::from_shape(&[2, 2, 1], &[0.5f32, 2.0, 1.0, -1.0])?;
+        let at = Tensor::from_shape(&[4], &[2i64, 0, -2, 1])?;
+        let ours = op.run(&data, &at, &weights)?;
+        assert_eq!(ours.shape(), &[2, 1, 2]);
+        assert_eq!(
+            ours.try_as_plain_ram()?.as_slice::<f32>()?,
+            &[4.5, 7.0, 0.0, 0.0]
+        );
+        for bad in [3i64, -4] {
+            let at = Tensor::from_shape(&[4], &[0i64, 1, 2, bad])?;
+            let error = op.run(&data, &at, &weights).unwrap_err().to_string();
+            assert!(
+                error.contains(&format!("index {bad} at [3] (point 1, neighbour 1)")),
+                "{error}"
+            );
+        }
+        let odd = Tensor::from_shape(&[3], &[0i64, 1, 2])?;
+        assert!(op.run(&data, &odd, &weights).is_err());
+        let short = Tensor::from_shape(&[3, 1], &[1.0f32, 1.0, 1.0])?;
+        assert!(op.run(&data, &at, &short).is_err());
         Ok(())
     }
 }
