@@ -24,7 +24,16 @@
 //! in three sum six taps, not nine. Every
 //! computed position is an output position: padding columns in the
 //! planes, computed and dropped, were a quarter of the positions at 12 x
-//! 12. A large image's planes and sums outgrow the core's L2 (2.4 MB for
+//! 12. A tap's vector whose lanes its column's mask clears all is
+//! neither read nor summed. With dilation 4 and AVX-512's 16 lanes the
+//! image goes by its phases ([`Geometry::phases`]): the 16 images of
+//! every fourth pixel, side by side, each position's 16 phases one
+//! vector, so that a tap reads the image for a whole vector or not at
+//! all, and only the taps inside the image are summed (layer4's 12 x 12:
+//! 49 vectors' taps of 63; `cargo bench --bench kernels -- direct_conv`,
+//! 128 to 128 channels: 256 → 228 µs).
+//!
+//! A large image's planes and sums outgrow the core's L2 (2.4 MB for
 //! 32 to 32 channels at 96 x 96): its positions go by bands of whole
 //! tiles, each band's planes their window of the image's (the rows a
 //! band's taps read above and below it included) and its sums copied
@@ -51,7 +60,12 @@
 //! right after any of them, are applied as the sums are copied out
 //! ([`Activation`]): tract fuses those into its products' tiles, and left
 //! to tract after this kernel each would be one more pass over the
-//! output.
+//! output. An `Add` of another input before the activation (a ResNet
+//! block's shortcut, the feature propagation's sum of its two inputs'
+//! products, the estimators' per-object term of one value per channel)
+//! is taken in too: each span's outputs, still in cache, plus that
+//! input, then activated (left to tract, an `Add` and `Max` of their
+//! own: 13 nodes, 0.13 ms of the edge graph).
 //!
 //! A strided convolution of few input channels (the ResNet stem's 7x7,
 //! stride 2, on the RGB crop) is a 1x1 convolution of its windows
@@ -194,6 +208,19 @@ pub struct DirectConv {
     /// Bytes of a 3x3 convolution's planes and sums per band of its
     /// positions: [`BAND`] but in tests.
     band: usize,
+    /// Where the output is added to an input after the pieces' (a
+    /// ResNet block's shortcut, the other terms of a split sum) before
+    /// the activation, how that input lines up with the output.
+    added: Option<Added>,
+}
+
+/// How a [`DirectConv`]'s added input lines up with its output, whose
+/// channels come first: value for value, or one value per output channel
+/// (a per-object term broadcast over the positions).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Added {
+    Same,
+    PerChannel,
 }
 
 impl Eq for DirectConv {}
@@ -366,6 +393,11 @@ struct Geometry {
     /// ([`Geometry::band`]); `positions` and `plane` are the band's, the
     /// rest the image's.
     from: usize,
+    /// The image's dilation d where its positions are its phases
+    /// ([`Geometry::phases`]): each position of the geometry, `width` by
+    /// `height` and dilation 1, is `d·d` values of the planes and sums,
+    /// one per phase. 1 for the image's own positions.
+    phases: usize,
 }
 
 /// Most positions per tile: a tile's masks are bits of a `u64`.
@@ -402,6 +434,41 @@ impl Geometry {
             taps,
             height,
             from: 0,
+            phases: 1,
+        }
+    }
+
+    /// A 3x3 convolution of dilation `d` on an image of `height` x
+    /// `width`, multiples of d, by its phases: the d·d images of every
+    /// d-th pixel from (a, b), each one dilated by 1, side by side. The
+    /// planes and sums hold, for each position (Y, X) of a phase, its
+    /// d·d phases' values (pixel (d·Y + a, d·X + b) at a·d + b), so every
+    /// tap reads the same phase, one position of phases away: with d·d
+    /// the tile's lanes (dilation 4 in AVX-512), a vector is one
+    /// position of phases, and a tap left or right of the centre reads
+    /// the image for all of its lanes or for none. The tiles skip those
+    /// vectors, so the taps summed are those inside the image: at 12 x
+    /// 12 with dilation 4, 49 vectors' taps, against 63 with the image's
+    /// own positions and their masks.
+    fn phases(height: usize, width: usize, d: usize, tile: usize) -> Geometry {
+        let lanes = d * d;
+        let (height, width) = (height / d, width / d);
+        let positions = (height * width * lanes).div_ceil(tile) * tile;
+        let mut offsets = [0; MAX_TAPS];
+        for (t, offset) in offsets.iter_mut().enumerate() {
+            *offset = (row_of(t, MAX_TAPS) * width + column_of(t, MAX_TAPS)) * lanes;
+        }
+        Geometry {
+            width,
+            row: width,
+            dilation: 1,
+            positions,
+            plane: positions + offsets[MAX_TAPS - 1],
+            offsets,
+            taps: MAX_TAPS,
+            height,
+            from: 0,
+            phases: d,
         }
     }
 
@@ -439,19 +506,15 @@ impl Geometry {
                 (1 << inside) - 1
             }; 3];
         }
-        let (width, d) = (self.width, self.dilation);
+        let (width, d, lanes) = (self.width, self.dilation, self.phases * self.phases);
         let mut masks = [0u64; 3];
-        let mut x = (self.from + start) % width;
         for p in 0..tile {
+            let x = (self.from + start + p) / lanes % width;
             for (kx, mask) in masks.iter_mut().enumerate() {
                 // Column x + (kx - 1)·d inside [0, width).
                 if x + kx * d >= d && x + kx * d < width + d {
                     *mask |= 1 << p;
                 }
-            }
-            x += 1;
-            if x == width {
-                x = 0;
             }
         }
         masks
@@ -471,9 +534,10 @@ impl Geometry {
         if self.taps == 1 {
             return 0..1;
         }
-        let start = self.from + start;
-        let first = start / self.row;
-        let last = (start + tile).min(self.height * self.row).saturating_sub(1) / self.row;
+        let (start, lanes) = (self.from + start, self.phases * self.phases);
+        let row = self.row * lanes;
+        let first = start / row;
+        let last = (start + tile).min(self.height * row).saturating_sub(1) / row;
         let top = if last >= self.dilation { 0 } else { MAX_SIDE };
         let bottom = if first + self.dilation < self.height {
             MAX_TAPS
@@ -509,6 +573,10 @@ impl Geometry {
     /// padding (if any), zeros past the last; a band's, that plane's
     /// values from the band's first position.
     fn fill(&self, plane: &mut [f32], pixels: &[f32]) {
+        if self.phases > 1 {
+            self.fill_phases(plane, pixels);
+            return;
+        }
         let (row, width) = (self.row, self.width);
         // Where the image's first row starts in the image's plane, and
         // where the band's plane starts and ends there.
@@ -527,9 +595,32 @@ impl Geometry {
                 break;
             }
             let inside = width.saturating_sub(x).min(n);
-            out[..inside].copy_from_slice(&pixels[y * width + x..][..inside]);
+            copy_short(&mut out[..inside], &pixels[y * width + x..][..inside]);
             out[inside..].fill(0.0);
             at += n;
+        }
+    }
+}
+
+impl Geometry {
+    /// [`fill`](Self::fill) by phases ([`Geometry::phases`]): one row of
+    /// zero positions and one zero position before the image's, as for
+    /// dilation 1, then each pixel row's runs of d pixels, each run one
+    /// phase row of a position; zeros after.
+    fn fill_phases(&self, plane: &mut [f32], pixels: &[f32]) {
+        let d = self.phases;
+        let lanes = d * d;
+        let (width, image) = (self.width * d, self.height * self.width * lanes);
+        let first = (self.row + 1) * lanes;
+        plane[..first].fill(0.0);
+        plane[first + image..].fill(0.0);
+        let phased = &mut plane[first..first + image];
+        for (y, line) in pixels.chunks_exact(width).take(self.height * d).enumerate() {
+            let (row, a) = (y / d, y % d);
+            let phased = &mut phased[row * self.width * lanes..][..self.width * lanes];
+            for (position, run) in phased.chunks_exact_mut(lanes).zip(line.chunks_exact(d)) {
+                position[a * d..][..d].copy_from_slice(run);
+            }
         }
     }
 }
@@ -542,6 +633,8 @@ impl Geometry {
 #[derive(Clone, Copy)]
 struct TileKernel {
     tile: usize,
+    /// Positions per vector of the tile.
+    lanes: usize,
     run: fn(&Tile),
     /// [`DirectConv::run_with`] compiled for the tile's instructions.
     convolve: fn(&DirectConv, &[&Tensor], TileKernel) -> TractResult<Tensor>,
@@ -614,6 +707,7 @@ impl DirectConv {
             weights: Arc::new(packed),
             bias: Arc::new(padded_bias),
             band: BAND,
+            added: None,
         })
     }
 
@@ -720,8 +814,9 @@ impl DirectConv {
 
     #[inline(always)]
     fn run_with(&self, inputs: &[&Tensor], kernel: TileKernel) -> TractResult<Tensor> {
+        let (inputs, added) = inputs.split_at(self.pieces.len().min(inputs.len()));
         ensure!(
-            inputs.len() == self.pieces.len(),
+            inputs.len() == self.pieces.len() && added.len() == usize::from(self.added.is_some()),
             "DirectConv: {} inputs, wanted {} (channels {:?})",
             inputs.len(),
             self.pieces.len(),
@@ -765,6 +860,28 @@ impl DirectConv {
             .iter()
             .map(|view| view.as_slice::<f32>())
             .collect::<TractResult<TVec<_>>>()?;
+        // The added input's values, checked against the output's.
+        let added = match (self.added, added.first()) {
+            (Some(how), Some(input)) => {
+                let wanted = match how {
+                    Added::Same => output.len(),
+                    Added::PerChannel => output.len() / (positions / self.pooled.unwrap_or(1)),
+                };
+                ensure!(
+                    input.datum_type() == f32::datum_type() && input.len() == wanted,
+                    "DirectConv: added input {:?} of {:?}, wanted f32 of {wanted} values ({how:?}) for \
+                     an output of {output_shape:?}",
+                    input.datum_type(),
+                    input.shape()
+                );
+                Some((how, input.try_as_plain_ram()?))
+            }
+            _ => None,
+        };
+        let added = match &added {
+            Some((how, values)) => Some((*how, values.as_slice::<f32>()?)),
+            None => None,
+        };
         let mut ys = output.try_as_plain_ram_mut()?;
         let ys = ys.as_slice_mut::<f32>()?;
         if matches!(self.layout, Layout::Channels { .. }) && positions < NARROW {
@@ -774,13 +891,22 @@ impl DirectConv {
         // A 1x1 convolution's positions by spans, each its own row; a 3x3
         // one's by bands of whole tiles of the image's: either's planes
         // and sums stay in the core's cache.
-        let image = Geometry::new(height, width, self.side, self.dilation, kernel.tile);
+        let mut image = Geometry::new(height, width, self.side, self.dilation, kernel.tile);
         let blocks = self.channels_out.div_ceil(BLOCK);
         let (span, extent) = if self.side == 1 {
             (SPAN.min(positions), positions)
         } else {
             let per_tile = kernel.tile * (self.channels_in + blocks * BLOCK) * size_of::<f32>();
             let tiles = (self.band / per_tile).max(1);
+            // By phases where each is a vector of the tile's and the
+            // image is one band.
+            let d = self.dilation;
+            if d * d == kernel.lanes && height % d == 0 && width % d == 0 {
+                let phases = Geometry::phases(height, width, d, kernel.tile);
+                if tiles * kernel.tile >= phases.positions {
+                    image = phases;
+                }
+            }
             ((tiles * kernel.tile).min(image.positions), image.positions)
         };
         let geometry = |from: usize, len: usize| {
@@ -903,18 +1029,37 @@ impl DirectConv {
                         start: if self.side == 1 { start } else { 0 },
                         positions,
                     };
-                    // One copy per activation, each its own loop.
-                    match self.activation {
-                        Activation::None => self.copy_out(ys, sums, geometry, out, kernel, |sum| {
-                            Activation::None.apply(sum)
-                        }),
-                        Activation::Relu => self.copy_out(ys, sums, geometry, out, kernel, |sum| {
-                            Activation::Relu.apply(sum)
-                        }),
-                        Activation::PRelu { slope } => {
+                    // One copy per activation, each its own loop; with
+                    // an added input, the activation after the addition.
+                    match (self.activation, added.is_some()) {
+                        (Activation::None, _) | (_, true) => {
+                            self.copy_out(ys, sums, geometry, out, kernel, |sum| {
+                                Activation::None.apply(sum)
+                            })
+                        }
+                        (Activation::Relu, false) => {
+                            self.copy_out(ys, sums, geometry, out, kernel, |sum| {
+                                Activation::Relu.apply(sum)
+                            })
+                        }
+                        (Activation::PRelu { slope }, false) => {
                             self.copy_out(ys, sums, geometry, out, kernel, |sum| {
                                 Activation::PRelu { slope }.apply(sum)
                             })
+                        }
+                    }
+                    // The span's outputs (a 3x3 image's once, after its
+                    // last band) plus the added input, activated.
+                    if let Some((how, values)) = added {
+                        if self.side == 1 || start + len >= extent {
+                            let span = if self.side == 1 {
+                                start..start + len
+                            } else {
+                                0..positions
+                            };
+                            let per_image = values.len() / images;
+                            let values = &values[image * per_image..][..per_image];
+                            self.add(ys, values, how, positions, span);
                         }
                     }
                 }
@@ -922,6 +1067,29 @@ impl DirectConv {
         }
         SCRATCH.set((planes, sums));
         Ok(output)
+    }
+
+    /// The output `ys` of one image (`positions` per channel, its
+    /// channels first) at the positions `span` of every channel, plus the
+    /// added `values` there (or the channel's one value), through the
+    /// activation: tract's `Add` then the activation's operators.
+    #[inline(always)]
+    fn add(
+        &self,
+        ys: &mut [f32],
+        values: &[f32],
+        how: Added,
+        positions: usize,
+        span: Range<usize>,
+    ) {
+        let added = (values, how, positions, span);
+        match self.activation {
+            Activation::None => add_each(ys, added, |sum| sum),
+            Activation::Relu => add_each(ys, added, |sum| Activation::Relu.apply(sum)),
+            Activation::PRelu { slope } => {
+                add_each(ys, added, |sum| Activation::PRelu { slope }.apply(sum))
+            }
+        }
     }
 
     /// A 1x1 convolution of fewer `positions` than [`NARROW`] (the
@@ -1032,6 +1200,28 @@ impl DirectConv {
                     .zip(sums[done * k..len].chunks_exact(k))
                 {
                     *y = max_of(run, &activation);
+                }
+            }
+            return;
+        }
+        if geometry.phases > 1 {
+            // Each pixel row's runs of d from its phase row of each
+            // position (`Geometry::fill_phases`).
+            let (d, across) = (geometry.phases, geometry.width);
+            let lanes = d * d;
+            for (o, sums) in sums
+                .chunks_exact(geometry.positions)
+                .take(channels)
+                .enumerate()
+            {
+                let ys = &mut ys[o * positions + start..][..positions];
+                for (y, line) in ys.chunks_exact_mut(across * d).enumerate() {
+                    let sums = &sums[y / d * across * lanes..][..across * lanes];
+                    for (run, phases) in line.chunks_exact_mut(d).zip(sums.chunks_exact(lanes)) {
+                        for (value, &sum) in run.iter_mut().zip(&phases[y % d * d..]) {
+                            *value = activation(sum);
+                        }
+                    }
                 }
             }
             return;
@@ -1292,11 +1482,19 @@ pub(super) fn replacing(model: &TypedModel, node: &TypedNode) -> Option<Replacem
             replaced,
         }
     };
+    if let Some((other, how, add)) = added_after(model, model.node(found.replaced.node), &found.op)
+    {
+        found.inputs.push(other);
+        found.op.added = Some(how);
+        found.replaced = OutletId::new(add, 0);
+    }
     if let Some((activation, last)) = activation_after(model, model.node(found.replaced.node)) {
         found.op.activation = activation;
         found.replaced = OutletId::new(last, 0);
     }
-    if let Some((k, pool)) = max_after(model, model.node(found.replaced.node), &found.op) {
+    let pooled = max_after(model, model.node(found.replaced.node), &found.op)
+        .filter(|_| found.op.added.is_none());
+    if let Some((k, pool)) = pooled {
         let Layout::Channels { output_shape, .. } = &mut found.op.layout else {
             return None;
         };
@@ -1458,6 +1656,85 @@ fn activation_after(model: &TypedModel, node: &TypedNode) -> Option<(Activation,
     }
 }
 
+/// [`DirectConv::add`] through one `activation`, its own loop.
+#[inline(always)]
+fn add_each(
+    ys: &mut [f32],
+    (values, how, positions, span): (&[f32], Added, usize, Range<usize>),
+    activation: impl Fn(f32) -> f32,
+) {
+    for (o, ys) in ys.chunks_exact_mut(positions).enumerate() {
+        let ys = &mut ys[span.clone()];
+        match how {
+            Added::Same => {
+                let values = &values[o * positions..][span.clone()];
+                for (y, value) in ys.iter_mut().zip(values) {
+                    *y = activation(*y + value);
+                }
+            }
+            Added::PerChannel => {
+                let value = values[o];
+                for y in ys {
+                    *y = activation(*y + value);
+                }
+            }
+        }
+    }
+}
+
+/// Where `node` (the convolution `op`'s last node so far) has one
+/// successor, an f32 `Add` of its output and another input into the same
+/// shape (which is then not computed from the convolution: every node of
+/// it up to `node` has that one successor): that input,
+/// how it lines up with the output (the same shape, or one value per
+/// channel, [`Added`]), and the `Add`'s node. Only where the output's
+/// channels come first, it is not pooled, and (a 1x1 convolution's) it
+/// has at least [`NARROW`] positions.
+fn added_after(
+    model: &TypedModel,
+    node: &TypedNode,
+    op: &DirectConv,
+) -> Option<(OutletId, Added, usize)> {
+    let output = &node.outputs.first()?.fact;
+    let [next] = node.outputs.first()?.successors.as_slice() else {
+        return None;
+    };
+    let add = model.node(next.node);
+    let adds = add.op_as::<TypedBinOp>().is_some_and(|op| op.0.is::<Add>());
+    let other = *add.inputs.get(1 - next.slot)?;
+    let fact = model.outlet_fact(other).ok()?;
+    let (shape, theirs) = (output.shape.as_concrete()?, fact.shape.as_concrete()?);
+    let channels_first = match &op.layout {
+        Layout::Channels {
+            output_channels_last,
+            ..
+        } => !output_channels_last && shape.iter().product::<usize>() >= NARROW * op.channels_out,
+        _ => true,
+    };
+    let how = if theirs == shape {
+        Added::Same
+    } else {
+        // The output's leading axes (the channels) then ones.
+        let leading = theirs
+            .iter()
+            .rposition(|&d| d != 1)
+            .map_or(0, |last| last + 1);
+        let per_channel = matches!(op.layout, Layout::Channels { .. })
+            && theirs.len() == shape.len()
+            && theirs[..leading] == shape[..leading]
+            && theirs[leading..].iter().all(|&d| d == 1)
+            && theirs.iter().product::<usize>() == op.channels_out;
+        per_channel.then_some(Added::PerChannel)?
+    };
+    (adds
+        && add.inputs.len() == 2
+        && channels_first
+        && op.pooled.is_none()
+        && fact.datum_type == f32::datum_type()
+        && add.outputs.first()?.fact == *output)
+        .then_some((other, how, add.id))
+}
+
 /// Where `node`'s output has one successor, an f32 `Add` of a constant
 /// of length 1 on every axis but `channels` (or a scalar), into a sum
 /// of `node`'s output shape: that constant's values and the `Add`'s node.
@@ -1547,6 +1824,7 @@ fn tile_kernels() -> Vec<TileKernel> {
         if std::arch::is_x86_feature_detected!("avx512f") {
             kernels.push(TileKernel {
                 tile: 3 * 16,
+                lanes: 16,
                 run: |tile| {
                     // SAFETY: AVX-512F is present (checked above).
                     unsafe { x86::tile_avx512(tile) }
@@ -1564,6 +1842,7 @@ fn tile_kernels() -> Vec<TileKernel> {
         if runs_here() {
             kernels.push(TileKernel {
                 tile: 3 * 8,
+                lanes: 8,
                 run: |tile| {
                     // SAFETY: AVX2 and FMA are present (checked above).
                     unsafe { x86::tile_avx2(tile) }
@@ -1585,6 +1864,7 @@ const PORTABLE_TILE: usize = 8;
 
 const PORTABLE: TileKernel = TileKernel {
     tile: PORTABLE_TILE,
+    lanes: PORTABLE_TILE,
     run: portable_tile,
     convolve: DirectConv::run_with,
     max_runs: |_, _, _, _| 0,
@@ -1651,6 +1931,7 @@ mod x86 {
 
     use super::{column_of, Activation, DirectConv, Tile, TileKernel, BLOCK, MAX_TAPS};
     use std::arch::x86_64::*;
+    use std::ops::Range;
     use tract_onnx::tract_core::internal::{Tensor, TractResult};
 
     /// [`DirectConv::run_with`] in AVX-512.
@@ -1768,11 +2049,15 @@ mod x86 {
     }
 
     macro_rules! tile {
-        ($name:ident, $body:ident, $feature:literal, $vector:ty, $lanes:literal, $channels:literal,
+        ($name:ident, $masked_tile:ident, $body:ident, $feature:literal, $vector:ty, $lanes:literal, $channels:literal,
          $vectors:literal, $splat:ident, $load:ident, $fmadd:ident, $store:ident,
          $mask:ty, $mask_of:expr, $masked_load:expr) => {
             /// The block's channels `$channels` at a time, 1x1 tiles with
-            /// plain loads, 3x3 ones with the tile's column masks.
+            /// plain loads, 3x3 ones with the tile's column masks; a
+            /// vector whose lanes a column's mask clears all is not read
+            /// through that column's taps, nor its products summed (the
+            /// right tiles' last vectors at a 1x1 convolution's end, the
+            /// edge columns' of a convolution by phases, [`Geometry`]).
             ///
             /// # Safety
             /// The CPU has the target feature; `tile` is one of
@@ -1784,34 +2069,66 @@ mod x86 {
                 // SAFETY: as for the body.
                 unsafe {
                     if tile.columns == [u64::MAX; 3] {
+                        let all = [0..$vectors, 0..$vectors, 0..$vectors];
                         if geometry.taps == 1 {
-                            $body::<1>(tile, |_, _, at| $load(at));
+                            $body::<1, false>(tile, &all, |_, _, at| $load(at));
                         } else {
-                            $body::<MAX_TAPS>(tile, |_, _, at| $load(at));
+                            $body::<MAX_TAPS, false>(tile, &all, |_, _, at| $load(at));
                         }
                     } else {
+                        $masked_tile(tile);
+                    }
+                }
+            }
+
+            /// The tile with masks: its own function, so that the
+            /// unmasked tile's code stays as compact as without them.
+            ///
+            /// # Safety
+            /// As for the tile.
+            #[target_feature(enable = $feature)]
+            #[inline(never)]
+            unsafe fn $masked_tile(tile: &Tile) {
+                let geometry = tile.geometry;
+                // SAFETY: as for the body.
+                unsafe {
+                    {
+                        let lanes =
+                            |bits: u64, v: usize| (bits >> (v * $lanes)) & ((1 << $lanes) - 1);
                         let masks: [[$mask; $vectors]; 3] = std::array::from_fn(|column| {
                             let bits = tile.columns[column];
-                            std::array::from_fn(|v| $mask_of(bits >> (v * $lanes)))
+                            std::array::from_fn(|v| $mask_of(lanes(bits, v)))
                         });
-                        if geometry.taps == 1 {
-                            $body::<1>(tile, |_, v, at| $masked_load(masks[0][v], at));
-                        } else {
+                        // Per column, the vectors from the first to the
+                        // last any of whose lanes it reads.
+                        let read = tile.columns.map(|bits| {
+                            let read = |v: &usize| lanes(bits, *v) != 0;
+                            let first = (0..$vectors).find(read).unwrap_or($vectors);
+                            let end = (0..$vectors).rev().find(read).map_or(first, |v| v + 1);
+                            first..end
+                        });
+                        let masked = |column: usize, v: usize, at: *const f32| {
                             // The centre column's taps read inside the image.
-                            $body::<MAX_TAPS>(tile, |column, v, at| {
-                                if column == 1 {
-                                    $load(at)
-                                } else {
-                                    $masked_load(masks[column][v], at)
-                                }
-                            });
+                            if column == 1 && geometry.taps > 1 {
+                                $load(at)
+                            } else {
+                                $masked_load(masks[column][v], at)
+                            }
+                        };
+                        let all = read.iter().all(|read| *read == (0..$vectors));
+                        match (geometry.taps == 1, all) {
+                            (true, true) => $body::<1, false>(tile, &read, masked),
+                            (true, false) => $body::<1, true>(tile, &read, masked),
+                            (false, true) => $body::<MAX_TAPS, false>(tile, &read, masked),
+                            (false, false) => $body::<MAX_TAPS, true>(tile, &read, masked),
                         }
                     }
                 }
             }
 
             /// The tile of a kernel of `TAPS` taps (the geometry's), the
-            /// loops over them unrolled.
+            /// loops over them unrolled; where `RANGED`, each tap's vectors
+            /// those `read` for its column, else all.
             ///
             /// # Safety
             /// As for the tile; `load(column, vector, at)` reads the vector
@@ -1819,8 +2136,9 @@ mod x86 {
             /// `column`.
             #[target_feature(enable = $feature)]
             #[inline]
-            unsafe fn $body<const TAPS: usize>(
+            unsafe fn $body<const TAPS: usize, const RANGED: bool>(
                 tile: &Tile,
+                read: &[Range<usize>; 3],
                 load: impl Fn(usize, usize, *const f32) -> $vector,
             ) {
                 let geometry = tile.geometry;
@@ -1841,27 +2159,92 @@ mod x86 {
                                 Some(bias) => [$splat(bias[first + o]); $vectors],
                                 None => std::array::from_fn(|v| $load(row(o).add(v * $lanes))),
                             });
-                        for channel in 0..channels {
-                            let plane = tile
-                                .planes
-                                .as_ptr()
-                                .add(channel * geometry.plane + tile.start);
-                            let mut w = tile
-                                .weights
-                                .as_ptr()
-                                .add((channel * TAPS + taps.start) * BLOCK + first);
-                            for (t, &offset) in geometry.offsets[taps.clone()].iter().enumerate() {
-                                let at = plane.add(offset);
-                                let column = column_of(taps.start + t, TAPS);
-                                let xs: [$vector; $vectors] =
-                                    std::array::from_fn(|v| load(column, v, at.add(v * $lanes)));
-                                for (o, sums) in sums.iter_mut().enumerate() {
-                                    let weight = $splat(*w.add(o));
-                                    for (sum, x) in sums.iter_mut().zip(xs) {
-                                        *sum = $fmadd(x, weight, *sum);
+                        // The products of the vectors `$from..$to` through
+                        // tap `$tap` at `$offset`, for every input channel.
+                        macro_rules! by_channels {
+                            ($from:literal, $to:literal, $tap:expr, $offset:expr) => {
+                                let column = column_of($tap, TAPS);
+                                for channel in 0..channels {
+                                    let at = tile
+                                        .planes
+                                        .as_ptr()
+                                        .add(channel * geometry.plane + tile.start + $offset);
+                                    let w = tile
+                                        .weights
+                                        .as_ptr()
+                                        .add((channel * TAPS + $tap) * BLOCK + first);
+                                    let xs: [$vector; $vectors] = std::array::from_fn(|v| {
+                                        if ($from..$to).contains(&v) {
+                                            load(column, v, at.add(v * $lanes))
+                                        } else {
+                                            $splat(0.0)
+                                        }
+                                    });
+                                    for (o, sums) in sums.iter_mut().enumerate() {
+                                        let weight = $splat(*w.add(o));
+                                        for (v, (sum, x)) in sums.iter_mut().zip(xs).enumerate() {
+                                            if ($from..$to).contains(&v) {
+                                                *sum = $fmadd(x, weight, *sum);
+                                            }
+                                        }
                                     }
                                 }
-                                w = w.add(BLOCK);
+                            };
+                        }
+                        if RANGED {
+                            // Tap by tap, each its column's vectors, every
+                            // range its own loop over the channels.
+                            for tap in taps.clone() {
+                                let offset = geometry.offsets[tap];
+                                let read = &read[column_of(tap, TAPS)];
+                                match (read.start, read.end) {
+                                    (0, $vectors) => {
+                                        by_channels!(0, $vectors, tap, offset);
+                                    }
+                                    (0, 2) => {
+                                        by_channels!(0, 2, tap, offset);
+                                    }
+                                    (1, $vectors) => {
+                                        by_channels!(1, $vectors, tap, offset);
+                                    }
+                                    (0, 1) => {
+                                        by_channels!(0, 1, tap, offset);
+                                    }
+                                    (1, 2) => {
+                                        by_channels!(1, 2, tap, offset);
+                                    }
+                                    (2, $vectors) => {
+                                        by_channels!(2, $vectors, tap, offset);
+                                    }
+                                    _ => {}
+                                }
+                            }
+                        } else {
+                            for channel in 0..channels {
+                                let plane = tile
+                                    .planes
+                                    .as_ptr()
+                                    .add(channel * geometry.plane + tile.start);
+                                let mut w = tile
+                                    .weights
+                                    .as_ptr()
+                                    .add((channel * TAPS + taps.start) * BLOCK + first);
+                                for (t, &offset) in
+                                    geometry.offsets[taps.clone()].iter().enumerate()
+                                {
+                                    let at = plane.add(offset);
+                                    let column = column_of(taps.start + t, TAPS);
+                                    let xs: [$vector; $vectors] = std::array::from_fn(|v| {
+                                        load(column, v, at.add(v * $lanes))
+                                    });
+                                    for (o, sums) in sums.iter_mut().enumerate() {
+                                        let weight = $splat(*w.add(o));
+                                        for (sum, x) in sums.iter_mut().zip(xs) {
+                                            *sum = $fmadd(x, weight, *sum);
+                                        }
+                                    }
+                                    w = w.add(BLOCK);
+                                }
                             }
                         }
                         for (o, sums) in sums.iter().enumerate() {
@@ -1877,6 +2260,7 @@ mod x86 {
 
     tile!(
         tile_avx512,
+        masked_tile_avx512,
         body_avx512,
         "avx512f",
         __m512,
@@ -1893,6 +2277,7 @@ mod x86 {
     );
     tile!(
         tile_avx2,
+        masked_tile_avx2,
         body_avx2,
         "avx2,fma",
         __m256,
@@ -1953,8 +2338,13 @@ impl Op for DirectConv {
             .pooled
             .map(|k| format!(", max over runs of {k}"))
             .unwrap_or_default();
+        let added = match self.added {
+            Some(Added::Same) => ", plus an input",
+            Some(Added::PerChannel) => ", plus a value per channel",
+            None => "",
+        };
         Ok(vec![format!(
-            "{side}x{side}, {} to {} channels, dilation {}{layout}{pieces}{pooled}",
+            "{side}x{side}, {} to {} channels, dilation {}{layout}{pieces}{pooled}{added}",
             self.channels_in,
             self.channels_out,
             self.dilation,
@@ -2523,6 +2913,107 @@ mod tests {
             let got = got.run(tvec![x.into_tvalue()])?;
             assert_close(&got[0], &expected[0], 1e-4, &case)?;
         }
+        Ok(())
+    }
+
+    /// The output plus another input, then a ReLU (a ResNet block's
+    /// shortcut; the other terms of a split sum), is taken into the
+    /// kernel with tract's values: 3x3 with padding 1 and dilation 4
+    /// (phases), the shortcut an input of its own, and 1x1 by spans with
+    /// a term of one value per channel; left to tract where the
+    /// convolution's output is read elsewhere too (its own ReLU added to
+    /// it).
+    #[test]
+    fn takes_an_added_input() -> TractResult<()> {
+        let cases: [(usize, usize, &[usize], usize, bool); 4] = [
+            (3, 1, &[1, 8, 10, 10], 8, true),
+            (3, 4, &[1, 5, 12, 16], 8, true),
+            (1, 1, &[1, 6, 1, 700], 12, false),
+            (1, 1, &[1, 6, 1, 700], 12, true),
+        ];
+        for (kernel, dilation, shape, channels_out, same) in cases {
+            let case = format!("{kernel}x{kernel}, dilation {dilation}, same shape {same}");
+            let pad = if kernel == 3 { dilation } else { 0 };
+            let padding = PaddingSpec::Explicit(tvec![pad; 2], tvec![pad; 2]);
+            let (mut model, x) = tract_conv(
+                DataFormat::NCHW,
+                shape,
+                channels_out,
+                kernel,
+                1,
+                padding,
+                dilation,
+            )?;
+            let conv = model.outputs[0];
+            let mut output: TVec<usize> = shape.into();
+            output[1] = channels_out;
+            let other: TVec<usize> = if same {
+                output.clone()
+            } else {
+                tvec![1, channels_out, 1, 1]
+            };
+            let count = other.iter().product();
+            let b = Tensor::from_shape(&other, &values(count, 9))?;
+            let shortcut = model.add_source("b", f32::fact(&other))?;
+            let sum = model.wire_node(
+                "add",
+                tract_onnx::tract_core::ops::math::add(),
+                &[conv, shortcut],
+            )?;
+            let zero = model.add_const("zero", tensor4(&[[[[0.0f32]]]]))?;
+            let y = model.wire_node(
+                "relu",
+                tract_onnx::tract_core::ops::math::max(),
+                &[sum[0], zero],
+            )?;
+            model.select_output_outlets(&y)?;
+            let inputs = tvec![x.clone().into_tvalue(), b.into_tvalue()];
+            let expected = model
+                .clone()
+                .into_optimized()?
+                .into_runnable()?
+                .run(inputs.clone())?;
+            let mut ours = model.into_decluttered()?;
+            substitute_decluttered(&mut ours)?;
+            let last = ours.node(ours.outputs[0].node);
+            let taken = last.op_as::<DirectConv>().is_some_and(|op| {
+                op.activation == Activation::Relu
+                    && op.added == Some(if same { Added::Same } else { Added::PerChannel })
+            });
+            assert!(taken, "{case}: {last}");
+            let got = ours.into_optimized()?.into_runnable()?.run(inputs)?;
+            assert_close(&got[0], &expected[0], 1e-4, &case)?;
+        }
+        // The convolution plus its own ReLU: read twice.
+        let padding = PaddingSpec::Explicit(tvec![1; 2], tvec![1; 2]);
+        let (mut model, x) = tract_conv(DataFormat::NCHW, &[1, 4, 9, 9], 8, 3, 1, padding, 1)?;
+        let conv = model.outputs[0];
+        let zero = model.add_const("zero", tensor4(&[[[[0.0f32]]]]))?;
+        let relu = model.wire_node(
+            "relu",
+            tract_onnx::tract_core::ops::math::max(),
+            &[conv, zero],
+        )?;
+        let sum = model.wire_node(
+            "add",
+            tract_onnx::tract_core::ops::math::add(),
+            &[conv, relu[0]],
+        )?;
+        model.select_output_outlets(&sum)?;
+        let expected = model.clone().into_optimized()?.into_runnable()?;
+        let expected = expected.run(tvec![x.clone().into_tvalue()])?;
+        let mut ours = model.into_decluttered()?;
+        substitute_decluttered(&mut ours)?;
+        let added = ours.nodes().iter().any(|node| {
+            node.op_as::<DirectConv>()
+                .is_some_and(|op| op.added.is_some())
+        });
+        assert!(!added, "its own output");
+        let got = ours
+            .into_optimized()?
+            .into_runnable()?
+            .run(tvec![x.into_tvalue()])?;
+        assert_close(&got[0], &expected[0], 1e-4, "its own output")?;
         Ok(())
     }
 
