@@ -2918,7 +2918,8 @@ mod tests {
 
     /// The output plus another input, then a ReLU (a ResNet block's
     /// shortcut; the other terms of a split sum), is taken into the
-    /// kernel with tract's values: 3x3 with padding 1 and dilation 4
+    /// kernel (where this CPU has its tiles) with tract's values: 3x3
+    /// with padding 1 and dilation 4
     /// (phases), the shortcut an input of its own, and 1x1 by spans with
     /// a term of one value per channel; left to tract where the
     /// convolution's output is read elsewhere too (its own ReLU added to
@@ -2980,7 +2981,8 @@ mod tests {
                 op.activation == Activation::Relu
                     && op.added == Some(if same { Added::Same } else { Added::PerChannel })
             });
-            assert!(taken, "{case}: {last}");
+            // Where this CPU has the tiles.
+            assert_eq!(taken, runs_here(), "{case}: {last}");
             let got = ours.into_optimized()?.into_runnable()?.run(inputs)?;
             assert_close(&got[0], &expected[0], 1e-4, &case)?;
         }
