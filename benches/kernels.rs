@@ -292,7 +292,8 @@ fn weighted_gather(c: &mut Criterion) {
 /// one-node plans, and the same models with [`kernels::DirectConv`] in
 /// their place, on the edge graph's shapes: the last upsampling block (32
 /// to 32 channels at 96 x 96), the first (128 to 64 at 24 x 24), layer1
-/// (32 at 24 x 24), layer4 (128 at 12 x 12, dilation 4), the last 1x1 (32
+/// (32 at 24 x 24), layer4 (128 at 12 x 12, dilation 4), layer3 (96 at
+/// 12 x 12, dilation 2), the last 1x1 (32
 /// to 64 at 96 x 96), a grouping's second 1x1 (32 to 64 on 128 centroids
 /// x 32 neighbours), the pose estimator's 1x1 (256 to 256 on 512 points);
 /// and two of the paper graph's: its last upsampling block (64 to 64 at
@@ -303,6 +304,7 @@ fn direct_conv(c: &mut Criterion) {
         (3, 128, 64, [24, 24], 1),
         (3, 32, 32, [24, 24], 1),
         (3, 128, 128, [12, 12], 4),
+        (3, 96, 96, [12, 12], 2),
         (1, 32, 64, [96, 96], 1),
         (1, 32, 64, [128, 32], 1),
         (1, 256, 256, [512, 1], 1),

@@ -24,8 +24,9 @@
 //! in three sum six taps, not nine. Every
 //! computed position is an output position: padding columns in the
 //! planes, computed and dropped, were a quarter of the positions at 12 x
-//! 12. A tap's vector whose lanes its column's mask clears all is
-//! neither read nor summed. With dilation 4 and AVX-512's 16 lanes the
+//! 12. A tap's vector whose lanes its column's or row's mask clears all
+//! is neither read nor summed (layer3's 12 x 12 with dilation 2: 96 to
+//! 96 channels 189 → 176 µs). With dilation 4 and AVX-512's 16 lanes the
 //! image goes by its phases ([`Geometry::phases`]): the 16 images of
 //! every fourth pixel, side by side, each position's 16 phases one
 //! vector, so that a tap reads the image for a whole vector or not at
@@ -520,6 +521,29 @@ impl Geometry {
         masks
     }
 
+    /// For the `tile` positions from `start`, which read a row of the
+    /// image through a tap of each row (ky = 0, 1, 2): bit p of mask ky
+    /// is set where position start + p does, clear where that tap falls
+    /// in the zeros above or below the image. A 1x1 convolution's are
+    /// all set.
+    fn rows(&self, start: usize, tile: usize) -> [u64; 3] {
+        if self.taps == 1 {
+            return [u64::MAX; 3];
+        }
+        let (height, d, lanes) = (self.height, self.dilation, self.phases * self.phases);
+        let mut masks = [0u64; 3];
+        for p in 0..tile {
+            let y = (self.from + start + p) / lanes / self.row;
+            for (ky, mask) in masks.iter_mut().enumerate() {
+                // Row y + (ky - 1)·d inside [0, height).
+                if y + ky * d >= d && y + ky * d < height + d {
+                    *mask |= 1 << p;
+                }
+            }
+        }
+        masks
+    }
+
     /// For the `tile` positions from `start`, the taps that read a row
     /// of the image for any of them: the top row of taps reads only the
     /// zeros above the image for positions in the first `dilation` rows,
@@ -657,6 +681,9 @@ struct Tile<'a> {
     start: usize,
     /// [`Geometry::columns`] of the tile's positions.
     columns: [u64; 3],
+    /// [`Geometry::rows`] of the tile's positions where its columns have
+    /// masks, else all set.
+    rows: [u64; 3],
     /// [`Geometry::taps_of`] the tile's positions: the taps to sum.
     taps: Range<usize>,
     sums: *mut f32,
@@ -999,6 +1026,11 @@ impl DirectConv {
                             let first = offset + first;
                             for at in (0..geometry.positions).step_by(kernel.tile) {
                                 let columns = geometry.columns(at, kernel.tile);
+                                let rows = if columns == [u64::MAX; 3] {
+                                    columns
+                                } else {
+                                    geometry.rows(at, kernel.tile)
+                                };
                                 let taps = geometry.taps_of(at, kernel.tile);
                                 for (block, sums) in sums
                                     .chunks_exact_mut(BLOCK * geometry.positions)
@@ -1015,6 +1047,7 @@ impl DirectConv {
                                         geometry: plane_of,
                                         start: at,
                                         columns,
+                                        rows,
                                         taps: taps.clone(),
                                         sums: sums.as_mut_ptr(),
                                     });
@@ -1929,7 +1962,7 @@ mod x86 {
     //! convolution's positions masked (zeroing masked loads, which read
     //! nothing in the masked lanes).
 
-    use super::{column_of, Activation, DirectConv, Tile, TileKernel, BLOCK, MAX_TAPS};
+    use super::{column_of, row_of, Activation, DirectConv, Tile, TileKernel, BLOCK, MAX_TAPS};
     use std::arch::x86_64::*;
     use std::ops::Range;
     use tract_onnx::tract_core::internal::{Tensor, TractResult};
@@ -2054,10 +2087,11 @@ mod x86 {
          $mask:ty, $mask_of:expr, $masked_load:expr) => {
             /// The block's channels `$channels` at a time, 1x1 tiles with
             /// plain loads, 3x3 ones with the tile's column masks; a
-            /// vector whose lanes a column's mask clears all is not read
-            /// through that column's taps, nor its products summed (the
-            /// right tiles' last vectors at a 1x1 convolution's end, the
-            /// edge columns' of a convolution by phases, [`Geometry`]).
+            /// vector whose lanes a tap's masks (its row's and its
+            /// column's) clear all is not read through that tap, nor its
+            /// products summed (the last vectors at a 1x1 convolution's
+            /// end, the first and last rows' at 12 x 12 with dilation 2,
+            /// the edge columns' of a convolution by phases, [`Geometry`]).
             ///
             /// # Safety
             /// The CPU has the target feature; `tile` is one of
@@ -2069,7 +2103,7 @@ mod x86 {
                 // SAFETY: as for the body.
                 unsafe {
                     if tile.columns == [u64::MAX; 3] {
-                        let all = [0..$vectors, 0..$vectors, 0..$vectors];
+                        let all: [Range<usize>; MAX_TAPS] = std::array::from_fn(|_| 0..$vectors);
                         if geometry.taps == 1 {
                             $body::<1, false>(tile, &all, |_, _, at| $load(at));
                         } else {
@@ -2099,9 +2133,11 @@ mod x86 {
                             let bits = tile.columns[column];
                             std::array::from_fn(|v| $mask_of(lanes(bits, v)))
                         });
-                        // Per column, the vectors from the first to the
-                        // last any of whose lanes it reads.
-                        let read = tile.columns.map(|bits| {
+                        // Per tap, the vectors from the first to the last
+                        // any of whose lanes it reads.
+                        let read: [Range<usize>; MAX_TAPS] = std::array::from_fn(|t| {
+                            let bits = tile.rows[row_of(t, geometry.taps)]
+                                & tile.columns[column_of(t, geometry.taps)];
                             let read = |v: &usize| lanes(bits, *v) != 0;
                             let first = (0..$vectors).find(read).unwrap_or($vectors);
                             let end = (0..$vectors).rev().find(read).map_or(first, |v| v + 1);
@@ -2128,7 +2164,7 @@ mod x86 {
 
             /// The tile of a kernel of `TAPS` taps (the geometry's), the
             /// loops over them unrolled; where `RANGED`, each tap's vectors
-            /// those `read` for its column, else all.
+            /// those it `read`s, else all.
             ///
             /// # Safety
             /// As for the tile; `load(column, vector, at)` reads the vector
@@ -2138,7 +2174,7 @@ mod x86 {
             #[inline]
             unsafe fn $body<const TAPS: usize, const RANGED: bool>(
                 tile: &Tile,
-                read: &[Range<usize>; 3],
+                read: &[Range<usize>; MAX_TAPS],
                 load: impl Fn(usize, usize, *const f32) -> $vector,
             ) {
                 let geometry = tile.geometry;
@@ -2196,7 +2232,7 @@ mod x86 {
                             // range its own loop over the channels.
                             for tap in taps.clone() {
                                 let offset = geometry.offsets[tap];
-                                let read = &read[column_of(tap, TAPS)];
+                                let read = &read[tap];
                                 match (read.start, read.end) {
                                     (0, $vectors) => {
                                         by_channels!(0, $vectors, tap, offset);
@@ -2546,7 +2582,9 @@ mod tests {
 
     /// tract's own convolution (optimised, its im2col product) against
     /// each tile on sizes that are no multiple of the tiles or blocks,
-    /// every dilation of the RGB extractor, batched and one image,
+    /// every dilation of the RGB extractor (4 by phases where the image
+    /// is multiples of 4, with tiles within and across rows of phases'
+    /// positions), batched and one image,
     /// explicit and "same" padding, input channels in one, two and three
     /// chunks.
     #[test]
@@ -2561,6 +2599,9 @@ mod tests {
             (DataFormat::NCHW, &[1, 16, 24, 24], 16, 1),
             (DataFormat::NCHW, &[1, 70, 6, 7], 9, 2),
             (DataFormat::NCHW, &[2, 130, 5, 5], 8, 1),
+            (DataFormat::NCHW, &[1, 20, 24, 24], 9, 4),
+            (DataFormat::NCHW, &[2, 6, 16, 20], 8, 4),
+            (DataFormat::CHW, &[3, 8, 4], 5, 4),
         ];
         for &(format, shape, channels_out, dilation) in cases {
             for padding in [
@@ -2626,6 +2667,53 @@ mod tests {
         let small = Geometry::new(3, 12, 3, 4, 24);
         assert_eq!(small.taps_of(0, 24), 3..6);
         assert_eq!(Geometry::new(1, 10, 1, 0, 8).taps_of(8, 8), 0..1);
+    }
+
+    /// Hand-derived row masks: 4 rows of 5, dilation 2, eight positions
+    /// from 3 (rows 0 0 1 1 1 1 1 2): the top taps read the image in row
+    /// 2 only, the bottom ones in rows 0 and 1; a 1x1 convolution's all.
+    #[test]
+    fn masks_rows_outside_the_image() {
+        let geometry = Geometry::new(4, 5, 3, 2, 8);
+        assert_eq!(geometry.rows(3, 8), [0b1000_0000, 0xff, 0b0111_1111]);
+        assert_eq!(Geometry::new(1, 10, 1, 0, 8).rows(0, 8), [u64::MAX; 3]);
+    }
+
+    /// Hand-derived phases: 8 x 12, dilation 4, is 2 x 3 positions of 16
+    /// phases, each tap one position of phases away (16 values); the left
+    /// taps read nothing for the first column of positions, the right
+    /// ones for the last, each a whole vector; the plane holds a row of
+    /// zero positions and one zero position, then pixel (4·Y + a, 4·X + b)
+    /// at position (Y, X), phase 4·a + b, then zeros.
+    #[test]
+    fn lays_out_phases() {
+        let geometry = Geometry::phases(8, 12, 4, 48);
+        assert_eq!(
+            (geometry.width, geometry.height, geometry.positions),
+            (3, 2, 96)
+        );
+        assert_eq!(geometry.offsets(), [0, 16, 32, 48, 64, 80, 96, 112, 128]);
+        let [left, centre, right] = geometry.columns(0, 48);
+        assert_eq!(
+            (left, centre, right),
+            (0xffff_ffff_0000, 0xffff_ffff_ffff, 0xffff_ffff)
+        );
+        assert_eq!(
+            geometry.rows(48, 48),
+            [0xffff_ffff_ffff, 0xffff_ffff_ffff, 0]
+        );
+        let pixels: Vec<f32> = (0..96).map(|i| i as f32).collect();
+        let mut plane = vec![f32::NAN; geometry.plane];
+        geometry.fill(&mut plane, &pixels);
+        let first = 4 * 16;
+        assert!(plane[..first]
+            .iter()
+            .chain(&plane[first + 96..])
+            .all(|&v| v == 0.0));
+        for (y, x) in (0..8).flat_map(|y| (0..12).map(move |x| (y, x))) {
+            let at = first + (y / 4 * 3 + x / 4) * 16 + y % 4 * 4 + x % 4;
+            assert_eq!(plane[at], (y * 12 + x) as f32, "pixel ({y}, {x})");
+        }
     }
 
     /// Hand-derived: one channel of ones, weights of ones, bias 0.5: each
