@@ -57,7 +57,8 @@
 //!   repeated along one axis of the first (PointNet++'s grouped features
 //!   minus their centroid's, after the first-layer rewrite): tract walks
 //!   both through ndarray's generic broadcasting; here each row is one
-//!   slice minus another.
+//!   slice minus another, and the ReLU after it (decluttered, before
+//!   tract's code generation) is taken in.
 //! - [`PatchesK4`] for tract's `Im2col` and [`PackK4`] for tract's
 //!   `OptMatMulPack` where they write the `PackedI8K4` panels of the int8
 //!   dot-product kernels (the activations of quantized 3x3 and 1x1
@@ -153,7 +154,7 @@ use tract_onnx::tract_core::ops::cnn::conv::Im2Col;
 use tract_onnx::tract_core::ops::cnn::{MaxPool, OptMaxPool, PaddingSpec, PoolSpec};
 use tract_onnx::tract_core::ops::einsum::EinSum;
 use tract_onnx::tract_core::ops::element_wise::{ElementWiseMiniOp, ElementWiseOp};
-use tract_onnx::tract_core::ops::math::Sub;
+use tract_onnx::tract_core::ops::math::{Max, Sub};
 use tract_onnx::tract_core::ops::matmul::optimized::OptMatMul;
 use tract_onnx::tract_core::ops::matmul::pack::OptMatMulPack;
 use tract_onnx::tract_core::ops::nn::{DataFormat, Reduce, Reducer};
@@ -409,11 +410,16 @@ impl TypedOp for MaxOverLastAxis {
 
 /// `a − b` of f32 tensors where `b` has `a`'s shape but for one axis of
 /// length 1, repeated along `a`'s: the rows of `a` after that axis minus
-/// the one row of `b`, for every index before it.
+/// the one row of `b`, for every index before it; through a ReLU where
+/// tract's `Max` with zero follows (PointNet++'s first layer of each
+/// grouping, after the first-layer rewrite: left to tract, 9 passes of
+/// their own, 0.12 ms of the edge graph).
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
 pub struct SubRepeated {
     /// The axis `b` is repeated along.
     pub axis: usize,
+    /// Whether the differences go through a ReLU.
+    pub relu: bool,
 }
 
 impl SubRepeated {
@@ -450,8 +456,15 @@ impl SubRepeated {
                 .zip(ys.chunks_exact(row))
             {
                 for (xs, zs) in xs.chunks_exact(row).zip(zs.chunks_exact_mut(row)) {
-                    for ((x, z), y) in xs.iter().zip(zs.iter_mut()).zip(y) {
-                        *z = x - y;
+                    let rows = xs.iter().zip(zs.iter_mut()).zip(y);
+                    if self.relu {
+                        for ((x, z), y) in rows {
+                            *z = (x - y).max(0.0);
+                        }
+                    } else {
+                        for ((x, z), y) in rows {
+                            *z = x - y;
+                        }
                     }
                 }
             }
@@ -471,7 +484,40 @@ impl SubRepeated {
         }
         let mut differing = (0..a.len()).filter(|&i| a[i] != b[i]);
         let axis = differing.next()?;
-        (differing.next().is_none() && b[axis] == 1).then_some(SubRepeated { axis })
+        (differing.next().is_none() && b[axis] == 1).then_some(SubRepeated { axis, relu: false })
+    }
+
+    /// Where `node` of a decluttered `model` is tract's `Max` of a
+    /// constant zero (of length 1 on every axis) and a `Sub` read nowhere
+    /// else that [`replacing`](Self::replacing) takes: the kernel with
+    /// its ReLU, the `Sub`'s inputs and the `Max`'s outlet.
+    fn with_relu(model: &TypedModel, node: &TypedNode) -> Option<(Self, TVec<OutletId>, OutletId)> {
+        let max = node.op_as::<TypedBinOp>().filter(|op| op.0.is::<Max>())?;
+        let (slot, (shape, values)) =
+            (0..2).find_map(|slot| Some((slot, constant_input::<f32>(model, node, 1 - slot)?)))?;
+        let sub_node = model.node(node.inputs.get(slot)?.node);
+        let sub = sub_node.op_as::<TypedBinOp>()?;
+        let (a, b) = (
+            model.outlet_fact(*sub_node.inputs.first()?).ok()?,
+            model.outlet_fact(*sub_node.inputs.get(1)?).ok()?,
+        );
+        let op = SubRepeated::replacing(sub, a, b)?;
+        let single = sub_node.outputs.first()?.successors.len() == 1;
+        let output = &node.outputs.first()?.fact;
+        (single
+            && max.1.is_none()
+            && values == [0.0]
+            && shape.iter().all(|&d| d == 1)
+            && output.shape == a.shape
+            && output.datum_type == f32::datum_type())
+        .then(|| {
+            let inputs = sub_node.inputs.iter().copied().collect();
+            (
+                SubRepeated { relu: true, ..op },
+                inputs,
+                OutletId::new(node.id, 0),
+            )
+        })
     }
 }
 
@@ -481,7 +527,8 @@ impl Op for SubRepeated {
     }
 
     fn info(&self) -> TractResult<Vec<String>> {
-        Ok(vec![format!("axis: {}", self.axis)])
+        let relu = if self.relu { ", then ReLU" } else { "" };
+        Ok(vec![format!("axis: {}{relu}", self.axis)])
     }
 
     op_as_typed_op!();
@@ -640,7 +687,9 @@ pub fn substitute(model: &mut TypedModel) -> usize {
 /// matrix of at most four nonzero entries per output (the export's
 /// bilinear resizing), on x86-64 with AVX2 and FMA; and, on every CPU,
 /// [`WeightedGather`] in place of a `Gather` of rows, their products
-/// with weights and the sum over the neighbours. On a decluttered `model`, before tract's code
+/// with weights and the sum over the neighbours, and [`SubRepeated`] with
+/// its ReLU in place of such a `Sub` and tract's `Max` with zero after
+/// it. On a decluttered `model`, before tract's code
 /// generation, which makes every convolution and product a dense matrix
 /// product. Returns how many nodes changed.
 pub fn substitute_decluttered(model: &mut TypedModel) -> TractResult<usize> {
@@ -673,6 +722,9 @@ fn decluttered_replacement(
 ) -> Option<(Box<dyn TypedOp>, TVec<OutletId>, OutletId)> {
     if let Some(found) = WeightedGather::replacing(model, node) {
         return Some((Box::new(found.op), found.inputs, found.replaced));
+    }
+    if let Some((op, inputs, replaced)) = SubRepeated::with_relu(model, node) {
+        return Some((Box::new(op), inputs, replaced));
     }
     if conv::runs_here() {
         if let Some(found) = conv::replacing(model, node) {
@@ -992,27 +1044,100 @@ mod tests {
         Ok(())
     }
 
+    /// A `Sub` of a repeated row followed by tract's `Max` with zero
+    /// (decluttered) becomes one [`SubRepeated`] with its ReLU, with
+    /// tract's values (NaN, infinities and a negative zero among them);
+    /// left to tract with another floor or where the differences are read
+    /// elsewhere too.
+    #[test]
+    fn takes_the_relu_after_sub() -> TractResult<()> {
+        use tract_onnx::tract_core::ops::math::{add, max, sub};
+        for (floor, read_twice, taken) in [
+            (0.0f32, false, true),
+            (0.5, false, false),
+            (0.0, true, false),
+        ] {
+            let case = format!("max with {floor}, read twice {read_twice}");
+            let (a_shape, b_shape) = ([6, 5, 8], [6, 1, 8]);
+            let values = |n: usize, seed: usize| -> Vec<f32> {
+                let mut v: Vec<f32> = (0..n)
+                    .map(|i| ((i * 7919 + seed) % 211) as f32 * 0.37 - 39.0)
+                    .collect();
+                v[0] = f32::NAN;
+                v[n / 2] = f32::INFINITY;
+                v[n - 1] = -0.0;
+                v
+            };
+            let a = Tensor::from_shape(&a_shape, &values(240, 1))?;
+            let b = Tensor::from_shape(&b_shape, &values(48, 5))?;
+            let mut model = TypedModel::default();
+            let x = model.add_source("a", f32::fact(a_shape))?;
+            let y = model.add_source("b", f32::fact(b_shape))?;
+            let difference = model.wire_node("sub", sub(), &[x, y])?;
+            let zero = model.add_const("floor", tensor3(&[[[floor]]]))?;
+            let relu = model.wire_node("relu", max(), &[difference[0], zero])?;
+            let out = if read_twice {
+                model.wire_node("add", add(), &[relu[0], difference[0]])?
+            } else {
+                relu
+            };
+            model.select_output_outlets(&out)?;
+            let model = model.into_decluttered()?;
+            let inputs = tvec!(a.into_tvalue(), b.into_tvalue());
+            let want = model
+                .clone()
+                .into_optimized()?
+                .into_runnable()?
+                .run(inputs.clone())?;
+            let mut ours = model;
+            substitute_decluttered(&mut ours)?;
+            let fused = ours
+                .nodes()
+                .iter()
+                .any(|node| node.op_as::<SubRepeated>().is_some_and(|op| op.relu));
+            assert_eq!(fused, taken, "{case}");
+            let got = ours.into_optimized()?.into_runnable()?.run(inputs)?;
+            testing::assert_close(&got[0], &want[0], 0.0, &case)?;
+        }
+        Ok(())
+    }
+
     /// Hand-derived: rows of three, repeated twice, two outer indices.
     #[test]
     fn sub_repeated_by_hand() -> TractResult<()> {
         let a = tensor1(&[1f32, 2., 3., 4., 5., 6., 10., 20., 30., 40., 50., 60.])
             .into_shape(&[2, 2, 3])?;
         let b = tensor1(&[1f32, 1., 1., 10., 10., 10.]).into_shape(&[2, 1, 3])?;
-        let got = SubRepeated { axis: 1 }.run(&a, &b)?;
+        let got = SubRepeated {
+            axis: 1,
+            relu: false,
+        }
+        .run(&a, &b)?;
         let want = [0f32, 1., 2., 3., 4., 5., 0., 10., 20., 30., 40., 50.];
         assert_eq!(got.try_as_plain_ram()?.as_slice::<f32>()?, want);
         let wrong = tensor1(&[1f32; 4]).into_shape(&[2, 1, 2])?;
-        let err = SubRepeated { axis: 1 }
-            .run(&a, &wrong)
-            .map(|_| ())
-            .unwrap_err();
+        let err = SubRepeated {
+            axis: 1,
+            relu: false,
+        }
+        .run(&a, &wrong)
+        .map(|_| ())
+        .unwrap_err();
         assert!(
             err.to_string().contains("[2, 2, 3] minus [2, 1, 2]"),
             "{err}"
         );
         // No rows to repeat over: an empty result, no panic.
         let empty = Tensor::zero::<f32>(&[2, 0, 3])?;
-        assert_eq!(SubRepeated { axis: 1 }.run(&empty, &b)?.shape(), &[2, 0, 3]);
+        assert_eq!(
+            SubRepeated {
+                axis: 1,
+                relu: false
+            }
+            .run(&empty, &b)?
+            .shape(),
+            &[2, 0, 3]
+        );
         Ok(())
     }
 

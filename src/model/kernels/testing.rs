@@ -10,7 +10,8 @@ pub(super) fn values(n: usize, seed: usize) -> Vec<f32> {
         .collect()
 }
 
-/// Within `tolerance` of tract's values, NaN where tract has NaN.
+/// Within `tolerance` of tract's values (the same infinities), NaN where
+/// tract has NaN.
 pub(super) fn assert_close(
     ours: &Tensor,
     tract: &Tensor,
@@ -21,7 +22,7 @@ pub(super) fn assert_close(
     let (ours, tract) = (ours.try_as_plain_ram()?, tract.try_as_plain_ram()?);
     let (ours, tract) = (ours.as_slice::<f32>()?, tract.as_slice::<f32>()?);
     for (i, (a, b)) in ours.iter().zip(tract).enumerate() {
-        let same = (a - b).abs() <= tolerance || (a.is_nan() && b.is_nan());
+        let same = a == b || (a - b).abs() <= tolerance || (a.is_nan() && b.is_nan());
         assert!(same, "{case}: value {i}: {a} against tract's {b}");
     }
     Ok(())
