@@ -459,7 +459,7 @@ impl SubRepeated {
                     let rows = xs.iter().zip(zs.iter_mut()).zip(y);
                     if self.relu {
                         for ((x, z), y) in rows {
-                            *z = (x - y).max(0.0);
+                            *z = relu(x - y);
                         }
                     } else {
                         for ((x, z), y) in rows {
@@ -518,6 +518,16 @@ impl SubRepeated {
                 OutletId::new(node.id, 0),
             )
         })
+    }
+}
+
+/// tract's `Max` of `x` with zero on this CPU: a NaN gives zero on x86
+/// (`maxps` returns its second operand), stays NaN on aarch64 (`fmax`).
+fn relu(x: f32) -> f32 {
+    if cfg!(target_arch = "aarch64") && x.is_nan() {
+        x
+    } else {
+        x.max(0.0)
     }
 }
 
