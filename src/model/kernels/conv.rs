@@ -1903,7 +1903,8 @@ const PORTABLE: TileKernel = TileKernel {
     max_runs: |_, _, _, _| 0,
 };
 
-/// The reference tile, in plain Rust.
+/// The reference tile, in plain Rust: a lane its tap's row or column
+/// mask clears reads zero.
 fn portable_tile(tile: &Tile) {
     let geometry = tile.geometry;
     let mut sums = [[0.0f32; PORTABLE_TILE]; BLOCK];
@@ -1927,7 +1928,8 @@ fn portable_tile(tile: &Tile) {
             if !tile.taps.contains(&t) {
                 continue;
             }
-            let mask = tile.columns[column_of(t, geometry.taps)];
+            let mask =
+                tile.columns[column_of(t, geometry.taps)] & tile.rows[row_of(t, geometry.taps)];
             let xs: [f32; PORTABLE_TILE] = std::array::from_fn(|p| {
                 if mask & (1 << p) != 0 {
                     plane[tile.start + tap + p]
