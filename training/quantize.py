@@ -14,8 +14,10 @@ Runtime's outputs of the quantized graph, which tract is checked against.
 Recipes (all QOperator format: QLinearConv and QLinearMatMul are standard
 ONNX operators tract implements; uint8 activations, int8 weights):
   fast          the per-point 1x1 convolutions (Conv1d: the implicit
-                transformation's and the estimators') of at least 192 x 192
-                weights, per-tensor scales, and the operators that only
+                transformation's and the estimators') of at least 192
+                channels in and out whose input is no Concat (the edge
+                graph's pose estimator's 256 to 256), per-tensor scales,
+                and the operators that only
                 move uint8 values (ReLU folded in, max pool, gathers,
                 reshapes) between them
   all-conv      every convolution, per tensor, no pass-through operators
@@ -49,13 +51,13 @@ from .summary import example_inputs
 # without contrib operators (ReLU disappears into the preceding
 # QLinearConv's output range).
 MOVES_UINT8 = ["Relu", "MaxPool", "Gather", "Transpose", "Reshape", "Unsqueeze", "Squeeze"]
-MIN_WEIGHTS = 192 * 192
+MIN_CHANNELS = 192
 
 @dataclass(frozen=True)
 class Recipe:
     """What to quantize, and how (module docstring)."""
     moves_uint8: bool = False       # ReLU, max pool, gathers, reshapes on uint8 too
-    only_pointwise: bool = False    # only Conv1d 1x1 of >= MIN_WEIGHTS weights
+    only_pointwise: bool = False    # only wide Conv1d 1x1 (excluded_convolutions)
     per_channel: bool = False
     qdq: bool = False               # QDQ format instead of QOperator
     int8_activations: bool = False  # int8 instead of uint8 activations
@@ -121,24 +123,29 @@ def excluded_convolutions(model, recipe):
     `only_pointwise`, every kernel larger than 1 (tract quantizes those
     through an explicit im2col copy that costs more than the int8 product
     saves), every 2-D one (the ResNet's, the pyramid pooling's,
-    PointNet++'s), and every Conv1d of fewer than MIN_WEIGHTS weights: on
-    x86 the crate's float convolution runs those faster than tract's int8
-    product with its quantization, packing and requantization (the
-    pyramid pooling's bottleneck 0.19 against 0.29 ms, layer4's 1x1 0.03
-    against 0.25, the main estimator's 128 to 256 on 512 points 0.27
-    against 0.34), where the int8 product wins on the 512 points' widest
-    (the pose estimator's 256 to 256: 0.33 against 0.49 ms, its 320 to
-    128 and the implicit transformation's 192 to 192 by 0.03)."""
+    PointNet++'s), every Conv1d of fewer than MIN_CHANNELS channels in or
+    out, and every Conv1d of a Concat: on x86 the crate's float
+    convolution runs those faster than tract's int8 product with its
+    quantization, packing and requantization (the pyramid pooling's
+    bottleneck 0.19 against 0.29 ms, layer4's 1x1 0.03 against 0.25, the
+    main estimator's 128 to 256 on 512 points 0.27 against 0.34; on a
+    Concat the float kernel reads the pieces in place where int8 quantizes
+    and packs their concatenation: the pose estimator's 320 to 128 0.29
+    against 0.36, the implicit transformation's 192 to 192 0.27 against
+    0.30), where the int8 product wins on the widest of the 512 points
+    (the pose estimator's 256 to 256: 0.39 against 0.46 ms)."""
     if not recipe.only_pointwise:
         return []
     weights = {w.name: list(w.dims) for w in model.graph.initializer}
+    producers = {out: node.op_type for node in model.graph.node for out in node.output}
     keep = []
     for node in model.graph.node:
         if node.op_type != "Conv":
             continue
         dims = weights.get(node.input[1])
         if (dims is None or len(dims) != 3 or any(k != 1 for k in dims[2:])
-                or dims[0] * dims[1] < MIN_WEIGHTS):
+                or min(dims[0], dims[1]) < MIN_CHANNELS
+                or producers.get(node.input[0]) == "Concat"):
             keep.append(node.name)
     return keep
 

@@ -12,7 +12,7 @@ import numpy as np
 import onnx
 
 from training.export import export
-from training.quantize import MIN_WEIGHTS, float_differences, output_steps, quantize
+from training.quantize import MIN_CHANNELS, float_differences, output_steps, quantize
 from training.tests.test_export import run_onnx
 
 
@@ -34,21 +34,24 @@ class Quantize(unittest.TestCase):
 
     def test_fast_recipe_quantizes_the_widest_per_point_convolutions_only(self):
         weights = {w.name: list(w.dims) for w in self.model.graph.initializer}
+        producers = {out: n.op_type for n in self.model.graph.node for out in n.output}
         quantized = [n for n in self.model.graph.node if n.op_type == "QLinearConv"]
-        # The pose estimator's 256 to 256 and 320 to 128, the implicit
-        # transformation's 192 to 192.
-        self.assertGreaterEqual(len(quantized), 3)
+        # The pose estimator's 256 to 256; not its 320 to 128 nor the
+        # implicit transformation's 192 to 192, both of a Concat.
+        self.assertGreaterEqual(len(quantized), 1)
         for n in quantized:
             dims = weights[n.input[3]]  # x, x_scale, x_zero_point, w, ...
             self.assertEqual(dims[2:], [1], n.name)
-            self.assertGreaterEqual(dims[0] * dims[1], MIN_WEIGHTS, n.name)
-        float_convs = [weights[n.input[1]] for n in self.model.graph.node if n.op_type == "Conv"]
-        self.assertTrue(any(dims[2:] == [3, 3] for dims in float_convs))
-        self.assertTrue(any(dims[2:] == [1, 1] and dims[0] * dims[1] >= MIN_WEIGHTS
-                            for dims in float_convs))
-        self.assertTrue(any(dims[2:] == [1] for dims in float_convs))
-        self.assertFalse(any(dims[2:] == [1] and dims[0] * dims[1] >= MIN_WEIGHTS
-                             for dims in float_convs))
+            self.assertGreaterEqual(min(dims[:2]), MIN_CHANNELS, n.name)
+        float_convs = [(weights[n.input[1]], producers.get(n.input[0]))
+                       for n in self.model.graph.node if n.op_type == "Conv"]
+        self.assertTrue(any(dims[2:] == [3, 3] for dims, _ in float_convs))
+        self.assertTrue(any(dims[2:] == [1, 1] and min(dims[:2]) >= MIN_CHANNELS
+                            for dims, _ in float_convs))
+        self.assertTrue(any(dims[2:] == [1] and min(dims[:2]) >= MIN_CHANNELS
+                            and source == "Concat" for dims, source in float_convs))
+        self.assertFalse(any(dims[2:] == [1] and min(dims[:2]) >= MIN_CHANNELS
+                             and source != "Concat" for dims, source in float_convs))
 
     def test_metadata(self):
         meta = {p.key: p.value for p in self.model.metadata_props}
