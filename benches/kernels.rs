@@ -6,7 +6,8 @@
 //! (3x3, stride 2, 32 channels of 48 x 48), the patches of its largest
 //! 3x3 convolution (32 channels of 96 x 96) for the int8 dot-product
 //! kernels, the centroids' subtraction on its largest grouping (256
-//! centroids x 32 neighbours x 16 channels), its largest interpolation of
+//! centroids x 32 neighbours x 16 channels), its largest gather of rows
+//! (16 channels of 512 points at 8192 neighbours), its largest interpolation of
 //! features (128 channels of 256 points at 3 of them for each of 512),
 //! float convolutions of its shapes and the paper graph's, and its last
 //! bilinear upsampling. Whole graphs with and
@@ -237,6 +238,38 @@ fn sub_repeated(c: &mut Criterion) {
     g.finish();
 }
 
+/// tract's `Gather` of the grouping's rows (16 channels of 512 points
+/// at 8192 neighbours, the edge graph's largest) as a one-node plan, and
+/// the same plan with [`kernels::RowGather`].
+fn row_gather(c: &mut Criterion) {
+    let (m, channels, n) = (512, 16, 8192);
+    let data: Vec<f32> = (0..m * channels).map(|i| (i % 97) as f32 * 0.1).collect();
+    let at: Vec<i64> = (0..n).map(|i| ((i * 7919) % m) as i64).collect();
+    let mut model = TypedModel::default();
+    let plans = model
+        .add_source("data", f32::fact([m, channels]))
+        .and_then(|x| Ok((x, model.add_source("indices", i64::fact([n]))?)))
+        .and_then(|(x, at)| model.wire_node("gather", Gather::new(0), &[x, at]))
+        .and_then(|out| model.select_output_outlets(&out))
+        .and_then(|_| tract_and_ours(model))
+        .expect("plans");
+    let inputs: TVec<TValue> = tvec!(
+        Tensor::from_shape(&[m, channels], &data)
+            .expect("data")
+            .into(),
+        Tensor::from_shape(&[n], &at).expect("indices").into()
+    );
+    let mut g = c.benchmark_group("row_gather");
+    g.throughput(Throughput::Elements((n * channels) as u64));
+    g.bench_function("tract", |b| {
+        b.iter(|| plans.0.run(inputs.clone()).expect("runs"))
+    });
+    g.bench_function("istnet", |b| {
+        b.iter(|| plans.1.run(inputs.clone()).expect("runs"))
+    });
+    g.finish();
+}
+
 /// tract's `Gather` of feature rows, product with the weights and sum
 /// over the three neighbours (the edge graph's largest feature
 /// propagation: 128 channels of 256 points for each of 512), as tract
@@ -451,6 +484,7 @@ criterion_group!(
     window_max,
     patches,
     sub_repeated,
+    row_gather,
     weighted_gather,
     direct_conv,
     sparse_product

@@ -47,6 +47,10 @@
 //!   tract looks values up one at a time through a growing vector or
 //!   ndarray's coordinates; here each row of indices reads one row of the
 //!   data (the `gather` module).
+//! - [`RowGather`] for tract's `Gather` of f32 rows (PointNet++'s
+//!   grouping of neighbours' and centroids' features): tract copies each
+//!   row with a call to `memcpy`; here rows are copied inline (the
+//!   `gather` module).
 //! - [`WeightedGather`] for PointNet++'s interpolation of features (a
 //!   `Gather` of rows, their products with one weight each and the sum
 //!   over the three neighbours, decluttered): tract copies every row out
@@ -140,14 +144,14 @@ mod testing;
 mod transpose;
 
 pub use conv::{DirectConv, Layout, Patches};
-pub use gather::{ElementGather, WeightedGather};
+pub use gather::{ElementGather, RowGather, WeightedGather};
 pub use interpolation::{Contracted, SparseProduct};
 pub use panels::{PackK4, PatchesK4};
 pub use pool::WindowMax;
 pub use product::ProductK4;
 
 use tract_onnx::tract_core::internal::*;
-use tract_onnx::tract_core::ops::array::GatherElements;
+use tract_onnx::tract_core::ops::array::{Gather, GatherElements};
 use tract_onnx::tract_core::ops::binary::TypedBinOp;
 use tract_onnx::tract_core::ops::cast::Cast;
 use tract_onnx::tract_core::ops::cnn::conv::Im2Col;
@@ -655,7 +659,8 @@ impl TypedOp for MeanOverAxis {
 
 /// Puts the crate's kernels in place of the tract operators they replace,
 /// where they apply (f32 input for [`QuantizeU8`] and [`MeanOverAxis`],
-/// f32 data for [`ElementGather`], a
+/// f32 data for [`ElementGather`] and [`RowGather`] (rows of two values
+/// or more), a
 /// window over the whole last axis for [`MaxOverLastAxis`], dot-product
 /// panels for
 /// [`PatchesK4`] and [`PackK4`], one repeated axis for [`SubRepeated`],
@@ -802,6 +807,8 @@ fn replacement(model: &TypedModel, node: &TypedNode) -> Option<Box<dyn TypedOp>>
         SubRepeated::replacing(op, input, b).map(|op| Box::new(op) as Box<dyn TypedOp>)
     } else if let Some(op) = node.op_as::<GatherElements>() {
         ElementGather::replacing(op, input).map(|op| Box::new(op) as Box<dyn TypedOp>)
+    } else if let Some(op) = node.op_as::<Gather>() {
+        RowGather::replacing(op, input).map(|op| Box::new(op) as Box<dyn TypedOp>)
     } else if let Some(im2col) = node.op_as::<Im2Col>() {
         let output = &node.outputs.first()?.fact;
         PatchesK4::replacing(im2col, input, output).map(|op| Box::new(op) as Box<dyn TypedOp>)

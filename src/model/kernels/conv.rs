@@ -165,7 +165,7 @@ const CHUNK: usize = 64;
 /// `out` from `values` of the same length (an output row's worth), by
 /// vectors of 16 inline: `copy_from_slice`'s call to `memcpy` costs more
 /// than such a copy.
-fn copy_short(out: &mut [f32], values: &[f32]) {
+pub(super) fn copy_short(out: &mut [f32], values: &[f32]) {
     let (chunks, rest) = out.as_chunks_mut::<16>();
     let (whole, tail) = values.as_chunks::<16>();
     for (out, values) in chunks.iter_mut().zip(whole) {

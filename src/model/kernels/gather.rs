@@ -20,6 +20,8 @@ use tract_onnx::tract_core::ops::binary::TypedBinOp;
 use tract_onnx::tract_core::ops::math::Mul;
 use tract_onnx::tract_core::ops::nn::{Reduce, Reducer};
 
+use super::conv::copy_short;
+
 /// For every coordinate of `indices` (i64, or an integer type cast to
 /// it), the f32 data at that coordinate with `axis` replaced by the
 /// index there, negative ones counted from the end of `axis`: tract's
@@ -151,6 +153,115 @@ impl TypedOp for ElementGather {
     fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
         let indices = inputs.get(1).context("ElementGather: no indices")?;
         Ok(tvec!(f32::fact(indices.shape.clone())))
+    }
+
+    as_op!();
+}
+
+/// tract's `Gather` of f32 rows: for every index (negative ones counted
+/// from the end of `axis`), the data's row there, the values after
+/// `axis` (PointNet++'s grouping gathers each neighbour's features and
+/// each centroid's, rows of 16 to 64 values). tract copies each row with
+/// a call to `memcpy` (12 gathers, 0.20 ms of the edge graph); here each
+/// row is copied inline, by vectors of 16, and an index outside the axis
+/// is an error naming it (tract's panics).
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct RowGather {
+    pub axis: usize,
+}
+
+impl RowGather {
+    /// The kernel for tract's `op` on f32 `data` of rows of at least two
+    /// values.
+    pub(super) fn replacing(op: &Gather, data: &TypedFact) -> Option<RowGather> {
+        let shape = data.shape.as_concrete()?;
+        let row: usize = shape.get(op.axis + 1..)?.iter().product();
+        (data.datum_type == f32::datum_type() && op.output_type.is_none() && row >= 2)
+            .then_some(RowGather { axis: op.axis })
+    }
+
+    /// The rows of `data` at `indices` (of an integer type): the data's
+    /// shape with `axis` replaced by the indices' shape; an error naming
+    /// the index and its position where one is outside the axis.
+    pub fn run(&self, data: &Tensor, indices: &Tensor) -> TractResult<Tensor> {
+        let (shape, axis) = (data.shape(), self.axis);
+        ensure!(
+            data.datum_type() == f32::datum_type() && axis < shape.len(),
+            "RowGather: {:?} data of {shape:?} on axis {axis}, wanted f32",
+            data.datum_type()
+        );
+        let output_shape: TVec<usize> = shape[..axis]
+            .iter()
+            .chain(indices.shape())
+            .chain(&shape[axis + 1..])
+            .copied()
+            .collect();
+        let (length, row) = (shape[axis], shape[axis + 1..].iter().product::<usize>());
+        // SAFETY: f32 has no invalid bit patterns, and every output row is
+        // copied below.
+        let mut output = unsafe { Tensor::uninitialized::<f32>(&output_shape)? };
+        let indices = indices.cast_to::<i64>()?;
+        let indices = indices.try_as_plain_ram()?;
+        let indices = indices.as_slice::<i64>()?;
+        let xs = data.try_as_plain_ram()?;
+        let xs = xs.as_slice::<f32>()?;
+        let mut ys = output.try_as_plain_ram_mut()?;
+        let ys = ys.as_slice_mut::<f32>()?;
+        if ys.is_empty() {
+            return Ok(output);
+        }
+        for (xs, ys) in xs
+            .chunks_exact(length * row)
+            .zip(ys.chunks_exact_mut(indices.len() * row))
+        {
+            for (i, (ys, &index)) in ys.chunks_exact_mut(row).zip(indices).enumerate() {
+                let at = if index < 0 {
+                    index + length as i64
+                } else {
+                    index
+                };
+                let at = usize::try_from(at).ok().filter(|&at| at < length).with_context(|| {
+                    format!("RowGather: index {index} at [{i}] outside axis {axis} of length {length}")
+                })?;
+                copy_short(ys, &xs[at * row..][..row]);
+            }
+        }
+        Ok(output)
+    }
+}
+
+impl Op for RowGather {
+    fn name(&self) -> StaticName {
+        "RowGather".into()
+    }
+
+    fn info(&self) -> TractResult<Vec<String>> {
+        Ok(vec![format!("axis: {}", self.axis)])
+    }
+
+    op_as_typed_op!();
+}
+
+eval_by_run_of_two!(RowGather);
+
+impl TypedOp for RowGather {
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        let (Some(data), Some(indices)) = (inputs.first(), inputs.get(1)) else {
+            bail!("RowGather: data and indices wanted");
+        };
+        ensure!(
+            self.axis < data.rank(),
+            "RowGather: axis {} of {:?}",
+            self.axis,
+            data.shape
+        );
+        let shape: TVec<TDim> = data.shape[..self.axis]
+            .iter()
+            .chain(indices.shape.iter())
+            .chain(&data.shape[self.axis + 1..])
+            .cloned()
+            .collect();
+        Ok(tvec!(f32::fact(shape)))
     }
 
     as_op!();
@@ -525,6 +636,74 @@ mod tests {
         assert!(ElementGather { axis: 1 }.run(&data, &longer).is_err());
         let flat = Tensor::from_shape(&[2], &[0i64, 0])?;
         assert!(ElementGather { axis: 1 }.run(&data, &flat).is_err());
+        Ok(())
+    }
+
+    /// tract's values, bit for bit, through the substitution: the
+    /// grouping's rows (`[M, C]` on the first axis), the feature
+    /// propagation's (`[1, M, C]` on the second), indices of rank 2,
+    /// rows of several axes, an inner axis; negative indices throughout;
+    /// rows of one value left to tract.
+    #[test]
+    fn matches_tract_gather() -> TractResult<()> {
+        let cases: &[(&[usize], usize, &[usize], bool)] = &[
+            (&[50, 16], 0, &[120], true),
+            (&[1, 40, 24], 1, &[33], true),
+            (&[9, 6, 2, 5], 0, &[3, 4], true),
+            (&[3, 8, 5], 1, &[11], true),
+            (&[6, 7], 1, &[4], false),
+        ];
+        for &(shape, axis, at, taken) in cases {
+            let case = format!("{shape:?} at {at:?} on axis {axis}");
+            let n: usize = shape.iter().product();
+            let data = Tensor::from_shape(shape, &values(n, 6))?;
+            let positions: usize = at.iter().product();
+            let length = shape[axis] as i64;
+            let at = Tensor::from_shape(
+                at,
+                &(0..positions as i64)
+                    .map(|i| (i * 37 + 5) % (2 * length) - length)
+                    .collect::<Vec<_>>(),
+            )?;
+            let mut model = TypedModel::default();
+            let x = model.add_source("data", f32::fact(shape))?;
+            let i = model.add_source("indices", i64::fact(at.shape()))?;
+            let out = model.wire_node("gather", Gather::new(axis), &[x, i])?;
+            model.select_output_outlets(&out)?;
+            let mut model = model.into_optimized()?;
+            let inputs = tvec![data.into_tvalue(), at.into_tvalue()];
+            let want = model.clone().into_runnable()?.run(inputs.clone())?;
+            assert_eq!(
+                crate::model::kernels::substitute(&mut model),
+                usize::from(taken),
+                "{case}"
+            );
+            let got = model.into_runnable()?.run(inputs)?;
+            assert_eq!(got[0], want[0], "{case}");
+        }
+        Ok(())
+    }
+
+    /// Hand-derived: rows (0, 1), (2, 3), (4, 5) at (2, -3, 1): (4, 5),
+    /// (0, 1), (2, 3); an index of 3 or -4 names itself and its position.
+    #[test]
+    fn gathers_rows_by_hand_and_refuses_what_is_outside() -> TractResult<()> {
+        let data = Tensor::from_shape(&[3, 2], &[0.0f32, 1.0, 2.0, 3.0, 4.0, 5.0])?;
+        let at = Tensor::from_shape(&[3], &[2i64, -3, 1])?;
+        let ours = RowGather { axis: 0 }.run(&data, &at)?;
+        assert_eq!(ours.shape(), &[3, 2]);
+        assert_eq!(
+            ours.try_as_plain_ram()?.as_slice::<f32>()?,
+            &[4.0, 5.0, 0.0, 1.0, 2.0, 3.0]
+        );
+        for bad in [3i64, -4] {
+            let at = Tensor::from_shape(&[2], &[0i64, bad])?;
+            let error = RowGather { axis: 0 }
+                .run(&data, &at)
+                .unwrap_err()
+                .to_string();
+            assert!(error.contains(&format!("index {bad} at [1]")), "{error}");
+        }
         Ok(())
     }
 
