@@ -912,7 +912,23 @@ impl DirectConv {
         let mut ys = output.try_as_plain_ram_mut()?;
         let ys = ys.as_slice_mut::<f32>()?;
         if matches!(self.layout, Layout::Channels { .. }) && positions < NARROW {
-            self.run_narrow(&xs, ys, positions);
+            // With an added input, the activation after the addition.
+            let activation = if added.is_some() {
+                Activation::None
+            } else {
+                self.activation
+            };
+            self.run_narrow(&xs, ys, positions, activation);
+            if let Some((how, values)) = added {
+                let images = ys.len() / output_image;
+                let per_image = values.len() / images;
+                for (ys, values) in ys
+                    .chunks_exact_mut(output_image)
+                    .zip(values.chunks_exact(per_image))
+                {
+                    self.add(ys, values, how, positions, 0..positions);
+                }
+            }
             return Ok(output);
         }
         // A 1x1 convolution's positions by spans, each its own row; a 3x3
@@ -1129,8 +1145,8 @@ impl DirectConv {
     /// estimators' heads, one position; the pyramid pooling's smaller
     /// priors): per position and block of output channels, eight sums
     /// from the bias over the input channels, the packed weights one
-    /// vector per channel, written through the activation.
-    fn run_narrow(&self, xs: &[&[f32]], ys: &mut [f32], positions: usize) {
+    /// vector per channel, written through `activation`.
+    fn run_narrow(&self, xs: &[&[f32]], ys: &mut [f32], positions: usize, activation: Activation) {
         let (channels_in, channels_out) = (self.channels_in, self.channels_out);
         let (input_last, output_last) = match self.layout {
             Layout::Channels {
@@ -1164,7 +1180,7 @@ impl DirectConv {
                             p * channels_out + o
                         } else {
                             o * positions + p
-                        }] = self.activation.apply(*sum);
+                        }] = activation.apply(*sum);
                     }
                 }
             }
@@ -1721,8 +1737,7 @@ fn add_each(
 /// it up to `node` has that one successor): that input,
 /// how it lines up with the output (the same shape, or one value per
 /// channel, [`Added`]), and the `Add`'s node. Only where the output's
-/// channels come first, it is not pooled, and (a 1x1 convolution's) it
-/// has at least [`NARROW`] positions.
+/// channels come first and it is not pooled.
 fn added_after(
     model: &TypedModel,
     node: &TypedNode,
@@ -1741,7 +1756,7 @@ fn added_after(
         Layout::Channels {
             output_channels_last,
             ..
-        } => !output_channels_last && shape.iter().product::<usize>() >= NARROW * op.channels_out,
+        } => !output_channels_last,
         _ => true,
     };
     let how = if theirs == shape {
@@ -3010,17 +3025,20 @@ mod tests {
     /// shortcut; the other terms of a split sum), is taken into the
     /// kernel (where this CPU has its tiles) with tract's values: 3x3
     /// with padding 1 and dilation 4
-    /// (phases), the shortcut an input of its own, and 1x1 by spans with
-    /// a term of one value per channel; left to tract where the
+    /// (phases), the shortcut an input of its own, and 1x1 by spans and
+    /// per position (5 positions) with a term of one value per channel and
+    /// one of the output's shape; left to tract where the
     /// convolution's output is read elsewhere too (its own ReLU added to
     /// it).
     #[test]
     fn takes_an_added_input() -> TractResult<()> {
-        let cases: [(usize, usize, &[usize], usize, bool); 4] = [
+        let cases: [(usize, usize, &[usize], usize, bool); 6] = [
             (3, 1, &[1, 8, 10, 10], 8, true),
             (3, 4, &[1, 5, 12, 16], 8, true),
             (1, 1, &[1, 6, 1, 700], 12, false),
             (1, 1, &[1, 6, 1, 700], 12, true),
+            (1, 1, &[1, 6, 1, 5], 12, false),
+            (1, 1, &[1, 6, 1, 5], 12, true),
         ];
         for (kernel, dilation, shape, channels_out, same) in cases {
             let case = format!("{kernel}x{kernel}, dilation {dilation}, same shape {same}");
