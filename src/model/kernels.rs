@@ -494,8 +494,8 @@ impl SubRepeated {
     /// Where `node` of a decluttered `model` is tract's `Max` of a
     /// constant zero (of length 1 on every axis) and a `Sub` read nowhere
     /// else that [`replacing`](Self::replacing) takes: the kernel with
-    /// its ReLU, the `Sub`'s inputs and the `Max`'s outlet.
-    fn with_relu(model: &TypedModel, node: &TypedNode) -> Option<(Self, TVec<OutletId>, OutletId)> {
+    /// its ReLU, reading the `Sub`'s inputs, for the `Max`'s outlet.
+    fn with_relu(model: &TypedModel, node: &TypedNode) -> Option<Replacement<Self>> {
         let max = node.op_as::<TypedBinOp>().filter(|op| op.0.is::<Max>())?;
         let (slot, (shape, values)) =
             (0..2).find_map(|slot| Some((slot, constant_input::<f32>(model, node, 1 - slot)?)))?;
@@ -514,13 +514,10 @@ impl SubRepeated {
             && shape.iter().all(|&d| d == 1)
             && output.shape == a.shape
             && output.datum_type == f32::datum_type())
-        .then(|| {
-            let inputs = sub_node.inputs.iter().copied().collect();
-            (
-                SubRepeated { relu: true, ..op },
-                inputs,
-                OutletId::new(node.id, 0),
-            )
+        .then(|| Replacement {
+            op: SubRepeated { relu: true, ..op },
+            inputs: sub_node.inputs.iter().copied().collect(),
+            replaced: OutletId::new(node.id, 0),
         })
     }
 }
@@ -713,7 +710,12 @@ pub fn substitute_decluttered(model: &mut TypedModel) -> TractResult<usize> {
     // consumers: tract's `apply` makes those dummies, which match nothing.
     for id in 0..model.nodes().len() {
         let node = model.node(id);
-        let Some((op, inputs, replaced)) = decluttered_replacement(model, node) else {
+        let Some(Replacement {
+            op,
+            inputs,
+            replaced,
+        }) = decluttered_replacement(model, node)
+        else {
             continue;
         };
         let mut patch = TypedModelPatch::new(format!("{} as {}", node.name, op.name()));
@@ -729,28 +731,51 @@ pub fn substitute_decluttered(model: &mut TypedModel) -> TractResult<usize> {
     Ok(changed)
 }
 
+/// An operator for a decluttered model: what it reads and the outlet it
+/// replaces (the last of the nodes it takes in).
+pub(super) struct Replacement<Op> {
+    pub(super) op: Op,
+    pub(super) inputs: TVec<OutletId>,
+    pub(super) replaced: OutletId,
+}
+
+impl<Op: TypedOp> Replacement<Op> {
+    /// The same, its operator boxed.
+    fn boxed(self) -> Replacement<Box<dyn TypedOp>> {
+        Replacement {
+            op: Box::new(self.op),
+            inputs: self.inputs,
+            replaced: self.replaced,
+        }
+    }
+}
+
 /// The crate's operator for `node` of a decluttered `model`, if it has
-/// one, with the inputs it reads and the outlet it replaces.
+/// one.
 fn decluttered_replacement(
     model: &TypedModel,
     node: &TypedNode,
-) -> Option<(Box<dyn TypedOp>, TVec<OutletId>, OutletId)> {
+) -> Option<Replacement<Box<dyn TypedOp>>> {
     if let Some(found) = WeightedGather::replacing(model, node) {
-        return Some((Box::new(found.op), found.inputs, found.replaced));
+        return Some(found.boxed());
     }
-    if let Some((op, inputs, replaced)) = SubRepeated::with_relu(model, node) {
-        return Some((Box::new(op), inputs, replaced));
+    if let Some(found) = SubRepeated::with_relu(model, node) {
+        return Some(found.boxed());
     }
     if conv::runs_here() {
         if let Some(found) = conv::replacing(model, node) {
-            return Some((Box::new(found.op), found.inputs, found.replaced));
+            return Some(found.boxed());
         }
     }
     let product = node
         .op_as::<EinSum>()
         .filter(|_| interpolation::runs_here())?;
     let (op, input) = SparseProduct::replacing(model, node, product)?;
-    Some((Box::new(op), tvec![input], OutletId::new(node.id, 0)))
+    Some(Replacement {
+        op: Box::new(op),
+        inputs: tvec![input],
+        replaced: OutletId::new(node.id, 0),
+    })
 }
 
 /// The value of `node`'s input `input` in `model` where it is a constant,
@@ -1023,14 +1048,7 @@ mod tests {
             (vec![6, 9], vec![1, 1], 0),
         ] {
             let values = |shape: &[usize], seed: usize| -> TractResult<Tensor> {
-                let n: usize = shape.iter().product();
-                let mut v: Vec<f32> = (0..n)
-                    .map(|i| ((i * 7919 + seed) % 211) as f32 * 0.37 - 39.0)
-                    .collect();
-                v[0] = f32::NAN;
-                v[n / 2] = f32::INFINITY;
-                v[n - 1] = -0.0;
-                tensor1(&v).into_shape(shape)
+                tensor1(&special_values(shape.iter().product(), seed)).into_shape(shape)
             };
             let (a, b) = (values(&a_shape, 1)?, values(&b_shape, 5)?);
             let mut model = TypedModel::default();
@@ -1061,6 +1079,18 @@ mod tests {
         Ok(())
     }
 
+    /// `n` values in [-39, 39), a NaN first, an infinity in the middle
+    /// and a negative zero last.
+    fn special_values(n: usize, seed: usize) -> Vec<f32> {
+        let mut v: Vec<f32> = (0..n)
+            .map(|i| ((i * 7919 + seed) % 211) as f32 * 0.37 - 39.0)
+            .collect();
+        v[0] = f32::NAN;
+        v[n / 2] = f32::INFINITY;
+        v[n - 1] = -0.0;
+        v
+    }
+
     /// A `Sub` of a repeated row followed by tract's `Max` with zero
     /// (decluttered) becomes one [`SubRepeated`] with its ReLU, with
     /// tract's values (NaN, infinities and a negative zero among them);
@@ -1076,17 +1106,8 @@ mod tests {
         ] {
             let case = format!("max with {floor}, read twice {read_twice}");
             let (a_shape, b_shape) = ([6, 5, 8], [6, 1, 8]);
-            let values = |n: usize, seed: usize| -> Vec<f32> {
-                let mut v: Vec<f32> = (0..n)
-                    .map(|i| ((i * 7919 + seed) % 211) as f32 * 0.37 - 39.0)
-                    .collect();
-                v[0] = f32::NAN;
-                v[n / 2] = f32::INFINITY;
-                v[n - 1] = -0.0;
-                v
-            };
-            let a = Tensor::from_shape(&a_shape, &values(240, 1))?;
-            let b = Tensor::from_shape(&b_shape, &values(48, 5))?;
+            let a = Tensor::from_shape(&a_shape, &special_values(240, 1))?;
+            let b = Tensor::from_shape(&b_shape, &special_values(48, 5))?;
             let mut model = TypedModel::default();
             let x = model.add_source("a", f32::fact(a_shape))?;
             let y = model.add_source("b", f32::fact(b_shape))?;
@@ -1099,22 +1120,14 @@ mod tests {
                 relu
             };
             model.select_output_outlets(&out)?;
-            let model = model.into_decluttered()?;
-            let inputs = tvec!(a.into_tvalue(), b.into_tvalue());
-            let want = model
-                .clone()
-                .into_optimized()?
-                .into_runnable()?
-                .run(inputs.clone())?;
-            let mut ours = model;
-            substitute_decluttered(&mut ours)?;
-            let fused = ours
+            let found = testing::against_tract(model, tvec!(a.into_tvalue(), b.into_tvalue()))?;
+            let fused = found
+                .model
                 .nodes()
                 .iter()
                 .any(|node| node.op_as::<SubRepeated>().is_some_and(|op| op.relu));
             assert_eq!(fused, taken, "{case}");
-            let got = ours.into_optimized()?.into_runnable()?.run(inputs)?;
-            testing::assert_close(&got[0], &want[0], 0.0, &case)?;
+            testing::assert_close(&found.ours, &found.tract, 0.0, &case)?;
         }
         Ok(())
     }

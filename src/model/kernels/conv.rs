@@ -99,9 +99,9 @@ use tract_onnx::tract_core::ops::math::{Add, Max, Min, Mul};
 use tract_onnx::tract_core::ops::nn::DataFormat;
 use tract_onnx::tract_core::{as_op, op_as_typed_op};
 
-use super::constant_input;
 use super::strided;
 use super::transpose::transpose;
+use super::{constant_input, Replacement};
 
 /// Output channels per tile; the weights are stored by blocks of as many.
 const BLOCK: usize = 8;
@@ -1464,23 +1464,16 @@ impl Product {
     }
 }
 
-/// A [`DirectConv`] for a decluttered model (see [`replacing`]).
-pub(super) struct Replacement {
-    pub(super) op: DirectConv,
-    /// What it reads, one outlet per piece of its input channels.
-    pub(super) inputs: TVec<OutletId>,
-    /// The outlet it replaces.
-    pub(super) replaced: OutletId,
-}
-
 /// The convolution for `node` of a decluttered `model` (tract's `Conv`
 /// or the product of a 1x1 one, see [`DirectConv::replacing_conv`] and
 /// [`Product::of`]), with the outlet it replaces: for a product, the sum
 /// of it and the products added to it (see [`summed_with`]), then that
 /// sum plus the convolution's bias (see [`bias_after`]); where that
 /// outlet feeds only a ReLU or a PReLU of one slope (see [`Activation`]),
-/// the activation's output, the activation then the kernel's.
-pub(super) fn replacing(model: &TypedModel, node: &TypedNode) -> Option<Replacement> {
+/// the activation's output, the activation then the kernel's. It reads
+/// one input per piece of its input channels, then the added input if
+/// it takes one.
+pub(super) fn replacing(model: &TypedModel, node: &TypedNode) -> Option<Replacement<DirectConv>> {
     let input = *node.inputs.first()?;
     let mut found = if let Some(conv) = node.op_as::<Conv>() {
         Replacement {
@@ -2162,7 +2155,7 @@ mod x86 {
                         });
                         let masked = |column: usize, v: usize, at: *const f32| {
                             // The centre column's taps read inside the image.
-                            if column == 1 && geometry.taps > 1 {
+                            if column == 1 {
                                 $load(at)
                             } else {
                                 $masked_load(masks[column][v], at)
@@ -2457,7 +2450,7 @@ impl TypedOp for DirectConv {
 mod tests {
     use super::*;
     use crate::model::kernels::substitute_decluttered;
-    use crate::model::kernels::testing::{assert_close, values};
+    use crate::model::kernels::testing::{against_tract, assert_close, values};
     use tract_onnx::tract_core::ops::cnn::PoolSpec;
 
     /// tract's convolution: a one-node model of `Conv` with constant
@@ -3076,23 +3069,15 @@ mod tests {
                 &[sum[0], zero],
             )?;
             model.select_output_outlets(&y)?;
-            let inputs = tvec![x.clone().into_tvalue(), b.into_tvalue()];
-            let expected = model
-                .clone()
-                .into_optimized()?
-                .into_runnable()?
-                .run(inputs.clone())?;
-            let mut ours = model.into_decluttered()?;
-            substitute_decluttered(&mut ours)?;
-            let last = ours.node(ours.outputs[0].node);
+            let found = against_tract(model, tvec![x.clone().into_tvalue(), b.into_tvalue()])?;
+            let last = found.model.node(found.model.outputs[0].node);
             let taken = last.op_as::<DirectConv>().is_some_and(|op| {
                 op.activation == Activation::Relu
                     && op.added == Some(if same { Added::Same } else { Added::PerChannel })
             });
             // Where this CPU has the tiles.
             assert_eq!(taken, runs_here(), "{case}: {last}");
-            let got = ours.into_optimized()?.into_runnable()?.run(inputs)?;
-            assert_close(&got[0], &expected[0], 1e-4, &case)?;
+            assert_close(&found.ours, &found.tract, 1e-4, &case)?;
         }
         // The convolution plus its own ReLU: read twice.
         let padding = PaddingSpec::Explicit(tvec![1; 2], tvec![1; 2]);
@@ -3110,20 +3095,13 @@ mod tests {
             &[conv, relu[0]],
         )?;
         model.select_output_outlets(&sum)?;
-        let expected = model.clone().into_optimized()?.into_runnable()?;
-        let expected = expected.run(tvec![x.clone().into_tvalue()])?;
-        let mut ours = model.into_decluttered()?;
-        substitute_decluttered(&mut ours)?;
-        let added = ours.nodes().iter().any(|node| {
+        let found = against_tract(model, tvec![x.into_tvalue()])?;
+        let added = found.model.nodes().iter().any(|node| {
             node.op_as::<DirectConv>()
                 .is_some_and(|op| op.added.is_some())
         });
         assert!(!added, "its own output");
-        let got = ours
-            .into_optimized()?
-            .into_runnable()?
-            .run(tvec![x.into_tvalue()])?;
-        assert_close(&got[0], &expected[0], 1e-4, "its own output")?;
+        assert_close(&found.ours, &found.tract, 1e-4, "its own output")?;
         Ok(())
     }
 

@@ -21,6 +21,7 @@ use tract_onnx::tract_core::ops::math::Mul;
 use tract_onnx::tract_core::ops::nn::{Reduce, Reducer};
 
 use super::conv::copy_short;
+use super::Replacement;
 
 /// For every coordinate of `indices` (i64, or an integer type cast to
 /// it), the f32 data at that coordinate with `axis` replaced by the
@@ -63,7 +64,7 @@ impl ElementGather {
         let ys = ys.as_slice_mut::<f32>()?;
         let rank = shape.len();
         let last = rank - 1;
-        let (row, length) = (index_shape[last], shape[axis] as i64);
+        let (row, length) = (index_shape[last], shape[axis]);
         if ys.is_empty() {
             return Ok(output);
         }
@@ -84,11 +85,7 @@ impl ElementGather {
                         prefetch(xs, ahead);
                     }
                 }
-                let k = if index < 0 { index + length } else { index };
-                let at = usize::try_from(k)
-                    .ok()
-                    .filter(|&k| k < shape[axis])
-                    .map(|k| if axis == last { k } else { j + k * step });
+                let at = along(index, length).map(|k| if axis == last { k } else { j + k * step });
                 let Some(value) = at.and_then(|at| xs.get(at)) else {
                     bail!(
                         "ElementGather: index {index} at {:?} outside axis {axis} of length {length}",
@@ -115,6 +112,17 @@ impl ElementGather {
         }
         Ok(output)
     }
+}
+
+/// Where `index` lies along an axis of `length`, a negative one counted
+/// from its end (ONNX's rule for every gather); none outside it.
+fn along(index: i64, length: usize) -> Option<usize> {
+    let at = if index < 0 {
+        index + length as i64
+    } else {
+        index
+    };
+    usize::try_from(at).ok().filter(|&at| at < length)
 }
 
 /// How many values ahead a row's gather asks for the data it will read:
@@ -215,13 +223,10 @@ impl RowGather {
             .zip(ys.chunks_exact_mut(indices.len() * row))
         {
             for (i, (ys, &index)) in ys.chunks_exact_mut(row).zip(indices).enumerate() {
-                let at = if index < 0 {
-                    index + length as i64
-                } else {
-                    index
-                };
-                let at = usize::try_from(at).ok().filter(|&at| at < length).with_context(|| {
-                    format!("RowGather: index {index} at [{i}] outside axis {axis} of length {length}")
+                let at = along(index, length).with_context(|| {
+                    format!(
+                        "RowGather: index {index} at [{i}] outside axis {axis} of length {length}"
+                    )
                 })?;
                 copy_short(ys, &xs[at * row..][..row]);
             }
@@ -288,20 +293,13 @@ pub struct WeightedGather {
     pub neighbours: usize,
 }
 
-/// What [`WeightedGather`] replaces in a decluttered model: the op, its
-/// inputs (data, indices, weights) and the sum's outlet.
-pub(super) struct Weighted {
-    pub op: WeightedGather,
-    pub inputs: TVec<OutletId>,
-    pub replaced: OutletId,
-}
-
 impl WeightedGather {
     /// Where `node` is tract's sum over the neighbours' axis of a product
     /// of gathered f32 rows, the gathered axis split into `[N, K]`, with
     /// weights of one value per row (`[.., N, K, 1, ..]`), and neither the
-    /// rows nor their products read elsewhere: the kernel for the whole.
-    pub(super) fn replacing(model: &TypedModel, node: &TypedNode) -> Option<Weighted> {
+    /// rows nor their products read elsewhere: the kernel for the whole,
+    /// reading the data, the indices and the weights.
+    pub(super) fn replacing(model: &TypedModel, node: &TypedNode) -> Option<Replacement<Self>> {
         let reduce = node.op_as::<Reduce>()?;
         let &[summed] = reduce.axes.as_slice() else {
             return None;
@@ -342,14 +340,15 @@ impl WeightedGather {
                 .chain([points.to_usize().ok()?, neighbours])
                 .chain(shape[op.axis + 1..].iter().map(|_| 1))
                 .collect();
+            let weight_fact = model.outlet_fact(weights).ok()?;
             let fits = data_fact.datum_type == f32::datum_type()
                 && op.output_type.is_none()
                 && *axis == op.axis
                 && summed == op.axis + 1
                 && from.as_slice() == [length.to_dim()]
-                && model.outlet_fact(weights).ok()?.shape.as_concrete()? == wanted.as_slice()
-                && model.outlet_fact(weights).ok()?.datum_type == f32::datum_type();
-            fits.then(|| Weighted {
+                && weight_fact.shape.as_concrete()? == wanted.as_slice()
+                && weight_fact.datum_type == f32::datum_type();
+            fits.then(|| Replacement {
                 op: WeightedGather {
                     axis: op.axis,
                     neighbours,
@@ -436,23 +435,15 @@ impl Rows<'_> {
     /// the axis.
     fn row(&self, i: usize) -> TractResult<usize> {
         let (index, length, k) = (self.indices[i], self.length, self.neighbours);
-        let at = if index < 0 {
-            index + length as i64
-        } else {
-            index
-        };
-        usize::try_from(at)
-            .ok()
-            .filter(|&at| at < length)
-            .with_context(|| {
-                format!(
-                    "WeightedGather: index {index} at [{i}] (point {}, neighbour {}) outside axis {} \
+        along(index, length).with_context(|| {
+            format!(
+                "WeightedGather: index {index} at [{i}] (point {}, neighbour {}) outside axis {} \
                      of length {length}",
-                    i / k,
-                    i % k,
-                    self.axis
-                )
-            })
+                i / k,
+                i % k,
+                self.axis
+            )
+        })
     }
 
     /// [`sum`](Self::sum) compiled for AVX-512F: the rows 16 values at a
@@ -560,7 +551,12 @@ impl TypedOp for WeightedGather {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::kernels::testing::values;
+    use crate::model::kernels::testing::{against_tract, values};
+
+    /// The tensors as a plan's inputs.
+    fn inputs(tensors: [&Tensor; 3]) -> TVec<TValue> {
+        tensors.iter().map(|t| (*t).clone().into_tvalue()).collect()
+    }
 
     /// tract's own `GatherElements` on the same inputs.
     fn tract(axis: usize, data: &Tensor, indices: &Tensor) -> TractResult<Tensor> {
@@ -741,28 +737,6 @@ mod tests {
         model.into_decluttered()
     }
 
-    /// Runs `model` on the three inputs, as tract optimises it and with
-    /// the crate's substitutes; with how many nodes those changed.
-    fn tract_and_ours(
-        model: TypedModel,
-        inputs: [&Tensor; 3],
-    ) -> TractResult<(usize, Tensor, Tensor)> {
-        let inputs: TVec<TValue> = inputs.iter().map(|t| (*t).clone().into_tvalue()).collect();
-        let tract = model
-            .clone()
-            .into_optimized()?
-            .into_runnable()?
-            .run(inputs.clone())?;
-        let mut ours = model;
-        let changed = crate::model::kernels::substitute_decluttered(&mut ours)?;
-        let ours = ours.into_optimized()?.into_runnable()?.run(inputs)?;
-        Ok((
-            changed,
-            tract[0].clone().into_tensor(),
-            ours[0].clone().into_tensor(),
-        ))
-    }
-
     /// tract's values, bit for bit, through the substitute: the edge
     /// graph's pattern (`[1, M, C]` rows on axis 1, three neighbours),
     /// the weights the first operand, two batches, rank 2 on the first
@@ -793,23 +767,27 @@ mod tests {
             let count = weight_shape.iter().product();
             let weights = Tensor::from_shape(&weight_shape, &values(count, 2))?;
             let model = interpolation(&data, axis, &at, &weights, weights_first, axis + 1)?;
-            let (changed, tract, ours) = tract_and_ours(model, [&data, &at, &weights])?;
-            assert_eq!(changed, 1, "{case}");
-            assert_eq!(ours, tract, "{case}");
+            let found = against_tract(model, inputs([&data, &at, &weights]))?;
+            assert_eq!(found.changed, 1, "{case}");
+            assert_eq!(found.ours, found.tract, "{case}");
         }
         let data = Tensor::from_shape(&[1, 6, 4], &values(24, 3))?;
         let at = indices(&[6], 6)?;
         let along = Tensor::from_shape(&[1, 3, 2, 4], &values(24, 4))?;
         let model = interpolation(&data, 1, &at, &along, false, 2)?;
-        let (changed, tract, ours) = tract_and_ours(model, [&data, &at, &along])?;
-        assert_eq!((changed, &ours), (0, &tract), "weights along the rows");
+        let found = against_tract(model, inputs([&data, &at, &along]))?;
+        assert_eq!(
+            (found.changed, &found.ours),
+            (0, &found.tract),
+            "weights along the rows"
+        );
         let weights = Tensor::from_shape(&[1, 3, 2, 1], &values(6, 5))?;
         let other_axis = Reduce::new(tvec![1], Reducer::Sum);
         let mut model = interpolation(&data, 1, &at, &weights, false, 2)?;
         let sum = model.output_outlets()?[0].node;
         model.node_mut(sum).op = Box::new(other_axis);
-        let (changed, _, _) = tract_and_ours(model, [&data, &at, &weights])?;
-        assert_eq!(changed, 0, "the sum over the points");
+        let found = against_tract(model, inputs([&data, &at, &weights]))?;
+        assert_eq!(found.changed, 0, "the sum over the points");
         Ok(())
     }
 

@@ -27,3 +27,36 @@ pub(super) fn assert_close(
     }
     Ok(())
 }
+
+/// What [`against_tract`] found.
+pub(super) struct Against {
+    /// Nodes the crate's decluttered substitutes changed.
+    pub changed: usize,
+    /// The model with them, decluttered.
+    pub model: TypedModel,
+    /// tract's first output, and the substituted model's.
+    pub tract: Tensor,
+    pub ours: Tensor,
+}
+
+/// `model` decluttered and run on `inputs` as tract optimises it, and
+/// with [`substitute_decluttered`](super::substitute_decluttered) first.
+pub(super) fn against_tract(model: TypedModel, inputs: TVec<TValue>) -> TractResult<Against> {
+    let model = model.into_decluttered()?;
+    let run = |model: TypedModel| -> TractResult<Tensor> {
+        let outputs = model
+            .into_optimized()?
+            .into_runnable()?
+            .run(inputs.clone())?;
+        Ok(outputs[0].clone().into_tensor())
+    };
+    let tract = run(model.clone())?;
+    let mut ours = model;
+    let changed = super::substitute_decluttered(&mut ours)?;
+    Ok(Against {
+        changed,
+        tract,
+        ours: run(ours.clone())?,
+        model: ours,
+    })
+}
