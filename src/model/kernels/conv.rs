@@ -158,6 +158,10 @@ const PATCHES_CHANNELS: usize = 4;
 /// to 1 MB alike.
 const BAND: usize = 512 << 10;
 
+/// The dilation taken by phases ([`Geometry::phases`]): its 4 x 4 are
+/// AVX-512's 16 lanes.
+const PHASED: usize = 4;
+
 /// Input channels per pass over the positions: 64 channels' planes
 /// around a tile and their weights stay in the core's caches.
 const CHUNK: usize = 64;
@@ -439,8 +443,8 @@ impl Geometry {
         }
     }
 
-    /// A 3x3 convolution of dilation `d` on an image of `height` x
-    /// `width`, multiples of d, by its phases: the d·d images of every
+    /// A 3x3 convolution of dilation d = [`PHASED`] on an image of
+    /// `height` x `width`, multiples of d, by its phases: the d·d images of every
     /// d-th pixel from (a, b), each one dilated by 1, side by side. The
     /// planes and sums hold, for each position (Y, X) of a phase, its
     /// d·d phases' values (pixel (d·Y + a, d·X + b) at a·d + b), so every
@@ -451,8 +455,8 @@ impl Geometry {
     /// vectors, so the taps summed are those inside the image: at 12 x
     /// 12 with dilation 4, 49 vectors' taps, against 63 with the image's
     /// own positions and their masks.
-    fn phases(height: usize, width: usize, d: usize, tile: usize) -> Geometry {
-        let lanes = d * d;
+    fn phases(height: usize, width: usize, tile: usize) -> Geometry {
+        let (d, lanes) = (PHASED, PHASED * PHASED);
         let (height, width) = (height / d, width / d);
         let positions = (height * width * lanes).div_ceil(tile) * tile;
         let mut offsets = [0; MAX_TAPS];
@@ -612,13 +616,22 @@ impl Geometry {
         while at < end {
             let y = (at - first) / row;
             let x = (at - first) % row;
-            let n = (row - x).min(end - at);
-            let out = &mut plane[at - start..][..n];
             if y >= self.height {
                 plane[at - start..].fill(0.0);
                 break;
             }
-            let inside = width.saturating_sub(x).min(n);
+            // Unpadded rows are one run, to the image's end.
+            let n = if row == width {
+                (self.height * row - (at - first)).min(end - at)
+            } else {
+                (row - x).min(end - at)
+            };
+            let out = &mut plane[at - start..][..n];
+            let inside = if row == width {
+                n
+            } else {
+                width.saturating_sub(x).min(n)
+            };
             copy_short(&mut out[..inside], &pixels[y * width + x..][..inside]);
             out[inside..].fill(0.0);
             at += n;
@@ -632,18 +645,18 @@ impl Geometry {
     /// dilation 1, then each pixel row's runs of d pixels, each run one
     /// phase row of a position; zeros after.
     fn fill_phases(&self, plane: &mut [f32], pixels: &[f32]) {
-        let d = self.phases;
-        let lanes = d * d;
-        let (width, image) = (self.width * d, self.height * self.width * lanes);
-        let first = (self.row + 1) * lanes;
+        const D: usize = PHASED;
+        let (width, image) = (self.width * D, self.height * self.width * D * D);
+        let first = (self.row + 1) * D * D;
         plane[..first].fill(0.0);
         plane[first + image..].fill(0.0);
-        let phased = &mut plane[first..first + image];
-        for (y, line) in pixels.chunks_exact(width).take(self.height * d).enumerate() {
-            let (row, a) = (y / d, y % d);
-            let phased = &mut phased[row * self.width * lanes..][..self.width * lanes];
-            for (position, run) in phased.chunks_exact_mut(lanes).zip(line.chunks_exact(d)) {
-                position[a * d..][..d].copy_from_slice(run);
+        // Each position's runs of D, one per pixel row of its phases.
+        let (runs, _) = plane[first..first + image].as_chunks_mut::<D>();
+        for (y, line) in pixels.chunks_exact(width).take(self.height * D).enumerate() {
+            let (pixels, _) = line.as_chunks::<D>();
+            let runs = runs[y / D * self.width * D + y % D..].iter_mut().step_by(D);
+            for (run, pixels) in runs.zip(pixels) {
+                *run = *pixels;
             }
         }
     }
@@ -944,8 +957,8 @@ impl DirectConv {
             // By phases where each is a vector of the tile's and the
             // image is one band.
             let d = self.dilation;
-            if d * d == kernel.lanes && height % d == 0 && width % d == 0 {
-                let phases = Geometry::phases(height, width, d, kernel.tile);
+            if d == PHASED && d * d == kernel.lanes && height % d == 0 && width % d == 0 {
+                let phases = Geometry::phases(height, width, kernel.tile);
                 if tiles * kernel.tile >= phases.positions {
                     image = phases;
                 }
@@ -1256,20 +1269,20 @@ impl DirectConv {
         if geometry.phases > 1 {
             // Each pixel row's runs of d from its phase row of each
             // position (`Geometry::fill_phases`).
-            let (d, across) = (geometry.phases, geometry.width);
-            let lanes = d * d;
+            const D: usize = PHASED;
+            let across = geometry.width;
             for (o, sums) in sums
                 .chunks_exact(geometry.positions)
                 .take(channels)
                 .enumerate()
             {
                 let ys = &mut ys[o * positions + start..][..positions];
-                for (y, line) in ys.chunks_exact_mut(across * d).enumerate() {
-                    let sums = &sums[y / d * across * lanes..][..across * lanes];
-                    for (run, phases) in line.chunks_exact_mut(d).zip(sums.chunks_exact(lanes)) {
-                        for (value, &sum) in run.iter_mut().zip(&phases[y % d * d..]) {
-                            *value = activation(sum);
-                        }
+                let (sums, _) = sums.as_chunks::<D>();
+                for (y, line) in ys.chunks_exact_mut(across * D).enumerate() {
+                    let (line, _) = line.as_chunks_mut::<D>();
+                    let sums = sums[y / D * across * D + y % D..].iter().step_by(D);
+                    for (run, sums) in line.iter_mut().zip(sums) {
+                        *run = sums.map(&activation);
                     }
                 }
             }
@@ -2697,7 +2710,7 @@ mod tests {
     /// at position (Y, X), phase 4·a + b, then zeros.
     #[test]
     fn lays_out_phases() {
-        let geometry = Geometry::phases(8, 12, 4, 48);
+        let geometry = Geometry::phases(8, 12, 48);
         assert_eq!(
             (geometry.width, geometry.height, geometry.positions),
             (3, 2, 96)
