@@ -321,38 +321,42 @@ fn weighted_gather(c: &mut Criterion) {
     g.finish();
 }
 
-/// tract's float convolutions of stride 1 (3x3 keeping the size, 1x1) as
-/// one-node plans, and the same models with [`kernels::DirectConv`] in
+/// tract's float convolutions of stride 1 (3x3 keeping the size, 1x1)
+/// and the ResNet stem's (7x7, stride 2, by its windows) as one-node plans, and the same models with [`kernels::DirectConv`] in
 /// their place, on the edge graph's shapes: the last upsampling block (32
 /// to 32 channels at 96 x 96), the first (128 to 64 at 24 x 24), layer1
 /// (32 at 24 x 24), layer4 (128 at 12 x 12, dilation 4), layer3 (96 at
 /// 12 x 12, dilation 2), the last 1x1 (32
 /// to 64 at 96 x 96), a grouping's second 1x1 (32 to 64 on 128 centroids
 /// x 32 neighbours), the pose estimator's 1x1 (256 to 256 on 512 points);
-/// and two of the paper graph's: its last upsampling block (64 to 64 at
-/// 192 x 192) and layer4 (512 at 24 x 24, dilation 4).
+/// two of the paper graph's: its last upsampling block (64 to 64 at
+/// 192 x 192) and layer4 (512 at 24 x 24, dilation 4); and the edge
+/// graph's stem (3 to 32 channels, 96 x 96 to 48 x 48).
 fn direct_conv(c: &mut Criterion) {
+    // (side, channels in, channels out, [height, width], dilation, stride)
     let cases = [
-        (3, 32, 32, [96, 96], 1),
-        (3, 128, 64, [24, 24], 1),
-        (3, 32, 32, [24, 24], 1),
-        (3, 128, 128, [12, 12], 4),
-        (3, 96, 96, [12, 12], 2),
-        (1, 32, 64, [96, 96], 1),
-        (1, 32, 64, [128, 32], 1),
-        (1, 256, 256, [512, 1], 1),
-        (3, 64, 64, [192, 192], 1),
-        (3, 512, 512, [24, 24], 4),
+        (3, 32, 32, [96, 96], 1, 1),
+        (3, 128, 64, [24, 24], 1, 1),
+        (3, 32, 32, [24, 24], 1, 1),
+        (3, 128, 128, [12, 12], 4, 1),
+        (3, 96, 96, [12, 12], 2, 1),
+        (1, 32, 64, [96, 96], 1, 1),
+        (1, 32, 64, [128, 32], 1, 1),
+        (1, 256, 256, [512, 1], 1, 1),
+        (3, 64, 64, [192, 192], 1, 1),
+        (3, 512, 512, [24, 24], 4, 1),
+        // The ResNet stem: 7x7, stride 2, padding 3, on the RGB crop.
+        (7, 3, 32, [96, 96], 1, 2),
     ];
     let mut g = c.benchmark_group("direct_conv");
-    for (side, channels_in, channels_out, [height, width], dilation) in cases {
-        let pad = if side == 3 { dilation } else { 0 };
+    for (side, channels_in, channels_out, [height, width], dilation, stride) in cases {
+        let pad = side / 2 * dilation;
         let spec = PoolSpec {
             data_format: DataFormat::NCHW,
             kernel_shape: tvec![side, side],
             padding: PaddingSpec::Explicit(tvec![pad; 2], tvec![pad; 2]),
             dilations: Some(tvec![dilation; 2]),
-            strides: None,
+            strides: Some(tvec![stride; 2]),
             input_channels: channels_in,
             output_channels: channels_out,
         };
@@ -391,10 +395,17 @@ fn direct_conv(c: &mut Criterion) {
             return;
         }
         let inputs: TVec<TValue> = tvec!(input.into());
-        let name =
-            format!("{side}x{side}/{channels_in}to{channels_out}at{height}x{width}d{dilation}");
+        let strided = if stride > 1 {
+            format!("s{stride}")
+        } else {
+            String::new()
+        };
+        let name = format!(
+            "{side}x{side}{strided}/{channels_in}to{channels_out}at{height}x{width}d{dilation}"
+        );
         g.throughput(Throughput::Elements(
-            (2 * channels_in * channels_out * side * side * height * width) as u64,
+            (2 * channels_in * channels_out * side * side * height * width / (stride * stride))
+                as u64,
         ));
         g.bench_function(format!("tract/{name}"), |b| {
             b.iter(|| plans.1.run(inputs.clone()).expect("runs"))

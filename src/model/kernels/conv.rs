@@ -675,11 +675,22 @@ struct TileKernel {
     run: fn(&Tile),
     /// [`DirectConv::run_with`] compiled for the tile's instructions.
     convolve: fn(&DirectConv, &[&Tensor], TileKernel) -> TractResult<Tensor>,
-    /// The max over each run of `k` activated sums ([`max_of`]) of the
-    /// first whole groups of runs it takes at once, into `ys`: how many
-    /// it wrote (none where it takes no such `k`; the rest by
-    /// [`max_of`]).
-    max_runs: fn(sums: &[f32], k: usize, ys: &mut [f32], Activation) -> usize,
+    /// The max over each run of activated sums ([`max_of`]) of every
+    /// channel of the [`Runs`], into `ys` (a channel's from the one
+    /// before's plus `out_row`): whether it took them (not where it takes
+    /// no such run length: those by [`max_of`]).
+    max_runs: fn(runs: Runs, ys: &mut [f32], out_row: usize, Activation) -> bool,
+}
+
+/// One span's sums for a max over runs: `channels` rows of `sums`, each
+/// `row` after the one before, their first `len` by runs of `k`.
+#[derive(Clone, Copy)]
+struct Runs<'a> {
+    sums: &'a [f32],
+    row: usize,
+    len: usize,
+    k: usize,
+    channels: usize,
 }
 
 /// What one tile reads and writes.
@@ -1250,18 +1261,24 @@ impl DirectConv {
             // tract's pool takes it: from f32::MIN, a value replaces the
             // running maximum only when greater.
             let runs = positions / k;
-            for (o, sums) in sums
-                .chunks_exact(geometry.positions)
-                .take(channels)
-                .enumerate()
-            {
-                let ys = &mut ys[o * runs + start / k..][..len / k];
-                let done = (kernel.max_runs)(&sums[..len], k, ys, self.activation);
-                for (y, run) in ys[done..]
-                    .iter_mut()
-                    .zip(sums[done * k..len].chunks_exact(k))
+            let ys = &mut ys[start / k..];
+            let span = Runs {
+                sums,
+                row: geometry.positions,
+                len,
+                k,
+                channels,
+            };
+            if !(kernel.max_runs)(span, ys, runs, self.activation) {
+                for (o, sums) in sums
+                    .chunks_exact(geometry.positions)
+                    .take(channels)
+                    .enumerate()
                 {
-                    *y = max_of(run, &activation);
+                    let ys = &mut ys[o * runs..][..len / k];
+                    for (y, run) in ys.iter_mut().zip(sums[..len].chunks_exact(k)) {
+                        *y = max_of(run, &activation);
+                    }
                 }
             }
             return;
@@ -1887,9 +1904,9 @@ fn tile_kernels() -> Vec<TileKernel> {
                     // SAFETY: as above.
                     unsafe { x86::convolve_avx512(conv, inputs, kernel) }
                 },
-                max_runs: |sums, k, ys, activation| {
+                max_runs: |runs, ys, out_row, activation| {
                     // SAFETY: as above.
-                    unsafe { x86::max_runs_avx512(sums, k, ys, activation) }
+                    unsafe { x86::max_runs_avx512(runs, ys, out_row, activation) }
                 },
             });
         }
@@ -1905,7 +1922,7 @@ fn tile_kernels() -> Vec<TileKernel> {
                     // SAFETY: as above.
                     unsafe { x86::convolve_avx2(conv, inputs, kernel) }
                 },
-                max_runs: |_, _, _, _| 0,
+                max_runs: |_, _, _, _| false,
             });
         }
     }
@@ -1921,7 +1938,7 @@ const PORTABLE: TileKernel = TileKernel {
     lanes: PORTABLE_TILE,
     run: portable_tile,
     convolve: DirectConv::run_with,
-    max_runs: |_, _, _, _| 0,
+    max_runs: |_, _, _, _| false,
 };
 
 /// The reference tile, in plain Rust: a lane its tap's row or column
@@ -1985,7 +2002,9 @@ mod x86 {
     //! convolution's positions masked (zeroing masked loads, which read
     //! nothing in the masked lanes).
 
-    use super::{column_of, row_of, Activation, DirectConv, Tile, TileKernel, BLOCK, MAX_TAPS};
+    use super::{
+        column_of, row_of, Activation, DirectConv, Runs, Tile, TileKernel, BLOCK, MAX_TAPS,
+    };
     use std::arch::x86_64::*;
     use std::ops::Range;
     use tract_onnx::tract_core::internal::{Tensor, TractResult};
@@ -2022,7 +2041,9 @@ mod x86 {
     /// only by a greater value: `vmaxps` with the value first), then 16
     /// runs' maxima at once, halving each run's lanes four times across
     /// pairs of runs (their vectors' halves, then quarters, shuffled
-    /// together), one store of 16 outputs. A run's maximum is
+    /// together), one store of 16 outputs (a span's last runs, fewer than
+    /// 16, with the others' lanes from `f32::MIN`, one masked store).
+    /// Every run is taken here. A run's maximum is
     /// [`max_of`](super::max_of)'s, but for which of two zeros of
     /// opposite signs it is.
     ///
@@ -2030,14 +2051,21 @@ mod x86 {
     /// The CPU has AVX-512F.
     #[target_feature(enable = "avx512f")]
     pub(super) unsafe fn max_runs_avx512(
-        sums: &[f32],
-        k: usize,
+        runs: Runs,
         ys: &mut [f32],
+        out_row: usize,
         activation: Activation,
-    ) -> usize {
+    ) -> bool {
         const LANES: usize = 16;
+        let Runs {
+            sums,
+            row,
+            len,
+            k,
+            channels,
+        } = runs;
         if k == 0 || !k.is_multiple_of(LANES) {
-            return 0;
+            return false;
         }
         let zero = _mm512_setzero_ps();
         let slope = _mm512_set1_ps(match activation {
@@ -2056,52 +2084,63 @@ mod x86 {
         };
         // Output lane r of the last halving holds run 4 (r % 4) + r / 4.
         let order = _mm512_setr_epi32(0, 4, 8, 12, 1, 5, 9, 13, 2, 6, 10, 14, 3, 7, 11, 15);
-        let groups = sums.chunks_exact(LANES * k).zip(ys.chunks_exact_mut(LANES));
-        let mut done = 0;
-        for (runs, ys) in groups {
-            let mut maxima: [__m512; LANES] = std::array::from_fn(|r| {
-                let mut max = _mm512_set1_ps(f32::MIN);
-                for values in runs[r * k..(r + 1) * k].chunks_exact(LANES) {
-                    // SAFETY: `values` holds 16 values.
-                    let v = activate(unsafe { _mm512_loadu_ps(values.as_ptr()) });
-                    max = _mm512_max_ps(v, max);
+        let count = len / k;
+        for o in 0..channels {
+            let sums = &sums[o * row..][..count * k];
+            let ys = &mut ys[o * out_row..][..count];
+            let mut done = 0;
+            while done < count {
+                // 16 runs at a time, the last group's missing ones f32::MIN.
+                let n = (count - done).min(LANES);
+                let mut maxima = [_mm512_set1_ps(f32::MIN); LANES];
+                for (r, max) in maxima.iter_mut().enumerate().take(n) {
+                    for values in sums[(done + r) * k..][..k].chunks_exact(LANES) {
+                        // SAFETY: `values` holds 16 values.
+                        let v = activate(unsafe { _mm512_loadu_ps(values.as_ptr()) });
+                        *max = _mm512_max_ps(v, *max);
+                    }
                 }
-                max
-            });
-            // Pairs of runs: halves of 256 bits, then quarters of 128, then
-            // pairs and single values within the quarters.
-            let mut n = LANES;
-            for level in 0..4 {
-                n /= 2;
-                for i in 0..n {
-                    let (a, b) = (maxima[2 * i], maxima[2 * i + 1]);
-                    let (low, high) = match level {
-                        0 => (
-                            _mm512_shuffle_f32x4::<0x44>(a, b),
-                            _mm512_shuffle_f32x4::<0xEE>(a, b),
-                        ),
-                        1 => (
-                            _mm512_shuffle_f32x4::<0x88>(a, b),
-                            _mm512_shuffle_f32x4::<0xDD>(a, b),
-                        ),
-                        2 => (
-                            _mm512_shuffle_ps::<0x44>(a, b),
-                            _mm512_shuffle_ps::<0xEE>(a, b),
-                        ),
-                        _ => (
-                            _mm512_shuffle_ps::<0x88>(a, b),
-                            _mm512_shuffle_ps::<0xDD>(a, b),
-                        ),
-                    };
-                    maxima[i] = _mm512_max_ps(low, high);
+                // Pairs of runs: halves of 256 bits, then quarters of 128, then
+                // pairs and single values within the quarters.
+                let mut pairs = LANES;
+                for level in 0..4 {
+                    pairs /= 2;
+                    for i in 0..pairs {
+                        let (a, b) = (maxima[2 * i], maxima[2 * i + 1]);
+                        let (low, high) = match level {
+                            0 => (
+                                _mm512_shuffle_f32x4::<0x44>(a, b),
+                                _mm512_shuffle_f32x4::<0xEE>(a, b),
+                            ),
+                            1 => (
+                                _mm512_shuffle_f32x4::<0x88>(a, b),
+                                _mm512_shuffle_f32x4::<0xDD>(a, b),
+                            ),
+                            2 => (
+                                _mm512_shuffle_ps::<0x44>(a, b),
+                                _mm512_shuffle_ps::<0xEE>(a, b),
+                            ),
+                            _ => (
+                                _mm512_shuffle_ps::<0x88>(a, b),
+                                _mm512_shuffle_ps::<0xDD>(a, b),
+                            ),
+                        };
+                        maxima[i] = _mm512_max_ps(low, high);
+                    }
                 }
+                let max = _mm512_permutexvar_ps(order, maxima[0]);
+                // SAFETY: `ys` holds `count` values, n of them from `done`.
+                unsafe {
+                    _mm512_mask_storeu_ps(
+                        ys.as_mut_ptr().add(done),
+                        ((1u32 << n) - 1) as __mmask16,
+                        max,
+                    )
+                };
+                done += n;
             }
-            let max = _mm512_permutexvar_ps(order, maxima[0]);
-            // SAFETY: `ys` holds 16 values.
-            unsafe { _mm512_storeu_ps(ys.as_mut_ptr(), max) };
-            done += LANES;
         }
-        done
+        true
     }
 
     macro_rules! tile {
