@@ -750,6 +750,13 @@ impl<Op: TypedOp> Replacement<Op> {
     }
 }
 
+/// Links each of an optimised `model`'s convolutions to the next one its
+/// plan runs, whose weights it prefetches while it runs (see
+/// [`DirectConv`]): the graph's weights come from memory, layer by layer.
+pub fn prefetch_weights(model: &mut TypedModel) -> TractResult<()> {
+    conv::prefetch_next(model)
+}
+
 /// The crate's operator for `node` of a decluttered `model`, if it has
 /// one.
 fn decluttered_replacement(

@@ -22,9 +22,9 @@ pub fn optimise(onnx: &Path, inputs: &[InferenceFact]) -> TractResult<TypedModel
 }
 
 /// The model this crate runs: `onnx` typed and decluttered, then
-/// [`kernels::substitute_decluttered`], tract's optimisation and
-/// [`kernels::substitute`]; with how many nodes the crate's kernels
-/// changed.
+/// [`kernels::substitute_decluttered`], tract's optimisation,
+/// [`kernels::substitute`] and [`kernels::prefetch_weights`]; with how
+/// many nodes the crate's kernels changed.
 pub fn optimise_with_kernels(
     onnx: &Path,
     inputs: &[InferenceFact],
@@ -36,6 +36,8 @@ pub fn optimise_with_kernels(
         .optimize()
         .with_context(|| format!("optimising {}", onnx.display()))?;
     let others = kernels::substitute(&mut model);
+    kernels::prefetch_weights(&mut model)
+        .with_context(|| format!("ordering the convolutions of {}", onnx.display()))?;
     Ok((model, convolutions + others))
 }
 

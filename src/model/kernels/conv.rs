@@ -217,6 +217,11 @@ pub struct DirectConv {
     /// ResNet block's shortcut, the other terms of a split sum) before
     /// the activation, how that input lines up with the output.
     added: Option<Added>,
+    /// The weights of the convolution tract's plan runs next
+    /// ([`prefetch_next`]), fetched into L2 across this one's tiles: a
+    /// graph's weights (9.4 MB for the edge graph) come from memory,
+    /// which the hardware's prefetchers do not reach ahead of a layer.
+    next: Option<Arc<Vec<f32>>>,
 }
 
 /// How a [`DirectConv`]'s added input lines up with its output, whose
@@ -759,6 +764,7 @@ impl DirectConv {
             bias: Arc::new(padded_bias),
             band: BAND,
             added: None,
+            next: None,
         })
     }
 
@@ -995,6 +1001,13 @@ impl DirectConv {
         );
         let per_channel = full.taps * BLOCK;
         let per_block = self.channels_in * per_channel;
+        // The next convolution's weights, a share before each tile.
+        let tiles = ys.len() / output_image
+            * extent.div_ceil(span)
+            * span.div_ceil(kernel.tile)
+            * self.pieces.iter().map(|p| p.div_ceil(CHUNK)).sum::<usize>()
+            * blocks;
+        let mut prefetch = Prefetch::new(self.next.as_deref().map_or(&[], |w| w), tiles);
         // The buffers are taken out of the thread's for the run, not used
         // in a closure handed to it: such a closure is compiled once, for
         // the baseline CPU (SSE2), where this body is compiled with each
@@ -1076,6 +1089,7 @@ impl DirectConv {
                                     .chunks_exact_mut(BLOCK * geometry.positions)
                                     .enumerate()
                                 {
+                                    prefetch.step();
                                     let weights = block * per_block;
                                     (kernel.run)(&Tile {
                                         weights: &self.weights[weights + first * per_channel
@@ -1180,8 +1194,12 @@ impl DirectConv {
             } => (input_channels_last, output_channels_last),
             Layout::Images { .. } | Layout::Patches(_) => (false, false),
         };
+        let blocks = self.channels_out.div_ceil(BLOCK);
+        let mut prefetch =
+            Prefetch::new(self.next.as_deref().map_or(&[], |w| w), positions * blocks);
         for p in 0..positions {
             for (block, weights) in self.weights.chunks_exact(channels_in * BLOCK).enumerate() {
+                prefetch.step();
                 let mut sums = [0.0; BLOCK];
                 sums.copy_from_slice(&self.bias[block * BLOCK..(block + 1) * BLOCK]);
                 let mut weights = weights.chunks_exact(BLOCK);
@@ -1839,6 +1857,65 @@ thread_local! {
     /// The planes and sums of the convolutions this thread runs, reused
     /// from one to the next (grown to the largest).
     static SCRATCH: RefCell<(Vec<f32>, Vec<f32>)> = const { RefCell::new((Vec::new(), Vec::new())) };
+}
+
+/// A cursor over the cache lines of `values` to prefetch into L2, as
+/// many per [`step`](Prefetch::step) as spread them over `steps`.
+struct Prefetch<'a> {
+    values: &'a [f32],
+    at: usize,
+    per_step: usize,
+}
+
+impl<'a> Prefetch<'a> {
+    /// Values per cache line.
+    const LINE: usize = 16;
+
+    fn new(values: &'a [f32], steps: usize) -> Prefetch<'a> {
+        let lines = values.len().div_ceil(Self::LINE);
+        Prefetch {
+            values,
+            at: 0,
+            per_step: lines.div_ceil(steps.max(1)) * Self::LINE,
+        }
+    }
+
+    /// Prefetches the next share of lines (on x86; elsewhere nothing).
+    #[inline(always)]
+    fn step(&mut self) {
+        let end = (self.at + self.per_step).min(self.values.len());
+        #[cfg(target_arch = "x86_64")]
+        for at in (self.at..end).step_by(Self::LINE) {
+            // SAFETY: `at` is inside `values`; a prefetch reads nothing
+            // into registers and never faults. SSE is x86-64's baseline.
+            unsafe {
+                use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T1};
+                _mm_prefetch::<_MM_HINT_T1>(self.values.as_ptr().add(at).cast());
+            }
+        }
+        self.at = end;
+    }
+}
+
+/// Gives each [`DirectConv`] of an optimised `model` the weights of the
+/// one its plan runs after it (tract's order of evaluation, which keeps
+/// memory low), to prefetch while it runs ([`DirectConv`]'s `next`).
+pub(super) fn prefetch_next(model: &mut TypedModel) -> TractResult<()> {
+    let order: Vec<usize> = model
+        .eval_order_opt_ram()?
+        .into_iter()
+        .filter(|&id| model.node(id).op_is::<DirectConv>())
+        .collect();
+    for pair in order.windows(2) {
+        let next = model
+            .node(pair[1])
+            .op_as::<DirectConv>()
+            .map(|op| Arc::clone(&op.weights));
+        if let Some(op) = model.node_mut(pair[0]).op_as_mut::<DirectConv>() {
+            op.next = next;
+        }
+    }
+    Ok(())
 }
 
 /// The first `len` values of `buffer`, grown to hold them.
@@ -3165,6 +3242,65 @@ mod tests {
     /// run's input (never the maximum; 0 after the ReLU); left to tract
     /// where the positions are too few, where runs of K would straddle
     /// spans, or where the window is not the whole axis.
+    /// Each convolution of an optimised model prefetches the weights of
+    /// the one its plan runs next, the last none (three chained 3x3
+    /// convolutions); the plan's values are tract's.
+    #[test]
+    fn links_each_convolution_to_the_next() -> TractResult<()> {
+        if !runs_here() {
+            return Ok(());
+        }
+        let shape = [1, 4, 8, 8];
+        let mut model = TypedModel::default();
+        let mut y = model.add_source("x", f32::fact(shape))?;
+        for (i, (channels_in, channels_out)) in [(4, 6), (6, 8), (8, 4)].into_iter().enumerate() {
+            let spec = PoolSpec::new(
+                DataFormat::NCHW,
+                tvec![3, 3],
+                PaddingSpec::Explicit(tvec![1, 1], tvec![1, 1]),
+                None,
+                None,
+                channels_in,
+                channels_out,
+            );
+            let conv = Conv {
+                pool_spec: spec,
+                kernel_fmt: KernelFormat::OIHW,
+                group: 1,
+                q_params: None,
+            };
+            let weights = values(channels_out * channels_in * 9, i + 1);
+            let weights = Tensor::from_shape(&[channels_out, channels_in, 3, 3], &weights)?;
+            let w = model.add_const(format!("w{i}"), weights)?;
+            let b = model.add_const(
+                format!("b{i}"),
+                Tensor::from_shape(&[channels_out], &values(channels_out, i + 5))?,
+            )?;
+            y = model.wire_node(format!("conv{i}"), conv, &[y, w, b])?[0];
+        }
+        model.select_output_outlets(&[y])?;
+        let x = Tensor::from_shape(&shape, &values(shape.iter().product(), 9))?;
+        let expected = model.clone().into_optimized()?.into_runnable()?;
+        let expected = expected.run(tvec![x.clone().into_tvalue()])?;
+        let mut ours = model.into_decluttered()?;
+        substitute_decluttered(&mut ours)?;
+        let mut ours = ours.into_optimized()?;
+        prefetch_next(&mut ours)?;
+        let convs: Vec<&DirectConv> = ours
+            .eval_order_opt_ram()?
+            .into_iter()
+            .filter_map(|id| ours.node(id).op_as::<DirectConv>())
+            .collect();
+        assert_eq!(convs.len(), 3);
+        for pair in convs.windows(2) {
+            let next = pair[0].next.as_ref().expect("a next convolution");
+            assert!(Arc::ptr_eq(next, &pair[1].weights));
+        }
+        assert!(convs[2].next.is_none());
+        let got = ours.into_runnable()?.run(tvec![x.into_tvalue()])?;
+        assert_close(&got[0], &expected[0], 1e-4, "three convolutions")
+    }
+
     #[test]
     fn takes_the_max_over_neighbours() -> TractResult<()> {
         let cases = [
