@@ -2,7 +2,9 @@
 //! value at a time (or, for [`DirectConv`], as products that gather their
 //! operand or store their tiles a value at a time), substituted into an
 //! optimised model by [`substitute`] and into a decluttered one, before
-//! tract's code generation, by [`substitute_decluttered`].
+//! tract's code generation, by [`substitute_decluttered`]; then
+//! [`prefetch_weights`] links each [`DirectConv`] to the next one the plan
+//! runs, whose weights it prefetches.
 //!
 //! - [`DirectConv`] for tract's f32 `Conv` with a 3x3 kernel, stride 1
 //!   and the image's size kept (the RGB extractor's convolutions but the

@@ -26,13 +26,15 @@
 //! planes, computed and dropped, were a quarter of the positions at 12 x
 //! 12. A tap's vector whose lanes its column's or row's mask clears all
 //! is neither read nor summed (layer3's 12 x 12 with dilation 2: 96 to
-//! 96 channels 189 → 176 µs). With dilation 4 and AVX-512's 16 lanes the
+//! 96 channels 189 → 165 µs, with its rows filled as one run). With
+//! dilation 4 and AVX-512's 16 lanes the
 //! image goes by its phases ([`Geometry::phases`]): the 16 images of
 //! every fourth pixel, side by side, each position's 16 phases one
 //! vector, so that a tap reads the image for a whole vector or not at
 //! all, and only the taps inside the image are summed (layer4's 12 x 12:
 //! 49 vectors' taps of 63; `cargo bench --bench kernels -- direct_conv`,
-//! 128 to 128 channels: 256 → 228 µs).
+//! 128 to 128 channels: 256 → 200 µs, its runs of four pixels copied in
+//! and out as arrays).
 //!
 //! A large image's planes and sums outgrow the core's L2 (2.4 MB for
 //! 32 to 32 channels at 96 x 96): its positions go by bands of whole
@@ -81,6 +83,11 @@
 //! neighbours of each centroid, `[1, C, M, K]` to `[1, C, M, 1]`, is then
 //! the copy out's max over each run of K sums, and the convolution's
 //! output is never written.
+//!
+//! A graph's weights come from memory, layer by layer (9.4 MB for the
+//! edge graph), where the hardware's prefetchers do not reach ahead of a
+//! layer: each convolution prefetches into L2 the weights of the one the
+//! plan runs next ([`prefetch_next`]), a share before each tile.
 //!
 //! On aarch64 tract's float products stay: its int8 graphs are the ones
 //! to ship there (docs/MODEL.md), and the portable tile here is slower
@@ -1288,11 +1295,14 @@ impl DirectConv {
                 channels,
             };
             if !(kernel.max_runs)(span, ys, runs, self.activation) {
-                for (o, sums) in sums
-                    .chunks_exact(geometry.positions)
-                    .take(channels)
-                    .enumerate()
-                {
+                let Runs {
+                    sums,
+                    row,
+                    len,
+                    k,
+                    channels,
+                } = span;
+                for (o, sums) in sums.chunks_exact(row).take(channels).enumerate() {
                     let ys = &mut ys[o * runs..][..len / k];
                     for (y, run) in ys.iter_mut().zip(sums[..len].chunks_exact(k)) {
                         *y = max_of(run, &activation);
