@@ -27,14 +27,13 @@
 //! 12. A tap's vector whose lanes its column's or row's mask clears all
 //! is neither read nor summed (layer3's 12 x 12 with dilation 2: 96 to
 //! 96 channels 189 → 165 µs, with its rows filled as one run). With
-//! dilation 4 and AVX-512's 16 lanes the
-//! image goes by its phases ([`Geometry::phases`]): the 16 images of
-//! every fourth pixel, side by side, each position's 16 phases one
-//! vector, so that a tap reads the image for a whole vector or not at
-//! all, and only the taps inside the image are summed (layer4's 12 x 12:
-//! 49 vectors' taps of 63; `cargo bench --bench kernels -- direct_conv`,
-//! 128 to 128 channels: 256 → 200 µs, its runs of four pixels copied in
-//! and out as arrays).
+//! dilation 4 and AVX-512's 16 lanes the image goes by its phases
+//! ([`Geometry::phases`]): the 16 images of every fourth pixel, side by
+//! side, each position's 16 phases one vector, so that a tap reads the
+//! image for a whole vector or not at all, and only the taps inside the
+//! image are summed (layer4's 12 x 12: 49 vectors' taps of 63; `cargo
+//! bench --bench kernels -- direct_conv`, 128 to 128 channels: 256 → 200
+//! µs, its runs of four pixels copied in and out as arrays).
 //!
 //! A large image's planes and sums outgrow the core's L2 (2.4 MB for
 //! 32 to 32 channels at 96 x 96): its positions go by bands of whole
@@ -456,12 +455,12 @@ impl Geometry {
     }
 
     /// A 3x3 convolution of dilation d = [`PHASED`] on an image of
-    /// `height` x `width`, multiples of d, by its phases: the d·d images of every
-    /// d-th pixel from (a, b), each one dilated by 1, side by side. The
-    /// planes and sums hold, for each position (Y, X) of a phase, its
-    /// d·d phases' values (pixel (d·Y + a, d·X + b) at a·d + b), so every
-    /// tap reads the same phase, one position of phases away: with d·d
-    /// the tile's lanes (dilation 4 in AVX-512), a vector is one
+    /// `height` x `width`, multiples of d, by its phases: the d·d images
+    /// of every d-th pixel from (a, b), each one dilated by 1, side by
+    /// side. The planes and sums hold, for each position (Y, X) of a
+    /// phase, its d·d phases' values (pixel (d·Y + a, d·X + b) at a·d +
+    /// b), so every tap reads the same phase, one position of phases
+    /// away: with d·d the tile's lanes (AVX-512's 16), a vector is one
     /// position of phases, and a tap left or right of the centre reads
     /// the image for all of its lanes or for none. The tiles skip those
     /// vectors, so the taps summed are those inside the image: at 12 x
