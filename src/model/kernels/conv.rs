@@ -1013,7 +1013,7 @@ impl DirectConv {
             * span.div_ceil(kernel.tile)
             * self.pieces.iter().map(|p| p.div_ceil(CHUNK)).sum::<usize>()
             * blocks;
-        let mut prefetch = Prefetch::new(self.next.as_deref().map_or(&[], |w| w), tiles);
+        let mut prefetch = self.prefetch(tiles);
         // The buffers are taken out of the thread's for the run, not used
         // in a closure handed to it: such a closure is compiled once, for
         // the baseline CPU (SSE2), where this body is compiled with each
@@ -1185,6 +1185,12 @@ impl DirectConv {
         }
     }
 
+    /// A cursor over the next convolution's weights (none after the
+    /// last) to prefetch over `steps`.
+    fn prefetch(&self, steps: usize) -> Prefetch<'_> {
+        Prefetch::new(self.next.as_deref().map_or(&[], |w| w), steps)
+    }
+
     /// A 1x1 convolution of fewer `positions` than [`NARROW`] (the
     /// estimators' heads, one position; the pyramid pooling's smaller
     /// priors): per position and block of output channels, eight sums
@@ -1201,8 +1207,7 @@ impl DirectConv {
             Layout::Images { .. } | Layout::Patches(_) => (false, false),
         };
         let blocks = self.channels_out.div_ceil(BLOCK);
-        let mut prefetch =
-            Prefetch::new(self.next.as_deref().map_or(&[], |w| w), positions * blocks);
+        let mut prefetch = self.prefetch(positions * blocks);
         for p in 0..positions {
             for (block, weights) in self.weights.chunks_exact(channels_in * BLOCK).enumerate() {
                 prefetch.step();
@@ -2612,23 +2617,41 @@ mod tests {
             channels_in,
             channels_out,
         );
+        let mut model = TypedModel::default();
+        let x = model.add_source("x", f32::fact(input))?;
+        let y = wire_conv(&mut model, "conv", x, spec, 1)?;
+        model.select_output_outlets(&[y])?;
+        let x = Tensor::from_shape(input, &values(input.iter().product(), 3))?;
+        Ok((model, x))
+    }
+
+    /// tract's convolution of `spec` (OIHW, one group) on `x`, its
+    /// weights and bias constants from `seed` and the one after.
+    fn wire_conv(
+        model: &mut TypedModel,
+        name: &str,
+        x: OutletId,
+        spec: PoolSpec,
+        seed: usize,
+    ) -> TractResult<OutletId> {
+        let (channels_in, channels_out) = (spec.input_channels, spec.output_channels);
+        let kernel: TVec<usize> = spec.kernel_shape.clone();
+        let taps: usize = kernel.iter().product();
         let conv = Conv {
             pool_spec: spec,
             kernel_fmt: KernelFormat::OIHW,
             group: 1,
             q_params: None,
         };
-        let weights = values(channels_out * channels_in * kernel * kernel, 1);
-        let weights = Tensor::from_shape(&[channels_out, channels_in, kernel, kernel], &weights)?;
-        let bias = Tensor::from_shape(&[channels_out], &values(channels_out, 2))?;
-        let mut model = TypedModel::default();
-        let x = model.add_source("x", f32::fact(input))?;
-        let w = model.add_const("w", weights)?;
-        let b = model.add_const("b", bias)?;
-        let y = model.wire_node("conv", conv, &[x, w, b])?;
-        model.select_output_outlets(&y)?;
-        let x = Tensor::from_shape(input, &values(input.iter().product(), 3))?;
-        Ok((model, x))
+        let shape: TVec<usize> = [channels_out, channels_in]
+            .into_iter()
+            .chain(kernel)
+            .collect();
+        let weights = Tensor::from_shape(&shape, &values(channels_out * channels_in * taps, seed))?;
+        let bias = Tensor::from_shape(&[channels_out], &values(channels_out, seed + 1))?;
+        let w = model.add_const(format!("{name}.w"), weights)?;
+        let b = model.add_const(format!("{name}.b"), bias)?;
+        Ok(model.wire_node(name, conv, &[x, w, b])?[0])
     }
 
     /// tract's own strided convolutions against each tile by their
@@ -3272,20 +3295,7 @@ mod tests {
                 channels_in,
                 channels_out,
             );
-            let conv = Conv {
-                pool_spec: spec,
-                kernel_fmt: KernelFormat::OIHW,
-                group: 1,
-                q_params: None,
-            };
-            let weights = values(channels_out * channels_in * 9, i + 1);
-            let weights = Tensor::from_shape(&[channels_out, channels_in, 3, 3], &weights)?;
-            let w = model.add_const(format!("w{i}"), weights)?;
-            let b = model.add_const(
-                format!("b{i}"),
-                Tensor::from_shape(&[channels_out], &values(channels_out, i + 5))?,
-            )?;
-            y = model.wire_node(format!("conv{i}"), conv, &[y, w, b])?[0];
+            y = wire_conv(&mut model, &format!("conv{i}"), y, spec, 2 * i + 1)?;
         }
         model.select_output_outlets(&[y])?;
         let x = Tensor::from_shape(&shape, &values(shape.iter().product(), 9))?;
