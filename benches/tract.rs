@@ -20,19 +20,6 @@ use tract_onnx::prelude::*;
 #[path = "../tests/support/vectors.rs"]
 mod vectors;
 
-/// The vectors' first object repeated `batch` times (each object's
-/// PointNet++ indices are its own, so repeating objects is valid input).
-fn batch_of(v: &vectors::Vectors, batch: usize) -> TractResult<Vec<Tensor>> {
-    v.inputs
-        .iter()
-        .map(|n| {
-            let one = n.tensor.slice(0, 0, 1)?;
-            let parts: Vec<Tensor> = (0..batch).map(|_| one.clone()).collect();
-            Tensor::stack_tensors(0, &parts)
-        })
-        .collect()
-}
-
 fn bench(c: &mut Criterion) {
     let dir = PathBuf::from(std::env::var("ISTNET_MODELS").unwrap_or("target/models".into()));
     let Ok(entries) = std::fs::read_dir(&dir) else {
@@ -62,7 +49,8 @@ fn bench(c: &mut Criterion) {
                 .and_then(|c| c.check())
                 .unwrap_or_else(|e| panic!("{name}: {e:?}"));
             for batch in [1usize, 5] {
-                let inputs = batch_of(&v, batch).expect("batch");
+                let repeated = v.repeated(batch).expect("batch");
+                let inputs: Vec<Tensor> = repeated.inputs.into_iter().map(|n| n.tensor).collect();
                 let plan = vectors::plan(onnx, &inputs).expect("plan");
                 let values: TVec<TValue> = inputs.iter().map(|t| t.clone().into()).collect();
                 g.throughput(Throughput::Elements(batch as u64));

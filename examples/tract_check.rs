@@ -2,8 +2,9 @@
 //! beside it (`python -m training.export` and `training.quantize` write
 //! both), prints the largest difference from the expected outputs and
 //! fails beyond the tolerance of the graph's precision. `--runs N` then
-//! runs N more inferences of one object (the vectors' first) and prints
-//! their median and mean time: cross/insns.sh counts the instructions of runs under qemu and takes the difference, which leaves
+//! runs N more inferences of one object (the vectors' first; `--batch B`:
+//! a batch of B copies of it; `--threads T`: tract's matrix products on a
+//! pool of T threads) and prints their median and mean time: cross/insns.sh counts the instructions of runs under qemu and takes the difference, which leaves
 //! instructions per inference without loading and optimisation.
 //! `--tract-alone` times the plan tract makes without the crate's kernels
 //! (`istnet_edge::model::kernels`), for comparison. `--profile` then
@@ -11,19 +12,20 @@
 //! run, the operators' totals and the slowest nodes (set beside ONNX
 //! Runtime's profile of the same graph, `training.profile_onnxruntime`).
 //!
-//! `cargo run --release --example tract_check -- target/models/istnet-edge.onnx [--runs N] [--tract-alone] [--profile]`
+//! `cargo run --release --example tract_check -- target/models/istnet-edge.onnx [--runs N] [--batch B] [--threads T] [--tract-alone] [--profile]`
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
+use tract_linalg::multithread::{multithread_tract_scope, Executor};
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::plan::{self, SimpleState};
 
 #[path = "../tests/support/vectors.rs"]
 mod vectors;
 
-const USAGE: &str = "usage: tract_check MODEL.onnx [--runs N] [--tract-alone] [--profile] \
+const USAGE: &str = "usage: tract_check MODEL.onnx [--runs N] [--batch B] [--threads T] [--tract-alone] [--profile] \
      (with MODEL.vectors/ beside it)";
 
 /// Nodes listed by `--profile`.
@@ -32,14 +34,21 @@ const SLOWEST: usize = 25;
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut args = std::env::args().skip(1);
     let onnx = PathBuf::from(args.next().ok_or(USAGE)?);
-    let (mut runs, mut tract_alone, mut profile) = (0, false, false);
+    let (mut runs, mut batch, mut threads, mut tract_alone, mut profile) = (0, 1, 1, false, false);
     while let Some(arg) = args.next() {
         match arg.as_str() {
-            "--runs" => {
+            option @ ("--runs" | "--batch" | "--threads") => {
                 let n = args.next().ok_or(USAGE)?;
-                runs = n
+                let n = n
                     .parse::<usize>()
-                    .map_err(|e| format!("--runs {n}: {e}\n{USAGE}"))?;
+                    .ok()
+                    .filter(|&n| option == "--runs" || n > 0)
+                    .ok_or_else(|| format!("{option} {n}: not a count\n{USAGE}"))?;
+                match option {
+                    "--runs" => runs = n,
+                    "--batch" => batch = n,
+                    _ => threads = n,
+                }
             }
             "--tract-alone" => tract_alone = true,
             "--profile" => profile = true,
@@ -65,12 +74,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .check()
         .map_err(|e| format!("{}: {e}", onnx.display()))?;
     if runs > 0 {
-        let one: Vec<Tensor> = v
+        let batched: Vec<Tensor> = v
+            .repeated(batch)?
             .inputs
-            .iter()
-            .map(|n| n.tensor.slice(0, 0, 1))
-            .collect::<TractResult<_>>()?;
-        let facts = vectors::facts(&one);
+            .into_iter()
+            .map(|n| n.tensor)
+            .collect();
+        let facts = vectors::facts(&batched);
         let model = if tract_alone {
             istnet_edge::model::optimise(&onnx, &facts)?
         } else {
@@ -79,22 +89,40 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             model
         };
         let plan = model.into_runnable()?;
-        let inputs: TVec<TValue> = one.into_iter().map(TValue::from).collect();
-        let mut times = Vec::with_capacity(runs);
-        for _ in 0..runs {
-            let start = Instant::now();
-            plan.run(inputs.clone())?;
-            times.push(start.elapsed());
-        }
-        times.sort();
-        let mean = times.iter().sum::<std::time::Duration>() / runs as u32;
-        println!(
-            "  {runs} more runs of one object: median {:.2?}, mean {mean:.2?} per run",
-            times[runs / 2]
-        );
-        if profile {
-            print_profile(&plan, &inputs, runs)?;
-        }
+        let inputs: TVec<TValue> = batched.into_iter().map(TValue::from).collect();
+        let executor = if threads > 1 {
+            Executor::multithread(threads)
+        } else {
+            Executor::SingleThread
+        };
+        multithread_tract_scope(executor, || time(&plan, &inputs, runs, batch, profile))?;
+    }
+    Ok(())
+}
+
+/// Runs `plan` `runs` times on `inputs` (`batch` objects) and prints the
+/// median and mean time, then, where asked, the `profile`.
+fn time(
+    plan: &Arc<TypedRunnableModel>,
+    inputs: &TVec<TValue>,
+    runs: usize,
+    batch: usize,
+    profile: bool,
+) -> TractResult<()> {
+    let mut times = Vec::with_capacity(runs);
+    for _ in 0..runs {
+        let start = Instant::now();
+        plan.run(inputs.clone())?;
+        times.push(start.elapsed());
+    }
+    times.sort();
+    let mean = times.iter().sum::<std::time::Duration>() / runs as u32;
+    println!(
+        "  {runs} more runs of {batch} object(s): median {:.2?}, mean {mean:.2?} per run",
+        times[runs / 2]
+    );
+    if profile {
+        print_profile(plan, inputs, runs)?;
     }
     Ok(())
 }

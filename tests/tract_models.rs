@@ -1,6 +1,7 @@
 //! The exported IST-Net graphs run in tract and give PyTorch's outputs
 //! within 1e-4; their int8 forms give ONNX Runtime's outputs of the same
-//! quantized graph within two quantization steps (`vectors::tolerance`). Needs
+//! quantized graph within two quantization steps (`vectors::tolerance`),
+//! for the vectors' objects and for a batch of five copies of the first. Needs
 //! the files `python -m training.export` and `training.quantize` write (ONNX
 //! and test vectors), so it is ignored by default; .ci/run makes them and
 //! runs it on x86_64 (edge and paper) and under qemu on aarch64 (edge):
@@ -27,9 +28,16 @@ fn exported_models_match_pytorch_in_tract() {
         let vectors_dir = path.with_extension("vectors");
         let v = vectors::Vectors::read(&vectors_dir)
             .unwrap_or_else(|e| panic!("{}: {e}", vectors_dir.display()));
-        vectors::compare(&path, &v)
-            .and_then(|c| c.check())
-            .unwrap_or_else(|e| panic!("{}: {e:?}", path.display()));
+        // The vectors' objects, then a batch of five copies of the first
+        // (the crate's kernels take a batch axis).
+        let five = v
+            .repeated(5)
+            .unwrap_or_else(|e| panic!("{}: {e:?}", vectors_dir.display()));
+        for (v, what) in [(&v, "the vectors"), (&five, "a batch of five")] {
+            vectors::compare(&path, v)
+                .and_then(|c| c.check())
+                .unwrap_or_else(|e| panic!("{} ({what}): {e:?}", path.display()));
+        }
         checked += 1;
     }
     assert!(checked > 0, "no .onnx files in {}", dir.display());

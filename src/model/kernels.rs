@@ -89,7 +89,10 @@
 //!   indices are cast to `TDim` and back, even where the offset folded
 //!   away (one object): [`substitute`] wires the consumers of such a pair
 //!   to the int64 indices themselves (the round trip is exact), and the
-//!   casts leave the plan.
+//!   casts leave the plan. Where the offsets did not fold away (a batch),
+//!   [`substitute_decluttered`] adds them to the int64 indices as int64
+//!   (tract's sums of `TDim` and both casts: 2.5 ms of a batch of five
+//!   objects).
 //!
 //! A substitute gives the values of what it replaces (tests below, in
 //! `panels` and in `requant`), so a graph's checks against ONNX Runtime
@@ -160,7 +163,7 @@ use tract_onnx::tract_core::ops::cnn::conv::Im2Col;
 use tract_onnx::tract_core::ops::cnn::{MaxPool, OptMaxPool, PaddingSpec, PoolSpec};
 use tract_onnx::tract_core::ops::einsum::EinSum;
 use tract_onnx::tract_core::ops::element_wise::{ElementWiseMiniOp, ElementWiseOp};
-use tract_onnx::tract_core::ops::math::{Max, Sub};
+use tract_onnx::tract_core::ops::math::{add, Add, Max, Sub};
 use tract_onnx::tract_core::ops::matmul::optimized::OptMatMul;
 use tract_onnx::tract_core::ops::matmul::pack::OptMatMulPack;
 use tract_onnx::tract_core::ops::nn::{DataFormat, Reduce, Reducer};
@@ -703,11 +706,19 @@ pub fn substitute(model: &mut TypedModel) -> usize {
 /// [`WeightedGather`] in place of a `Gather` of rows, their products
 /// with weights and the sum over the neighbours, and [`SubRepeated`] with
 /// its ReLU in place of such a `Sub` and tract's `Max` with zero after
-/// it. On a decluttered `model`, before tract's code
-/// generation, which makes every convolution and product a dense matrix
-/// product. Returns how many nodes changed.
+/// it; and integer indices offset by constants through `TDim` and cast
+/// back (a batch's point indices) offset in their own type. On a
+/// decluttered `model`, before tract's code generation, which makes
+/// every convolution and product a dense matrix product. Returns how
+/// many nodes changed.
 pub fn substitute_decluttered(model: &mut TypedModel) -> TractResult<usize> {
     let mut changed = 0;
+    for id in 0..model.nodes().len() {
+        if let Some(patch) = integer_offsets(model, model.node(id))? {
+            patch.apply(model)?;
+            changed += 1;
+        }
+    }
     // A patch leaves what fed only the outlet it replaced without
     // consumers: tract's `apply` makes those dummies, which match nothing.
     for id in 0..model.nodes().len() {
@@ -731,6 +742,82 @@ pub fn substitute_decluttered(model: &mut TypedModel) -> TractResult<usize> {
         changed += 1;
     }
     Ok(changed)
+}
+
+/// Where `node` casts `TDim` values back to the integer type they were
+/// cast from, computed from them by additions of constants and changes
+/// of axes (the export's batch offsets of a batch's point indices, each
+/// object's to its rows of the batch's, which tract types as symbolic
+/// dimensions: three passes, 0.6 ms of a batch of five objects for the
+/// grouping's largest): the patch that computes the same in that type,
+/// for `node`'s consumers. The sums are the same where they fit the
+/// type (the offsets are below the batch's rows).
+fn integer_offsets(model: &TypedModel, node: &TypedNode) -> TractResult<Option<TypedModelPatch>> {
+    let Some(back) = node.op_as::<Cast>() else {
+        return Ok(None);
+    };
+    // The constant term of an `Add` and its slot.
+    let constant = |add: &TypedNode| -> Option<(usize, Arc<Tensor>)> {
+        let is_add = add.op_as::<TypedBinOp>().is_some_and(|op| op.0.is::<Add>());
+        let konst = |slot: usize| {
+            add.inputs
+                .get(slot)
+                .and_then(|input| model.outlet_fact(*input).ok()?.konst.clone())
+        };
+        match (is_add && add.inputs.len() == 2, konst(0), konst(1)) {
+            (true, Some(k), None) => Some((0, k)),
+            (true, None, Some(k)) => Some((1, k)),
+            _ => None,
+        }
+    };
+    // From the cast back to the first cast: the nodes between, last first.
+    let mut chain = vec![];
+    let mut at = node.inputs.first();
+    let source = loop {
+        let Some(there) = at.map(|input| model.node(input.node)) else {
+            return Ok(None);
+        };
+        if let Some(cast) = there.op_as::<Cast>() {
+            match (cast.to == DatumType::TDim, there.inputs.first()) {
+                (true, Some(&source)) => break source,
+                _ => return Ok(None),
+            }
+        }
+        at = if there.op_is::<AxisOp>() {
+            there.inputs.first()
+        } else if let Some((slot, _)) = constant(there) {
+            there.inputs.get(1 - slot)
+        } else {
+            None
+        };
+        chain.push(there);
+    };
+    let from = model.outlet_fact(source)?.datum_type;
+    let adds = chain
+        .iter()
+        .filter(|there| constant(there).is_some())
+        .count();
+    let is_output = model.outputs.contains(&OutletId::new(node.id, 0));
+    if from != back.to || !from.is_integer() || adds == 0 || is_output {
+        return Ok(None);
+    }
+    let mut patch = TypedModelPatch::new(format!("{} in {from:?}", node.name));
+    let mut wire = patch.tap_model(model, source)?;
+    for there in chain.iter().rev() {
+        wire = match (there.op_as::<AxisOp>(), constant(there)) {
+            (Some(op), _) => patch.wire_node(&there.name, op.clone(), &[wire])?[0],
+            (None, Some((slot, konst))) => {
+                let konst = konst.cast_to_dt(from)?.into_owned();
+                let konst = patch.add_const(format!("{}.{from:?}", there.name), konst)?;
+                let mut inputs = [wire, wire];
+                inputs[slot] = konst;
+                patch.wire_node(&there.name, add(), &inputs)?[0]
+            }
+            (None, None) => return Ok(None),
+        };
+    }
+    patch.shunt_outside(model, OutletId::new(node.id, 0), wire)?;
+    Ok(Some(patch))
 }
 
 /// An operator for a decluttered model: what it reads and the outlet it
@@ -1180,22 +1267,25 @@ mod tests {
         Ok(())
     }
 
+    /// A model of int64 indices of `shape` cast to `TDim`, and that cast.
+    fn indices_as_tdim(shape: &[usize]) -> TractResult<(TypedModel, OutletId)> {
+        let mut model = TypedModel::default();
+        let idx = model.add_source("idx", i64::fact(shape))?;
+        let cast = Cast {
+            to: DatumType::TDim,
+        };
+        let there = model.wire_node("to_tdim", cast, &[idx])?[0];
+        Ok((model, there))
+    }
+
     /// int64 indices cast to `TDim` and back before a gather (the export's
     /// pattern): the gather reads the indices themselves, the casts leave
     /// the plan, the values stay.
     #[test]
     fn skips_index_round_trips() -> TractResult<()> {
         use tract_onnx::tract_core::ops::array::Gather;
-        let mut model = TypedModel::default();
-        let idx = model.add_source("idx", i64::fact([2, 3]))?;
-        let there = model.wire_node(
-            "to_tdim",
-            Cast {
-                to: DatumType::TDim,
-            },
-            &[idx],
-        )?;
-        let back = model.wire_node("to_i64", Cast { to: DatumType::I64 }, &there)?;
+        let (mut model, there) = indices_as_tdim(&[2, 3])?;
+        let back = model.wire_node("to_i64", Cast { to: DatumType::I64 }, &[there])?;
         let table = model.add_const("table", tensor1(&[10f32, 11., 12., 13., 14.]))?;
         let out = model.wire_node("gather", Gather::new(0), &[table, back[0]])?;
         model.select_output_outlets(&out)?;
@@ -1218,6 +1308,56 @@ mod tests {
             got[0],
             tensor2(&[[14f32, 10., 12.], [11., 11., 13.]]).into_tvalue()
         );
+        Ok(())
+    }
+
+    /// A batch's int64 indices cast to `TDim`, offset by a constant per
+    /// object, flattened and cast back before a gather (the export's
+    /// pattern at a batch of three): the gather reads the sum computed in
+    /// int64, no `TDim` value is left on its way, and the values are
+    /// tract's and the hand-derived ones (object b's index i reads row
+    /// 4·b + i).
+    #[test]
+    fn offsets_indices_in_their_own_type() -> TractResult<()> {
+        use tract_onnx::tract_core::ops::array::Gather;
+        let (mut model, there) = indices_as_tdim(&[3, 2])?;
+        let offsets = tensor2(&[[0i64], [4], [8]])
+            .cast_to_dt(DatumType::TDim)?
+            .into_owned();
+        let offsets = model.add_const("offsets", offsets)?;
+        let sum = model.wire_node("offset", add(), &[there, offsets])?;
+        let flat = AxisOp::Reshape(0, tvec![3.to_dim(), 2.to_dim()], tvec![6.to_dim()]);
+        let flat = model.wire_node("flat", flat, &sum)?;
+        let back = model.wire_node("to_i64", Cast { to: DatumType::I64 }, &flat)?;
+        let rows: Vec<f32> = (0..12).map(|r| r as f32).collect();
+        let table = model.add_const("table", tensor1(&rows))?;
+        let out = model.wire_node("gather", Gather::new(0), &[table, back[0]])?;
+        model.select_output_outlets(&out)?;
+        let idx = tensor2(&[[3i64, 0], [1, 2], [0, 3]]);
+        let want = model
+            .clone()
+            .into_runnable()?
+            .run(tvec!(idx.clone().into()))?;
+        assert_eq!(substitute_decluttered(&mut model)?, 1);
+        let gather = model.node(model.outputs[0].node);
+        let mut at = gather.inputs[1];
+        while model.node(at.node).op_is::<AxisOp>() {
+            at = model.node(at.node).inputs[0];
+        }
+        let offset = model.node(at.node);
+        assert!(
+            offset
+                .op_as::<TypedBinOp>()
+                .is_some_and(|op| op.0.is::<Add>())
+                && model.outlet_fact(at)?.datum_type == DatumType::I64
+                && offset.inputs.iter().all(|input| model
+                    .outlet_fact(*input)
+                    .is_ok_and(|f| f.datum_type == DatumType::I64)),
+            "{offset}"
+        );
+        let got = model.into_runnable()?.run(tvec!(idx.into()))?;
+        assert_eq!(got[0], want[0]);
+        assert_eq!(got[0], tensor1(&[3f32, 0., 5., 6., 8., 11.]).into_tvalue());
         Ok(())
     }
 

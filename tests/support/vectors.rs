@@ -84,6 +84,32 @@ impl Vectors {
     }
 }
 
+impl Vectors {
+    /// The first object's inputs and expected outputs, `batch` times (each
+    /// object's PointNet++ indices are its own, so repeating an object is
+    /// a valid batch, and each copy has that object's outputs).
+    pub fn repeated(&self, batch: usize) -> Result<Vectors> {
+        let repeat = |named: &[Named]| -> Result<Vec<Named>> {
+            named
+                .iter()
+                .map(|n| {
+                    let one = n.tensor.slice(0, 0, 1)?;
+                    let copies = vec![one; batch];
+                    Ok(Named {
+                        name: n.name.clone(),
+                        tensor: Tensor::stack_tensors(0, &copies)?,
+                        step: n.step,
+                    })
+                })
+                .collect()
+        };
+        Ok(Vectors {
+            inputs: repeat(&self.inputs)?,
+            outputs: repeat(&self.outputs)?,
+        })
+    }
+}
+
 /// The facts (type and shape) of `inputs`, to type a graph with.
 pub fn facts<'a>(inputs: impl IntoIterator<Item = &'a Tensor>) -> Vec<InferenceFact> {
     inputs

@@ -273,12 +273,15 @@ pub enum Layout {
     /// Images, with a batch axis first (NCHW) or one image (CHW); the
     /// output has the input's shape but for its channels.
     Images { batched: bool },
-    /// One group of channels and positions: the channels the first axis
-    /// longer than 1, each its positions contiguous, or, where
-    /// `input_channels_last`, the last such axis, each position its
-    /// channels contiguous; the output of `output_shape`, its channels
-    /// first or (`output_channels_last`) last likewise.
+    /// `images` groups of channels and positions, one after the other
+    /// (a batch of objects: the leading axes before the channels of both
+    /// input and output, where one of them has its channels first), each
+    /// its channels first, its positions contiguous, or, where
+    /// `input_channels_last`, each position its channels contiguous; the
+    /// output of `output_shape`, each image's channels first or
+    /// (`output_channels_last`) last likewise.
     Channels {
+        images: usize,
         output_shape: TVec<usize>,
         input_channels_last: bool,
         output_channels_last: bool,
@@ -1193,11 +1196,12 @@ impl DirectConv {
 
     /// A 1x1 convolution of fewer `positions` than [`NARROW`] (the
     /// estimators' heads, one position; the pyramid pooling's smaller
-    /// priors): per position and block of output channels, eight sums
-    /// from the bias over the input channels, the packed weights one
+    /// priors): per image, position and block of output channels, eight
+    /// sums from the bias over the input channels, the packed weights one
     /// vector per channel, written through `activation`.
     fn run_narrow(&self, xs: &[&[f32]], ys: &mut [f32], positions: usize, activation: Activation) {
         let (channels_in, channels_out) = (self.channels_in, self.channels_out);
+        let images = ys.len() / (channels_out * positions).max(1);
         let (input_last, output_last) = match self.layout {
             Layout::Channels {
                 input_channels_last,
@@ -1207,33 +1211,36 @@ impl DirectConv {
             Layout::Images { .. } | Layout::Patches(_) => (false, false),
         };
         let blocks = self.channels_out.div_ceil(BLOCK);
-        let mut prefetch = self.prefetch(positions * blocks);
-        for p in 0..positions {
-            for (block, weights) in self.weights.chunks_exact(channels_in * BLOCK).enumerate() {
-                prefetch.step();
-                let mut sums = [0.0; BLOCK];
-                sums.copy_from_slice(&self.bias[block * BLOCK..(block + 1) * BLOCK]);
-                let mut weights = weights.chunks_exact(BLOCK);
-                for (xs, &piece) in xs.iter().zip(&self.pieces) {
-                    for (i, weights) in weights.by_ref().take(piece).enumerate() {
-                        let x = xs[if input_last {
-                            p * piece + i
-                        } else {
-                            i * positions + p
-                        }];
-                        for (sum, w) in sums.iter_mut().zip(weights) {
-                            *sum += w * x;
+        let mut prefetch = self.prefetch(images * positions * blocks);
+        for (image, ys) in ys.chunks_exact_mut(channels_out * positions).enumerate() {
+            for p in 0..positions {
+                for (block, weights) in self.weights.chunks_exact(channels_in * BLOCK).enumerate() {
+                    prefetch.step();
+                    let mut sums = [0.0; BLOCK];
+                    sums.copy_from_slice(&self.bias[block * BLOCK..(block + 1) * BLOCK]);
+                    let mut weights = weights.chunks_exact(BLOCK);
+                    for (xs, &piece) in xs.iter().zip(&self.pieces) {
+                        let xs = &xs[image * piece * positions..][..piece * positions];
+                        for (i, weights) in weights.by_ref().take(piece).enumerate() {
+                            let x = xs[if input_last {
+                                p * piece + i
+                            } else {
+                                i * positions + p
+                            }];
+                            for (sum, w) in sums.iter_mut().zip(weights) {
+                                *sum += w * x;
+                            }
                         }
                     }
-                }
-                for (lane, sum) in sums.iter().enumerate() {
-                    let o = block * BLOCK + lane;
-                    if o < channels_out {
-                        ys[if output_last {
-                            p * channels_out + o
-                        } else {
-                            o * positions + p
-                        }] = activation.apply(*sum);
+                    for (lane, sum) in sums.iter().enumerate() {
+                        let o = block * BLOCK + lane;
+                        if o < channels_out {
+                            ys[if output_last {
+                                p * channels_out + o
+                            } else {
+                                o * positions + p
+                            }] = activation.apply(*sum);
+                        }
                     }
                 }
             }
@@ -1384,15 +1391,22 @@ impl DirectConv {
             (Layout::Images { batched: false }, &[c, h, w]) => {
                 Ok((c, h, w, tvec![self.channels_out, h, w]))
             }
-            (Layout::Channels { output_shape, .. }, _) => {
+            (
+                Layout::Channels {
+                    images,
+                    output_shape,
+                    ..
+                },
+                _,
+            ) => {
                 let values: usize = shape.iter().product();
-                let positions = values / channels.max(1);
+                let positions = values / (channels * images).max(1);
                 let out: usize = output_shape.iter().product();
                 let pooled = positions / self.pooled.unwrap_or(1);
                 ensure!(
-                    positions * channels == values
+                    positions * channels * images == values
                         && pooled * self.pooled.unwrap_or(1) == positions
-                        && pooled * self.channels_out == out,
+                        && images * pooled * self.channels_out == out,
                     "DirectConv: input of shape {shape:?} for {} channels to {output_shape:?}",
                     channels
                 );
@@ -1440,9 +1454,10 @@ struct Product {
 
 impl Product {
     /// tract's `product` at `node` of a decluttered `model`, if it is f32
-    /// weights `[O, I]` times an input whose first axis longer than 1 is
-    /// I, into an output whose first such axis is O, the input's other
-    /// axes following in their order.
+    /// weights `[O, I]` times an input whose first axis longer than 1 but
+    /// the images' (a batch's, [`Layout::Channels`]) is I, or whose last
+    /// such axis is, into an output whose first or last such axis is O,
+    /// the input's other axes following in their order.
     fn of(model: &TypedModel, node: &TypedNode, product: &EinSum) -> Option<Product> {
         let input = model.outlet_fact(*node.inputs.first()?).ok()?;
         let (weight_shape, weights) = constant_input::<f32>(model, node, 1)?;
@@ -1491,21 +1506,37 @@ impl Product {
         }
         after.sort();
         let in_order = after.windows(2).all(|w| w[0].1 < w[1].1);
-        // Channels first: only ones before them, positions after; last:
-        // positions before, ones after.
-        let side =
-            |shape: &[usize], channels: usize, positions: &mut dyn Iterator<Item = usize>| {
-                let mut positions = positions.peekable();
-                if ones(&shape[..channels]) && positions.peek().is_none_or(|&p| p > channels) {
-                    positions.all(|p| p > channels).then_some(false)
-                } else if ones(&shape[channels + 1..]) {
-                    positions.all(|p| p < channels).then_some(true)
-                } else {
-                    None
-                }
-            };
-        let input_channels_last = side(shape, in_channels, &mut after.iter().map(|a| a.0))?;
-        let output_channels_last = side(output, out_channels, &mut after.iter().map(|a| a.1))?;
+        // The images: the leading axes before the channels of both.
+        let leading = after
+            .iter()
+            .take_while(|&&(i, o)| i < in_channels && o < out_channels)
+            .count();
+        let (images, positions) = after.split_at(leading);
+        // Channels first: only ones before them but the images, the
+        // positions after; last: the positions before, ones after.
+        let side = |shape: &[usize], channels: usize, images: &[usize], positions: &[usize]| {
+            let ones_before = shape[..channels]
+                .iter()
+                .enumerate()
+                .all(|(axis, &d)| d == 1 || images.contains(&axis));
+            if ones_before && positions.iter().all(|&p| p > channels) {
+                Some(false)
+            } else if ones(&shape[channels + 1..]) && positions.iter().all(|&p| p < channels) {
+                Some(true)
+            } else {
+                None
+            }
+        };
+        let ins = |axes: &[(usize, usize)]| axes.iter().map(|a| a.0).collect::<Vec<_>>();
+        let outs = |axes: &[(usize, usize)]| axes.iter().map(|a| a.1).collect::<Vec<_>>();
+        let input_channels_last = side(shape, in_channels, &ins(images), &ins(positions))?;
+        let output_channels_last = side(output, out_channels, &outs(images), &outs(positions))?;
+        // With the channels last on both sides the images are positions.
+        let images = if input_channels_last && output_channels_last {
+            1
+        } else {
+            images.iter().map(|&(i, _)| shape[i]).product()
+        };
         (in_order
             && shape[in_channels] == channels_in
             && output[out_channels] == channels_out
@@ -1518,6 +1549,7 @@ impl Product {
             channels_in,
             out_channels,
             layout: Layout::Channels {
+                images,
                 output_shape: output.into(),
                 input_channels_last,
                 output_channels_last,
@@ -1660,9 +1692,9 @@ fn summed_with(
 }
 
 /// Where `node`'s output, that of the 1x1 convolution `op` (channels
-/// first, `[1, C, M, K]`), feeds alone tract's f32 max pool over its whole
-/// last axis (`MaxPool` of NCHW with a (1, K) window, no padding or
-/// indices, into `[1, C, M, 1]`): K and the pool's node. Only where the
+/// first, `[N, C, M, K]`, N its images), feeds alone tract's f32 max pool
+/// over its whole last axis (`MaxPool` of NCHW with a (1, K) window, no
+/// padding or indices, into `[N, C, M, 1]`): K and the pool's node. Only where the
 /// positions go by whole runs of K in every span and are at least two
 /// tiles (not the per-position sums of the narrowest products).
 fn max_after(model: &TypedModel, node: &TypedNode, op: &DirectConv) -> Option<(usize, usize)> {
@@ -1674,16 +1706,17 @@ fn max_after(model: &TypedModel, node: &TypedNode, op: &DirectConv) -> Option<(u
     let spec = &max.pool_spec;
     let input = node.outputs.first()?.fact.shape.as_concrete()?;
     let output = pool.outputs.first()?.fact.shape.as_concrete()?;
-    let &[1, channels, m, k] = input else {
+    let &[n, channels, m, k] = input else {
         return None;
     };
     let ones = |v: &Option<TVec<usize>>| v.as_ref().is_none_or(|v| v.iter().all(|&d| d == 1));
     let channels_first = matches!(
         op.layout,
         Layout::Channels {
+            images,
             output_channels_last: false,
             ..
-        }
+        } if images == n
     );
     (channels_first
         && op.side == 1
@@ -1694,7 +1727,7 @@ fn max_after(model: &TypedModel, node: &TypedNode, op: &DirectConv) -> Option<(u
         && matches!(spec.padding, PaddingSpec::Valid)
         && ones(&spec.dilations)
         && spec.kernel_shape.as_slice() == [1, k]
-        && output == [1, channels, m, 1]
+        && output == [n, channels, m, 1]
         && k > 0
         && (SPAN.is_multiple_of(k) || m * k <= SPAN)
         && m * k >= 2 * 48)
@@ -1807,17 +1840,18 @@ fn added_after(
     let other = *add.inputs.get(1 - next.slot)?;
     let fact = model.outlet_fact(other).ok()?;
     let (shape, theirs) = (output.shape.as_concrete()?, fact.shape.as_concrete()?);
-    let channels_first = match &op.layout {
+    let (channels_first, images) = match &op.layout {
         Layout::Channels {
+            images,
             output_channels_last,
             ..
-        } => !output_channels_last,
-        _ => true,
+        } => (!output_channels_last, *images),
+        _ => (true, 1),
     };
     let how = if theirs == shape {
         Added::Same
     } else {
-        // The output's leading axes (the channels) then ones.
+        // The output's leading axes (the images', the channels) then ones.
         let leading = theirs
             .iter()
             .rposition(|&d| d != 1)
@@ -1826,7 +1860,7 @@ fn added_after(
             && theirs.len() == shape.len()
             && theirs[..leading] == shape[..leading]
             && theirs[leading..].iter().all(|&d| d == 1)
-            && theirs.iter().product::<usize>() == op.channels_out;
+            && theirs.iter().product::<usize>() == op.channels_out * images;
         per_channel.then_some(Added::PerChannel)?
     };
     (adds
@@ -2501,11 +2535,12 @@ impl Op for DirectConv {
                 patches.kernel, patches.stride, patches.input, patches.output
             ),
             Layout::Channels {
+                images,
                 input_channels_last,
                 output_channels_last,
                 ..
             } => format!(
-                ", channels {} to {}",
+                ", {images} x channels {} to {}",
                 if *input_channels_last {
                     "last"
                 } else {
@@ -2928,6 +2963,7 @@ mod tests {
             assert!(error.contains(&format!("{shape:?}")), "{error}");
         }
         let rows = Layout::Channels {
+            images: 1,
             output_shape: tvec![1, 5],
             input_channels_last: false,
             output_channels_last: false,
@@ -3017,7 +3053,18 @@ mod tests {
             ("IHW,OI->HOW", &[4, 6, 5], 8, false),
             ("HWI,OI->WHO", &[6, 5, 4], 8, false),
             ("IHW,OI->OWH", &[4, 6, 5], 8, false),
-            ("NIH,OI->NOH", &[2, 4, 6], 8, false),
+            // Batches: channels first per image, by spans and per
+            // position; the images' axes first in both.
+            ("NIH,OI->NOH", &[2, 4, 6], 8, true),
+            ("NIH,OI->NOH", &[3, 20, 700], 9, true),
+            ("NIHW,OI->NOHW", &[2, 5, 7, 9], 6, true),
+            ("NMIH,OI->NMOH", &[2, 3, 20, 70], 9, true),
+            ("NHI,OI->NOH", &[3, 70, 20], 12, true),
+            ("NIH,OI->NHO", &[3, 20, 70], 11, true),
+            ("NHI,OI->NHO", &[3, 70, 20], 12, true),
+            ("NIH,OI->ONH", &[3, 20, 70], 11, false),
+            ("NIH,OI->HNO", &[3, 20, 70], 11, false),
+            ("INH,OI->NOH", &[20, 3, 70], 11, false),
         ];
         for &(expr, shape, channels_out, replaced) in cases {
             let axes: AxesMapping = expr.parse()?;
@@ -3181,21 +3228,29 @@ mod tests {
     /// with padding 1 and dilation 4
     /// (phases), the shortcut an input of its own, and 1x1 by spans and
     /// per position (5 positions) with a term of one value per channel and
-    /// one of the output's shape; left to tract where the
+    /// one of the output's shape, one image and a batch of three (a value
+    /// per channel of each image); left to tract where the
     /// convolution's output is read elsewhere too (its own ReLU added to
-    /// it).
+    /// it), and where one value per channel is for every image of a batch
+    /// (tract's broadcast).
     #[test]
     fn takes_an_added_input() -> TractResult<()> {
-        let cases: [(usize, usize, &[usize], usize, bool); 6] = [
+        let cases: [(usize, usize, &[usize], usize, bool); 11] = [
             (3, 1, &[1, 8, 10, 10], 8, true),
             (3, 4, &[1, 5, 12, 16], 8, true),
+            (3, 1, &[2, 8, 10, 10], 8, true),
             (1, 1, &[1, 6, 1, 700], 12, false),
             (1, 1, &[1, 6, 1, 700], 12, true),
             (1, 1, &[1, 6, 1, 5], 12, false),
             (1, 1, &[1, 6, 1, 5], 12, true),
+            (1, 1, &[3, 6, 1, 700], 12, false),
+            (1, 1, &[3, 6, 1, 700], 12, true),
+            (1, 1, &[3, 6, 1, 5], 12, false),
+            (1, 1, &[3, 6, 1, 5], 12, true),
         ];
         for (kernel, dilation, shape, channels_out, same) in cases {
-            let case = format!("{kernel}x{kernel}, dilation {dilation}, same shape {same}");
+            let case =
+                format!("{kernel}x{kernel} on {shape:?}, dilation {dilation}, same shape {same}");
             let pad = if kernel == 3 { dilation } else { 0 };
             let padding = PaddingSpec::Explicit(tvec![pad; 2], tvec![pad; 2]);
             let (mut model, x) = tract_conv(
@@ -3213,7 +3268,7 @@ mod tests {
             let other: TVec<usize> = if same {
                 output.clone()
             } else {
-                tvec![1, channels_out, 1, 1]
+                tvec![shape[0], channels_out, 1, 1]
             };
             let count = other.iter().product();
             let b = Tensor::from_shape(&other, &values(count, 9))?;
@@ -3240,6 +3295,37 @@ mod tests {
             assert_eq!(taken, runs_here(), "{case}: {last}");
             assert_close(&found.ours, &found.tract, 1e-4, &case)?;
         }
+        // One value per channel for each of three images: tract's.
+        let (mut model, x) = tract_conv(
+            DataFormat::NCHW,
+            &[3, 6, 1, 700],
+            12,
+            1,
+            1,
+            PaddingSpec::Valid,
+            1,
+        )?;
+        let conv = model.outputs[0];
+        let b = Tensor::from_shape(&[1, 12, 1, 1], &values(12, 9))?;
+        let term = model.add_source("b", f32::fact([1, 12, 1, 1]))?;
+        let sum = model.wire_node(
+            "add",
+            tract_onnx::tract_core::ops::math::add(),
+            &[conv, term],
+        )?;
+        model.select_output_outlets(&sum)?;
+        let found = against_tract(model, tvec![x.into_tvalue(), b.into_tvalue()])?;
+        let added = found.model.nodes().iter().any(|node| {
+            node.op_as::<DirectConv>()
+                .is_some_and(|op| op.added.is_some())
+        });
+        assert!(!added, "one value per channel for a batch");
+        assert_close(
+            &found.ours,
+            &found.tract,
+            1e-4,
+            "one value per channel for a batch",
+        )?;
         // The convolution plus its own ReLU: read twice.
         let padding = PaddingSpec::Explicit(tvec![1; 2], tvec![1; 2]);
         let (mut model, x) = tract_conv(DataFormat::NCHW, &[1, 4, 9, 9], 8, 3, 1, padding, 1)?;
@@ -3270,7 +3356,8 @@ mod tests {
     /// its ReLU or without (PointNet++'s max over neighbours), is taken
     /// into the kernel with tract's values (where this CPU has the
     /// kernel's tiles), over one span and several, runs of 16 and 32 (by
-    /// groups of 16 runs and one at a time) and of 20, a NaN last in the first
+    /// groups of 16 runs and one at a time) and of 20, one image and
+    /// batches of two and three, a NaN last in the first
     /// run's input (never the maximum; 0 after the ReLU); left to tract
     /// where the positions are too few, where runs of K would straddle
     /// spans, or where the window is not the whole axis.
@@ -3323,21 +3410,23 @@ mod tests {
     #[test]
     fn takes_the_max_over_neighbours() -> TractResult<()> {
         let cases = [
-            (16, 32, 32, true),
-            (64, 16, 16, true),
-            (20, 20, 20, true),
-            (3, 8, 8, false),
-            (40, 20, 20, false),
-            (16, 32, 16, false),
+            (1, 16, 32, 32, true),
+            (1, 64, 16, 16, true),
+            (1, 20, 20, 20, true),
+            (3, 16, 32, 32, true),
+            (2, 64, 16, 16, true),
+            (1, 3, 8, 8, false),
+            (1, 40, 20, 20, false),
+            (1, 16, 32, 16, false),
         ];
-        for ((m, k, window, taken), relu) in cases
+        for ((n, m, k, window, taken), relu) in cases
             .into_iter()
             .flat_map(|case| [(case, true), (case, false)])
         {
-            let case = format!("{m} x {k}, window {window}, ReLU {relu}");
+            let case = format!("{n} x {m} x {k}, window {window}, ReLU {relu}");
             let (mut model, mut x) = tract_conv(
                 DataFormat::NCHW,
-                &[1, 4, m, k],
+                &[n, 4, m, k],
                 8,
                 1,
                 1,

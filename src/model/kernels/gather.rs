@@ -284,11 +284,16 @@ impl TypedOp for RowGather {
 /// channels of 256 points for each of 512), `cargo bench --bench kernels
 /// -- weighted_gather`, 94 µs in tract, 17 here. The products and their sum are
 /// tract's, in its order (each product rounded, then added from zero,
-/// neighbour by neighbour), so the values are the same.
+/// neighbour by neighbour), so the values are the same. A batch's
+/// objects are one gather: the export offsets each object's indices to
+/// its rows of the batch's.
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
 pub struct WeightedGather {
-    /// The data's axis of rows, which the output has as `[N, 1]`.
+    /// The data's axis of rows, which the output has as `points` then
+    /// an axis of 1.
     pub axis: usize,
+    /// The points' shape, N of them: `[N]`, or a batch's `[B, N / B]`.
+    pub points: TVec<usize>,
     /// Neighbours per point.
     pub neighbours: usize,
 }
@@ -330,27 +335,34 @@ impl WeightedGather {
             let data_fact = model.outlet_fact(data).ok()?;
             let shape = data_fact.shape.as_concrete()?;
             let index_count = model.outlet_fact(indices).ok()?.shape.as_concrete()?;
-            let (&[length], [points, neighbours]) = (index_count, to.as_slice()) else {
+            let (&[length], Some((neighbours, points))) = (index_count, to.split_last()) else {
                 return None;
             };
             let neighbours = neighbours.to_usize().ok()?;
+            let points = points
+                .iter()
+                .map(|d| d.to_usize().ok())
+                .collect::<Option<TVec<usize>>>()?;
             let wanted: TVec<usize> = shape[..op.axis]
                 .iter()
+                .chain(&points)
                 .copied()
-                .chain([points.to_usize().ok()?, neighbours])
+                .chain([neighbours])
                 .chain(shape[op.axis + 1..].iter().map(|_| 1))
                 .collect();
             let weight_fact = model.outlet_fact(weights).ok()?;
             let fits = data_fact.datum_type == f32::datum_type()
                 && op.output_type.is_none()
                 && *axis == op.axis
-                && summed == op.axis + 1
+                && !points.is_empty()
+                && summed == op.axis + points.len()
                 && from.as_slice() == [length.to_dim()]
                 && weight_fact.shape.as_concrete()? == wanted.as_slice()
                 && weight_fact.datum_type == f32::datum_type();
             fits.then(|| Replacement {
                 op: WeightedGather {
                     axis: op.axis,
+                    points,
                     neighbours,
                 },
                 inputs: tvec![data, indices, weights],
@@ -368,7 +380,6 @@ impl WeightedGather {
         let (axis, k) = (self.axis, self.neighbours);
         let shape = data.shape();
         let count = indices.len();
-        let points = count / k.max(1);
         let outer: usize = shape.get(..axis).map_or(0, |s| s.iter().product());
         let inner: usize = shape.get(axis + 1..).map_or(0, |s| s.iter().product());
         ensure!(
@@ -377,18 +388,17 @@ impl WeightedGather {
                 && axis < shape.len()
                 && indices.rank() == 1
                 && k > 0
-                && count.is_multiple_of(k)
+                && count == self.points.iter().product::<usize>() * k
                 && weights.len() == outer * count,
             "WeightedGather: {:?} data of {shape:?} at indices of {:?} with {:?} weights of {:?} on axis \
-             {axis}, wanted f32 data, {k} neighbours per point and one f32 weight per index",
+             {axis}, wanted f32 data, {k} neighbours for each of {:?} points and one f32 weight per index",
             data.datum_type(),
             indices.shape(),
             weights.datum_type(),
-            weights.shape()
+            weights.shape(),
+            self.points
         );
-        let mut output_shape: TVec<usize> = shape.into();
-        output_shape[axis] = points;
-        output_shape.insert(axis + 1, 1);
+        let output_shape = self.output_shape(shape);
         // SAFETY: f32 has no invalid bit patterns, and every output row
         // is written from its first neighbour's on.
         let mut output = unsafe { Tensor::uninitialized::<f32>(&output_shape)? };
@@ -417,6 +427,17 @@ impl WeightedGather {
         }
         rows.sum(xs, ws, ys)?;
         Ok(output)
+    }
+
+    /// The output's shape for data of `shape`: the axis of rows replaced
+    /// by the points' shape and an axis of 1.
+    fn output_shape(&self, shape: &[usize]) -> TVec<usize> {
+        let (before, after) = shape.split_at(self.axis.min(shape.len()));
+        let mut output: TVec<usize> = before.into();
+        output.extend_from_slice(&self.points);
+        output.push(1);
+        output.extend_from_slice(after.get(1..).unwrap_or(&[]));
+        output
     }
 }
 
@@ -505,8 +526,8 @@ impl Op for WeightedGather {
 
     fn info(&self) -> TractResult<Vec<String>> {
         Ok(vec![format!(
-            "axis: {}, {} neighbours",
-            self.axis, self.neighbours
+            "axis: {}, {:?} points of {} neighbours",
+            self.axis, self.points, self.neighbours
         )])
     }
 
@@ -532,16 +553,20 @@ impl TypedOp for WeightedGather {
         let (Some(data), Some(indices)) = (inputs.first(), inputs.get(1)) else {
             bail!("WeightedGather: data and indices wanted");
         };
-        let mut shape = data.shape.to_tvec();
+        let count = self.points.iter().product::<usize>() * self.neighbours;
         ensure!(
-            self.axis < shape.len() && indices.rank() == 1 && self.neighbours > 0,
-            "WeightedGather: axis {} of {:?} at indices of {:?}",
+            self.axis < data.rank() && indices.rank() == 1 && indices.shape[0] == count.to_dim(),
+            "WeightedGather: axis {} of {:?} at indices of {:?} for {:?} points of {} neighbours",
             self.axis,
             data.shape,
-            indices.shape
+            indices.shape,
+            self.points,
+            self.neighbours
         );
-        shape[self.axis] = indices.shape[0].clone() / self.neighbours;
-        shape.insert(self.axis + 1, 1.to_dim());
+        let mut shape: TVec<TDim> = data.shape.iter().take(self.axis).cloned().collect();
+        shape.extend(self.points.iter().map(|&n| n.to_dim()));
+        shape.push(1.to_dim());
+        shape.extend(data.shape.iter().skip(self.axis + 1).cloned());
         Ok(tvec!(f32::fact(shape)))
     }
 
@@ -704,8 +729,10 @@ mod tests {
     }
 
     /// tract's `Gather` of rows on `axis` of `data`, split into
-    /// `[N, K]`, times `weights` (first or second operand), summed over
-    /// the neighbours, as a decluttered model of three sources.
+    /// `[N, K]` (or a batch's `[B, N, K]`: the weights' axes from `axis`
+    /// on, as many more as the weights have than the data), times
+    /// `weights` (first or second operand), summed over axis `summed`,
+    /// as a decluttered model of three sources.
     fn interpolation(
         data: &Tensor,
         axis: usize,
@@ -719,8 +746,13 @@ mod tests {
         let at = model.add_source("indices", i64::fact(indices.shape()))?;
         let w = model.add_source("weights", f32::fact(weights.shape()))?;
         let rows = model.wire_node("gather", Gather::new(axis), &[x, at])?;
-        let (n, k) = (weights.shape()[axis], weights.shape()[axis + 1]);
-        let split = AxisOp::Reshape(axis, tvec![(n * k).to_dim()], tvec![n.to_dim(), k.to_dim()]);
+        let more = weights.rank() - data.rank();
+        let split: TVec<usize> = weights.shape()[axis..=axis + more].into();
+        let split = AxisOp::Reshape(
+            axis,
+            tvec![split.iter().product::<usize>().to_dim()],
+            split.iter().map(|d| d.to_dim()).collect(),
+        );
         let rows = model.wire_node("split", split, &rows)?;
         let operands = if weights_first {
             [w, rows[0]]
@@ -741,32 +773,41 @@ mod tests {
     /// graph's pattern (`[1, M, C]` rows on axis 1, three neighbours),
     /// the weights the first operand, two batches, rank 2 on the first
     /// axis, rows of several inner axes, four neighbours and negative
-    /// indices; untouched where the weights vary along a row or the sum
-    /// is over another axis.
+    /// indices, the points of a batch (`[B, N]`, the export's rows of
+    /// every object one axis); untouched where the weights vary along a
+    /// row or the sum is over another axis.
     #[test]
     fn matches_tract_interpolation() -> TractResult<()> {
-        let cases: &[(&[usize], usize, usize, usize, bool)] = &[
-            (&[1, 10, 20], 1, 7, 3, false),
-            (&[1, 10, 20], 1, 7, 3, true),
-            (&[2, 9, 33], 1, 5, 3, false),
-            (&[12, 17], 0, 6, 4, false),
-            (&[1, 8, 5, 3], 1, 4, 3, true),
+        // Data shape, axis, the points' shape, neighbours, weights first.
+        type Case<'a> = (&'a [usize], usize, &'a [usize], usize, bool);
+        let cases: &[Case] = &[
+            (&[1, 10, 20], 1, &[7], 3, false),
+            (&[1, 10, 20], 1, &[7], 3, true),
+            (&[2, 9, 33], 1, &[5], 3, false),
+            (&[12, 17], 0, &[6], 4, false),
+            (&[1, 8, 5, 3], 1, &[4], 3, true),
+            (&[12, 17], 0, &[2, 5], 3, false),
+            (&[1, 10, 20], 1, &[3, 2], 3, true),
         ];
-        for &(shape, axis, n, k, weights_first) in cases {
-            let case =
-                format!("{shape:?} on axis {axis}, {n} x {k}, weights first {weights_first}");
+        for &(shape, axis, points, k, weights_first) in cases {
+            let case = format!(
+                "{shape:?} on axis {axis}, {points:?} x {k}, weights first {weights_first}"
+            );
             let size: usize = shape.iter().product();
             let data = Tensor::from_shape(shape, &values(size, 1))?;
+            let n: usize = points.iter().product();
             let at = indices(&[n * k], shape[axis])?;
             let weight_shape: TVec<usize> = shape[..axis]
                 .iter()
+                .chain(points)
                 .copied()
-                .chain([n, k])
+                .chain([k])
                 .chain(shape[axis + 1..].iter().map(|_| 1))
                 .collect();
             let count = weight_shape.iter().product();
             let weights = Tensor::from_shape(&weight_shape, &values(count, 2))?;
-            let model = interpolation(&data, axis, &at, &weights, weights_first, axis + 1)?;
+            let summed = axis + points.len();
+            let model = interpolation(&data, axis, &at, &weights, weights_first, summed)?;
             let found = against_tract(model, inputs([&data, &at, &weights]))?;
             assert_eq!(found.changed, 1, "{case}");
             assert_eq!(found.ours, found.tract, "{case}");
@@ -800,6 +841,7 @@ mod tests {
     fn interpolates_by_hand_and_refuses_what_is_outside() -> TractResult<()> {
         let op = WeightedGather {
             axis: 0,
+            points: tvec![2],
             neighbours: 2,
         };
         let data = Tensor::from_shape(&[3, 2], &[1.0f32, 2.0, 3.0, 4.0, 5.0, 6.0])?;
