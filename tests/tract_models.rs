@@ -1,7 +1,8 @@
 //! The exported IST-Net graphs run in tract and give PyTorch's outputs
 //! within 1e-4; their int8 forms give ONNX Runtime's outputs of the same
 //! quantized graph within two quantization steps (`vectors::tolerance`),
-//! for the vectors' objects and for a batch of five copies of the first. Needs
+//! for the vectors' objects and for a batch of five copies of the first (on
+//! one thread and on two). Needs
 //! the files `python -m training.export` and `training.quantize` write (ONNX
 //! and test vectors), so it is ignored by default; .ci/run makes them and
 //! runs it on x86_64 (edge and paper) and under qemu on aarch64 (edge):
@@ -11,6 +12,8 @@
 //! `ISTNET_MODELS=target/models cargo test --release --test tract_models -- --ignored`
 
 use std::path::PathBuf;
+
+use tract_linalg::multithread::{multithread_tract_scope, Executor};
 
 #[path = "support/vectors.rs"]
 mod vectors;
@@ -29,12 +32,23 @@ fn exported_models_match_pytorch_in_tract() {
         let v = vectors::Vectors::read(&vectors_dir)
             .unwrap_or_else(|e| panic!("{}: {e}", vectors_dir.display()));
         // The vectors' objects, then a batch of five copies of the first
-        // (the crate's kernels take a batch axis).
+        // (the crate's kernels take a batch axis), on one thread and on
+        // two (the kernels split their work).
         let five = v
             .repeated(5)
             .unwrap_or_else(|e| panic!("{}: {e:?}", vectors_dir.display()));
-        for (v, what) in [(&v, "the vectors"), (&five, "a batch of five")] {
-            vectors::compare(&path, v)
+        let cases = [
+            (&v, 1, "the vectors"),
+            (&five, 1, "a batch of five"),
+            (&five, 2, "a batch of five on two threads"),
+        ];
+        for (v, threads, what) in cases {
+            let executor = if threads > 1 {
+                Executor::multithread(threads)
+            } else {
+                Executor::SingleThread
+            };
+            multithread_tract_scope(executor, || vectors::compare(&path, v))
                 .and_then(|c| c.check())
                 .unwrap_or_else(|e| panic!("{} ({what}): {e:?}", path.display()));
         }

@@ -88,6 +88,15 @@
 //! layer: each convolution prefetches into L2 the weights of the one the
 //! plan runs next ([`prefetch_next`]), a share before each tile.
 //!
+//! A batch's images (NCHW, or a 1x1 convolution's images, the leading
+//! axes before its channels: [`Layout::Channels`]) go one after the
+//! other. Where tract's executor has more than one thread (tract's
+//! `multithread_tract_scope`), a convolution of enough work runs in two
+//! halves, the second on the pool, the first on the calling thread: a
+//! batch's images in two, or one image's blocks of output channels (the
+//! planes filled by both), each half's sums what one thread's would be,
+//! bit for bit (`SPLIT_IMAGES_WORK`, `SPLIT_BLOCKS_WORK`).
+//!
 //! On aarch64 tract's float products stay: its int8 graphs are the ones
 //! to ship there (docs/MODEL.md), and the portable tile here is slower
 //! than tract's NEON kernels.
@@ -96,6 +105,7 @@ use std::cell::RefCell;
 use std::ops::Range;
 use std::sync::Arc;
 
+use tract_linalg::multithread::{current_tract_executor, Executor};
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::binary::TypedBinOp;
 use tract_onnx::tract_core::ops::cnn::conv::{Conv, KernelFormat};
@@ -111,6 +121,19 @@ use super::{constant_input, Replacement};
 
 /// Output channels per tile; the weights are stored by blocks of as many.
 const BLOCK: usize = 8;
+
+/// Multiply-adds of a batch's convolution below which it runs on one
+/// thread however many tract's executor has: handing half the images to
+/// another thread costs tens of microseconds here (a thread woken in a
+/// VM).
+const SPLIT_IMAGES_WORK: usize = 1 << 22;
+
+/// The same for one image, whose blocks of output channels are split:
+/// both halves fill the planes, so only the largest (the upsampling
+/// blocks' 3x3 convolutions, the pose estimator's 256 to 256) gain
+/// (`examples/tract_check --threads 2 --profile`: 0.6-0.9 of one
+/// thread's time where 12 x 12 convolutions of 128 channels lost).
+const SPLIT_BLOCKS_WORK: usize = 1 << 25;
 
 /// Side of a 3x3 kernel, the largest here.
 const MAX_SIDE: usize = 3;
@@ -687,8 +710,8 @@ struct TileKernel {
     /// Positions per vector of the tile.
     lanes: usize,
     run: fn(&Tile),
-    /// [`DirectConv::run_with`] compiled for the tile's instructions.
-    convolve: fn(&DirectConv, &[&Tensor], TileKernel) -> TractResult<Tensor>,
+    /// [`DirectConv::run_part`] compiled for the tile's instructions.
+    convolve: fn(&DirectConv, Part<'_>, TileKernel) -> TractResult<()>,
     /// The max over each run of activated sums ([`max_of`]) of every
     /// channel of the [`Runs`], into `ys` (a channel's from the one
     /// before's plus `out_row`): whether it took them (not where it takes
@@ -705,6 +728,38 @@ struct Runs<'a> {
     len: usize,
     k: usize,
     channels: usize,
+}
+
+/// A share of a [`DirectConv`]'s work, for one thread: the `images` of
+/// each input piece's values `xs` (`all_images` in all) into `ys` (the
+/// output of those images, or of one image the channels of `blocks`),
+/// the added input's `added` values for the same outputs, `next` the
+/// share of the next convolution's weights to prefetch.
+pub(super) struct Part<'a> {
+    xs: &'a [&'a [f32]],
+    all_images: usize,
+    images: Range<usize>,
+    ys: &'a mut [f32],
+    added: Option<(Added, &'a [f32])>,
+    /// The blocks of output channels, of `BLOCK` each.
+    blocks: Range<usize>,
+    height: usize,
+    width: usize,
+    next: &'a [f32],
+}
+
+/// A [`Part`] in two halves, one per thread, or whole.
+enum Halves<'a> {
+    Two(Part<'a>, Part<'a>),
+    One(Part<'a>),
+}
+
+/// Where one span's sums go: an image's output `ys` (`channels` rows,
+/// its part's) at `span`.
+struct Out<'a> {
+    ys: &'a mut [f32],
+    channels: usize,
+    span: Span,
 }
 
 /// What one tile reads and writes.
@@ -873,13 +928,9 @@ impl DirectConv {
     }
 
     /// The convolution with `kernel`'s tiles, the copies in and out
-    /// compiled for the kernel's instructions too.
+    /// compiled for the kernel's instructions too; in two halves on two
+    /// threads where tract's executor has them ([`Self::halves`]).
     fn run_on(&self, inputs: &[&Tensor], kernel: TileKernel) -> TractResult<Tensor> {
-        (kernel.convolve)(self, inputs, kernel)
-    }
-
-    #[inline(always)]
-    fn run_with(&self, inputs: &[&Tensor], kernel: TileKernel) -> TractResult<Tensor> {
         let (inputs, added) = inputs.split_at(self.pieces.len().min(inputs.len()));
         ensure!(
             inputs.len() == self.pieces.len() && added.len() == usize::from(self.added.is_some()),
@@ -970,15 +1021,73 @@ impl DirectConv {
             }
             return Ok(output);
         }
+        let images = ys.len() / output_image;
+        let whole = Part {
+            xs: &xs,
+            all_images: images,
+            images: 0..images,
+            ys,
+            added,
+            blocks: 0..self.channels_out.div_ceil(BLOCK),
+            height,
+            width,
+            next: self.next.as_deref().map_or(&[], |w| w),
+        };
+        match current_tract_executor() {
+            Executor::MultiThread(pool) if pool.current_num_threads() > 1 => {
+                match self.halves(whole) {
+                    Halves::Two(a, b) => {
+                        // The second half on the pool, the first here.
+                        let mut second = Ok(());
+                        let first = pool.in_place_scope(|scope| {
+                            scope.spawn(|_| second = (kernel.convolve)(self, b, kernel));
+                            (kernel.convolve)(self, a, kernel)
+                        });
+                        first.and(second)?;
+                    }
+                    Halves::One(whole) => (kernel.convolve)(self, whole, kernel)?,
+                }
+            }
+            _ => (kernel.convolve)(self, whole, kernel)?,
+        }
+        Ok(output)
+    }
+
+    /// The tiles path of a [`Part`]: its images' spans (1x1) or bands
+    /// (3x3), the planes filled, the tiles of its blocks summed, the sums
+    /// copied out (and the added input added), the buffers the thread's.
+    #[inline(always)]
+    fn run_part(&self, part: Part<'_>, kernel: TileKernel) -> TractResult<()> {
+        let Part {
+            xs,
+            all_images,
+            images: image_range,
+            ys,
+            added,
+            blocks: block_range,
+            height,
+            width,
+            next,
+        } = part;
+        let images = image_range.len();
+        let positions = height * width;
+        let first_block = block_range.start;
+        let blocks = block_range.len();
+        let channels = self.channels_out.min(block_range.end * BLOCK) - first_block * BLOCK;
+        let output_image = channels * positions / self.pooled.unwrap_or(1);
+        if images == 0 || output_image == 0 {
+            return Ok(());
+        }
         // A 1x1 convolution's positions by spans, each its own row; a 3x3
         // one's by bands of whole tiles of the image's: either's planes
-        // and sums stay in the core's cache.
+        // and sums stay in the core's cache (the band as for every block,
+        // whichever the part's, so every part's sums are the same).
+        let all_blocks = self.channels_out.div_ceil(BLOCK);
         let mut image = Geometry::new(height, width, self.side, self.dilation, kernel.tile);
-        let blocks = self.channels_out.div_ceil(BLOCK);
         let (span, extent) = if self.side == 1 {
             (SPAN.min(positions), positions)
         } else {
-            let per_tile = kernel.tile * (self.channels_in + blocks * BLOCK) * size_of::<f32>();
+            let per_tile = kernel.tile * (self.channels_in + all_blocks * BLOCK) * size_of::<f32>();
             let tiles = (self.band / per_tile).max(1);
             // By phases where each is a vector of the tile's and the
             // image is one band.
@@ -1011,12 +1120,12 @@ impl DirectConv {
         let per_channel = full.taps * BLOCK;
         let per_block = self.channels_in * per_channel;
         // The next convolution's weights, a share before each tile.
-        let tiles = ys.len() / output_image
+        let tiles = images
             * extent.div_ceil(span)
             * span.div_ceil(kernel.tile)
             * self.pieces.iter().map(|p| p.div_ceil(CHUNK)).sum::<usize>()
             * blocks;
-        let mut prefetch = self.prefetch(tiles);
+        let mut prefetch = Prefetch::new(next, tiles);
         // The buffers are taken out of the thread's for the run, not used
         // in a closure handed to it: such a closure is compiled once, for
         // the baseline CPU (SSE2), where this body is compiled with each
@@ -1029,7 +1138,6 @@ impl DirectConv {
             let largest = self.pieces.iter().max().copied().unwrap_or(0);
             let planes = grown(&mut planes, if in_place { 0 } else { largest * full.plane });
             let sums = grown(&mut sums, blocks * BLOCK * full.positions);
-            let images = ys.len() / output_image;
             for (image, ys) in ys.chunks_exact_mut(output_image).enumerate() {
                 for start in (0..extent).step_by(span) {
                     let len = span.min(extent - start);
@@ -1053,8 +1161,8 @@ impl DirectConv {
                     // its weights stay in cache.
                     let mut offset = 0;
                     for (xs, &piece) in xs.iter().zip(&self.pieces) {
-                        let per_image = xs.len() / images;
-                        let xs = &xs[image * per_image..][..per_image];
+                        let per_image = xs.len() / all_images;
+                        let xs = &xs[(image_range.start + image) * per_image..][..per_image];
                         let planes = if in_place {
                             &xs[start..]
                         } else {
@@ -1099,6 +1207,7 @@ impl DirectConv {
                                     .enumerate()
                                 {
                                     prefetch.step();
+                                    let block = first_block + block;
                                     let weights = block * per_block;
                                     (kernel.run)(&Tile {
                                         weights: &self.weights[weights + first * per_channel
@@ -1127,19 +1236,24 @@ impl DirectConv {
                     };
                     // One copy per activation, each its own loop; with
                     // an added input, the activation after the addition.
+                    let out = Out {
+                        ys: &mut *ys,
+                        channels,
+                        span: out,
+                    };
                     match (self.activation, added.is_some()) {
                         (Activation::None, _) | (_, true) => {
-                            self.copy_out(ys, sums, geometry, out, kernel, |sum| {
+                            self.copy_out(out, sums, geometry, kernel, |sum| {
                                 Activation::None.apply(sum)
                             })
                         }
                         (Activation::Relu, false) => {
-                            self.copy_out(ys, sums, geometry, out, kernel, |sum| {
+                            self.copy_out(out, sums, geometry, kernel, |sum| {
                                 Activation::Relu.apply(sum)
                             })
                         }
                         (Activation::PRelu { slope }, false) => {
-                            self.copy_out(ys, sums, geometry, out, kernel, |sum| {
+                            self.copy_out(out, sums, geometry, kernel, |sum| {
                                 Activation::PRelu { slope }.apply(sum)
                             })
                         }
@@ -1162,7 +1276,89 @@ impl DirectConv {
             }
         }
         SCRATCH.set((planes, sums));
-        Ok(output)
+        Ok(())
+    }
+
+    /// `whole` in two halves of about the same work, for two threads:
+    /// its images in two, or one image's blocks of output channels in
+    /// two where its output's channels come first; itself where it is
+    /// too little work ([`SPLIT_IMAGES_WORK`], [`SPLIT_BLOCKS_WORK`]
+    /// multiply-adds) or one image of one block.
+    fn halves<'a>(&self, whole: Part<'a>) -> Halves<'a> {
+        let taps = self.side * self.side;
+        let positions = whole.height * whole.width;
+        let work = whole.images.len() * positions * self.channels_in * taps * self.channels_out;
+        let channels_first = !matches!(
+            self.layout,
+            Layout::Channels {
+                output_channels_last: true,
+                ..
+            }
+        );
+        if work < SPLIT_IMAGES_WORK {
+            return Halves::One(whole);
+        }
+        let (xs, all_images, height, width) =
+            (whole.xs, whole.all_images, whole.height, whole.width);
+        let Part {
+            images,
+            ys,
+            added,
+            blocks,
+            next,
+            ..
+        } = whole;
+        let (next_a, next_b) = next.split_at(next.len() / 2);
+        let half = |images, ys, added, blocks, next| Part {
+            xs,
+            all_images,
+            images,
+            ys,
+            added,
+            blocks,
+            height,
+            width,
+            next,
+        };
+        let count = images.len();
+        if count > 1 {
+            let first = count.div_ceil(2);
+            let middle = images.start + first;
+            let (ys_a, ys_b) = ys.split_at_mut(ys.len() / count * first);
+            let (added_a, added_b) = match added {
+                Some((how, values)) => {
+                    let (a, b) = values.split_at(values.len() / count * first);
+                    (Some((how, a)), Some((how, b)))
+                }
+                None => (None, None),
+            };
+            let a = half(images.start..middle, ys_a, added_a, blocks.clone(), next_a);
+            let b = half(middle..images.end, ys_b, added_b, blocks, next_b);
+            return Halves::Two(a, b);
+        }
+        if blocks.len() < 2 || !channels_first || work < SPLIT_BLOCKS_WORK {
+            return Halves::One(half(images, ys, added, blocks, next));
+        }
+        // One image, its output channels first: the first half's
+        // channels, then the second's.
+        let middle = blocks.start + blocks.len().div_ceil(2);
+        let channels = middle * BLOCK - blocks.start * BLOCK;
+        let per_channel = positions / self.pooled.unwrap_or(1);
+        let (ys_a, ys_b) = ys.split_at_mut(channels * per_channel);
+        let (added_a, added_b) = match added {
+            Some((how, values)) => {
+                let at = match how {
+                    Added::Same => channels * per_channel,
+                    Added::PerChannel => channels,
+                };
+                let (a, b) = values.split_at(at);
+                (Some((how, a)), Some((how, b)))
+            }
+            None => (None, None),
+        };
+        let a = half(images.clone(), ys_a, added_a, blocks.start..middle, next_a);
+        let b = half(images, ys_b, added_b, middle..blocks.end, next_b);
+        Halves::Two(a, b)
     }
 
     /// The output `ys` of one image (`positions` per channel, its
@@ -1267,15 +1463,17 @@ impl DirectConv {
     #[inline(always)]
     fn copy_out(
         &self,
-        ys: &mut [f32],
+        out: Out<'_>,
         sums: &mut [f32],
         geometry: &Geometry,
-        span: Span,
         kernel: TileKernel,
         activation: impl Fn(f32) -> f32,
     ) {
-        let channels = self.channels_out;
-        let Span { start, positions } = span;
+        let Out {
+            ys,
+            channels,
+            span: Span { start, positions },
+        } = out;
         // A 1x1 convolution's span is its geometry's one row.
         let len = geometry.width;
         if let Layout::Channels {
@@ -2025,9 +2223,9 @@ fn tile_kernels() -> Vec<TileKernel> {
                     // SAFETY: AVX-512F is present (checked above).
                     unsafe { x86::tile_avx512(tile) }
                 },
-                convolve: |conv, inputs, kernel| {
+                convolve: |conv, part, kernel| {
                     // SAFETY: as above.
-                    unsafe { x86::convolve_avx512(conv, inputs, kernel) }
+                    unsafe { x86::convolve_avx512(conv, part, kernel) }
                 },
                 max_runs: |runs, ys, out_row, activation| {
                     // SAFETY: as above.
@@ -2043,9 +2241,9 @@ fn tile_kernels() -> Vec<TileKernel> {
                     // SAFETY: AVX2 and FMA are present (checked above).
                     unsafe { x86::tile_avx2(tile) }
                 },
-                convolve: |conv, inputs, kernel| {
+                convolve: |conv, part, kernel| {
                     // SAFETY: as above.
-                    unsafe { x86::convolve_avx2(conv, inputs, kernel) }
+                    unsafe { x86::convolve_avx2(conv, part, kernel) }
                 },
                 max_runs: |_, _, _, _| false,
             });
@@ -2062,7 +2260,7 @@ const PORTABLE: TileKernel = TileKernel {
     tile: PORTABLE_TILE,
     lanes: PORTABLE_TILE,
     run: portable_tile,
-    convolve: DirectConv::run_with,
+    convolve: DirectConv::run_part,
     max_runs: |_, _, _, _| false,
 };
 
@@ -2128,36 +2326,36 @@ mod x86 {
     //! nothing in the masked lanes).
 
     use super::{
-        column_of, row_of, Activation, DirectConv, Runs, Tile, TileKernel, BLOCK, MAX_TAPS,
+        column_of, row_of, Activation, DirectConv, Part, Runs, Tile, TileKernel, BLOCK, MAX_TAPS,
     };
     use std::arch::x86_64::*;
     use std::ops::Range;
-    use tract_onnx::tract_core::internal::{Tensor, TractResult};
+    use tract_onnx::tract_core::internal::TractResult;
 
-    /// [`DirectConv::run_with`] in AVX-512.
+    /// [`DirectConv::run_part`] in AVX-512.
     ///
     /// # Safety
     /// The CPU has AVX-512F.
     #[target_feature(enable = "avx512f")]
     pub(super) unsafe fn convolve_avx512(
         conv: &DirectConv,
-        inputs: &[&Tensor],
+        part: Part<'_>,
         kernel: TileKernel,
-    ) -> TractResult<Tensor> {
-        conv.run_with(inputs, kernel)
+    ) -> TractResult<()> {
+        conv.run_part(part, kernel)
     }
 
-    /// [`DirectConv::run_with`] in AVX2 and FMA.
+    /// [`DirectConv::run_part`] in AVX2 and FMA.
     ///
     /// # Safety
     /// The CPU has AVX2 and FMA.
     #[target_feature(enable = "avx2,fma")]
     pub(super) unsafe fn convolve_avx2(
         conv: &DirectConv,
-        inputs: &[&Tensor],
+        part: Part<'_>,
         kernel: TileKernel,
-    ) -> TractResult<Tensor> {
-        conv.run_with(inputs, kernel)
+    ) -> TractResult<()> {
+        conv.run_part(part, kernel)
     }
 
     /// [`TileKernel::max_runs`](super::TileKernel) in AVX-512, for runs
@@ -3468,6 +3666,119 @@ mod tests {
             let got = ours.into_optimized()?.into_runnable()?;
             let got = got.run(tvec![x.into_tvalue()])?;
             assert_close(&got[0], &expected[0], 1e-4, &case)?;
+        }
+        Ok(())
+    }
+
+    /// On two threads of tract's executor each convolution large enough
+    /// runs in two halves ([`DirectConv::halves`]: one image's blocks of
+    /// output channels, or a batch's images), with the values of one
+    /// thread bit for bit: 3x3 of one image (eight blocks, four each) and
+    /// of a batch of three (two images and one), dilation 4 (three
+    /// blocks: two and one), 1x1 with a value per channel or a same-shape
+    /// term (three blocks, the last of four channels), a max over runs of
+    /// 16, and channels last out (not split).
+    #[test]
+    fn splits_across_two_threads() -> TractResult<()> {
+        use tract_linalg::multithread::multithread_tract_scope;
+        let two = Executor::multithread(2);
+        let images = || Layout::Images { batched: true };
+        let channels = |shape: [usize; 3], last: bool| Layout::Channels {
+            images: 1,
+            output_shape: shape[..].into(),
+            input_channels_last: false,
+            output_channels_last: last,
+        };
+        // Side, dilation, channels out and in, layout, input shape.
+        let one_by_one = |output: [usize; 3], last: bool| {
+            (1, 0, (20, 256), channels(output, last), [1, 256, 1, 8192])
+        };
+        let convolutions = [
+            (3, 1, (64, 64), images(), [1, 64, 32, 32]),
+            (3, 1, (32, 16), images(), [3, 16, 24, 24]),
+            (3, 4, (24, 256), images(), [1, 256, 32, 32]),
+            one_by_one([1, 20, 8192], false),
+            one_by_one([1, 20, 8192], false),
+            one_by_one([1, 20, 512], false),
+            one_by_one([1, 8192, 20], true),
+        ];
+        let added = [
+            None,
+            None,
+            None,
+            Some(Added::PerChannel),
+            Some(Added::Same),
+            None,
+            None,
+        ];
+        for (k, ((side, dilation, (out, into), layout, shape), added)) in
+            convolutions.into_iter().zip(added).enumerate()
+        {
+            let case = format!("{side}x{side}, dilation {dilation}, {into} to {out} on {shape:?}");
+            let weights = values(out * into * side * side, 7);
+            let mut op = DirectConv::new(
+                side,
+                dilation,
+                &weights,
+                &values(out, 8),
+                (out, into),
+                layout,
+            )?;
+            op.activation = Activation::Relu;
+            op.added = added;
+            op.pooled = (k == 5).then_some(16);
+            let mut inputs = vec![Tensor::from_shape(
+                &shape,
+                &values(shape.iter().product(), 9),
+            )?];
+            let term = match added {
+                Some(Added::Same) => Some(vec![1, out, 8192]),
+                Some(Added::PerChannel) => Some(vec![1, out, 1]),
+                None => None,
+            };
+            if let Some(term) = term {
+                let count = term.iter().product();
+                inputs.push(Tensor::from_shape(&term, &values(count, 10))?);
+            }
+            let inputs: Vec<&Tensor> = inputs.iter().collect();
+            let one = op.run_pieces(&inputs)?;
+            let both = multithread_tract_scope(two.clone(), || op.run_pieces(&inputs))?;
+            assert_eq!(one, both, "{case}");
+        }
+        // Which halves: one image's blocks, a batch's images.
+        let op = DirectConv::new(
+            3,
+            1,
+            &values(64 * 64 * 9, 7),
+            &values(64, 8),
+            (64, 64),
+            images(),
+        )?;
+        let halves = [(0..1, 0..4), (0..1, 4..8)];
+        for (count, wanted) in [(1, halves), (3, [(0..2, 0..8), (2..3, 0..8)])] {
+            let xs = vec![0.0; count * 64 * 32 * 32];
+            let mut ys = vec![0.0; count * 64 * 32 * 32];
+            let pieces = [&xs[..]];
+            let part = Part {
+                xs: &pieces,
+                all_images: count,
+                images: 0..count,
+                ys: &mut ys,
+                added: None,
+                blocks: 0..8,
+                height: 32,
+                width: 32,
+                next: &[],
+            };
+            let Halves::Two(a, b) = op.halves(part) else {
+                bail!("{count} images: not split");
+            };
+            let got = [a, b].map(|part| {
+                let per_image = 32 * 32 * part.blocks.len() * BLOCK;
+                assert_eq!(part.ys.len(), part.images.len() * per_image);
+                (part.images, part.blocks)
+            });
+            assert_eq!(got, wanted, "{count} images");
         }
         Ok(())
     }
