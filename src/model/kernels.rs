@@ -94,6 +94,11 @@
 //!   (tract's sums of `TDim` and both casts: 2.5 ms of a batch of five
 //!   objects).
 //!
+//! Where tract's executor is a pool of threads (`multithread_tract_scope`),
+//! [`DirectConv`], [`SparseProduct`], [`SubRepeated`] and [`RowGather`]
+//! run their larger passes in two halves, the second on the pool and the
+//! first on the calling thread, with the values of one thread.
+//!
 //! A substitute gives the values of what it replaces (tests below, in
 //! `panels` and in `requant`), so a graph's checks against ONNX Runtime
 //! hold unchanged.
@@ -155,6 +160,9 @@ pub use panels::{PackK4, PatchesK4};
 pub use pool::WindowMax;
 pub use product::ProductK4;
 
+use std::ops::Range;
+
+use tract_linalg::multithread::{current_executor_threads, current_tract_executor, Executor};
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::array::{Gather, GatherElements};
 use tract_onnx::tract_core::ops::binary::TypedBinOp;
@@ -455,10 +463,16 @@ impl SubRepeated {
         let mut out = unsafe { Tensor::uninitialized::<f32>(shape)? };
         let (xs, ys) = (a.try_as_plain_ram()?, b.try_as_plain_ram()?);
         let (xs, ys) = (xs.as_slice::<f32>()?, ys.as_slice::<f32>()?);
+        let block = row * repeats;
+        if block == 0 {
+            return Ok(out);
+        }
         let mut zs = out.try_as_plain_ram_mut()?;
         let zs = zs.as_slice_mut::<f32>()?;
-        let block = row * repeats;
-        if block > 0 {
+        // By blocks, each `repeats` rows of `a` and one of `b`.
+        in_halves(zs, block, |blocks, zs| {
+            let xs = &xs[blocks.start * block..blocks.end * block];
+            let ys = &ys[blocks.start * row..blocks.end * row];
             for ((xs, zs), y) in xs
                 .chunks_exact(block)
                 .zip(zs.chunks_exact_mut(block))
@@ -477,7 +491,8 @@ impl SubRepeated {
                     }
                 }
             }
-        }
+            Ok(())
+        })?;
         Ok(out)
     }
 
@@ -818,6 +833,49 @@ fn integer_offsets(model: &TypedModel, node: &TypedNode) -> TractResult<Option<T
     }
     patch.shunt_outside(model, OutletId::new(node.id, 0), wire)?;
     Ok(Some(patch))
+}
+
+/// Output values below which [`in_halves`] makes one pass: a thread
+/// woken for the second half costs tens of microseconds here.
+const SPLIT_VALUES: usize = 1 << 18;
+
+/// `pass(units, ys)` over the `ys.len() / per_unit` units of `ys`
+/// (`per_unit` values each, written from the inputs of the same units
+/// alone): in two halves of whole units at once ([`at_once`]) where
+/// tract's executor has more than one thread and `ys` holds at least
+/// [`SPLIT_VALUES`] values, else in one pass here; the values are the
+/// same either way.
+fn in_halves(
+    ys: &mut [f32],
+    per_unit: usize,
+    pass: impl Fn(Range<usize>, &mut [f32]) -> TractResult<()> + Sync,
+) -> TractResult<()> {
+    let units = ys.len() / per_unit.max(1);
+    if current_executor_threads() > 1 && units > 1 && ys.len() >= SPLIT_VALUES {
+        let first = units / 2;
+        let (a, b) = ys.split_at_mut(first * per_unit);
+        return at_once(|| pass(0..first, a), || pass(first..units, b));
+    }
+    pass(0..units, ys)
+}
+
+/// `here` on this thread and `there` on tract's pool, at once, where
+/// tract's executor is a pool of threads; else one after the other here.
+fn at_once(
+    here: impl FnOnce() -> TractResult<()>,
+    there: impl FnOnce() -> TractResult<()> + Send,
+) -> TractResult<()> {
+    match current_tract_executor() {
+        Executor::MultiThread(pool) => {
+            let mut second = Ok(());
+            let first = pool.in_place_scope(|scope| {
+                scope.spawn(|_| second = there());
+                here()
+            });
+            first.and(second)
+        }
+        _ => here().and_then(|()| there()),
+    }
 }
 
 /// An operator for a decluttered model: what it reads and the outlet it
@@ -1264,6 +1322,76 @@ mod tests {
             .shape(),
             &[2, 0, 3]
         );
+        Ok(())
+    }
+
+    /// On two threads of tract's executor the passes of at least
+    /// `SPLIT_VALUES` outputs go in two halves ([`in_halves`]) with the
+    /// values of one thread bit for bit: the resizing's products of rows
+    /// and of columns, the grouped points' subtraction with its ReLU,
+    /// the grouping's gathers (three blocks, the second half starting
+    /// inside the second); an index outside the axis is the same error.
+    #[test]
+    fn splits_passes_across_two_threads() -> TractResult<()> {
+        use tract_linalg::multithread::multithread_tract_scope;
+        let two = Executor::multithread(2);
+        let both = |run: &dyn Fn() -> TractResult<Tensor>| -> TractResult<(Tensor, Tensor)> {
+            Ok((run()?, multithread_tract_scope(two.clone(), run)?))
+        };
+        let tensor = |shape: &[usize], seed: usize| {
+            Tensor::from_shape(shape, &testing::values(shape.iter().product(), seed))
+        };
+        let entries = |o: usize, k: usize| {
+            if k == o / 2 {
+                0.75
+            } else if k == o / 2 + 1 {
+                0.25
+            } else {
+                0.0
+            }
+        };
+        let rows = SparseProduct::new(Contracted::Rows, 96, 48, entries).context("rows")?;
+        let columns =
+            SparseProduct::new(Contracted::Columns, 96, 48, entries).context("columns")?;
+        let (x_rows, x_columns) = (tensor(&[64, 48, 96], 1)?, tensor(&[4096, 48], 2)?);
+        let (a, b) = (tensor(&[4, 512, 16, 32], 3)?, tensor(&[4, 512, 1, 32], 4)?);
+        let sub = SubRepeated {
+            axis: 2,
+            relu: true,
+        };
+        let data = tensor(&[3, 500, 16], 5)?;
+        let at: Vec<i64> = (0..6001).map(|i| (i * 37 % 1000) as i64 - 500).collect();
+        let indices = tensor1(&at);
+        let gather = RowGather { axis: 1 };
+        let runs: [(&str, &dyn Fn() -> TractResult<Tensor>); 4] = [
+            ("rows", &|| rows.run(&x_rows)),
+            ("columns", &|| columns.run(&x_columns)),
+            ("subtraction", &|| sub.run(&a, &b)),
+            ("gather", &|| gather.run(&data, &indices)),
+        ];
+        for (name, run) in runs {
+            let (one, two) = both(run)?;
+            assert!(one.len() >= SPLIT_VALUES, "{name}: {} values", one.len());
+            assert_eq!(one, two, "{name}");
+        }
+        let mut bad = at.clone();
+        bad[5000] = 500;
+        let bad = tensor1(&bad);
+        let errors = [None, Some(two.clone())].map(|threads| {
+            let run = || gather.run(&data, &bad);
+            let result = match threads {
+                Some(pool) => multithread_tract_scope(pool, run),
+                None => run(),
+            };
+            result.map(|_| ()).map_err(|e| e.to_string())
+        });
+        assert!(
+            errors[0]
+                .as_ref()
+                .is_err_and(|e| e.contains("index 500 at [5000]")),
+            "{errors:?}"
+        );
+        assert_eq!(errors[0], errors[1]);
         Ok(())
     }
 

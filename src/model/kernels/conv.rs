@@ -105,7 +105,7 @@ use std::cell::RefCell;
 use std::ops::Range;
 use std::sync::Arc;
 
-use tract_linalg::multithread::{current_tract_executor, Executor};
+use tract_linalg::multithread::current_executor_threads;
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::binary::TypedBinOp;
 use tract_onnx::tract_core::ops::cnn::conv::{Conv, KernelFormat};
@@ -117,7 +117,7 @@ use tract_onnx::tract_core::{as_op, op_as_typed_op};
 
 use super::strided;
 use super::transpose::transpose;
-use super::{constant_input, Replacement};
+use super::{at_once, constant_input, Replacement};
 
 /// Output channels per tile; the weights are stored by blocks of as many.
 const BLOCK: usize = 8;
@@ -1033,22 +1033,17 @@ impl DirectConv {
             width,
             next: self.next.as_deref().map_or(&[], |w| w),
         };
-        match current_tract_executor() {
-            Executor::MultiThread(pool) if pool.current_num_threads() > 1 => {
-                match self.halves(whole) {
-                    Halves::Two(a, b) => {
-                        // The second half on the pool, the first here.
-                        let mut second = Ok(());
-                        let first = pool.in_place_scope(|scope| {
-                            scope.spawn(|_| second = (kernel.convolve)(self, b, kernel));
-                            (kernel.convolve)(self, a, kernel)
-                        });
-                        first.and(second)?;
-                    }
-                    Halves::One(whole) => (kernel.convolve)(self, whole, kernel)?,
-                }
-            }
-            _ => (kernel.convolve)(self, whole, kernel)?,
+        let halves = if current_executor_threads() > 1 {
+            self.halves(whole)
+        } else {
+            Halves::One(whole)
+        };
+        match halves {
+            Halves::Two(a, b) => at_once(
+                || (kernel.convolve)(self, a, kernel),
+                || (kernel.convolve)(self, b, kernel),
+            )?,
+            Halves::One(whole) => (kernel.convolve)(self, whole, kernel)?,
         }
         Ok(output)
     }
@@ -3680,7 +3675,7 @@ mod tests {
     /// 16, and channels last out (not split).
     #[test]
     fn splits_across_two_threads() -> TractResult<()> {
-        use tract_linalg::multithread::multithread_tract_scope;
+        use tract_linalg::multithread::{multithread_tract_scope, Executor};
         let two = Executor::multithread(2);
         let images = || Layout::Images { batched: true };
         let channels = |shape: [usize; 3], last: bool| Layout::Channels {

@@ -21,7 +21,7 @@ use tract_onnx::tract_core::ops::math::Mul;
 use tract_onnx::tract_core::ops::nn::{Reduce, Reducer};
 
 use super::conv::copy_short;
-use super::Replacement;
+use super::{in_halves, Replacement};
 
 /// For every coordinate of `indices` (i64, or an integer type cast to
 /// it), the f32 data at that coordinate with `axis` replaced by the
@@ -218,19 +218,26 @@ impl RowGather {
         if ys.is_empty() {
             return Ok(output);
         }
-        for (xs, ys) in xs
-            .chunks_exact(length * row)
-            .zip(ys.chunks_exact_mut(indices.len() * row))
-        {
-            for (i, (ys, &index)) in ys.chunks_exact_mut(row).zip(indices).enumerate() {
+        // By output rows: row u is index u mod n of block u / n (the
+        // leading axes'), n the indices.
+        let (block, n) = (length * row, indices.len());
+        in_halves(ys, row, |rows, ys| {
+            let (mut b, mut i) = (rows.start / n, rows.start % n);
+            for ys in ys.chunks_exact_mut(row) {
+                let index = indices[i];
                 let at = along(index, length).with_context(|| {
                     format!(
                         "RowGather: index {index} at [{i}] outside axis {axis} of length {length}"
                     )
                 })?;
-                copy_short(ys, &xs[at * row..][..row]);
+                copy_short(ys, &xs[b * block + at * row..][..row]);
+                i += 1;
+                if i == n {
+                    (b, i) = (b + 1, 0);
+                }
             }
-        }
+            Ok(())
+        })?;
         Ok(output)
     }
 }

@@ -21,7 +21,7 @@ use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::einsum::EinSum;
 use tract_onnx::tract_core::{as_op, op_as_typed_op};
 
-use super::constant_input;
+use super::{constant_input, in_halves};
 
 /// The most nonzero entries per output a product here takes (bilinear
 /// interpolation has two, one where a source coordinate is a sample's).
@@ -241,18 +241,25 @@ impl SparseProduct {
         let xs = xs.as_slice::<f32>()?;
         let mut ys = output.try_as_plain_ram_mut()?;
         let ys = ys.as_slice_mut::<f32>()?;
-        #[cfg(target_arch = "x86_64")]
-        if runs_here() {
-            if std::arch::is_x86_feature_detected!("avx512f") {
-                // SAFETY: this CPU has AVX-512F, AVX2 and FMA.
-                unsafe { self.sum_avx512(xs, ys, row) };
-            } else {
-                // SAFETY: this CPU has AVX2 and FMA (`runs_here`).
-                unsafe { self.sum_avx2(xs, ys, row) };
+        // By the products' independent matrices (a channel's rows or
+        // columns each).
+        let matrix = self.length * row;
+        in_halves(ys, self.outputs * row, |matrices, ys| {
+            let xs = &xs[matrices.start * matrix..matrices.end * matrix];
+            #[cfg(target_arch = "x86_64")]
+            if runs_here() {
+                if std::arch::is_x86_feature_detected!("avx512f") {
+                    // SAFETY: this CPU has AVX-512F, AVX2 and FMA.
+                    unsafe { self.sum_avx512(xs, ys, row) };
+                } else {
+                    // SAFETY: this CPU has AVX2 and FMA (`runs_here`).
+                    unsafe { self.sum_avx2(xs, ys, row) };
+                }
+                return Ok(());
             }
-            return Ok(output);
-        }
-        self.sum::<false, false>(xs, ys, row);
+            self.sum::<false, false>(xs, ys, row);
+            Ok(())
+        })?;
         Ok(output)
     }
 
