@@ -785,7 +785,8 @@ fn integer_offsets(model: &TypedModel, node: &TypedNode) -> TractResult<Option<T
             _ => None,
         }
     };
-    // From the cast back to the first cast: the nodes between, last first.
+    // From the cast back to the first cast: the nodes between, last
+    // first, each with its constant term if it is an `Add`.
     let mut chain = vec![];
     let mut at = node.inputs.first();
     let source = loop {
@@ -798,28 +799,24 @@ fn integer_offsets(model: &TypedModel, node: &TypedNode) -> TractResult<Option<T
                 _ => return Ok(None),
             }
         }
-        at = if there.op_is::<AxisOp>() {
-            there.inputs.first()
-        } else if let Some((slot, _)) = constant(there) {
-            there.inputs.get(1 - slot)
-        } else {
-            None
+        let term = constant(there);
+        at = match (&term, there.op_is::<AxisOp>()) {
+            (_, true) => there.inputs.first(),
+            (Some((slot, _)), false) => there.inputs.get(1 - slot),
+            (None, false) => None,
         };
-        chain.push(there);
+        chain.push((there, term));
     };
     let from = model.outlet_fact(source)?.datum_type;
-    let adds = chain
-        .iter()
-        .filter(|there| constant(there).is_some())
-        .count();
+    let adds = chain.iter().filter(|(_, term)| term.is_some()).count();
     let is_output = model.outputs.contains(&OutletId::new(node.id, 0));
     if from != back.to || !from.is_integer() || adds == 0 || is_output {
         return Ok(None);
     }
     let mut patch = TypedModelPatch::new(format!("{} in {from:?}", node.name));
     let mut wire = patch.tap_model(model, source)?;
-    for there in chain.iter().rev() {
-        wire = match (there.op_as::<AxisOp>(), constant(there)) {
+    for (there, term) in chain.into_iter().rev() {
+        wire = match (there.op_as::<AxisOp>(), term) {
             (Some(op), _) => patch.wire_node(&there.name, op.clone(), &[wire])?[0],
             (None, Some((slot, konst))) => {
                 let konst = konst.cast_to_dt(from)?.into_owned();

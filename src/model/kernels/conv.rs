@@ -754,6 +754,45 @@ enum Halves<'a> {
     One(Part<'a>),
 }
 
+/// `part` in two at value `ys_at` of its output and `added_at(how,
+/// values)` of its added input's values: the first with the first of
+/// `images` and `blocks`, the second with the second, each half of the
+/// next weights to prefetch.
+fn split<'a>(
+    part: Part<'a>,
+    [images_a, images_b]: [Range<usize>; 2],
+    [blocks_a, blocks_b]: [Range<usize>; 2],
+    ys_at: usize,
+    added_at: impl Fn(Added, usize) -> usize,
+) -> (Part<'a>, Part<'a>) {
+    let (ys_a, ys_b) = part.ys.split_at_mut(ys_at);
+    let (added_a, added_b) = match part.added {
+        Some((how, values)) => {
+            let (a, b) = values.split_at(added_at(how, values.len()));
+            (Some((how, a)), Some((how, b)))
+        }
+        None => (None, None),
+    };
+    let (next_a, next_b) = part.next.split_at(part.next.len() / 2);
+    let a = Part {
+        images: images_a,
+        blocks: blocks_a,
+        ys: ys_a,
+        added: added_a,
+        next: next_a,
+        ..part
+    };
+    let b = Part {
+        images: images_b,
+        blocks: blocks_b,
+        ys: ys_b,
+        added: added_b,
+        next: next_b,
+        ..part
+    };
+    (a, b)
+}
+
 /// Where one span's sums go: an image's output `ys` (`channels` rows,
 /// its part's) at `span`.
 struct Out<'a> {
@@ -1031,7 +1070,7 @@ impl DirectConv {
             blocks: 0..self.channels_out.div_ceil(BLOCK),
             height,
             width,
-            next: self.next.as_deref().map_or(&[], |w| w),
+            next: self.next_weights(),
         };
         let halves = if current_executor_threads() > 1 {
             self.halves(whole)
@@ -1293,66 +1332,39 @@ impl DirectConv {
         if work < SPLIT_IMAGES_WORK {
             return Halves::One(whole);
         }
-        let (xs, all_images, height, width) =
-            (whole.xs, whole.all_images, whole.height, whole.width);
-        let Part {
-            images,
-            ys,
-            added,
-            blocks,
-            next,
-            ..
-        } = whole;
-        let (next_a, next_b) = next.split_at(next.len() / 2);
-        let half = |images, ys, added, blocks, next| Part {
-            xs,
-            all_images,
-            images,
-            ys,
-            added,
-            blocks,
-            height,
-            width,
-            next,
-        };
+        let (images, blocks) = (whole.images.clone(), whole.blocks.clone());
         let count = images.len();
         if count > 1 {
             let first = count.div_ceil(2);
             let middle = images.start + first;
-            let (ys_a, ys_b) = ys.split_at_mut(ys.len() / count * first);
-            let (added_a, added_b) = match added {
-                Some((how, values)) => {
-                    let (a, b) = values.split_at(values.len() / count * first);
-                    (Some((how, a)), Some((how, b)))
-                }
-                None => (None, None),
-            };
-            let a = half(images.start..middle, ys_a, added_a, blocks.clone(), next_a);
-            let b = half(middle..images.end, ys_b, added_b, blocks, next_b);
+            let ys_at = whole.ys.len() / count * first;
+            let (a, b) = split(
+                whole,
+                [images.start..middle, middle..images.end],
+                [blocks.clone(), blocks],
+                ys_at,
+                |_, len| len / count * first,
+            );
             return Halves::Two(a, b);
         }
         if blocks.len() < 2 || !channels_first || work < SPLIT_BLOCKS_WORK {
-            return Halves::One(half(images, ys, added, blocks, next));
+            return Halves::One(whole);
         }
         // One image, its output channels first: the first half's
         // channels, then the second's.
         let middle = blocks.start + blocks.len().div_ceil(2);
-        let channels = middle * BLOCK - blocks.start * BLOCK;
+        let channels = (middle - blocks.start) * BLOCK;
         let per_channel = positions / self.pooled.unwrap_or(1);
-        let (ys_a, ys_b) = ys.split_at_mut(channels * per_channel);
-        let (added_a, added_b) = match added {
-            Some((how, values)) => {
-                let at = match how {
-                    Added::Same => channels * per_channel,
-                    Added::PerChannel => channels,
-                };
-                let (a, b) = values.split_at(at);
-                (Some((how, a)), Some((how, b)))
-            }
-            None => (None, None),
-        };
-        let a = half(images.clone(), ys_a, added_a, blocks.start..middle, next_a);
-        let b = half(images, ys_b, added_b, middle..blocks.end, next_b);
+        let (a, b) = split(
+            whole,
+            [images.clone(), images],
+            [blocks.start..middle, middle..blocks.end],
+            channels * per_channel,
+            |how, _| match how {
+                Added::Same => channels * per_channel,
+                Added::PerChannel => channels,
+            },
+        );
         Halves::Two(a, b)
     }
 
@@ -1379,10 +1391,9 @@ impl DirectConv {
         }
     }
 
-    /// A cursor over the next convolution's weights (none after the
-    /// last) to prefetch over `steps`.
-    fn prefetch(&self, steps: usize) -> Prefetch<'_> {
-        Prefetch::new(self.next.as_deref().map_or(&[], |w| w), steps)
+    /// The next convolution's weights to prefetch (none after the last).
+    fn next_weights(&self) -> &[f32] {
+        self.next.as_deref().map_or(&[], |w| w)
     }
 
     /// A 1x1 convolution of fewer `positions` than [`NARROW`] (the
@@ -1402,7 +1413,7 @@ impl DirectConv {
             Layout::Images { .. } | Layout::Patches(_) => (false, false),
         };
         let blocks = self.channels_out.div_ceil(BLOCK);
-        let mut prefetch = self.prefetch(images * positions * blocks);
+        let mut prefetch = Prefetch::new(self.next_weights(), images * positions * blocks);
         for (image, ys) in ys.chunks_exact_mut(channels_out * positions).enumerate() {
             for p in 0..positions {
                 for (block, weights) in self.weights.chunks_exact(channels_in * BLOCK).enumerate() {

@@ -405,7 +405,7 @@ impl WeightedGather {
             weights.shape(),
             self.points
         );
-        let output_shape = self.output_shape(shape);
+        let output_shape = self.output_shape(shape, |n| n);
         // SAFETY: f32 has no invalid bit patterns, and every output row
         // is written from its first neighbour's on.
         let mut output = unsafe { Tensor::uninitialized::<f32>(&output_shape)? };
@@ -436,15 +436,20 @@ impl WeightedGather {
         Ok(output)
     }
 
-    /// The output's shape for data of `shape`: the axis of rows replaced
-    /// by the points' shape and an axis of 1.
-    fn output_shape(&self, shape: &[usize]) -> TVec<usize> {
+    /// The output's shape for data of `shape` (lengths or tract's
+    /// dimensions, `dim` of a length): the axis of rows replaced by the
+    /// points' shape and an axis of 1.
+    fn output_shape<D: Clone>(&self, shape: &[D], dim: impl Fn(usize) -> D) -> TVec<D> {
         let (before, after) = shape.split_at(self.axis.min(shape.len()));
-        let mut output: TVec<usize> = before.into();
-        output.extend_from_slice(&self.points);
-        output.push(1);
-        output.extend_from_slice(after.get(1..).unwrap_or(&[]));
-        output
+        let points = self.points.iter().map(|&n| dim(n));
+        let rows = after.iter().skip(1).cloned();
+        before
+            .iter()
+            .cloned()
+            .chain(points)
+            .chain([dim(1)])
+            .chain(rows)
+            .collect()
     }
 }
 
@@ -570,10 +575,7 @@ impl TypedOp for WeightedGather {
             self.points,
             self.neighbours
         );
-        let mut shape: TVec<TDim> = data.shape.iter().take(self.axis).cloned().collect();
-        shape.extend(self.points.iter().map(|&n| n.to_dim()));
-        shape.push(1.to_dim());
-        shape.extend(data.shape.iter().skip(self.axis + 1).cloned());
+        let shape = self.output_shape(&data.shape.to_tvec(), |n| n.to_dim());
         Ok(tvec!(f32::fact(shape)))
     }
 
