@@ -1,8 +1,11 @@
 //! Per-object latency of the exported IST-Net graphs in tract, for each
 //! model in `ISTNET_MODELS` (default target/models; `python -m
 //! training.export` and `training.quantize` write them): float and int8
-//! graphs, one and two threads (tract's matrix products on a two-thread
-//! pool), batch 1 and 5, in the crate's plan (`istnet_edge::model::plan`);
+//! graphs, one and two threads (`istnet_edge::model::kernels::
+//! on_two_threads`: the crate's kernels' halves on their helper thread),
+//! batch 1 and 5, in the crate's plan
+//! (`istnet_edge::model::plan`, the freed memory kept:
+//! `istnet_edge::model::keep_freed_memory`);
 //! each also in tract's plan alone, without the crate's kernels
 //! (`batch1-tract-alone`, one thread). The peer is ONNX Runtime on the
 //! same files and inputs with the same threads:
@@ -14,13 +17,14 @@
 use std::path::PathBuf;
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
-use tract_linalg::multithread::{multithread_tract_scope, Executor};
+use istnet_edge::model::kernels::on_two_threads;
 use tract_onnx::prelude::*;
 
 #[path = "../tests/support/vectors.rs"]
 mod vectors;
 
 fn bench(c: &mut Criterion) {
+    istnet_edge::model::keep_freed_memory();
     let dir = PathBuf::from(std::env::var("ISTNET_MODELS").unwrap_or("target/models".into()));
     let Ok(entries) = std::fs::read_dir(&dir) else {
         eprintln!(
@@ -34,7 +38,6 @@ fn bench(c: &mut Criterion) {
         .filter(|p| p.extension().is_some_and(|e| e == "onnx"))
         .collect();
     models.sort();
-    let two_threads = Executor::multithread(2);
     for threads in [1usize, 2] {
         let mut g = c.benchmark_group(format!("tract_{threads}thread"));
         g.sample_size(10);
@@ -58,11 +61,7 @@ fn bench(c: &mut Criterion) {
                     if threads == 1 {
                         b.iter(|| plan.run(values.clone()).expect("runs"))
                     } else {
-                        b.iter(|| {
-                            multithread_tract_scope(two_threads.clone(), || {
-                                plan.run(values.clone()).expect("runs")
-                            })
-                        })
+                        b.iter(|| on_two_threads(|| plan.run(values.clone()).expect("runs")))
                     }
                 });
                 if threads == 1 && batch == 1 {

@@ -3,8 +3,9 @@
 //! both), prints the largest difference from the expected outputs and
 //! fails beyond the tolerance of the graph's precision. `--runs N` then
 //! runs N more inferences of one object (the vectors' first; `--batch B`:
-//! a batch of B copies of it; `--threads T`: tract's matrix products on a
-//! pool of T threads) and prints their median and mean time: cross/insns.sh counts the instructions of runs under qemu and takes the difference, which leaves
+//! a batch of B copies of it; `--threads 2`: the crate's kernels on two
+//! threads, `istnet_edge::model::kernels::on_two_threads`, or with
+//! `--tract-alone` tract's executor a pool of two) and prints their median and mean time: cross/insns.sh counts the instructions of runs under qemu and takes the difference, which leaves
 //! instructions per inference without loading and optimisation.
 //! `--tract-alone` times the plan tract makes without the crate's kernels
 //! (`istnet_edge::model::kernels`), for comparison. `--profile` then
@@ -12,12 +13,13 @@
 //! run, the operators' totals and the slowest nodes (set beside ONNX
 //! Runtime's profile of the same graph, `training.profile_onnxruntime`).
 //!
-//! `cargo run --release --example tract_check -- target/models/istnet-edge.onnx [--runs N] [--batch B] [--threads T] [--tract-alone] [--profile]`
+//! `cargo run --release --example tract_check -- target/models/istnet-edge.onnx [--runs N] [--batch B] [--threads 1|2] [--tract-alone] [--profile]`
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
+use istnet_edge::model::kernels::on_two_threads;
 use tract_linalg::multithread::{multithread_tract_scope, Executor};
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::plan::{self, SimpleState};
@@ -25,13 +27,14 @@ use tract_onnx::tract_core::plan::{self, SimpleState};
 #[path = "../tests/support/vectors.rs"]
 mod vectors;
 
-const USAGE: &str = "usage: tract_check MODEL.onnx [--runs N] [--batch B] [--threads T] [--tract-alone] [--profile] \
+const USAGE: &str = "usage: tract_check MODEL.onnx [--runs N] [--batch B] [--threads 1|2] [--tract-alone] [--profile] \
      (with MODEL.vectors/ beside it)";
 
 /// Nodes listed by `--profile`.
 const SLOWEST: usize = 25;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
+    istnet_edge::model::keep_freed_memory();
     let mut args = std::env::args().skip(1);
     let onnx = PathBuf::from(args.next().ok_or(USAGE)?);
     let (mut runs, mut batch, mut threads, mut tract_alone, mut profile) = (0, 1, 1, false, false);
@@ -42,8 +45,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 let n = n
                     .parse::<usize>()
                     .ok()
-                    .filter(|&n| option == "--runs" || n > 0)
-                    .ok_or_else(|| format!("{option} {n}: not a count\n{USAGE}"))?;
+                    .filter(|&n| match option {
+                        "--runs" => true,
+                        "--batch" => n > 0,
+                        _ => n == 1 || n == 2,
+                    })
+                    .ok_or_else(|| format!("{option} {n}: not a count here\n{USAGE}"))?;
                 match option {
                     "--runs" => runs = n,
                     "--batch" => batch = n,
@@ -90,12 +97,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         };
         let plan = model.into_runnable()?;
         let inputs: TVec<TValue> = batched.into_iter().map(TValue::from).collect();
-        let executor = if threads > 1 {
-            Executor::multithread(threads)
-        } else {
-            Executor::SingleThread
-        };
-        multithread_tract_scope(executor, || time(&plan, &inputs, runs, batch, profile))?;
+        let timed = || time(&plan, &inputs, runs, batch, profile);
+        match (threads, tract_alone) {
+            (1, _) => timed()?,
+            (_, false) => on_two_threads(timed)?,
+            (_, true) => multithread_tract_scope(Executor::multithread(threads), timed)?,
+        }
     }
     Ok(())
 }

@@ -13,7 +13,7 @@
 
 use std::path::PathBuf;
 
-use tract_linalg::multithread::{multithread_tract_scope, Executor};
+use istnet_edge::model::kernels::on_two_threads;
 
 #[path = "support/vectors.rs"]
 mod vectors;
@@ -43,12 +43,13 @@ fn exported_models_match_pytorch_in_tract() {
             (&five, 2, "a batch of five on two threads"),
         ];
         for (v, threads, what) in cases {
-            let executor = if threads > 1 {
-                Executor::multithread(threads)
+            let compare = || vectors::compare(&path, v);
+            let compared = if threads > 1 {
+                on_two_threads(compare)
             } else {
-                Executor::SingleThread
+                compare()
             };
-            multithread_tract_scope(executor, || vectors::compare(&path, v))
+            compared
                 .and_then(|c| c.check())
                 .unwrap_or_else(|e| panic!("{} ({what}): {e:?}", path.display()));
         }

@@ -94,10 +94,12 @@
 //!   (tract's sums of `TDim` and both casts: 2.5 ms of a batch of five
 //!   objects).
 //!
-//! Where tract's executor is a pool of threads (`multithread_tract_scope`),
-//! [`DirectConv`], [`SparseProduct`], [`SubRepeated`] and [`RowGather`]
-//! run their larger passes in two halves, the second on the pool and the
-//! first on the calling thread, with the values of one thread.
+//! Inside [`on_two_threads`], [`DirectConv`], [`SparseProduct`],
+//! [`SubRepeated`] and [`RowGather`] run their larger passes in two
+//! halves, the second on the kernels' helper thread (the `helper` module:
+//! one thread that spins between the plan's halves rather than being
+//! woken for each) and the first on the calling thread, with the values
+//! of one thread. tract's own operators stay on the calling thread.
 //!
 //! A substitute gives the values of what it replaces (tests below, in
 //! `panels` and in `requant`), so a graph's checks against ONNX Runtime
@@ -143,6 +145,7 @@ macro_rules! eval_by_run_of_two {
 
 mod conv;
 mod gather;
+mod helper;
 mod interpolation;
 mod panels;
 mod pool;
@@ -160,9 +163,11 @@ pub use panels::{PackK4, PatchesK4};
 pub use pool::WindowMax;
 pub use product::ProductK4;
 
+use std::cell::Cell;
 use std::ops::Range;
 
-use tract_linalg::multithread::{current_executor_threads, current_tract_executor, Executor};
+use helper::Helper;
+
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::array::{Gather, GatherElements};
 use tract_onnx::tract_core::ops::binary::TypedBinOp;
@@ -832,23 +837,52 @@ fn integer_offsets(model: &TypedModel, node: &TypedNode) -> TractResult<Option<T
     Ok(Some(patch))
 }
 
-/// Output values below which [`in_halves`] makes one pass: a thread
-/// woken for the second half costs tens of microseconds here.
-const SPLIT_VALUES: usize = 1 << 18;
+thread_local! {
+    /// Whether this thread is inside [`on_two_threads`].
+    static TWO_THREADS: Cell<bool> = const { Cell::new(false) };
+}
+
+/// `run` (a plan's run, say) with the crate's kernels on two threads: the
+/// calling thread and the kernels' helper thread, to which each kernel of
+/// enough work hands half of it (the `helper` module). The values are one
+/// thread's, bit for bit. tract's own operators stay on the calling
+/// thread: tract's pool gains nothing on this graph's small products
+/// (1.33 ms of 18 products on one thread at a batch of five, 1.30-1.46 on
+/// tract's pool of two), and its threads, woken for each, take the
+/// helper's core.
+pub fn on_two_threads<R>(run: impl FnOnce() -> R) -> R {
+    /// Puts back the setting it replaced, however `run` ends.
+    struct Restore(bool);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            TWO_THREADS.set(self.0);
+        }
+    }
+    let _restore = Restore(TWO_THREADS.replace(true));
+    run()
+}
+
+/// Whether the kernels split their work here ([`on_two_threads`]).
+fn on_two() -> bool {
+    TWO_THREADS.get()
+}
+
+/// Output values below which [`in_halves`] makes one pass: a half of a
+/// few thousand values gains nothing from the handoff.
+const SPLIT_VALUES: usize = 1 << 14;
 
 /// `pass(units, ys)` over the `ys.len() / per_unit` units of `ys`
 /// (`per_unit` values each, written from the inputs of the same units
-/// alone): in two halves of whole units at once ([`at_once`]) where
-/// tract's executor has more than one thread and `ys` holds at least
-/// [`SPLIT_VALUES`] values, else in one pass here; the values are the
-/// same either way.
+/// alone): in two halves of whole units at once ([`at_once`]) inside
+/// [`on_two_threads`] where `ys` holds at least [`SPLIT_VALUES`] values,
+/// else in one pass here; the values are the same either way.
 fn in_halves(
     ys: &mut [f32],
     per_unit: usize,
     pass: impl Fn(Range<usize>, &mut [f32]) -> TractResult<()> + Sync,
 ) -> TractResult<()> {
     let units = ys.len() / per_unit.max(1);
-    if current_executor_threads() > 1 && units > 1 && ys.len() >= SPLIT_VALUES {
+    if on_two() && units > 1 && ys.len() >= SPLIT_VALUES {
         let first = units / 2;
         let (a, b) = ys.split_at_mut(first * per_unit);
         return at_once(|| pass(0..first, a), || pass(first..units, b));
@@ -856,22 +890,19 @@ fn in_halves(
     pass(0..units, ys)
 }
 
-/// `here` on this thread and `there` on tract's pool, at once, where
-/// tract's executor is a pool of threads; else one after the other here.
+/// `here` on this thread and `there` on the kernels' helper thread, at
+/// once, inside [`on_two_threads`] (where the helper's thread started);
+/// else one after the other here.
 fn at_once(
     here: impl FnOnce() -> TractResult<()>,
     there: impl FnOnce() -> TractResult<()> + Send,
 ) -> TractResult<()> {
-    match current_tract_executor() {
-        Executor::MultiThread(pool) => {
-            let mut second = Ok(());
-            let first = pool.in_place_scope(|scope| {
-                scope.spawn(|_| second = there());
-                here()
-            });
+    match on_two().then(Helper::get).flatten() {
+        Some(helper) => {
+            let (first, second) = helper.at_once(here, there);
             first.and(second)
         }
-        _ => here().and_then(|()| there()),
+        None => here().and_then(|()| there()),
     }
 }
 
@@ -1322,7 +1353,7 @@ mod tests {
         Ok(())
     }
 
-    /// On two threads of tract's executor the passes of at least
+    /// On two threads ([`on_two_threads`]) the passes of at least
     /// `SPLIT_VALUES` outputs go in two halves ([`in_halves`]) with the
     /// values of one thread bit for bit: the resizing's products of rows
     /// and of columns, the grouped points' subtraction with its ReLU,
@@ -1330,10 +1361,8 @@ mod tests {
     /// inside the second); an index outside the axis is the same error.
     #[test]
     fn splits_passes_across_two_threads() -> TractResult<()> {
-        use tract_linalg::multithread::multithread_tract_scope;
-        let two = Executor::multithread(2);
         let both = |run: &dyn Fn() -> TractResult<Tensor>| -> TractResult<(Tensor, Tensor)> {
-            Ok((run()?, multithread_tract_scope(two.clone(), run)?))
+            Ok((run()?, on_two_threads(run)?))
         };
         let tensor = |shape: &[usize], seed: usize| {
             Tensor::from_shape(shape, &testing::values(shape.iter().product(), seed))
@@ -1374,12 +1403,9 @@ mod tests {
         let mut bad = at.clone();
         bad[5000] = 500;
         let bad = tensor1(&bad);
-        let errors = [None, Some(two.clone())].map(|threads| {
+        let errors = [false, true].map(|two| {
             let run = || gather.run(&data, &bad);
-            let result = match threads {
-                Some(pool) => multithread_tract_scope(pool, run),
-                None => run(),
-            };
+            let result = if two { on_two_threads(run) } else { run() };
             result.map(|_| ()).map_err(|e| e.to_string())
         });
         assert!(

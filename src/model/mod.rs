@@ -46,6 +46,27 @@ pub fn plan(onnx: &Path, inputs: &[InferenceFact]) -> TractResult<Arc<TypedSimpl
     optimise_with_kernels(onnx, inputs)?.0.into_runnable()
 }
 
+/// Keeps the memory a plan's run frees in the process's heap for its next
+/// run, where the C library is glibc (elsewhere, nothing).
+///
+/// tract allocates every node's output afresh on each run. glibc hands
+/// blocks of more than its threshold (128 KiB at first) out of their own
+/// mappings and returns the heap's free top to the system beyond another,
+/// so the next run's tensors fault their pages in again: about 3,600 page
+/// faults per run of a batch of five edge objects, 6 ms of 47 on two
+/// threads here. With blocks of up to 32 MiB from the heap and a free top
+/// of up to 1 GiB kept, a run after the first faults none in. Process
+/// wide, so called by the programs that run plans, not by [`plan`].
+pub fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: `mallopt` only sets the allocator's parameters; glibc takes
+    // them at any time, from any thread.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
+    }
+}
+
 /// `onnx` loaded with one fact per input, typed and decluttered by tract.
 fn declutter(onnx: &Path, inputs: &[InferenceFact]) -> TractResult<TypedModel> {
     let mut model = tract_onnx::onnx()

@@ -90,9 +90,9 @@
 //!
 //! A batch's images (NCHW, or a 1x1 convolution's images, the leading
 //! axes before its channels: [`Layout::Channels`]) go one after the
-//! other. Where tract's executor has more than one thread (tract's
-//! `multithread_tract_scope`), a convolution of enough work runs in two
-//! halves, the second on the pool, the first on the calling thread: a
+//! other. Inside [`on_two_threads`](super::on_two_threads), a
+//! convolution of enough work runs in two halves, the second on the kernels' helper thread (the `helper`
+//! module), the first on the calling thread: a
 //! batch's images in two, or one image's blocks of output channels (the
 //! planes filled by both), each half's sums what one thread's would be,
 //! bit for bit (`SPLIT_IMAGES_WORK`, `SPLIT_BLOCKS_WORK`).
@@ -105,7 +105,6 @@ use std::cell::RefCell;
 use std::ops::Range;
 use std::sync::Arc;
 
-use tract_linalg::multithread::current_executor_threads;
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::binary::TypedBinOp;
 use tract_onnx::tract_core::ops::cnn::conv::{Conv, KernelFormat};
@@ -117,23 +116,23 @@ use tract_onnx::tract_core::{as_op, op_as_typed_op};
 
 use super::strided;
 use super::transpose::transpose;
-use super::{at_once, constant_input, Replacement};
+use super::{at_once, constant_input, on_two, Replacement};
 
 /// Output channels per tile; the weights are stored by blocks of as many.
 const BLOCK: usize = 8;
 
 /// Multiply-adds of a batch's convolution below which it runs on one
-/// thread however many tract's executor has: handing half the images to
-/// another thread costs tens of microseconds here (a thread woken in a
-/// VM).
-const SPLIT_IMAGES_WORK: usize = 1 << 22;
+/// thread, even inside `on_two_threads`: a half of fewer than
+/// about 20 microseconds gains nothing from the handoff to the kernels'
+/// helper thread.
+const SPLIT_IMAGES_WORK: usize = 1 << 20;
 
 /// The same for one image, whose blocks of output channels are split:
-/// both halves fill the planes, so only the largest (the upsampling
-/// blocks' 3x3 convolutions, the pose estimator's 256 to 256) gain
-/// (`examples/tract_check --threads 2 --profile`: 0.6-0.9 of one
-/// thread's time where 12 x 12 convolutions of 128 channels lost).
-const SPLIT_BLOCKS_WORK: usize = 1 << 25;
+/// both halves fill the planes, so the smallest lose
+/// (`examples/tract_check --threads 2 --profile`: 0.52-0.7 of one
+/// thread's time from the 12 x 12 convolutions of 128 channels up,
+/// 1.2-1.4 for the 1x1 convolutions of about 2^20).
+const SPLIT_BLOCKS_WORK: usize = 1 << 21;
 
 /// Side of a 3x3 kernel, the largest here.
 const MAX_SIDE: usize = 3;
@@ -748,10 +747,14 @@ pub(super) struct Part<'a> {
     next: &'a [f32],
 }
 
-/// A [`Part`] in two halves, one per thread, or whole.
+/// A [`Part`] in two halves, one per thread, or whole; or, for an odd
+/// batch, its images but the last, then the last, each to be halved in
+/// turn (five images as two and two, then the fifth's blocks halved,
+/// where three and two would leave one thread idle a fifth of the time).
 enum Halves<'a> {
     Two(Part<'a>, Part<'a>),
     One(Part<'a>),
+    InTurn(Part<'a>, Part<'a>),
 }
 
 /// `part` in two at value `ys_at` of its output and `added_at(how,
@@ -968,7 +971,8 @@ impl DirectConv {
 
     /// The convolution with `kernel`'s tiles, the copies in and out
     /// compiled for the kernel's instructions too; in two halves on two
-    /// threads where tract's executor has them ([`Self::halves`]).
+    /// threads inside [`on_two_threads`](super::on_two_threads)
+    /// ([`Self::halves`]).
     fn run_on(&self, inputs: &[&Tensor], kernel: TileKernel) -> TractResult<Tensor> {
         let (inputs, added) = inputs.split_at(self.pieces.len().min(inputs.len()));
         ensure!(
@@ -1072,19 +1076,28 @@ impl DirectConv {
             width,
             next: self.next_weights(),
         };
-        let halves = if current_executor_threads() > 1 {
-            self.halves(whole)
+        if on_two() {
+            self.convolve_in_halves(whole, kernel)?;
         } else {
-            Halves::One(whole)
-        };
-        match halves {
+            (kernel.convolve)(self, whole, kernel)?;
+        }
+        Ok(output)
+    }
+
+    /// `part` convolved in the [`halves`](Self::halves) it makes, two at
+    /// once, or in turn.
+    fn convolve_in_halves(&self, part: Part<'_>, kernel: TileKernel) -> TractResult<()> {
+        match self.halves(part) {
             Halves::Two(a, b) => at_once(
                 || (kernel.convolve)(self, a, kernel),
                 || (kernel.convolve)(self, b, kernel),
-            )?,
-            Halves::One(whole) => (kernel.convolve)(self, whole, kernel)?,
+            ),
+            Halves::One(whole) => (kernel.convolve)(self, whole, kernel),
+            Halves::InTurn(first, last) => {
+                self.convolve_in_halves(first, kernel)?;
+                self.convolve_in_halves(last, kernel)
+            }
         }
-        Ok(output)
     }
 
     /// The tiles path of a [`Part`]: its images' spans (1x1) or bands
@@ -1315,13 +1328,15 @@ impl DirectConv {
 
     /// `whole` in two halves of about the same work, for two threads:
     /// its images in two, or one image's blocks of output channels in
-    /// two where its output's channels come first; itself where it is
-    /// too little work ([`SPLIT_IMAGES_WORK`], [`SPLIT_BLOCKS_WORK`]
-    /// multiply-adds) or one image of one block.
+    /// two where its output's channels come first; an odd batch's images
+    /// but the last, then the last, where that one's blocks split; itself
+    /// where it is too little work ([`SPLIT_IMAGES_WORK`],
+    /// [`SPLIT_BLOCKS_WORK`] multiply-adds) or one image of one block.
     fn halves<'a>(&self, whole: Part<'a>) -> Halves<'a> {
         let taps = self.side * self.side;
         let positions = whole.height * whole.width;
-        let work = whole.images.len() * positions * self.channels_in * taps * self.channels_out;
+        let per_image = positions * self.channels_in * taps * self.channels_out;
+        let work = whole.images.len() * per_image;
         let channels_first = !matches!(
             self.layout,
             Layout::Channels {
@@ -1329,13 +1344,20 @@ impl DirectConv {
                 ..
             }
         );
+        let blocks_split =
+            whole.blocks.len() > 1 && channels_first && per_image >= SPLIT_BLOCKS_WORK;
         if work < SPLIT_IMAGES_WORK {
             return Halves::One(whole);
         }
         let (images, blocks) = (whole.images.clone(), whole.blocks.clone());
         let count = images.len();
         if count > 1 {
-            let first = count.div_ceil(2);
+            let in_turn = count % 2 == 1 && blocks_split;
+            let first = if in_turn {
+                count - 1
+            } else {
+                count.div_ceil(2)
+            };
             let middle = images.start + first;
             let ys_at = whole.ys.len() / count * first;
             let (a, b) = split(
@@ -1345,9 +1367,13 @@ impl DirectConv {
                 ys_at,
                 |_, len| len / count * first,
             );
-            return Halves::Two(a, b);
+            return if in_turn {
+                Halves::InTurn(a, b)
+            } else {
+                Halves::Two(a, b)
+            };
         }
-        if blocks.len() < 2 || !channels_first || work < SPLIT_BLOCKS_WORK {
+        if !blocks_split {
             return Halves::One(whole);
         }
         // One image, its output channels first: the first half's
@@ -3676,18 +3702,19 @@ mod tests {
         Ok(())
     }
 
-    /// On two threads of tract's executor each convolution large enough
+    /// On two threads ([`on_two_threads`]) each convolution large enough
     /// runs in two halves ([`DirectConv::halves`]: one image's blocks of
-    /// output channels, or a batch's images), with the values of one
+    /// output channels, a batch's images, or an odd batch's images but
+    /// the last, then the last one's blocks), with the values of one
     /// thread bit for bit: 3x3 of one image (eight blocks, four each) and
-    /// of a batch of three (two images and one), dilation 4 (three
-    /// blocks: two and one), 1x1 with a value per channel or a same-shape
-    /// term (three blocks, the last of four channels), a max over runs of
-    /// 16, and channels last out (not split).
+    /// of a batch of three (one image each, then the third's two blocks),
+    /// dilation 4 (three blocks: two and one), 1x1 with a value per
+    /// channel or a same-shape term (three blocks, the last of four
+    /// channels), a max over runs of 16, and channels last out (not
+    /// split).
     #[test]
     fn splits_across_two_threads() -> TractResult<()> {
-        use tract_linalg::multithread::{multithread_tract_scope, Executor};
-        let two = Executor::multithread(2);
+        use super::super::on_two_threads;
         let images = || Layout::Images { batched: true };
         let channels = |shape: [usize; 3], last: bool| Layout::Channels {
             images: 1,
@@ -3748,22 +3775,34 @@ mod tests {
             }
             let inputs: Vec<&Tensor> = inputs.iter().collect();
             let one = op.run_pieces(&inputs)?;
-            let both = multithread_tract_scope(two.clone(), || op.run_pieces(&inputs))?;
+            let both = on_two_threads(|| op.run_pieces(&inputs))?;
             assert_eq!(one, both, "{case}");
         }
-        // Which halves: one image's blocks, a batch's images.
-        let op = DirectConv::new(
-            3,
-            1,
-            &values(64 * 64 * 9, 7),
-            &values(64, 8),
-            (64, 64),
-            images(),
-        )?;
-        let halves = [(0..1, 0..4), (0..1, 4..8)];
-        for (count, wanted) in [(1, halves), (3, [(0..2, 0..8), (2..3, 0..8)])] {
-            let xs = vec![0.0; count * 64 * 32 * 32];
-            let mut ys = vec![0.0; count * 64 * 32 * 32];
+        // Which halves: one image's blocks, a batch's images, an odd
+        // batch's images in turn where the last one's blocks split (3x3,
+        // 64 to 64 at 32 x 32), and two and one where they do not (16 to
+        // 16 at 16 x 16).
+        type Cut = (Range<usize>, Range<usize>);
+        let cases: [(usize, usize, usize, bool, [Cut; 2]); 5] = [
+            (64, 32, 1, false, [(0..1, 0..4), (0..1, 4..8)]),
+            (64, 32, 2, false, [(0..1, 0..8), (1..2, 0..8)]),
+            (64, 32, 3, true, [(0..2, 0..8), (2..3, 0..8)]),
+            (64, 32, 5, true, [(0..4, 0..8), (4..5, 0..8)]),
+            (16, 16, 3, false, [(0..2, 0..2), (2..3, 0..2)]),
+        ];
+        for (channels, side, count, in_turn, wanted) in cases {
+            let case = format!("{count} images of {channels} channels at {side} x {side}");
+            let op = DirectConv::new(
+                3,
+                1,
+                &values(channels * channels * 9, 7),
+                &values(channels, 8),
+                (channels, channels),
+                images(),
+            )?;
+            let per_image = channels * side * side;
+            let xs = vec![0.0; count * per_image];
+            let mut ys = vec![0.0; count * per_image];
             let pieces = [&xs[..]];
             let part = Part {
                 xs: &pieces,
@@ -3771,20 +3810,22 @@ mod tests {
                 images: 0..count,
                 ys: &mut ys,
                 added: None,
-                blocks: 0..8,
-                height: 32,
-                width: 32,
+                blocks: 0..channels / BLOCK,
+                height: side,
+                width: side,
                 next: &[],
             };
-            let Halves::Two(a, b) = op.halves(part) else {
-                bail!("{count} images: not split");
+            let (a, b) = match op.halves(part) {
+                Halves::Two(a, b) if !in_turn => (a, b),
+                Halves::InTurn(a, b) if in_turn => (a, b),
+                _ => bail!("{case}: not the halves wanted"),
             };
             let got = [a, b].map(|part| {
-                let per_image = 32 * 32 * part.blocks.len() * BLOCK;
-                assert_eq!(part.ys.len(), part.images.len() * per_image);
+                let per_image = side * side * part.blocks.len() * BLOCK;
+                assert_eq!(part.ys.len(), part.images.len() * per_image, "{case}");
                 (part.images, part.blocks)
             });
-            assert_eq!(got, wanted, "{count} images");
+            assert_eq!(got, wanted, "{case}");
         }
         Ok(())
     }
