@@ -849,7 +849,11 @@ thread_local! {
 /// thread: tract's pool gains nothing on this graph's small products
 /// (1.33 ms of 18 products on one thread at a batch of five, 1.30-1.46 on
 /// tract's pool of two), and its threads, woken for each, take the
-/// helper's core.
+/// helper's core; a caller that wants them on a pool too (an int8 graph
+/// on aarch64, whose products are tract's) sets tract's executor around
+/// this (`multithread_tract_scope`). The helper spins for 2 ms after
+/// each half, so a run keeps the second core busy that long after its
+/// last split node, then sleeps until the next run.
 pub fn on_two_threads<R>(run: impl FnOnce() -> R) -> R {
     /// Puts back the setting it replaced, however `run` ends.
     struct Restore(bool);
@@ -867,8 +871,9 @@ fn on_two() -> bool {
     TWO_THREADS.get()
 }
 
-/// Output values below which [`in_halves`] makes one pass: a half of a
-/// few thousand values gains nothing from the handoff.
+/// Output values below which [`in_halves`] makes one pass: the pyramid
+/// pooling's resizing, 18,432 values, still takes 0.55 of one thread's
+/// time split.
 const SPLIT_VALUES: usize = 1 << 14;
 
 /// `pass(units, ys)` over the `ys.len() / per_unit` units of `ys`

@@ -91,11 +91,13 @@
 //! A batch's images (NCHW, or a 1x1 convolution's images, the leading
 //! axes before its channels: [`Layout::Channels`]) go one after the
 //! other. Inside [`on_two_threads`](super::on_two_threads), a
-//! convolution of enough work runs in two halves, the second on the kernels' helper thread (the `helper`
-//! module), the first on the calling thread: a
-//! batch's images in two, or one image's blocks of output channels (the
-//! planes filled by both), each half's sums what one thread's would be,
-//! bit for bit (`SPLIT_IMAGES_WORK`, `SPLIT_BLOCKS_WORK`).
+//! convolution of enough work runs in two halves, the second on the
+//! kernels' helper thread (the `helper` module), the first on the calling
+//! thread: a batch's images in two, or one image's blocks of output
+//! channels (the planes filled by both), or an odd batch's images in
+//! pairs and then the last one's blocks; each half's sums are what one
+//! thread's would be, bit for bit (`SPLIT_IMAGES_WORK`,
+//! `SPLIT_BLOCKS_WORK`).
 //!
 //! On aarch64 tract's float products stay: its int8 graphs are the ones
 //! to ship there (docs/MODEL.md), and the portable tile here is slower
@@ -122,9 +124,9 @@ use super::{at_once, constant_input, on_two, Replacement};
 const BLOCK: usize = 8;
 
 /// Multiply-adds of a batch's convolution below which it runs on one
-/// thread, even inside `on_two_threads`: a half of fewer than
-/// about 20 microseconds gains nothing from the handoff to the kernels'
-/// helper thread.
+/// thread, even inside `on_two_threads`: below it the handoff to the
+/// kernels' helper thread and the halves' colder caches cost about what
+/// the split saves.
 const SPLIT_IMAGES_WORK: usize = 1 << 20;
 
 /// The same for one image, whose blocks of output channels are split:
@@ -3707,11 +3709,11 @@ mod tests {
     /// output channels, a batch's images, or an odd batch's images but
     /// the last, then the last one's blocks), with the values of one
     /// thread bit for bit: 3x3 of one image (eight blocks, four each) and
-    /// of a batch of three (one image each, then the third's two blocks),
-    /// dilation 4 (three blocks: two and one), 1x1 with a value per
-    /// channel or a same-shape term (three blocks, the last of four
-    /// channels), a max over runs of 16, and channels last out (not
-    /// split).
+    /// 16 to 32 of a batch of three (one image each, then the third's
+    /// four blocks, two each), dilation 4 (three blocks: two and one),
+    /// 1x1 with a value per channel or a same-shape term (three blocks,
+    /// the last of four channels), a max over runs of 16, and channels
+    /// last out (not split).
     #[test]
     fn splits_across_two_threads() -> TractResult<()> {
         use super::super::on_two_threads;
