@@ -42,15 +42,16 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         match arg.as_str() {
             option @ ("--runs" | "--batch" | "--threads") => {
                 let n = args.next().ok_or(USAGE)?;
+                let (wanted, allowed): (&str, fn(usize) -> bool) = match option {
+                    "--runs" => ("a count", |_| true),
+                    "--batch" => ("a count above zero", |n| n > 0),
+                    _ => ("1 or 2", |n| n == 1 || n == 2),
+                };
                 let n = n
                     .parse::<usize>()
                     .ok()
-                    .filter(|&n| match option {
-                        "--runs" => true,
-                        "--batch" => n > 0,
-                        _ => n == 1 || n == 2,
-                    })
-                    .ok_or_else(|| format!("{option} {n}: not a count here\n{USAGE}"))?;
+                    .filter(|&n| allowed(n))
+                    .ok_or_else(|| format!("{option} {n}: not {wanted}\n{USAGE}"))?;
                 match option {
                     "--runs" => runs = n,
                     "--batch" => batch = n,
