@@ -1,11 +1,10 @@
 //! Per-object latency of the exported IST-Net graphs in tract, for each
 //! model in `ISTNET_MODELS` (default target/models; `python -m
 //! training.export` and `training.quantize` write them): float and int8
-//! graphs, one and two threads (`istnet_edge::model::kernels::
-//! on_two_threads`: the crate's kernels' halves on their helper thread),
-//! batch 1 and 5, in the crate's plan
-//! (`istnet_edge::model::plan`, the freed memory kept:
-//! `istnet_edge::model::keep_freed_memory`);
+//! graphs, one and two threads (two: the crate's kernels' halves on
+//! their helper thread, `kernels::on_two_threads`), batch 1 and 5, in
+//! the crate's plan (`istnet_edge::model::plan`, with the freed memory
+//! kept: `model::keep_freed_memory`);
 //! each also in tract's plan alone, without the crate's kernels
 //! (`batch1-tract-alone`, one thread). The peer is ONNX Runtime on the
 //! same files and inputs with the same threads:

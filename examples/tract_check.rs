@@ -5,8 +5,10 @@
 //! runs N more inferences of one object (the vectors' first; `--batch B`:
 //! a batch of B copies of it; `--threads 2`: the crate's kernels on two
 //! threads, `istnet_edge::model::kernels::on_two_threads`, or with
-//! `--tract-alone` tract's executor a pool of two) and prints their median and mean time: cross/insns.sh counts the instructions of runs under qemu and takes the difference, which leaves
-//! instructions per inference without loading and optimisation.
+//! `--tract-alone` tract's executor a pool of two) and prints their
+//! median and mean time: cross/insns.sh counts the instructions of runs
+//! under qemu and takes the difference, which leaves instructions per
+//! inference without loading and optimisation.
 //! `--tract-alone` times the plan tract makes without the crate's kernels
 //! (`istnet_edge::model::kernels`), for comparison. `--profile` then
 //! times every node over N more runs and prints, from each node's fastest
@@ -102,7 +104,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         match (threads, tract_alone) {
             (1, _) => timed()?,
             (_, false) => on_two_threads(timed)?,
-            (_, true) => multithread_tract_scope(Executor::multithread(threads), timed)?,
+            (_, true) => multithread_tract_scope(Executor::multithread(2), timed)?,
         }
     }
     Ok(())

@@ -32,6 +32,19 @@ const SPIN: Duration = Duration::from_millis(2);
 /// caller's.
 const SPINS_PER_YIELD: u32 = 64;
 
+/// One step of a wait, the `spins`-th: a spin hint, or every
+/// [`SPINS_PER_YIELD`]-th step the core yielded; whether it yielded.
+fn pause(spins: &mut u32) -> bool {
+    *spins = spins.wrapping_add(1);
+    let yields = spins.is_multiple_of(SPINS_PER_YIELD);
+    if yields {
+        thread::yield_now();
+    } else {
+        hint::spin_loop();
+    }
+    yields
+}
+
 /// The second half's closure and what it gives, on the caller's stack.
 struct Task<F, R> {
     half: Option<F>,
@@ -144,12 +157,7 @@ impl Helper {
         let first = panic::catch_unwind(AssertUnwindSafe(here));
         let mut spins = 0u32;
         while self.ended.load(Ordering::Acquire) != number {
-            spins = spins.wrapping_add(1);
-            if spins.is_multiple_of(SPINS_PER_YIELD) {
-                thread::yield_now();
-            } else {
-                hint::spin_loop();
-            }
+            pause(&mut spins);
         }
         self.taken.store(false, Ordering::Release);
         let second = task.gave.take();
@@ -168,13 +176,7 @@ impl Helper {
             let mut since = Instant::now();
             let mut spins = 0u32;
             while self.posted.load(Ordering::Acquire) == served {
-                spins = spins.wrapping_add(1);
-                if !spins.is_multiple_of(SPINS_PER_YIELD) {
-                    hint::spin_loop();
-                    continue;
-                }
-                thread::yield_now();
-                if since.elapsed() > SPIN {
+                if pause(&mut spins) && since.elapsed() > SPIN {
                     self.asleep.store(true, Ordering::SeqCst);
                     while self.posted.load(Ordering::SeqCst) == served {
                         thread::park();
