@@ -15,6 +15,11 @@
 //!   the `realsense` and `oak` features), device-buffer conversion, the
 //!   capture thread and hot-unplug reconnection.
 //! - [`inspect`]: recording summaries and overlay pictures for people.
+//! - [`prep`]: one object's network inputs from a frame and its mask
+//!   (crop, sampled pixels, points, PointNet++ indices), shared by the
+//!   runtime and the training data writer.
+//! - [`dataset`]: training samples through [`prep`], with targets and
+//!   augmentations, as `.npy` shards (`istnet dataset`).
 //! - [`model`]: the network in tract: an exported graph made into a
 //!   runnable plan, with the crate's kernels for operators tract runs
 //!   slowly (feature `model`, on by default).
@@ -35,6 +40,8 @@ pub mod annotation;
 #[cfg(feature = "std")]
 pub mod camera;
 #[cfg(feature = "std")]
+pub mod dataset;
+#[cfg(feature = "std")]
 pub mod eval;
 #[cfg(feature = "std")]
 pub mod frame;
@@ -42,6 +49,8 @@ pub mod frame;
 pub mod inspect;
 #[cfg(feature = "model")]
 pub mod model;
+#[cfg(feature = "std")]
+pub mod prep;
 #[cfg(feature = "std")]
 pub mod recording;
 #[cfg(feature = "std")]

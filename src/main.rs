@@ -14,10 +14,12 @@ use istnet_edge::camera::capture::{Capture, Event};
 use istnet_edge::camera::{
     CameraMode, DeviceInfo, Rate, ReplayRate, ReplaySource, SimSource, Source, SourceError,
 };
+use istnet_edge::dataset::{self, Augment, DatasetSpec, FrameSource};
 use istnet_edge::eval::{self, IouMode};
 use istnet_edge::frame::{Frame, Intrinsics};
 use istnet_edge::inspect;
 use istnet_edge::pose::Category;
+use istnet_edge::prep::PrepConfig;
 use istnet_edge::protocol::{Decoder, Message, QUATERNION_SCALE, SIZE_UNIT_M, TRANSLATION_UNIT_M};
 use istnet_edge::recording::{Provenance, RecordingWriter};
 use istnet_edge::sim::sensor::SensorModel;
@@ -75,6 +77,44 @@ enum Command {
         /// Simulate IR-projector shadows (emitter 5 cm to the right).
         #[arg(long)]
         ir_shadow: bool,
+    },
+    /// Write training samples (docs/TRAINING.md): every object of the
+    /// frames through the runtime's input preparation, with its targets,
+    /// as shards of .npy arrays and a manifest.
+    Dataset {
+        /// `sim:SEED` (rendered in memory) or a recording directory with
+        /// masks and labels.
+        #[arg(long)]
+        from: String,
+        /// Number of frames (all of a recording's by default).
+        #[arg(long)]
+        frames: Option<u64>,
+        /// Instance pool of simulated frames; training splits are
+        /// augmented, test splits are not.
+        #[arg(long, value_enum, default_value_t = SplitArg::Train)]
+        split: SplitArg,
+        /// Network configuration: `edge` or `paper`.
+        #[arg(long, default_value = "edge")]
+        config: String,
+        /// Output directory (created if missing).
+        #[arg(long)]
+        out: PathBuf,
+        /// Leave the points as measured (no jitter, stretch or rotation).
+        #[arg(long)]
+        no_augment: bool,
+        /// Camera intrinsics of simulated frames: `real275`, `camera25`
+        /// or a JSON file.
+        #[arg(long, default_value = "real275")]
+        intrinsics: String,
+        /// Simulate IR-projector shadows in the depth.
+        #[arg(long)]
+        ir_shadow: bool,
+        /// Frames per shard.
+        #[arg(long, default_value_t = 250)]
+        shard_frames: u64,
+        /// Worker threads (default: every core).
+        #[arg(long)]
+        threads: Option<usize>,
     },
     /// Stream a recording's ground-truth poses in the serial protocol
     /// (docs/PROTOCOL.md): a known stream for bringing up a controller
@@ -487,6 +527,18 @@ fn progress(len: u64, what: &str) -> ProgressBar {
     bar
 }
 
+fn sim_config(intrinsics: Intrinsics, split: Split, ir_shadow: bool) -> SimConfig {
+    SimConfig {
+        intrinsics,
+        split,
+        sensor: SensorModel {
+            ir_shadow_baseline_m: ir_shadow.then_some(0.05),
+            ..SensorModel::default()
+        },
+        ..SimConfig::default()
+    }
+}
+
 #[allow(clippy::too_many_arguments)]
 fn run_sim(
     out: &Path,
@@ -505,15 +557,7 @@ fn run_sim(
         SplitArg::Test => Split::Test,
     };
     let k = parse_intrinsics(intrinsics)?;
-    let config = SimConfig {
-        intrinsics: k,
-        split,
-        sensor: SensorModel {
-            ir_shadow_baseline_m: ir_shadow.then_some(0.05),
-            ..SensorModel::default()
-        },
-        ..SimConfig::default()
-    };
+    let config = sim_config(k, split, ir_shadow);
     let provenance = Provenance {
         source: "sim".into(),
         crate_version: env!("CARGO_PKG_VERSION").into(),
@@ -708,6 +752,67 @@ fn run(cli: Cli) -> Result<()> {
             frame_rate,
             ir_shadow,
         ),
+        Command::Dataset {
+            from,
+            frames,
+            split,
+            config,
+            out,
+            no_augment,
+            intrinsics,
+            ir_shadow,
+            shard_frames,
+            threads,
+        } => {
+            let split = match split {
+                SplitArg::Train => Split::Train,
+                SplitArg::Test => Split::Test,
+            };
+            let Some(prep) = PrepConfig::named(&config) else {
+                bail!("--config {config}: expected edge or paper");
+            };
+            let source = if let Some(seed) = from.strip_prefix("sim:") {
+                let seed: u64 = seed
+                    .parse()
+                    .with_context(|| format!("--from {from}: the seed is not a number"))?;
+                FrameSource::Sim {
+                    config: sim_config(parse_intrinsics(&intrinsics)?, split, ir_shadow),
+                    seed,
+                }
+            } else {
+                FrameSource::Recording(PathBuf::from(&from))
+            };
+            let frames = match (&source, frames) {
+                (_, Some(n)) => n,
+                (FrameSource::Recording(_), None) => u64::MAX,
+                (FrameSource::Sim { .. }, None) => bail!("--frames is needed with --from sim:SEED"),
+            };
+            let spec = DatasetSpec {
+                source,
+                frames,
+                prep,
+                config_name: config,
+                augment: (split == Split::Train && !no_augment).then_some(Augment::TRAINING),
+                out: out.clone(),
+                shard_frames,
+                threads: threads
+                    .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
+            };
+            let bar = progress(if frames == u64::MAX { 0 } else { frames }, "samples");
+            let manifest = dataset::write_dataset(&spec, &|done| bar.set_position(done))?;
+            bar.finish_and_clear();
+            println!(
+                "wrote {} samples of {} frames ({}) to {}; skipped: {} without category, {} empty masks, {} with too few pixels",
+                manifest.samples,
+                manifest.frames,
+                manifest.source,
+                out.display(),
+                manifest.skipped.no_category,
+                manifest.skipped.empty_mask,
+                manifest.skipped.too_few_pixels
+            );
+            Ok(())
+        }
         Command::ReplayPoses {
             source,
             output,

@@ -202,3 +202,35 @@ fn camera_input_path_allocates_nothing_in_steady_state() {
         "consumer allocated {consumer} times in 50 frames"
     );
 }
+
+#[test]
+fn preparing_objects_allocates_nothing_after_the_first() {
+    use istnet_edge::prep::{Prep, PrepConfig};
+    use istnet_edge::recording::Recording;
+    use istnet_edge::sim::rng::Rng;
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/sim_test_8");
+    let mut rec = Recording::open(&dir).expect("fixture");
+    let mut frame = Frame::new(rec.info.intrinsics);
+    let mut ann = Annotation::default();
+    rec.read_frame(0, &mut frame, &mut ann).expect("frame");
+    let ids: Vec<u8> = ann
+        .instances
+        .iter()
+        .filter(|l| l.category.is_some())
+        .map(|l| l.id)
+        .collect();
+    let mut prep = Prep::new(PrepConfig::edge());
+    let mut rng = Rng::new(3);
+    for &id in &ids {
+        prep.prepare(&frame, &ann.mask, id, &mut rng)
+            .expect("object");
+    }
+    let before = allocations();
+    for round in 0..20 {
+        for &id in &ids {
+            prep.prepare(&frame, &ann.mask, id, &mut rng)
+                .unwrap_or_else(|e| panic!("round {round}, object {id}: {e}"));
+        }
+    }
+    assert_eq!(allocations() - before, 0, "allocations while preparing");
+}

@@ -13,6 +13,7 @@ per level l `sa{l}_centroids` (B, M_l), per scale s `sa{l}_group{s}`
 """
 
 import argparse
+import hashlib
 import json
 import subprocess
 import warnings
@@ -26,6 +27,7 @@ from torch import nn
 from .config import CONFIGS
 from .model import ISTNet
 from .summary import example_inputs
+from .train import published_state_dict
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -80,13 +82,32 @@ def code_revision():
         return "unknown"
 
 
-def export(cfg_name, out_dir, seed=0, batch=2):
+def checkpoint_metadata(path):
+    """What the exported model says of its weights: the checkpoint's hash
+    and, for this trainer's checkpoints, the training data and budget."""
+    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    meta = ckpt.get("meta", {}) if isinstance(ckpt, dict) else {}
+    out = {"checkpoint": Path(path).name,
+           "checkpoint_sha256": hashlib.sha256(Path(path).read_bytes()).hexdigest()}
+    for key in ("data", "data_manifest", "samples", "terms", "batch"):
+        if key in meta:
+            out[f"training_{key}"] = str(meta[key])
+    if isinstance(ckpt, dict) and "iteration" in ckpt:
+        out["training_iterations"] = str(ckpt["iteration"])
+    return out
+
+
+def export(cfg_name, out_dir, seed=0, batch=2, checkpoint=None):
     """Writes OUT/istnet-CFG.onnx and OUT/istnet-CFG.vectors/ (inputs and
     PyTorch outputs, raw little-endian, with a manifest). Weights are the
-    seeded initialisation unless the model is trained (later issue)."""
+    checkpoint's (this trainer's or the official layout), or the seeded
+    initialisation without one."""
     cfg = CONFIGS[cfg_name]
     torch.manual_seed(seed)
-    model = ISTNet(cfg).eval()
+    model = ISTNet(cfg)
+    if checkpoint:
+        model.load_state_dict(published_state_dict(checkpoint))
+    model.eval()
     graph = InferenceGraph(model).eval()
     rgb, choose, points, category, idx = example_inputs(cfg, batch=batch, seed=seed + 1)
     flat = flatten_indices(cfg, idx)
@@ -114,7 +135,10 @@ def export(cfg_name, out_dir, seed=0, batch=2):
         "precision": "fp32", "code_revision": code_revision(),
         "pointnet": json.dumps([{"npoint": s.npoint, "radii": s.radii, "nsamples": s.nsamples}
                                 for s in cfg.sa]),
+        "weights": "trained" if checkpoint else f"random (seed {seed})",
     }
+    if checkpoint:
+        meta.update(checkpoint_metadata(checkpoint))
     for k, v in meta.items():
         proto.metadata_props.add(key=k, value=v)
     onnx.save(proto, str(path))
@@ -164,9 +188,14 @@ def main():
     parser.add_argument("--config", choices=sorted(CONFIGS), action="append")
     parser.add_argument("--out", default="models")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--checkpoint", help="trained weights (training.train's, or the "
+                        "official repository's checkpoint layout)")
     args = parser.parse_args()
-    for name in args.config or sorted(CONFIGS):
-        print(export(name, args.out, args.seed))
+    names = args.config or ([torch.load(args.checkpoint, map_location="cpu", weights_only=False)
+                             .get("meta", {}).get("config", "edge")] if args.checkpoint
+                            else sorted(CONFIGS))
+    for name in names:
+        print(export(name, args.out, args.seed, checkpoint=args.checkpoint))
 
 
 if __name__ == "__main__":

@@ -9,10 +9,10 @@ state_dict equals ../shared/design/paper_state_dict.txt name for name and
 shape for shape and `load_state_dict` takes a published checkpoint.
 
 PointNet++ sampling and grouping (farthest point sampling, ball query, three
-nearest neighbours) are not part of the network: `pointnet_indices` computes
-them from the points, and the network takes them as inputs, so that an
-exported graph needs no custom operators and the Rust side computes the same
-indices (docs/MODEL.md).
+nearest neighbours) are not part of the network: the Rust preparation
+(src/prep.rs, restated in numpy in `training.prep`) computes them from the
+points, and the network takes them as inputs, so that an exported graph
+needs no custom operators (docs/MODEL.md).
 """
 
 import torch
@@ -281,6 +281,19 @@ def first_layer_before_grouping(layer, xyz, feats, new_xyz, g):
     return F.relu(x).permute(0, 3, 1, 2)
 
 
+def first_layer_grouped(layer, xyz, feats, new_xyz, g):
+    """A scale's first ConvBNReLU on its grouped neighbours,
+    relu(BN(W · [xyz[g] - centre; feats[g]])), as B, C0, M, K: the
+    product (no bias) taken once per source point, its rows picked by g,
+    minus W_xyz·centre, then BN (batch statistics in training) and ReLU.
+    The same values as grouping first, for a tenth of the products."""
+    w = layer.conv.weight[:, :, 0, 0]                            # C0, 3 + C
+    points = xyz if feats is None else torch.cat([xyz, feats], -1)
+    per_point = points @ w.t()                                   # B, N, C0
+    x = gather_points(per_point, g) - (new_xyz @ w[:, :3].t()).unsqueeze(2)
+    return F.relu(layer.normlayer(x.permute(0, 3, 1, 2).contiguous()))
+
+
 class SAModuleMSG(nn.Module):
     def __init__(self, cin, mlps):
         super().__init__()
@@ -298,9 +311,10 @@ class SAModuleMSG(nn.Module):
                 for layer in layers[1:]:
                     x = layer(x)
             else:
-                rel = gather_points(xyz, g) - new_xyz.unsqueeze(2)  # B, M, K, 3
-                x = rel if feats is None else torch.cat([rel, gather_points(feats, g)], -1)
-                x = mlp(x.permute(0, 3, 1, 2))                  # B, C', M, K
+                layers = list(mlp.children())
+                x = first_layer_grouped(layers[0], xyz, feats, new_xyz, g)
+                for layer in layers[1:]:
+                    x = layer(x)                                # B, C', M, K
             outs.append(max_over_neighbours(x, export_form))    # B, C', M
         return new_xyz, torch.cat(outs, 1).transpose(1, 2)      # B, M, C
 
@@ -321,7 +335,7 @@ class FPModule(nn.Module):
 
 class PointNet2MSG(nn.Module):
     """Per-point features (B, C, N) of centred points, from precomputed
-    sampling and grouping indices (`pointnet_indices`)."""
+    sampling and grouping indices (`training.prep.pointnet_indices`)."""
 
     def __init__(self, cfg: Config):
         super().__init__()
@@ -349,64 +363,6 @@ class PointNet2MSG(nn.Module):
             feats[i] = self.FP_modules[i](feats[i], feats[i + 1],
                                           idx["nn_idx"][i], idx["nn_weight"][i])
         return feats[0].transpose(1, 2)
-
-
-def farthest_point_sample(xyz, m):
-    """Indices (B, m) of farthest point sampling, starting at point 0."""
-    b, n, _ = xyz.shape
-    idx = torch.zeros(b, m, dtype=torch.long)
-    dist = torch.full((b, n), 1e10, dtype=xyz.dtype)
-    far = torch.zeros(b, dtype=torch.long)
-    rows = torch.arange(b)
-    for i in range(m):
-        idx[:, i] = far
-        d = ((xyz - xyz[rows, far].unsqueeze(1)) ** 2).sum(-1)
-        dist = torch.minimum(dist, d)
-        far = dist.argmax(-1)
-    return idx
-
-
-def ball_query(xyz, new_xyz, radius, k):
-    """For each centroid, the first k points (in point order) within
-    `radius`, padded with the first one found (B, M, k)."""
-    d2 = ((new_xyz.unsqueeze(2) - xyz.unsqueeze(1)) ** 2).sum(-1)   # B, M, N
-    n = xyz.shape[1]
-    order = torch.arange(n).expand_as(d2)
-    key = torch.where(d2 < radius * radius, order, torch.full_like(order, n))
-    first = key.sort(-1).values[..., :k]
-    pad = first[..., :1].expand_as(first)
-    return torch.where(first == n, pad, first)
-
-
-def three_nn(unknown, known):
-    """Three nearest known points of each unknown point and their
-    normalised inverse-distance weights."""
-    d2 = ((unknown.unsqueeze(2) - known.unsqueeze(1)) ** 2).sum(-1)
-    d2, idx = d2.topk(3, dim=-1, largest=False)
-    recip = 1.0 / (d2.clamp_min(0).sqrt() + 1e-8)
-    return idx, recip / recip.sum(-1, keepdim=True)
-
-
-@torch.no_grad()
-def pointnet_indices(cfg: Config, xyz, radii=None):
-    """All sampling and grouping indices PointNet2MSG needs for `xyz`
-    (B, N, 3): per level the centroids, one group per scale, and per
-    feature-propagation step the three nearest neighbours and weights."""
-    radii = radii or [level.radii for level in cfg.sa]
-    centroids, groups, levels = [], [], [xyz]
-    for level, r in zip(cfg.sa, radii):
-        c = farthest_point_sample(levels[-1], level.npoint)
-        new_xyz = gather_points(levels[-1], c)
-        centroids.append(c)
-        groups.append([ball_query(levels[-1], new_xyz, ri, k)
-                       for ri, k in zip(r, level.nsamples)])
-        levels.append(new_xyz)
-    nn_idx, nn_weight = [], []
-    for i in range(len(cfg.fp)):
-        a, w = three_nn(levels[i], levels[i + 1])
-        nn_idx.append(a)
-        nn_weight.append(w)
-    return {"centroids": centroids, "groups": groups, "nn_idx": nn_idx, "nn_weight": nn_weight}
 
 
 # --------------------------------------------------------------- IST ----

@@ -6,7 +6,8 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from .config import CONFIGS
-from .model import ISTNet, inference_parameters, pointnet_indices
+from .model import ISTNet, inference_parameters
+from .prep import batched_indices
 
 
 def example_inputs(cfg, batch=1, seed=0):
@@ -18,7 +19,7 @@ def example_inputs(cfg, batch=1, seed=0):
     points = torch.randn(batch, cfg.n_points, 3, generator=g) * 0.05
     points[..., 2] += 0.7
     category = torch.randint(0, cfg.n_categories, (batch,), generator=g)
-    idx = pointnet_indices(cfg, points - points.mean(1, keepdim=True))
+    idx = batched_indices(cfg, points.numpy())
     return rgb, choose, points, category, idx
 
 

@@ -8,8 +8,10 @@ from pathlib import Path
 import torch
 
 from training.config import EDGE, PAPER
-from training.model import (ISTNet, ball_query, farthest_point_sample, inference_parameters,
-                            rotation_from_6d, three_nn)
+import numpy as np
+
+from training.model import ISTNet, inference_parameters, rotation_from_6d
+from training.prep import ball_query, farthest_point_sample, three_nn
 from training.summary import example_inputs, flops_per_object
 
 PUBLISHED = Path(__file__).with_name("paper_state_dict.txt")
@@ -96,24 +98,24 @@ class Geometry(unittest.TestCase):
     def test_farthest_point_sampling_on_a_line(self):
         # Points 0, 1, ..., 9 on x: start at 0, then 9, then 4 or 5 (4 is
         # the first at the largest distance).
-        xyz = torch.zeros(1, 10, 3)
-        xyz[0, :, 0] = torch.arange(10.0)
-        self.assertEqual(farthest_point_sample(xyz, 3).tolist(), [[0, 9, 4]])
+        xyz = np.zeros((10, 3), np.float32)
+        xyz[:, 0] = np.arange(10.0)
+        self.assertEqual(farthest_point_sample(xyz, 3).tolist(), [0, 9, 4])
 
     def test_ball_query_takes_the_first_in_order_and_pads(self):
-        xyz = torch.tensor([[[0.0, 0, 0], [5, 0, 0], [0.1, 0, 0], [0.2, 0, 0]]])
-        centre = torch.tensor([[[0.0, 0, 0]]])
-        self.assertEqual(ball_query(xyz, centre, 0.15, 4).tolist(), [[[0, 2, 0, 0]]])
-        self.assertEqual(ball_query(xyz, centre, 1.0, 2).tolist(), [[[0, 2]]])
+        xyz = np.array([[0.0, 0, 0], [5, 0, 0], [0.1, 0, 0], [0.2, 0, 0]], np.float32)
+        centre = np.zeros((1, 3), np.float32)
+        self.assertEqual(ball_query(xyz, centre, 0.15, 4).tolist(), [[0, 2, 0, 0]])
+        self.assertEqual(ball_query(xyz, centre, 1.0, 2).tolist(), [[0, 2]])
 
     def test_three_nn_weights(self):
-        known = torch.tensor([[[0.0, 0, 0], [1, 0, 0], [0, 2, 0], [9, 9, 9]]])
-        unknown = torch.tensor([[[0.0, 0, 0.0]]])
+        known = np.array([[0.0, 0, 0], [1, 0, 0], [0, 2, 0], [9, 9, 9]], np.float32)
+        unknown = np.zeros((1, 3), np.float32)
         idx, w = three_nn(unknown, known)
-        self.assertEqual(idx.tolist(), [[[0, 1, 2]]])
+        self.assertEqual(idx.tolist(), [[0, 1, 2]])
         # Distances 0, 1, 2: weights ∝ 1e8, 1, 0.5 -> almost all on point 0.
-        self.assertAlmostEqual(w.sum().item(), 1.0, places=6)
-        self.assertGreater(w[0, 0, 0].item(), 0.999)
+        self.assertAlmostEqual(float(w.sum()), 1.0, places=6)
+        self.assertGreater(float(w[0, 0]), 0.999)
 
 
 if __name__ == "__main__":
