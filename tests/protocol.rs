@@ -7,7 +7,7 @@ use istnet_edge::math::{Mat3, Vec3};
 use istnet_edge::pose::{Category, Pose};
 use istnet_edge::protocol::{
     encode, flags, DecodeError, Decoder, EncodeError, EndOfFrame, Header, Message, MessageType,
-    PoseMessage, Status, MAX_FRAME,
+    PoseMessage, Status, MAX_FRAME, MAX_PACKET,
 };
 
 fn hex(s: &str) -> Vec<u8> {
@@ -133,6 +133,33 @@ fn oversized_frames_are_rejected_then_the_stream_resumes() {
         decode_all(&stream),
         vec![Err(DecodeError::Oversized), Ok(status_message())]
     );
+}
+
+#[test]
+fn packets_of_250_bytes_pass_and_of_251_are_oversized() {
+    // A status header and a body padded with non-zero bytes (unknown
+    // trailing bytes are allowed), so COBS adds exactly one code byte.
+    for (len, ok) in [(MAX_PACKET, true), (MAX_PACKET + 1, false)] {
+        let mut raw = status_packet();
+        raw.resize(len - 2, 0x11);
+        let frame = frame_packet(&raw);
+        assert_eq!(frame.len(), len + 2, "frame of a {len}-byte packet");
+        let got = decode_all(&frame);
+        assert_eq!(got.len(), 1);
+        assert_eq!(got[0].is_ok(), ok, "{len}-byte packet: {:?}", got[0]);
+        if !ok {
+            assert_eq!(got[0], Err(DecodeError::Oversized));
+        }
+    }
+}
+
+/// The status test vector's packet without its CRC (header + body).
+fn status_packet() -> Vec<u8> {
+    let mut frame = hex(STATUS_FRAME);
+    frame.pop();
+    let n = istnet_edge::protocol::cobs_decode_in_place(&mut frame).expect("COBS");
+    frame.truncate(n - 2);
+    frame
 }
 
 /// COBS-frames a raw packet (header + body), appending a correct CRC.

@@ -10,6 +10,9 @@
 //! `training/.venv/bin/python -m training.export --out target/models`
 //! `training/.venv/bin/python -m training.quantize target/models/istnet-*.onnx`
 //! `ISTNET_MODELS=target/models cargo test --release --test tract_models -- --ignored`
+//!
+//! The trained model shipped in models/ is checked the same way against
+//! its committed vectors, always.
 
 use std::path::PathBuf;
 
@@ -22,8 +25,27 @@ mod vectors;
 #[ignore = "needs models exported by training/ (see the file's first comment)"]
 fn exported_models_match_pytorch_in_tract() {
     let dir = PathBuf::from(std::env::var("ISTNET_MODELS").unwrap_or("target/models".into()));
+    assert!(
+        check_models(&dir) > 0,
+        "no .onnx files in {}",
+        dir.display()
+    );
+}
+
+#[test]
+fn shipped_models_match_pytorch_in_tract() {
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models");
+    assert!(
+        check_models(&dir) > 0,
+        "no .onnx files in {}",
+        dir.display()
+    );
+}
+
+/// Checks every ONNX file of `dir` against its vectors; returns how many.
+fn check_models(dir: &std::path::Path) -> usize {
     let mut checked = 0;
-    for entry in std::fs::read_dir(&dir).unwrap_or_else(|e| panic!("{}: {e}", dir.display())) {
+    for entry in std::fs::read_dir(dir).unwrap_or_else(|e| panic!("{}: {e}", dir.display())) {
         let path = entry.expect("dir entry").path();
         if path.extension().is_none_or(|e| e != "onnx") {
             continue;
@@ -55,5 +77,5 @@ fn exported_models_match_pytorch_in_tract() {
         }
         checked += 1;
     }
-    assert!(checked > 0, "no .onnx files in {}", dir.display());
+    checked
 }

@@ -97,6 +97,15 @@ def checkpoint_metadata(path):
     return out
 
 
+def weights_only(checkpoint, out):
+    """Writes the weights of a training checkpoint with its meta, iteration
+    and loss history (what fine-tuning and the model card need) to `out`."""
+    ckpt = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    slim = {k: ckpt[k] for k in ("model", "meta", "iteration", "history") if k in ckpt}
+    torch.save(slim, out)
+    return out
+
+
 def export(cfg_name, out_dir, seed=0, batch=2, checkpoint=None):
     """Writes OUT/istnet-CFG.onnx and OUT/istnet-CFG.vectors/ (inputs and
     PyTorch outputs, raw little-endian, with a manifest). Weights are the
@@ -190,7 +199,11 @@ def main():
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--checkpoint", help="trained weights (training.train's, or the "
                         "official repository's checkpoint layout)")
+    parser.add_argument("--weights-out", help="first write the checkpoint's weights alone "
+                        "(with its meta and loss history, no optimiser) here, and export those")
     args = parser.parse_args()
+    if args.weights_out:
+        args.checkpoint = weights_only(args.checkpoint, args.weights_out)
     names = args.config or ([torch.load(args.checkpoint, map_location="cpu", weights_only=False)
                              .get("meta", {}).get("config", "edge")] if args.checkpoint
                             else sorted(CONFIGS))

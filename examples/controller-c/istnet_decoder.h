@@ -73,7 +73,7 @@ struct istnet_message {
 };
 
 struct istnet_decoder {
-    uint8_t buf[ISTNET_MAX_FRAME];
+    uint8_t buf[ISTNET_MAX_FRAME - 1]; /* an encoded packet, no delimiter */
     size_t len;
     int overflow;
 };

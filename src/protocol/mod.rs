@@ -30,11 +30,14 @@ pub const MAX_PACKET: usize = 250;
 /// Largest frame on the wire: COBS adds one byte per 254 (so one here),
 /// plus the 0x00 delimiter.
 pub const MAX_FRAME: usize = MAX_PACKET + 2;
+/// Largest COBS-encoded packet, a frame without its delimiter.
+const MAX_ENCODED: usize = MAX_FRAME - 1;
 
 /// Why a frame was dropped.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum DecodeError {
-    /// More than [`MAX_FRAME`] bytes without a delimiter.
+    /// More than [`MAX_FRAME`] − 1 bytes before a delimiter (a packet over
+    /// [`MAX_PACKET`]).
     Oversized,
     /// Not valid COBS.
     Framing,
@@ -73,10 +76,10 @@ pub fn encode(message: &Message, out: &mut [u8]) -> Result<usize, EncodeError> {
     Ok(encoded + 1)
 }
 
-/// A streaming decoder with a fixed [`MAX_FRAME`]-byte buffer.
+/// A streaming decoder with a fixed buffer for the largest encoded packet.
 #[derive(Clone, Debug)]
 pub struct Decoder {
-    buf: [u8; MAX_FRAME],
+    buf: [u8; MAX_ENCODED],
     len: usize,
     overflow: bool,
 }
@@ -90,7 +93,7 @@ impl Default for Decoder {
 impl Decoder {
     pub const fn new() -> Decoder {
         Decoder {
-            buf: [0; MAX_FRAME],
+            buf: [0; MAX_ENCODED],
             len: 0,
             overflow: false,
         }

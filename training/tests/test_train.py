@@ -166,6 +166,30 @@ class Samples(unittest.TestCase):
             self.assertIn("weights identical on 2 ranks", run.stderr)
 
 
+class ShippedModel(unittest.TestCase):
+    def test_onnx_runtime_gives_the_vectors_outputs(self):
+        import onnx
+        import onnxruntime
+        from training.export import read_vectors
+        path = ROOT / "models/istnet-edge.onnx"
+        meta = {p.key: p.value for p in onnx.load(str(path)).metadata_props}
+        self.assertEqual(meta["weights"], "trained")
+        inputs, outputs = read_vectors(path.with_suffix(".vectors"))
+        session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+        got = session.run(list(outputs), inputs)
+        for (name, want), g in zip(outputs.items(), got):
+            np.testing.assert_allclose(g, want, atol=1e-4, err_msg=name)
+
+    def test_the_checkpoint_is_the_models_weights(self):
+        import onnx
+        path = ROOT / "models/istnet-edge.onnx"
+        meta = {p.key: p.value for p in onnx.load(str(path)).metadata_props}
+        ckpt = ROOT / "models/istnet-edge.pt"
+        self.assertEqual(meta["checkpoint_sha256"],
+                         __import__("hashlib").sha256(ckpt.read_bytes()).hexdigest())
+        ISTNet(EDGE).load_state_dict(published_state_dict(ckpt), strict=True)
+
+
 class Checkpoints(unittest.TestCase):
     def test_official_layout_loads_into_the_paper_config(self):
         torch.manual_seed(9)
