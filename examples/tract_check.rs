@@ -38,7 +38,12 @@ const SLOWEST: usize = 25;
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     istnet_edge::model::keep_freed_memory();
     let mut args = std::env::args().skip(1);
-    let onnx = PathBuf::from(args.next().ok_or(USAGE)?);
+    let first = args.next().ok_or(USAGE)?;
+    if first == "--help" || first == "-h" {
+        println!("{USAGE}");
+        return Ok(());
+    }
+    let onnx = PathBuf::from(first);
     let (mut runs, mut batch, mut threads, mut tract_alone, mut profile) = (0, 1, 1, false, false);
     while let Some(arg) = args.next() {
         match arg.as_str() {
@@ -59,6 +64,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                     "--batch" => batch = n,
                     _ => threads = n,
                 }
+            }
+            "--help" | "-h" => {
+                println!("{USAGE}");
+                return Ok(());
             }
             "--tract-alone" => tract_alone = true,
             "--profile" => profile = true,

@@ -811,21 +811,22 @@ mod tests {
 
     #[test]
     fn farthest_point_sampling_on_a_line() {
+        // Points 0, 1, ..., 9 on x (exact in f32): start at 0, then 9, then
+        // 4 or 5, equally far: 4, the first.
         let levels = vec![Level {
             npoint: 3,
-            radii: vec![0.15],
+            radii: vec![1.5],
             nsamples: vec![4],
         }];
         let mut idx = PointNetIndices::new(10, &levels);
-        let pts: Vec<[f32; 3]> = (0..10).map(|i| [i as f32 * 0.1, 0.0, 0.0]).collect();
+        let pts: Vec<[f32; 3]> = (0..10).map(|i| [i as f32, 0.0, 0.0]).collect();
         idx.compute(&pts);
         assert_eq!(idx.centroids(0), &[0, 9, 4]);
-        // Around point 0: 0 and 1 within 0.15 (0.1 away), padded with 0.
+        // Around point 0: 0 and 1 within 1.5, padded with 0.
         assert_eq!(&idx.group(0, 0)[..4], &[0, 1, 0, 0]);
-        // Point 2's nearest centroids: points 0 and 4 (0.2 away), then 9.
-        let mut nearest = [idx.nn_idx(0)[6], idx.nn_idx(0)[7]];
-        nearest.sort_unstable();
-        assert_eq!((nearest, idx.nn_idx(0)[8]), ([0, 2], 1));
+        // Point 2's nearest centroids: points 0 and 4 (2 away; the lower
+        // index first), then 9.
+        assert_eq!(&idx.nn_idx(0)[6..9], &[0, 2, 1]);
         let w = &idx.nn_weight(0)[6..9];
         assert!((w.iter().sum::<f32>() - 1.0).abs() < 1e-6);
         assert!((w[0] - w[1]).abs() < 1e-6 && w[2] < w[0]);

@@ -267,3 +267,24 @@ fn poses_survive_quantisation_within_the_stated_bounds() {
         assert!((msg.confidence() - 0.5).abs() <= 1.0 / 65535.0);
     }
 }
+
+#[test]
+fn half_turns_send_the_quaternion_whose_first_nonzero_is_positive() {
+    // 180° about (0, −1, 1)/√2: w = 0 and ±(0, 0, −½√2, ½√2) are the same
+    // rotation; the wire carries (0, 0, +23170, −23170).
+    let h = std::f64::consts::FRAC_1_SQRT_2;
+    let axis = Vec3::new(0.0, -h, h);
+    // R = 2·a·aᵀ − I for a half turn about the unit axis a.
+    let a = axis.to_array();
+    let r = Mat3::from_rows(core::array::from_fn(|i| {
+        core::array::from_fn(|j| 2.0 * a[i] * a[j] - if i == j { 1.0 } else { 0.0 })
+    }));
+    let pose = Pose {
+        category: Category::Camera,
+        rotation: r,
+        translation: Vec3::new(0.0, 0.0, 1.0),
+        size: Vec3::new(0.1, 0.1, 0.1),
+    };
+    let m = PoseMessage::from_pose(1, &pose, 1.0, 0);
+    assert_eq!(m.quaternion, [0, 0, 23170, -23170]);
+}

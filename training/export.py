@@ -94,6 +94,11 @@ def checkpoint_metadata(path):
             out[f"training_{key}"] = str(meta[key])
     if isinstance(ckpt, dict) and "iteration" in ckpt:
         out["training_iterations"] = str(ckpt["iteration"])
+    data = Path(meta.get("data", "")) / "manifest.json"
+    if data.is_file():
+        m = json.loads(data.read_text())
+        out["training_source"] = (f"{m['source']}, {m['frames']} frames, split {m['split']}, "
+                                  f"{m['samples']} samples, augmented: {m['augment'] is not None}")
     return out
 
 

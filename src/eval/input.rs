@@ -445,12 +445,15 @@ fn parse_ground_truth(v: &Value, path: &str) -> Result<GroundTruth, String> {
     let category = category(obj, path)?;
     let placement = placement(obj, path)?
         .ok_or_else(|| format!("{path}: non-finite number in a ground-truth pose"))?;
+    // The published ground-truth pickles store 0 or 1.
     let handle_visible = match obj.get("handle_visible") {
         Some(Value::Bool(b)) => Some(*b),
+        Some(Value::Number(n)) if n.as_u64() == Some(0) => Some(false),
+        Some(Value::Number(n)) if n.as_u64() == Some(1) => Some(true),
         None => None,
         Some(v) => {
             return Err(format!(
-                "{path}.handle_visible: expected true or false, got {v}"
+                "{path}.handle_visible: expected true, false, 0 or 1, got {v}"
             ))
         }
     };
@@ -574,6 +577,24 @@ mod tests {
         let no_handle = object("\"mug\"", "", IDENTITY, size);
         let e = combined("", &no_handle).unwrap_err().to_string();
         assert!(e.contains("gt[0]") && e.contains("handle_visible"), "{e}");
+        // 0 and 1, as the published pickles hold them, are false and true;
+        // 2 is neither.
+        for (value, symmetric) in [("0", Some(true)), ("1", Some(false)), ("2", None)] {
+            let gt = object(
+                "\"mug\"",
+                &format!(r#""handle_visible": {value}, "#),
+                IDENTITY,
+                size,
+            );
+            match (combined("", &gt), symmetric) {
+                (Ok(l), Some(s)) => assert_eq!(l.images[0].ground_truth[0].symmetric, s, "{value}"),
+                (Err(e), None) => assert!(
+                    e.to_string().contains("expected true, false, 0 or 1"),
+                    "{e}"
+                ),
+                (got, want) => panic!("handle_visible {value}: {got:?}, expected {want:?}"),
+            }
+        }
         let e = parse_combined(r#"[{"gt": []}]"#, "t.json")
             .unwrap_err()
             .to_string();

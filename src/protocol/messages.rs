@@ -326,11 +326,22 @@ impl PoseMessage {
         let q = quaternion_from_matrix(&pose.rotation);
         let t = pose.translation.to_array();
         let s = pose.size.to_array();
+        let mut quaternion = q.map(|v| quantise(v * QUATERNION_SCALE, -32767.0, 32767.0) as i16);
+        // q and −q are the same rotation: w ≥ 0 picks one, and where w is
+        // 0 on the wire, the first non-zero of x, y, z is positive.
+        if quaternion[0] == 0
+            && quaternion[1..]
+                .iter()
+                .find(|&&v| v != 0)
+                .is_some_and(|&v| v < 0)
+        {
+            quaternion = quaternion.map(|v| -v);
+        }
         PoseMessage {
             object_id,
             category: pose.category.index() as u8,
             flags,
-            quaternion: q.map(|v| quantise(v * QUATERNION_SCALE, -32767.0, 32767.0) as i16),
+            quaternion,
             translation_um: t
                 .map(|v| quantise(v / TRANSLATION_UNIT_M, i32::MIN as f64, i32::MAX as f64) as i32),
             size_100um: s.map(|v| quantise(v / SIZE_UNIT_M, 0.0, 65535.0) as u16),
