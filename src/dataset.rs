@@ -178,6 +178,9 @@ pub struct SkipCounts {
     pub no_category: usize,
     pub empty_mask: usize,
     pub too_few_pixels: usize,
+    /// Objects of frames whose mask is missing or of another size.
+    #[serde(default)]
+    pub no_mask: usize,
 }
 
 impl SkipCounts {
@@ -185,6 +188,7 @@ impl SkipCounts {
         self.no_category += o.no_category;
         self.empty_mask += o.empty_mask;
         self.too_few_pixels += o.too_few_pixels;
+        self.no_mask += o.no_mask;
     }
 }
 
@@ -337,6 +341,7 @@ impl SampleWriter {
             {
                 Err(Skip::EmptyMask) => self.skipped.empty_mask += 1,
                 Err(Skip::TooFewPixels { .. }) => self.skipped.too_few_pixels += 1,
+                Err(Skip::MaskSize { .. }) => self.skipped.no_mask += 1,
                 Ok(_) => self.add_object(label, category.index() as u8, index, &mut rng),
             }
         }
@@ -753,6 +758,7 @@ impl Worker {
                 no_category: after.no_category - before.no_category,
                 empty_mask: after.empty_mask - before.empty_mask,
                 too_few_pixels: after.too_few_pixels - before.too_few_pixels,
+                no_mask: after.no_mask - before.no_mask,
             },
         ))
     }

@@ -802,14 +802,15 @@ fn run(cli: Cli) -> Result<()> {
             let manifest = dataset::write_dataset(&spec, &|done| bar.set_position(done))?;
             bar.finish_and_clear();
             println!(
-                "wrote {} samples of {} frames ({}) to {}; skipped: {} without category, {} empty masks, {} with too few pixels",
+                "wrote {} samples of {} frames ({}) to {}; skipped: {} without category, {} empty masks, {} with too few pixels, {} without a mask",
                 manifest.samples,
                 manifest.frames,
                 manifest.source,
                 out.display(),
                 manifest.skipped.no_category,
                 manifest.skipped.empty_mask,
-                manifest.skipped.too_few_pixels
+                manifest.skipped.too_few_pixels,
+                manifest.skipped.no_mask
             );
             Ok(())
         }

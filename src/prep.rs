@@ -180,6 +180,8 @@ pub enum Skip {
     /// Too few mask pixels with depth in the window (at most
     /// [`MIN_PIXELS`]).
     TooFewPixels { valid: usize },
+    /// A mask of another size than the frame.
+    MaskSize { len: usize, pixels: usize },
 }
 
 impl core::fmt::Display for Skip {
@@ -188,6 +190,9 @@ impl core::fmt::Display for Skip {
             Skip::EmptyMask => write!(f, "empty mask"),
             Skip::TooFewPixels { valid } => {
                 write!(f, "{valid} mask pixels with depth, {} or fewer", MIN_PIXELS)
+            }
+            Skip::MaskSize { len, pixels } => {
+                write!(f, "a mask of {len} values for a frame of {pixels} pixels")
             }
         }
     }
@@ -564,8 +569,6 @@ impl Prep {
     /// Steps 1 to 5: window, choose, points, crop. The points may be
     /// changed ([`points_mut`](Self::points_mut), the training
     /// augmentations) before [`compute_indices`](Self::compute_indices).
-    ///
-    /// Panics when `mask` is not the frame's size.
     pub fn prepare_pixels(
         &mut self,
         frame: &Frame,
@@ -574,7 +577,12 @@ impl Prep {
         rng: &mut Rng,
     ) -> Result<Window, Skip> {
         let (w, h) = (frame.width() as usize, frame.height() as usize);
-        assert_eq!(mask.len(), w * h, "mask size");
+        if mask.len() != w * h || frame.depth_mm.len() != w * h || frame.rgb.len() != 3 * w * h {
+            return Err(Skip::MaskSize {
+                len: mask.len(),
+                pixels: w * h,
+            });
+        }
         let window = mask_window(mask, id, w, h).ok_or(Skip::EmptyMask)?;
         self.window = window;
         self.collect_valid(frame, mask, id);
