@@ -60,6 +60,10 @@ def predict(model, labels, inputs):
              torch.tensor([CATEGORIES.index(label["category"]) for label in labels]),
              prep.batched_indices(cfg, points))
     r, t, s, _ = model(*batch)
+    # The size head is unconstrained: an untrained or early model can give
+    # an extent of zero or below, which no box has (and `istnet eval`
+    # refuses). Sizes are clamped to 1 mm.
+    s = s.clamp(min=1e-3)
     return [{"category": label["category"], "score": 1.0, "rotation": r[i].tolist(),
              "translation": t[i].tolist(), "size": s[i].tolist()}
             for i, label in enumerate(labels)]
