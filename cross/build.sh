@@ -4,7 +4,7 @@
 #
 #   cross/build.sh                    release build for aarch64 and armv7
 #   cross/build.sh aarch64            one target
-#   cross/build.sh --test aarch64     also run `cargo test --release` under qemu
+#   cross/build.sh --test aarch64     also run the workspace's tests under qemu
 #   cross/build.sh armv7 --run -- ARGS  also run `istnet ARGS` under qemu
 #
 #   FEATURES=std cross/build.sh armv7  only these features (default: the crate's defaults)
@@ -60,17 +60,18 @@ for t in "${targets[@]}"; do
         # those models runs too (ignored otherwise).
         models=()
         [ -n "${ISTNET_MODELS:-}" ] && models=(--include-ignored)
-        # --lib --tests: the library's and integration tests, not the
-        # examples (tract_check alone is a large link for nothing tested).
+        # --lib --tests: the workspace's library and integration tests,
+        # not the examples (tract_check alone is a large link for nothing
+        # tested).
         ISTNET_CLI_RUNNER="$runner" cargo_cross test --release --locked --target "$t" "${features[@]}" \
             --lib --tests -- --skip pty_ "${models[@]}"
         echo "== $t test suite under qemu, with its build: $(( $(date +%s) - start )) s"
     else
         echo "== build $t"
-        cargo_cross build --release --locked --target "$t" "${features[@]}"
+        cargo_cross build -p istnet-edge --release --locked --target "$t" "${features[@]}"
     fi
     file "target/cross/$t/release/istnet" 2>/dev/null || ls -l "target/cross/$t/release/istnet"
     if [ ${#run_args[@]} -gt 0 ]; then
-        cargo_cross run --release --locked --quiet --target "$t" "${features[@]}" -- "${run_args[@]}"
+        cargo_cross run -p istnet-edge --release --locked --quiet --target "$t" "${features[@]}" -- "${run_args[@]}"
     fi
 done

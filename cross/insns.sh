@@ -51,7 +51,7 @@ if [ -n "${PROFILE:-}" ] && [ ! -f target/qemu-plugin/libtbprof.so ]; then
 fi
 
 RUSTC=/usr/bin/rustc RUSTDOC=/usr/bin/rustdoc /usr/bin/cargo build --release --locked \
-    --config cross/config.toml --target-dir target/cross --target "$t" --example tract_check
+    --config cross/config.toml --target-dir target/cross --target "$t" -p istnet-kernels --example tract_check
 bin=target/cross/$t/release/examples/tract_check
 
 guest() {  # plugin, model, runs -> the plugin's output

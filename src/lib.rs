@@ -21,19 +21,23 @@
 //! - [`dataset`]: training samples through [`prep`], with targets and
 //!   augmentations, as `.npy` shards (`istnet dataset`).
 //! - [`model`]: the network in tract: an exported graph made into a
-//!   runnable plan, with the crate's kernels for operators tract runs
-//!   slowly (feature `model`, on by default).
+//!   runnable plan, with kernels for the operators tract runs slowly: the
+//!   `istnet-kernels` crate (feature `model`, on by default).
 //! - [`protocol`]: the serial pose stream's wire format, encoder and
-//!   streaming decoder (no_std, no allocation; docs/PROTOCOL.md).
+//!   streaming decoder: the `istnet-protocol` crate (no_std, no
+//!   allocation; docs/PROTOCOL.md), which controller firmware uses alone.
 //! - [`sink`]: pose outputs; [`PoseStream`](sink::PoseStream) frames a
 //!   frame's poses for the wire.
+//! - [`spec`]: the command line's source and output specs
+//!   (`sim[:SEED]`, `replay:DIR`, `serial:PATH@BAUD`, ...), parsed.
 //! - [`eval`]: the REAL275 evaluation protocol (3D IoU in the published,
 //!   corrected and exact forms, pose errors, AP grids) and its reports.
 #![cfg_attr(not(feature = "std"), no_std)]
+#![deny(unsafe_op_in_unsafe_fn)]
 
 pub mod math;
 pub mod pose;
-pub mod protocol;
+pub use istnet_protocol as protocol;
 
 #[cfg(feature = "std")]
 pub mod annotation;
@@ -48,7 +52,7 @@ pub mod frame;
 #[cfg(feature = "std")]
 pub mod inspect;
 #[cfg(feature = "model")]
-pub mod model;
+pub use istnet_kernels as model;
 #[cfg(feature = "std")]
 pub mod prep;
 #[cfg(feature = "std")]
@@ -57,3 +61,5 @@ pub mod recording;
 pub mod sim;
 #[cfg(feature = "std")]
 pub mod sink;
+#[cfg(feature = "std")]
+pub mod spec;

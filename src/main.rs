@@ -27,6 +27,7 @@ use istnet_edge::sim::shapes::Split;
 use istnet_edge::sim::{SimConfig, GENERATOR_VERSION};
 use istnet_edge::sink::serial::{SerialConfig, SerialSink};
 use istnet_edge::sink::{Counters, PoseStream, ReportedPose};
+use istnet_edge::spec::{OutputSpec, SourceSpec};
 
 #[derive(Parser)]
 #[command(
@@ -298,18 +299,9 @@ type Opener = Box<dyn FnOnce() -> Result<Box<dyn Source>, SourceError> + Send>;
 /// (at its recorded rate), or a camera wrapped to survive unplugging. The
 /// source is opened later, on the capture thread.
 fn source_opener(spec: &str, mode: CameraMode) -> Result<(Opener, Provenance)> {
-    let (kind, arg) = match spec.split_once(':') {
-        Some((k, a)) => (k, Some(a)),
-        None => (spec, None),
-    };
-    match kind {
-        "sim" => {
-            let seed = match arg {
-                None => 0,
-                Some(a) => a
-                    .parse()
-                    .with_context(|| format!("--source {spec}: seed {a:?} is not a number"))?,
-            };
+    let parsed: SourceSpec = spec.parse().map_err(|e| anyhow::anyhow!("--source {e}"))?;
+    match parsed {
+        SourceSpec::Sim { seed } => {
             let config = SimConfig::default();
             let k = config.intrinsics;
             if (mode.width, mode.height) != (k.width, k.height) {
@@ -331,11 +323,7 @@ fn source_opener(spec: &str, mode: CameraMode) -> Result<(Opener, Provenance)> {
             });
             Ok((open, p))
         }
-        "replay" => {
-            let dir = arg
-                .filter(|a| !a.is_empty())
-                .with_context(|| format!("--source {spec}: expected replay:DIR"))?;
-            let dir = PathBuf::from(dir);
+        SourceSpec::Replay { dir } => {
             let details = format!("from {}", dir.display());
             let open: Opener = Box::new(move || {
                 let source = ReplaySource::open(&dir, ReplayRate::Recorded, false)?;
@@ -343,11 +331,8 @@ fn source_opener(spec: &str, mode: CameraMode) -> Result<(Opener, Provenance)> {
             });
             Ok((open, provenance("replay", details)))
         }
-        "realsense" => open_realsense(arg, mode),
-        "oak" => open_oak(arg, mode),
-        _ => bail!(
-            "--source {spec}: expected sim[:SEED], replay:DIR, realsense[:SERIAL] or oak[:MXID]"
-        ),
+        SourceSpec::RealSense { serial } => open_realsense(serial, mode),
+        SourceSpec::Oak { mx_id } => open_oak(mx_id, mode),
     }
 }
 
@@ -367,12 +352,9 @@ where
 }
 
 #[cfg(feature = "realsense")]
-fn open_realsense(serial: Option<&str>, mode: CameraMode) -> Result<(Opener, Provenance)> {
+fn open_realsense(serial: Option<String>, mode: CameraMode) -> Result<(Opener, Provenance)> {
     use istnet_edge::camera::realsense::{RealSenseConfig, RealSenseSource};
-    let cfg = RealSenseConfig {
-        serial: serial.map(String::from),
-        mode,
-    };
+    let cfg = RealSenseConfig { serial, mode };
     Ok(camera_opener(
         "realsense",
         move || RealSenseSource::open(&cfg),
@@ -381,22 +363,19 @@ fn open_realsense(serial: Option<&str>, mode: CameraMode) -> Result<(Opener, Pro
 }
 
 #[cfg(not(feature = "realsense"))]
-fn open_realsense(_: Option<&str>, _: CameraMode) -> Result<(Opener, Provenance)> {
+fn open_realsense(_: Option<String>, _: CameraMode) -> Result<(Opener, Provenance)> {
     bail!("this istnet was built without the `realsense` feature (docs/CAMERAS.md)")
 }
 
 #[cfg(feature = "oak")]
-fn open_oak(mx_id: Option<&str>, mode: CameraMode) -> Result<(Opener, Provenance)> {
+fn open_oak(mx_id: Option<String>, mode: CameraMode) -> Result<(Opener, Provenance)> {
     use istnet_edge::camera::oak::{OakConfig, OakSource};
-    let cfg = OakConfig {
-        mx_id: mx_id.map(String::from),
-        mode,
-    };
+    let cfg = OakConfig { mx_id, mode };
     Ok(camera_opener("oak", move || OakSource::open(&cfg), mode))
 }
 
 #[cfg(not(feature = "oak"))]
-fn open_oak(_: Option<&str>, _: CameraMode) -> Result<(Opener, Provenance)> {
+fn open_oak(_: Option<String>, _: CameraMode) -> Result<(Opener, Provenance)> {
     bail!("this istnet was built without the `oak` feature (docs/CAMERAS.md)")
 }
 
@@ -587,7 +566,7 @@ fn run_sim(
 }
 
 fn run_replay_poses(source: &str, output: &str, realtime: bool, looping: bool) -> Result<()> {
-    let Some(dir) = source.strip_prefix("replay:") else {
+    let Ok(SourceSpec::Replay { dir }) = source.parse() else {
         bail!("--source {source}: expected replay:DIR");
     };
     let rate = if realtime {
@@ -595,7 +574,7 @@ fn run_replay_poses(source: &str, output: &str, realtime: bool, looping: bool) -
     } else {
         ReplayRate::Unlimited
     };
-    let mut src = ReplaySource::open(Path::new(dir), rate, looping)?;
+    let mut src = ReplaySource::open(&dir, rate, looping)?;
     let mut out = PoseOutput::open(output)?;
     let mut frame = Frame::new(src.intrinsics());
     let mut ann = Annotation::default();
@@ -631,18 +610,15 @@ enum PoseOutput {
 
 impl PoseOutput {
     fn open(spec: &str) -> Result<PoseOutput> {
-        if spec == "-" {
-            return Ok(PoseOutput::Writer(Box::new(std::io::stdout().lock())));
-        }
-        if let Some(path) = spec.strip_prefix("file:") {
-            let f = std::fs::File::create(path).with_context(|| format!("--output {spec}"))?;
-            return Ok(PoseOutput::Writer(Box::new(f)));
-        }
-        if spec.starts_with("serial:") {
-            let config = SerialConfig::parse(spec).map_err(anyhow::Error::msg)?;
-            return Ok(PoseOutput::Serial(SerialSink::start(config)));
-        }
-        bail!("--output {spec}: expected serial:PORT[@BAUD], file:PATH or -")
+        let parsed: OutputSpec = spec.parse().map_err(|e| anyhow::anyhow!("--output {e}"))?;
+        Ok(match parsed {
+            OutputSpec::Stdout => PoseOutput::Writer(Box::new(std::io::stdout().lock())),
+            OutputSpec::File(path) => {
+                let f = std::fs::File::create(&path).with_context(|| format!("--output {spec}"))?;
+                PoseOutput::Writer(Box::new(f))
+            }
+            OutputSpec::Serial(config) => PoseOutput::Serial(SerialSink::start(config)),
+        })
     }
 
     fn send(&mut self, bytes: &[u8]) -> std::io::Result<()> {

@@ -3,6 +3,8 @@
 //! Everything here is plain IEEE arithmetic plus the pure-Rust `libm`
 //! functions, so the same inputs give bit-identical results on x86_64,
 //! aarch64 and armv7 (the simulator relies on that). No allocation, no_std.
+//! [`nalgebra`]'s types, the Rust robotics convention, convert both ways
+//! (`From`), so a pose leaves this crate in the types a robot stack uses.
 
 use core::ops::{Add, Mul, Neg, Sub};
 
@@ -222,6 +224,35 @@ impl Mul<Vec3> for Mat3 {
     type Output = Vec3;
     fn mul(self, v: Vec3) -> Vec3 {
         Vec3::new(self.row(0).dot(v), self.row(1).dot(v), self.row(2).dot(v))
+    }
+}
+
+impl From<Vec3> for nalgebra::Vector3<f64> {
+    fn from(v: Vec3) -> Self {
+        nalgebra::Vector3::new(v.x, v.y, v.z)
+    }
+}
+
+impl From<nalgebra::Vector3<f64>> for Vec3 {
+    fn from(v: nalgebra::Vector3<f64>) -> Self {
+        Vec3::new(v.x, v.y, v.z)
+    }
+}
+
+impl From<Mat3> for nalgebra::Matrix3<f64> {
+    fn from(r: Mat3) -> Self {
+        let m = r.m;
+        nalgebra::Matrix3::new(
+            m[0][0], m[0][1], m[0][2], m[1][0], m[1][1], m[1][2], m[2][0], m[2][1], m[2][2],
+        )
+    }
+}
+
+impl From<nalgebra::Matrix3<f64>> for Mat3 {
+    fn from(m: nalgebra::Matrix3<f64>) -> Self {
+        Mat3::from_rows(core::array::from_fn(|i| {
+            core::array::from_fn(|j| m[(i, j)])
+        }))
     }
 }
 

@@ -5,6 +5,13 @@
 //! centred on the tight box, mugs with their handle on +x. `size` holds the
 //! three extents of that tight box in metres. Camera frames follow OpenCV:
 //! x right, y down, z forward. no_std, no allocation.
+//!
+//! A pose goes on the serial line as an [`istnet_protocol::PoseMessage`]
+//! ([`Pose::to_message`], [`Pose::from_message`]), and into a robot stack
+//! as a [`nalgebra::Isometry3`] and the box's size ([`Pose::isometry`],
+//! [`Pose::from_isometry`]).
+
+use istnet_protocol::{Placement, PoseMessage};
 
 use crate::math::{Mat3, Vec3};
 
@@ -122,6 +129,60 @@ impl Pose {
         }
         out
     }
+
+    /// Object (canonical) frame to camera frame, the rotation and the
+    /// translation (the size is not part of an isometry: [`Pose::size`]).
+    pub fn isometry(&self) -> nalgebra::Isometry3<f64> {
+        let rotation = nalgebra::Rotation3::from_matrix_unchecked(self.rotation.into());
+        nalgebra::Isometry3::from_parts(
+            nalgebra::Translation3::from(nalgebra::Vector3::from(self.translation)),
+            nalgebra::UnitQuaternion::from_rotation_matrix(&rotation),
+        )
+    }
+
+    /// The pose of a `category` object placed by `isometry` (object to
+    /// camera frame), its box's extents `size` in metres.
+    pub fn from_isometry(
+        category: Category,
+        isometry: &nalgebra::Isometry3<f64>,
+        size: nalgebra::Vector3<f64>,
+    ) -> Pose {
+        Pose {
+            category,
+            rotation: isometry.rotation.to_rotation_matrix().into_inner().into(),
+            translation: isometry.translation.vector.into(),
+            size: size.into(),
+        }
+    }
+
+    /// The pose quantised for the wire (docs/PROTOCOL.md).
+    pub fn to_message(&self, object_id: u16, confidence: f64, flags: u8) -> PoseMessage {
+        let placement = Placement {
+            rotation: self.rotation.m,
+            translation_m: self.translation.to_array(),
+            size_m: self.size.to_array(),
+        };
+        PoseMessage::quantise(
+            object_id,
+            self.category.index() as u8,
+            flags,
+            &placement,
+            confidence,
+        )
+    }
+
+    /// The pose a message describes; `None` for an unknown category or a
+    /// zero quaternion.
+    pub fn from_message(message: &PoseMessage) -> Option<Pose> {
+        let category = Category::from_index(message.category as usize)?;
+        let placement = message.placement()?;
+        Some(Pose {
+            category,
+            rotation: Mat3::from_rows(placement.rotation),
+            translation: Vec3::from_array(placement.translation_m),
+            size: Vec3::from_array(placement.size_m),
+        })
+    }
 }
 
 #[cfg(test)]
@@ -149,6 +210,33 @@ mod tests {
         assert!(!Category::Mug.is_symmetric(true));
         assert!(!Category::Camera.is_symmetric(false));
         assert!(!Category::Laptop.is_symmetric(false));
+    }
+
+    /// nalgebra's own quaternion of the rotation against the protocol's
+    /// (Shepperd's method), and the isometry against `to_camera`.
+    #[test]
+    fn isometry_agrees_with_the_pose_and_the_protocol() {
+        let pose = Pose {
+            category: Category::Laptop,
+            rotation: Mat3::rot_y(2.9) * Mat3::rot_x(-1.2) * Mat3::rot_z(0.4),
+            translation: Vec3::new(0.3, -0.1, 1.2),
+            size: Vec3::new(0.3, 0.2, 0.25),
+        };
+        let iso = pose.isometry();
+        let p = Vec3::new(0.05, -0.02, 0.11);
+        let q = iso.transform_point(&nalgebra::Point3::from(nalgebra::Vector3::from(p)));
+        assert!((Vec3::new(q.x, q.y, q.z) - pose.to_camera(p)).norm() < 1e-12);
+        let ours = istnet_protocol::quaternion_from_matrix(&pose.rotation.m);
+        let theirs = iso.rotation.quaternion();
+        let sign = if theirs.w < 0.0 { -1.0 } else { 1.0 };
+        let theirs = [theirs.w, theirs.i, theirs.j, theirs.k].map(|v| sign * v);
+        for (a, b) in ours.iter().zip(theirs) {
+            assert!((a - b).abs() < 1e-12, "{ours:?} against {theirs:?}");
+        }
+        let back = Pose::from_isometry(pose.category, &iso, pose.size.into());
+        assert!(back.rotation.angle_to(&pose.rotation) < 1e-9);
+        assert_eq!(back.translation, pose.translation);
+        assert_eq!(back.size, pose.size);
     }
 
     #[test]

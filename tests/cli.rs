@@ -87,6 +87,7 @@ fn help_explains_each_command() {
 fn replay_poses_streams_every_ground_truth_pose_in_order() {
     use istnet_edge::annotation::Annotation;
     use istnet_edge::frame::Frame;
+    use istnet_edge::pose::Pose;
     use istnet_edge::protocol::{flags, Decoder, Message};
     use istnet_edge::recording::Recording;
 
@@ -126,7 +127,7 @@ fn replay_poses_streams_every_ground_truth_pose_in_order() {
             assert_eq!(p.object_id, label.id as u16);
             assert_ne!(p.flags & flags::GROUND_TRUTH, 0);
             assert_eq!(p.flags & flags::SYMMETRIC != 0, label.is_symmetric());
-            let got = p.to_pose().expect("category");
+            let got = Pose::from_message(p).expect("category");
             let want = label.pose().expect("pose");
             assert_eq!(got.category, want.category);
             // Stated quantisation: 0.5 µm, 0.05 mm per axis; rotation 0.01°.

@@ -17,6 +17,7 @@ use std::time::{Duration, Instant};
 use istnet_edge::annotation::Annotation;
 use istnet_edge::camera::{ReplayRate, ReplaySource, Source};
 use istnet_edge::frame::Frame;
+use istnet_edge::pose::Pose;
 use istnet_edge::protocol::{DecodeError, Decoder, Message};
 use istnet_edge::sink::serial::{SerialConfig, SerialSink, SinkStats};
 use istnet_edge::sink::{Counters, PoseStream, ReportedPose};
@@ -161,7 +162,7 @@ fn pty_every_pose_of_every_frame_arrives_in_order() {
                 Some(Message::Pose(h, body)) => {
                     assert_eq!(h.timestamp_us, *t);
                     assert_eq!(body.object_id, p.object_id);
-                    let back = body.to_pose().expect("category");
+                    let back = Pose::from_message(&body).expect("category");
                     assert!((back.translation - p.pose.translation).norm() < 1e-6);
                     assert!((back.size - p.pose.size).norm() < 1e-4);
                 }

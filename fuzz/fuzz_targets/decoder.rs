@@ -1,9 +1,9 @@
-//! Fuzzes the serial decoder (no_std build): any byte stream must decode
+//! Fuzzes the serial decoder (the no_std `istnet-protocol` crate): any byte stream must decode
 //! without panicking, and every message it accepts must re-encode to a
 //! frame that decodes to the same message.
 #![no_main]
 
-use istnet_edge::protocol::{encode, Decoder, Message, MAX_FRAME};
+use istnet_protocol::{encode, Decoder, Message, MAX_FRAME};
 use libfuzzer_sys::fuzz_target;
 
 fuzz_target!(|data: &[u8]| {

@@ -7,7 +7,7 @@ pub mod serial;
 
 use crate::annotation::InstanceLabel;
 use crate::pose::Pose;
-use crate::protocol::{self, flags, EndOfFrame, Header, Message, PoseMessage, Status, MAX_FRAME};
+use crate::protocol::{self, flags, EndOfFrame, Header, Message, Status, MAX_FRAME};
 
 /// One object of a frame as it goes out.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -95,7 +95,7 @@ impl PoseStream {
         let start = *self.start_us.get_or_insert(timestamp_us);
         let sent = poses.len().min(u8::MAX as usize);
         for p in &poses[..sent] {
-            let body = PoseMessage::from_pose(p.object_id, &p.pose, p.confidence, p.flags);
+            let body = p.pose.to_message(p.object_id, p.confidence, p.flags);
             self.push(Message::Pose(self.header(timestamp_us), body));
         }
         let end = EndOfFrame {

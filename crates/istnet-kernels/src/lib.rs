@@ -1,0 +1,1559 @@
+//! istnet-kernels: exported IST-Net graphs made into fast tract plans.
+//!
+//! It owns the way from an ONNX file to a runnable plan ([`plan`]: load,
+//! type, declutter, substitute, optimise, substitute again) and the
+//! kernels it puts in place of tract operators that are slow on robot
+//! CPUs. It patches tract's internals (`OptMatMul` micro-ops, packed int8
+//! formats), so it pins the exact tract release it was written against;
+//! `tests/substitutions.rs` counts what it replaces in the exported graphs
+//! and fails when a tract upgrade stops a pattern from matching.
+//!
+//! The replacements for tract operators that tract 0.23 runs one
+//! value at a time (or, for [`DirectConv`], as products that gather their
+//! operand or store their tiles a value at a time), substituted into an
+//! optimised model by [`substitute`] and into a decluttered one, before
+//! tract's code generation, by [`substitute_decluttered`]; then
+//! [`prefetch_weights`] links each [`DirectConv`] to the next one the plan
+//! runs, whose weights it prefetches.
+//!
+//! - [`DirectConv`] for tract's f32 `Conv` with a 3x3 kernel, stride 1
+//!   and the image's size kept (the RGB extractor's convolutions but the
+//!   strided ones), and for the products (with their bias) that tract
+//!   makes of 1x1 convolutions, on x86 with AVX2 and FMA: tract makes the
+//!   3x3 ones products of the weights with patches it gathers panel by
+//!   panel, and stores the 1x1 ones' tiles along their strided axis; here
+//!   the input is copied once into zero-padded planes in which every tap
+//!   is a fixed offset, and tiles of eight output channels by 48
+//!   positions (AVX-512) sum in registers (the `conv` module). A 1x1
+//!   convolution over a `Concat`, which tract's declutter splits into one
+//!   product per concatenated input and a chain of additions (the
+//!   estimators' and the pyramid pooling's: 5 products and 5 passes over
+//!   the sums), is one `DirectConv` of the inputs in turn; an `Add` of
+//!   another input after it (a ResNet shortcut) is taken in before its
+//!   activation.
+//! - [`SparseProduct`] for tract's f32 products with a constant matrix of
+//!   at most four nonzero entries per output (the export's bilinear
+//!   resizing, `A_h · x · A_w^T`), on x86 with AVX2 and FMA: tract runs them as dense products (48 terms per value where two are
+//!   nonzero); here each output sums its nonzero entries only (the
+//!   `interpolation` module).
+//! - [`QuantizeU8`] for tract's `QuantizeLinearU8` (every float-to-uint8
+//!   border of an int8 graph): tract rounds each value through a branchy
+//!   bit-level function the compiler cannot vectorise; here the rounding
+//!   is an addition of 1.5·2²³, which rounds to nearest, ties to even,
+//!   exactly as tract does, and leaves the integer in the low mantissa
+//!   bits: multiply, clamp, add, integer subtract and saturate, all in
+//!   vector registers. On aarch64, NEON's rounding conversion and
+//!   saturating narrowings do the same in fewer instructions.
+//! - [`MaxOverLastAxis`] for tract's `OptMaxPool` where the window is the
+//!   whole last axis (PointNet++'s max over the K neighbours, a (1, K)
+//!   max pool in the export): tract walks the window one tap at a time
+//!   through its generic patch loop; here float rows are read in eight
+//!   lanes at once, integer rows of the export's lengths with vector
+//!   maxima.
+//! - [`WindowMax`] for tract's other f32 `OptMaxPool`s of NCHW images
+//!   (the ResNet stem's 3x3, stride 2): tract walks each window one value
+//!   at a time; here output rows are maxima of whole input rows, then of
+//!   each window's columns (the `pool` module).
+//! - [`ElementGather`] for tract's `GatherElements` of f32 data (the
+//!   chosen pixels' features, each point's category's coordinates):
+//!   tract looks values up one at a time through a growing vector or
+//!   ndarray's coordinates; here each row of indices reads one row of the
+//!   data (the `gather` module).
+//! - [`RowGather`] for tract's `Gather` of f32 rows (PointNet++'s
+//!   grouping of neighbours' and centroids' features): tract copies each
+//!   row with a call to `memcpy`; here rows are copied inline (the
+//!   `gather` module).
+//! - [`WeightedGather`] for PointNet++'s interpolation of features (a
+//!   `Gather` of rows, their products with one weight each and the sum
+//!   over the three neighbours, decluttered): tract copies every row out
+//!   with a `memcpy` call and makes two more passes over the copies;
+//!   here each output row is summed from the data's rows in place, in
+//!   tract's order (the `gather` module).
+//! - [`SubRepeated`] for tract's `Sub` where the second operand is
+//!   repeated along one axis of the first (PointNet++'s grouped features
+//!   minus their centroid's, after the first-layer rewrite): tract walks
+//!   both through ndarray's generic broadcasting; here each row is one
+//!   slice minus another, and the ReLU after it (decluttered, before
+//!   tract's code generation) is taken in.
+//! - [`PatchesK4`] for tract's `Im2col` and [`PackK4`] for tract's
+//!   `OptMatMulPack` where they write the `PackedI8K4` panels of the int8
+//!   dot-product kernels (the activations of quantized 3x3 and 1x1
+//!   convolutions): tract stores them one byte at a time; here whole rows
+//!   are copied, then interleaved in vector registers (the `panels`
+//!   module).
+//! - For tract's `OptMatMul` (every int8 product), the requantization
+//!   after the product rounds ties by the rule with the shortest kernel
+//!   code where no tie can occur (the `requant` module); tract rounds
+//!   ties to even, which costs three times the instructions on aarch64.
+//! - [`ProductK4`] for those products that end in uint8, on aarch64 with
+//!   the dot-product instructions: tract matches every fused operation
+//!   to every 8 x 8 tile and stores tiles a byte at a time; here the
+//!   per-channel constants are summed once per product and each tile is
+//!   the same SDOT loop followed by one epilogue in NEON registers and
+//!   8-byte stores (the `product` module).
+//! - [`MeanOverAxis`] for tract's `Reduce<Mean>` of one f32 axis (the
+//!   estimators' means over the points): tract walks an ndarray view per
+//!   output for any axis but the first; here rows are summed as vectors.
+//! - Index round trips: tract types the export's batch offsets of point
+//!   indices as symbolic dimensions (`TDim`), so each gather's int64
+//!   indices are cast to `TDim` and back, even where the offset folded
+//!   away (one object): [`substitute`] wires the consumers of such a pair
+//!   to the int64 indices themselves (the round trip is exact), and the
+//!   casts leave the plan. Where the offsets did not fold away (a batch),
+//!   [`substitute_decluttered`] adds them to the int64 indices as int64
+//!   (where tract sums them as `TDim`, with both casts).
+//!
+//! Inside [`on_two_threads`], [`DirectConv`], [`SparseProduct`],
+//! [`SubRepeated`] and [`RowGather`] run their larger passes in two
+//! halves, the second on the kernels' helper thread (the `helper` module:
+//! one thread that spins between the plan's halves rather than being
+//! woken for each) and the first on the calling thread, with the values
+//! of one thread. tract's own operators stay on the calling thread.
+//!
+//! A substitute gives the values of what it replaces (tests below, in
+//! `panels` and in `requant`), so a graph's checks against ONNX Runtime
+//! hold unchanged.
+#![deny(unsafe_op_in_unsafe_fn)]
+
+/// `EvalOp` for a stateless substitute of one input whose `run(&TValue)`
+/// computes its one output.
+macro_rules! eval_by_run {
+    ($op:ident) => {
+        impl EvalOp for $op {
+            tract_onnx::tract_core::op_out_of_plan!();
+
+            fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+                let input = inputs
+                    .first()
+                    .with_context(|| format!("{}: no input", stringify!($op)))?;
+                Ok(tvec!(self.run(input)?.into_tvalue()))
+            }
+        }
+    };
+}
+
+/// `EvalOp` for a stateless substitute of two inputs whose
+/// `run(&TValue, &TValue)` computes its one output.
+macro_rules! eval_by_run_of_two {
+    ($op:ident) => {
+        impl EvalOp for $op {
+            tract_onnx::tract_core::op_out_of_plan!();
+
+            fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+                let (Some(a), Some(b)) = (inputs.first(), inputs.get(1)) else {
+                    bail!(
+                        "{}: two inputs wanted, {} given",
+                        stringify!($op),
+                        inputs.len()
+                    );
+                };
+                Ok(tvec!(self.run(a, b)?.into_tvalue()))
+            }
+        }
+    };
+}
+
+mod conv;
+mod gather;
+mod helper;
+mod interpolation;
+pub mod isa;
+mod panels;
+mod plan;
+mod pool;
+mod product;
+mod requant;
+mod strided;
+#[cfg(test)]
+mod testing;
+mod transpose;
+
+pub use conv::{DirectConv, Layout, Patches};
+pub use gather::{ElementGather, RowGather, WeightedGather};
+pub use interpolation::{Contracted, SparseProduct};
+pub use isa::{Isa, Level, ISTNET_ISA};
+pub use panels::{PackK4, PatchesK4};
+pub use plan::{keep_freed_memory, optimise, optimise_with_kernels, plan, plan_for};
+pub use pool::WindowMax;
+pub use product::ProductK4;
+
+use std::cell::Cell;
+use std::ops::Range;
+
+use helper::Helper;
+
+use tract_onnx::tract_core::internal::*;
+use tract_onnx::tract_core::ops::array::{Gather, GatherElements};
+use tract_onnx::tract_core::ops::binary::TypedBinOp;
+use tract_onnx::tract_core::ops::cast::Cast;
+use tract_onnx::tract_core::ops::cnn::conv::Im2Col;
+use tract_onnx::tract_core::ops::cnn::{MaxPool, OptMaxPool, PaddingSpec, PoolSpec};
+use tract_onnx::tract_core::ops::einsum::EinSum;
+use tract_onnx::tract_core::ops::element_wise::{ElementWiseMiniOp, ElementWiseOp};
+use tract_onnx::tract_core::ops::math::{add, Add, Max, Sub};
+use tract_onnx::tract_core::ops::matmul::optimized::OptMatMul;
+use tract_onnx::tract_core::ops::matmul::pack::OptMatMulPack;
+use tract_onnx::tract_core::ops::nn::{DataFormat, Reduce, Reducer};
+use tract_onnx::tract_core::ops::quant::QuantizeLinearU8;
+use tract_onnx::tract_core::{as_op, op_as_typed_op};
+
+/// `round(x · multiplier) + zero_point`, saturated to `0..=255`, of f32
+/// values: ONNX QuantizeLinear to uint8, `multiplier` being 1/scale.
+#[derive(Debug, Clone, PartialEq)]
+pub struct QuantizeU8 {
+    pub multiplier: f32,
+    pub zero_point: u8,
+}
+
+impl Eq for QuantizeU8 {}
+
+/// 1.5·2²³: for |x| < 2²², `x + ROUND` is x rounded to the nearest
+/// integer, ties to even, plus ROUND (the sum lies where one ulp is 1), so
+/// its bits minus ROUND's bits are that integer.
+const ROUND: f32 = 12_582_912.0;
+
+/// Beyond ±512 every zero point saturates; clamping there keeps `ROUND`
+/// exact.
+const LIMIT: f32 = 512.0;
+
+impl QuantizeU8 {
+    /// Quantizes `xs` into `ys` (same length). NaN gives the zero point, as
+    /// in tract.
+    pub fn run(&self, xs: &[f32], ys: &mut [u8]) {
+        #[cfg(target_arch = "aarch64")]
+        let (xs, ys) = {
+            let whole = xs.len().min(ys.len()) / 16 * 16;
+            let (xs, tail_xs) = xs.split_at(whole);
+            let (ys, tail_ys) = ys.split_at_mut(whole);
+            self.run_neon(xs, ys);
+            (tail_xs, tail_ys)
+        };
+        self.run_scalar(xs, ys);
+    }
+
+    /// Sixteen values at a time in NEON registers: `fcvtns` rounds to
+    /// nearest, ties to even, saturates, and turns NaN into 0; saturating
+    /// narrowings to i16, the zero point added with saturation, and a
+    /// saturating narrowing to u8 give the scalar path's values.
+    #[cfg(target_arch = "aarch64")]
+    fn run_neon(&self, xs: &[f32], ys: &mut [u8]) {
+        use std::arch::aarch64::*;
+        // SAFETY: NEON is part of every aarch64 target; each `x` holds 16
+        // f32 and each `y` 16 bytes (chunks_exact).
+        unsafe {
+            let multiplier = vdupq_n_f32(self.multiplier);
+            let zero_point = vdupq_n_s16(i16::from(self.zero_point));
+            let round = |v| vcvtnq_s32_f32(vmulq_f32(v, multiplier));
+            for (x, y) in xs.chunks_exact(16).zip(ys.chunks_exact_mut(16)) {
+                let v = vld1q_f32_x4(x.as_ptr());
+                let low = vqmovn_high_s32(vqmovn_s32(round(v.0)), round(v.1));
+                let high = vqmovn_high_s32(vqmovn_s32(round(v.2)), round(v.3));
+                let low = vqaddq_s16(low, zero_point);
+                let high = vqaddq_s16(high, zero_point);
+                vst1q_u8(y.as_mut_ptr(), vqmovun_high_s16(vqmovun_s16(low), high));
+            }
+        }
+    }
+
+    fn run_scalar(&self, xs: &[f32], ys: &mut [u8]) {
+        let zero_point = i32::from(self.zero_point);
+        for (x, y) in xs.iter().zip(ys.iter_mut()) {
+            let scaled = x * self.multiplier;
+            let scaled = if scaled.is_nan() {
+                0.0
+            } else {
+                scaled.clamp(-LIMIT, LIMIT)
+            };
+            // The sum's low mantissa bits are the rounded value, offset.
+            let rounded = (scaled + ROUND).to_bits() as i32 - ROUND.to_bits() as i32;
+            *y = (rounded + zero_point).clamp(0, 255) as u8;
+        }
+    }
+}
+
+impl ElementWiseMiniOp for QuantizeU8 {
+    fn name(&self) -> String {
+        "QuantizeU8".into()
+    }
+
+    fn output_type(&self, input_type: DatumType) -> Option<DatumType> {
+        (input_type == f32::datum_type()).then(u8::datum_type)
+    }
+
+    fn eval_out_of_place(&self, t: &Tensor, _out_dt: Option<DatumType>) -> TractResult<Tensor> {
+        // SAFETY: `run` writes every value of `out` (as long as `t`).
+        let mut out = unsafe { Tensor::uninitialized::<u8>(t.shape())? };
+        let xs = t.try_as_plain_ram()?;
+        let mut ys = out.try_as_plain_ram_mut()?;
+        self.run(xs.as_slice::<f32>()?, ys.as_slice_mut::<u8>()?);
+        Ok(out)
+    }
+
+    fn info(&self) -> TractResult<Vec<String>> {
+        Ok(vec![format!(
+            "multiplier: {} zero_point: {}",
+            self.multiplier, self.zero_point
+        )])
+    }
+}
+
+/// The maximum over the last axis of a tensor, that axis kept with length
+/// 1: tract's `OptMaxPool` of an NCHW tensor whose window is its whole
+/// width, with no padding, dilation or index output. f32, u8 and i8.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct MaxOverLastAxis;
+
+/// The maxima of consecutive rows of `k` values, as tract computes them:
+/// from the type's lowest value, a value replaces the running maximum only
+/// when greater (so NaN never does). Eight running maxima per row, for
+/// vector registers, then the greatest of them. For floats; integers take
+/// [`integer_row_maxima`].
+fn row_maxima<T: Copy + PartialOrd>(xs: &[T], k: usize, lowest: T, ys: &mut [T]) {
+    const LANES: usize = 8;
+    for (row, y) in xs.chunks_exact(k).zip(ys.iter_mut()) {
+        let mut lanes = [lowest; LANES];
+        let mut chunks = row.chunks_exact(LANES);
+        for chunk in &mut chunks {
+            for (lane, &v) in lanes.iter_mut().zip(chunk) {
+                if v > *lane {
+                    *lane = v;
+                }
+            }
+        }
+        let mut max = lowest;
+        for &v in lanes.iter().chain(chunks.remainder()) {
+            if v > max {
+                max = v;
+            }
+        }
+        *y = max;
+    }
+}
+
+/// [`row_maxima`] for integers, where the maximum is a plain `max` that
+/// the compiler turns into vector maxima and one horizontal maximum per
+/// row (`umaxv` on aarch64) when the row length is a constant: rows of 8,
+/// 16, 32 and 64 (the export's neighbour counts) get their own copy.
+fn integer_row_maxima<T: Copy + Ord>(xs: &[T], k: usize, lowest: T, ys: &mut [T]) {
+    fn rows<T: Copy + Ord, const K: usize>(xs: &[T], lowest: T, ys: &mut [T]) {
+        for (row, y) in xs.as_chunks::<K>().0.iter().zip(ys.iter_mut()) {
+            *y = row.iter().copied().fold(lowest, T::max);
+        }
+    }
+    match k {
+        8 => rows::<T, 8>(xs, lowest, ys),
+        16 => rows::<T, 16>(xs, lowest, ys),
+        32 => rows::<T, 32>(xs, lowest, ys),
+        64 => rows::<T, 64>(xs, lowest, ys),
+        _ => {
+            for (row, y) in xs.chunks_exact(k).zip(ys.iter_mut()) {
+                *y = row.iter().copied().fold(lowest, T::max);
+            }
+        }
+    }
+}
+
+impl MaxOverLastAxis {
+    /// `input`'s maxima over its last axis.
+    pub fn run(&self, input: &Tensor) -> TractResult<Tensor> {
+        let shape = input.shape();
+        let (&k, outer) = shape
+            .split_last()
+            .context("MaxOverLastAxis: a scalar has no last axis")?;
+        ensure!(k > 0, "MaxOverLastAxis: empty last axis in {shape:?}");
+        let mut out_shape: TVec<usize> = outer.into();
+        out_shape.push(1);
+        let mut out = Tensor::zero_dt(input.datum_type(), &out_shape)?;
+        let xs = input.try_as_plain_ram()?;
+        let mut ys = out.try_as_plain_ram_mut()?;
+        match input.datum_type() {
+            DatumType::F32 => row_maxima(xs.as_slice()?, k, f32::MIN, ys.as_slice_mut()?),
+            DatumType::U8 => integer_row_maxima(xs.as_slice()?, k, u8::MIN, ys.as_slice_mut()?),
+            DatumType::I8 => integer_row_maxima(xs.as_slice()?, k, i8::MIN, ys.as_slice_mut()?),
+            dt => bail!("MaxOverLastAxis: no kernel for {dt:?}"),
+        }
+        Ok(out)
+    }
+
+    /// The max pool this replaces, before tract optimises it into an
+    /// `OptMaxPool`: `channels` channels, a (1, `k`) window and stride
+    /// over an input whose last axis is `k` long (what the export writes).
+    pub fn tract_pool(channels: usize, k: usize) -> MaxPool {
+        let pool_spec = PoolSpec {
+            data_format: DataFormat::NCHW,
+            kernel_shape: tvec![1, k],
+            padding: PaddingSpec::Valid,
+            dilations: None,
+            strides: Some(tvec![1, k]),
+            input_channels: channels,
+            output_channels: channels,
+        };
+        MaxPool {
+            pool_spec,
+            with_index_outputs: None,
+        }
+    }
+
+    /// Whether `pool`, on `input`, is a maximum over the whole last axis
+    /// of a type [`run`](Self::run) has a kernel for.
+    fn replaces(pool: &OptMaxPool, input: &TypedFact) -> bool {
+        let Some(shape) = input.shape.as_concrete() else {
+            return false;
+        };
+        let spec = &pool.pool_spec;
+        let ones = |v: &Option<TVec<usize>>| v.as_ref().is_none_or(|v| v.iter().all(|&d| d == 1));
+        matches!(
+            input.datum_type,
+            DatumType::F32 | DatumType::U8 | DatumType::I8
+        ) && pool.with_index_outputs.is_none()
+            && spec.data_format == DataFormat::NCHW
+            && shape.len() == 4
+            && matches!(spec.padding, PaddingSpec::Valid)
+            && ones(&spec.dilations)
+            && spec.kernel_shape.len() == 2
+            && spec.kernel_shape[0] == 1
+            && Some(&spec.kernel_shape[1]) == shape.last()
+            && spec
+                .strides
+                .as_ref()
+                .is_none_or(|s| s.len() == 2 && s[0] == 1)
+    }
+}
+
+impl Op for MaxOverLastAxis {
+    fn name(&self) -> StaticName {
+        "MaxOverLastAxis".into()
+    }
+
+    op_as_typed_op!();
+}
+
+eval_by_run!(MaxOverLastAxis);
+
+impl TypedOp for MaxOverLastAxis {
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        let input = inputs.first().context("MaxOverLastAxis: no input")?;
+        let mut shape = input.shape.to_tvec();
+        let last = shape
+            .last_mut()
+            .context("MaxOverLastAxis: a scalar has no last axis")?;
+        *last = 1.to_dim();
+        Ok(tvec!(input.datum_type.fact(shape)))
+    }
+
+    as_op!();
+}
+
+/// `a − b` of f32 tensors where `b` has `a`'s shape but for one axis of
+/// length 1, repeated along `a`'s: the rows of `a` after that axis minus
+/// the one row of `b`, for every index before it; through a ReLU where
+/// tract's `Max` with zero follows (PointNet++'s first layer of each
+/// grouping, after the first-layer rewrite: left to tract, 9 passes of
+/// their own).
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct SubRepeated {
+    /// The axis `b` is repeated along.
+    pub axis: usize,
+    /// Whether the differences go through a ReLU.
+    pub relu: bool,
+}
+
+impl SubRepeated {
+    /// `a − b`, `b` of length 1 on [`axis`](Self::axis) and otherwise of
+    /// `a`'s shape, into a new tensor of `a`'s shape.
+    pub fn run(&self, a: &Tensor, b: &Tensor) -> TractResult<Tensor> {
+        let (shape, axis) = (a.shape(), self.axis);
+        ensure!(
+            axis < shape.len()
+                && b.rank() == shape.len()
+                && b.shape()
+                    .iter()
+                    .enumerate()
+                    .all(|(i, &d)| d == if i == axis { 1 } else { shape[i] }),
+            "SubRepeated: {:?} minus {:?} repeated on axis {axis}",
+            shape,
+            b.shape()
+        );
+        let row: usize = shape[axis + 1..].iter().product();
+        let repeats = shape[axis];
+        // SAFETY: every value is written before it is read: the rows below
+        // write every value (`a` is whole blocks of `repeats` rows, `b`
+        // one row per block).
+        let mut out = unsafe { Tensor::uninitialized::<f32>(shape)? };
+        let (xs, ys) = (a.try_as_plain_ram()?, b.try_as_plain_ram()?);
+        let (xs, ys) = (xs.as_slice::<f32>()?, ys.as_slice::<f32>()?);
+        let block = row * repeats;
+        if block == 0 {
+            return Ok(out);
+        }
+        let mut zs = out.try_as_plain_ram_mut()?;
+        let zs = zs.as_slice_mut::<f32>()?;
+        // By blocks, each `repeats` rows of `a` and one of `b`.
+        in_halves(zs, block, |blocks, zs| {
+            let xs = &xs[blocks.start * block..blocks.end * block];
+            let ys = &ys[blocks.start * row..blocks.end * row];
+            for ((xs, zs), y) in xs
+                .chunks_exact(block)
+                .zip(zs.chunks_exact_mut(block))
+                .zip(ys.chunks_exact(row))
+            {
+                for (xs, zs) in xs.chunks_exact(row).zip(zs.chunks_exact_mut(row)) {
+                    let rows = xs.iter().zip(zs.iter_mut()).zip(y);
+                    if self.relu {
+                        for ((x, z), y) in rows {
+                            *z = relu(x - y);
+                        }
+                    } else {
+                        for ((x, z), y) in rows {
+                            *z = x - y;
+                        }
+                    }
+                }
+            }
+            Ok(())
+        })?;
+        Ok(out)
+    }
+
+    /// The kernel for tract's `op` on `a` and `b`, if it is a `Sub` of
+    /// f32 with `b` repeated along one axis of `a`.
+    fn replacing(op: &TypedBinOp, a: &TypedFact, b: &TypedFact) -> Option<Self> {
+        let f32_only = a.datum_type == DatumType::F32
+            && b.datum_type == DatumType::F32
+            && op.1.is_none_or(|dt| dt == DatumType::F32);
+        let (a, b) = (a.shape.as_concrete()?, b.shape.as_concrete()?);
+        if !op.0.is::<Sub>() || !f32_only || a.len() != b.len() {
+            return None;
+        }
+        let mut differing = (0..a.len()).filter(|&i| a[i] != b[i]);
+        let axis = differing.next()?;
+        (differing.next().is_none() && b[axis] == 1).then_some(SubRepeated { axis, relu: false })
+    }
+
+    /// Where `node` of a decluttered `model` is tract's `Max` of a
+    /// constant zero (of length 1 on every axis) and a `Sub` read nowhere
+    /// else that [`replacing`](Self::replacing) takes: the kernel with
+    /// its ReLU, reading the `Sub`'s inputs, for the `Max`'s outlet.
+    fn with_relu(model: &TypedModel, node: &TypedNode) -> Option<Replacement<Self>> {
+        let max = node.op_as::<TypedBinOp>().filter(|op| op.0.is::<Max>())?;
+        let (slot, (shape, values)) =
+            (0..2).find_map(|slot| Some((slot, constant_input::<f32>(model, node, 1 - slot)?)))?;
+        let sub_node = model.node(node.inputs.get(slot)?.node);
+        let sub = sub_node.op_as::<TypedBinOp>()?;
+        let (a, b) = (
+            model.outlet_fact(*sub_node.inputs.first()?).ok()?,
+            model.outlet_fact(*sub_node.inputs.get(1)?).ok()?,
+        );
+        let op = SubRepeated::replacing(sub, a, b)?;
+        let single = sub_node.outputs.first()?.successors.len() == 1;
+        let output = &node.outputs.first()?.fact;
+        (single
+            && max.1.is_none()
+            && values == [0.0]
+            && shape.iter().all(|&d| d == 1)
+            && output.shape == a.shape
+            && output.datum_type == f32::datum_type())
+        .then(|| Replacement {
+            op: SubRepeated { relu: true, ..op },
+            inputs: sub_node.inputs.iter().copied().collect(),
+            replaced: OutletId::new(node.id, 0),
+        })
+    }
+}
+
+/// tract's `Max` of `x` with zero on this CPU: a NaN gives zero on x86
+/// (`maxps` returns its second operand), stays NaN on aarch64 (`fmax`).
+fn relu(x: f32) -> f32 {
+    if cfg!(target_arch = "aarch64") && x.is_nan() {
+        x
+    } else {
+        x.max(0.0)
+    }
+}
+
+impl Op for SubRepeated {
+    fn name(&self) -> StaticName {
+        "SubRepeated".into()
+    }
+
+    fn info(&self) -> TractResult<Vec<String>> {
+        let relu = if self.relu { ", then ReLU" } else { "" };
+        Ok(vec![format!("axis: {}{relu}", self.axis)])
+    }
+
+    op_as_typed_op!();
+}
+
+eval_by_run_of_two!(SubRepeated);
+
+impl TypedOp for SubRepeated {
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        let a = inputs.first().context("SubRepeated: no input")?;
+        Ok(tvec!(f32::fact(a.shape.clone())))
+    }
+
+    as_op!();
+}
+
+/// The mean of an f32 tensor over one axis, kept with length 1: tract's
+/// `Reduce<Mean>` of one axis, which for any axis but the first walks an
+/// ndarray view per output. Here the rows along the axis are summed into the output,
+/// each row a vector addition, or (the last axis) each row into eight
+/// partial sums; then times outputs / inputs, as tract scales them.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct MeanOverAxis {
+    /// The axis the mean is over.
+    pub axis: usize,
+}
+
+impl MeanOverAxis {
+    /// The mean of `x` over [`axis`](Self::axis), into a new tensor of
+    /// `x`'s shape with that axis of length 1.
+    pub fn run(&self, x: &Tensor) -> TractResult<Tensor> {
+        let shape = x.shape();
+        ensure!(
+            self.axis < shape.len() && x.datum_type() == f32::datum_type(),
+            "MeanOverAxis: {:?} of {shape:?}, wanted f32 with an axis {}",
+            x.datum_type(),
+            self.axis
+        );
+        let mut output_shape: TVec<usize> = shape.into();
+        output_shape[self.axis] = 1;
+        let mut out = Tensor::zero::<f32>(&output_shape)?;
+        let (length, inner) = (
+            shape[self.axis],
+            shape[self.axis + 1..].iter().product::<usize>(),
+        );
+        if out.len() == 0 || length == 0 {
+            return Ok(out);
+        }
+        let xs = x.try_as_plain_ram()?;
+        let xs = xs.as_slice::<f32>()?;
+        let mut ys = out.try_as_plain_ram_mut()?;
+        let ys = ys.as_slice_mut::<f32>()?;
+        for (xs, ys) in xs
+            .chunks_exact(length * inner)
+            .zip(ys.chunks_exact_mut(inner))
+        {
+            if inner == 1 {
+                const LANES: usize = 8;
+                let mut lanes = [0.0f32; LANES];
+                let mut chunks = xs.chunks_exact(LANES);
+                for chunk in &mut chunks {
+                    for (lane, x) in lanes.iter_mut().zip(chunk) {
+                        *lane += x;
+                    }
+                }
+                ys[0] = lanes.iter().sum::<f32>() + chunks.remainder().iter().sum::<f32>();
+            } else {
+                for row in xs.chunks_exact(inner) {
+                    for (y, x) in ys.iter_mut().zip(row) {
+                        *y += x;
+                    }
+                }
+            }
+        }
+        let scale = out.len() as f32 / x.len() as f32;
+        let mut ys = out.try_as_plain_ram_mut()?;
+        for y in ys.as_slice_mut::<f32>()? {
+            *y *= scale;
+        }
+        Ok(out)
+    }
+}
+
+impl Op for MeanOverAxis {
+    fn name(&self) -> StaticName {
+        "MeanOverAxis".into()
+    }
+
+    fn info(&self) -> TractResult<Vec<String>> {
+        Ok(vec![format!("axis: {}", self.axis)])
+    }
+
+    op_as_typed_op!();
+}
+
+eval_by_run!(MeanOverAxis);
+
+impl TypedOp for MeanOverAxis {
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        let x = inputs.first().context("MeanOverAxis: no input")?;
+        let mut shape = x.shape.clone();
+        ensure!(
+            self.axis < shape.len(),
+            "MeanOverAxis: axis {} of {shape:?}",
+            self.axis
+        );
+        shape.set(self.axis, 1.to_dim());
+        Ok(tvec!(f32::fact(shape)))
+    }
+
+    as_op!();
+}
+
+/// Puts the crate's kernels in place of the tract operators they replace,
+/// where they apply (f32 input for [`QuantizeU8`] and [`MeanOverAxis`],
+/// f32 data for [`ElementGather`] and [`RowGather`] (rows of two values
+/// or more), a
+/// window over the whole last axis for [`MaxOverLastAxis`], dot-product
+/// panels for
+/// [`PatchesK4`] and [`PackK4`], one repeated axis for [`SubRepeated`],
+/// no possible tie for the requantization rule, and then SDOT on this CPU
+/// and a uint8 output for [`ProductK4`]), and skips integer round
+/// trips through `TDim`. Returns how many nodes changed (a skipped round
+/// trip counts its second cast; a consumer that cannot be rewired keeps
+/// reading the cast, with the same values).
+pub fn substitute(model: &mut TypedModel, isa: Isa) -> usize {
+    let mut changed = 0;
+    for id in 0..model.nodes().len() {
+        if let Some(op) = replacement(model, model.node(id), isa) {
+            model.node_mut(id).op = op;
+            changed += 1;
+        }
+        if let Some(source) = round_trip_source(model, model.node(id)) {
+            let successors = model.node(id).outputs[0].successors.clone();
+            if successors
+                .iter()
+                .all(|s| model.add_edge(source, *s).is_ok())
+            {
+                changed += 1;
+            }
+        }
+    }
+    changed
+}
+
+/// Puts [`DirectConv`] in place of tract's `Conv` (f32, 3x3, stride 1,
+/// the size kept, constant weights) and of tract's f32 products of an
+/// input's channels with constant weights (1x1 convolutions, decluttered)
+/// and their bias (a sum of such products, which is what tract's declutter
+/// makes of a 1x1 convolution over a `Concat`, as one over all their
+/// inputs' channels), each with the `Add` of another input (of its
+/// output's shape, or one value per channel) and the ReLU or PReLU after
+/// it if there are,
+/// where this CPU has its vector tiles (x86-64 with AVX2 and FMA); and
+/// [`SparseProduct`] in place of tract's f32 products with a constant
+/// matrix of at most four nonzero entries per output (the export's
+/// bilinear resizing), on x86-64 with AVX2 and FMA; and, on every CPU,
+/// [`WeightedGather`] in place of a `Gather` of rows, their products
+/// with weights and the sum over the neighbours, and [`SubRepeated`] with
+/// its ReLU in place of such a `Sub` and tract's `Max` with zero after
+/// it; and integer indices offset by constants through `TDim` and cast
+/// back (a batch's point indices) offset in their own type. On a
+/// decluttered `model`, before tract's code generation, which makes
+/// every convolution and product a dense matrix product. Returns how
+/// many nodes changed.
+pub fn substitute_decluttered(model: &mut TypedModel, isa: Isa) -> TractResult<usize> {
+    let mut changed = 0;
+    for id in 0..model.nodes().len() {
+        if let Some(patch) = integer_offsets(model, model.node(id))? {
+            patch.apply(model)?;
+            changed += 1;
+        }
+    }
+    // A patch leaves what fed only the outlet it replaced without
+    // consumers: tract's `apply` makes those dummies, which match nothing.
+    for id in 0..model.nodes().len() {
+        let node = model.node(id);
+        let Some(Replacement {
+            op,
+            inputs,
+            replaced,
+        }) = decluttered_replacement(model, node, isa)
+        else {
+            continue;
+        };
+        let mut patch = TypedModelPatch::new(format!("{} as {}", node.name, op.name()));
+        let inputs = inputs
+            .iter()
+            .map(|input| patch.tap_model(model, *input))
+            .collect::<TractResult<TVec<_>>>()?;
+        let output = patch.wire_node(&node.name, op, &inputs)?[0];
+        patch.shunt_outside(model, replaced, output)?;
+        patch.apply(model)?;
+        changed += 1;
+    }
+    Ok(changed)
+}
+
+/// Where `node` casts `TDim` values back to the integer type they were
+/// cast from, computed from them by additions of constants and changes
+/// of axes (the export's batch offsets of a batch's point indices, each
+/// object's to its rows of the batch's, which tract types as symbolic
+/// dimensions: three passes over the grouping's indices): the patch that computes the same in that type,
+/// for `node`'s consumers. The sums are the same where they fit the
+/// type (the offsets are below the batch's rows).
+fn integer_offsets(model: &TypedModel, node: &TypedNode) -> TractResult<Option<TypedModelPatch>> {
+    let Some(back) = node.op_as::<Cast>() else {
+        return Ok(None);
+    };
+    // The constant term of an `Add` and its slot.
+    let constant = |add: &TypedNode| -> Option<(usize, Arc<Tensor>)> {
+        let is_add = add.op_as::<TypedBinOp>().is_some_and(|op| op.0.is::<Add>());
+        let konst = |slot: usize| {
+            add.inputs
+                .get(slot)
+                .and_then(|input| model.outlet_fact(*input).ok()?.konst.clone())
+        };
+        match (is_add && add.inputs.len() == 2, konst(0), konst(1)) {
+            (true, Some(k), None) => Some((0, k)),
+            (true, None, Some(k)) => Some((1, k)),
+            _ => None,
+        }
+    };
+    // From the cast back to the first cast: the nodes between, last
+    // first, each with its constant term if it is an `Add`.
+    let mut chain = vec![];
+    let mut at = node.inputs.first();
+    let source = loop {
+        let Some(there) = at.map(|input| model.node(input.node)) else {
+            return Ok(None);
+        };
+        if let Some(cast) = there.op_as::<Cast>() {
+            match (cast.to == DatumType::TDim, there.inputs.first()) {
+                (true, Some(&source)) => break source,
+                _ => return Ok(None),
+            }
+        }
+        let term = constant(there);
+        at = match (&term, there.op_is::<AxisOp>()) {
+            (_, true) => there.inputs.first(),
+            (Some((slot, _)), false) => there.inputs.get(1 - slot),
+            (None, false) => None,
+        };
+        chain.push((there, term));
+    };
+    let from = model.outlet_fact(source)?.datum_type;
+    let adds = chain.iter().filter(|(_, term)| term.is_some()).count();
+    let is_output = model.outputs.contains(&OutletId::new(node.id, 0));
+    if from != back.to || !from.is_integer() || adds == 0 || is_output {
+        return Ok(None);
+    }
+    let mut patch = TypedModelPatch::new(format!("{} in {from:?}", node.name));
+    let mut wire = patch.tap_model(model, source)?;
+    for (there, term) in chain.into_iter().rev() {
+        wire = match (there.op_as::<AxisOp>(), term) {
+            (Some(op), _) => patch.wire_node(&there.name, op.clone(), &[wire])?[0],
+            (None, Some((slot, konst))) => {
+                let konst = konst.cast_to_dt(from)?.into_owned();
+                let konst = patch.add_const(format!("{}.{from:?}", there.name), konst)?;
+                let mut inputs = [wire, wire];
+                inputs[slot] = konst;
+                patch.wire_node(&there.name, add(), &inputs)?[0]
+            }
+            (None, None) => return Ok(None),
+        };
+    }
+    patch.shunt_outside(model, OutletId::new(node.id, 0), wire)?;
+    Ok(Some(patch))
+}
+
+thread_local! {
+    /// Whether this thread is inside [`on_two_threads`].
+    static TWO_THREADS: Cell<bool> = const { Cell::new(false) };
+}
+
+/// `run` (a plan's run, say) with the crate's kernels on two threads: the
+/// calling thread and the kernels' helper thread, to which each kernel of
+/// enough work hands half of it (the `helper` module). The values are one
+/// thread's, bit for bit. tract's own operators stay on the calling
+/// thread: tract's pool gains nothing on this graph's small products,
+/// and its threads, woken for each, take the helper's core; a caller that wants them on a pool too (an int8 graph
+/// on aarch64, whose products are tract's) sets tract's executor around
+/// this (`multithread_tract_scope`). The helper spins for 2 ms after
+/// each half, so a run keeps the second core busy that long after its
+/// last split node, then sleeps until the next run.
+pub fn on_two_threads<R>(run: impl FnOnce() -> R) -> R {
+    /// Puts back the setting it replaced, however `run` ends.
+    struct Restore(bool);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            TWO_THREADS.set(self.0);
+        }
+    }
+    let _restore = Restore(TWO_THREADS.replace(true));
+    run()
+}
+
+/// Whether the kernels split their work here ([`on_two_threads`]).
+fn on_two() -> bool {
+    TWO_THREADS.get()
+}
+
+/// Output values below which [`in_halves`] makes one pass: the pyramid
+/// pooling's resizing, 18,432 values, still takes 0.55 of one thread's
+/// time split.
+const SPLIT_VALUES: usize = 1 << 14;
+
+/// `pass(units, ys)` over the `ys.len() / per_unit` units of `ys`
+/// (`per_unit` values each, written from the inputs of the same units
+/// alone): in two halves of whole units at once ([`at_once`]) inside
+/// [`on_two_threads`] where `ys` holds at least [`SPLIT_VALUES`] values,
+/// else in one pass here; the values are the same either way.
+fn in_halves(
+    ys: &mut [f32],
+    per_unit: usize,
+    pass: impl Fn(Range<usize>, &mut [f32]) -> TractResult<()> + Sync,
+) -> TractResult<()> {
+    let units = ys.len() / per_unit.max(1);
+    if on_two() && units > 1 && ys.len() >= SPLIT_VALUES {
+        let first = units / 2;
+        let (a, b) = ys.split_at_mut(first * per_unit);
+        return at_once(|| pass(0..first, a), || pass(first..units, b));
+    }
+    pass(0..units, ys)
+}
+
+/// `here` on this thread and `there` on the kernels' helper thread, at
+/// once, inside [`on_two_threads`] (where the helper's thread started);
+/// else one after the other here.
+fn at_once(
+    here: impl FnOnce() -> TractResult<()>,
+    there: impl FnOnce() -> TractResult<()> + Send,
+) -> TractResult<()> {
+    match on_two().then(Helper::get).flatten() {
+        Some(helper) => {
+            let (first, second) = helper.at_once(here, there);
+            first.and(second)
+        }
+        None => here().and_then(|()| there()),
+    }
+}
+
+/// An operator for a decluttered model: what it reads and the outlet it
+/// replaces (the last of the nodes it takes in).
+pub(crate) struct Replacement<Op> {
+    pub(crate) op: Op,
+    pub(crate) inputs: TVec<OutletId>,
+    pub(crate) replaced: OutletId,
+}
+
+impl<Op: TypedOp> Replacement<Op> {
+    /// The same, its operator boxed.
+    fn boxed(self) -> Replacement<Box<dyn TypedOp>> {
+        Replacement {
+            op: Box::new(self.op),
+            inputs: self.inputs,
+            replaced: self.replaced,
+        }
+    }
+}
+
+/// Links each of an optimised `model`'s convolutions to the next one its
+/// plan runs, whose weights it prefetches while it runs (see
+/// [`DirectConv`]): the graph's weights come from memory, layer by layer.
+pub fn prefetch_weights(model: &mut TypedModel) -> TractResult<()> {
+    conv::prefetch_next(model)
+}
+
+/// The crate's operator for `node` of a decluttered `model`, if it has
+/// one.
+fn decluttered_replacement(
+    model: &TypedModel,
+    node: &TypedNode,
+    isa: Isa,
+) -> Option<Replacement<Box<dyn TypedOp>>> {
+    if let Some(found) = WeightedGather::replacing(model, node, isa) {
+        return Some(found.boxed());
+    }
+    if let Some(found) = SubRepeated::with_relu(model, node) {
+        return Some(found.boxed());
+    }
+    if isa.avx2() {
+        if let Some(found) = conv::replacing(model, node, isa) {
+            return Some(found.boxed());
+        }
+    }
+    let product = node.op_as::<EinSum>().filter(|_| isa.avx2())?;
+    let (op, input) = SparseProduct::replacing(model, node, product, isa)?;
+    Some(Replacement {
+        op: Box::new(op),
+        inputs: tvec![input],
+        replaced: OutletId::new(node.id, 0),
+    })
+}
+
+/// The value of `node`'s input `input` in `model` where it is a constant,
+/// cast to `T`, with its shape.
+fn constant_input<T: Datum>(
+    model: &TypedModel,
+    node: &TypedNode,
+    input: usize,
+) -> Option<(TVec<usize>, Vec<T>)> {
+    let fact = model.outlet_fact(*node.inputs.get(input)?).ok()?;
+    let konst = fact.konst.as_ref()?;
+    let values = konst.cast_to::<T>().ok()?;
+    let values = values.try_as_plain_ram().ok()?;
+    Some((konst.shape().into(), values.as_slice::<T>().ok()?.to_vec()))
+}
+
+/// Where `node` is a cast back to the type its input was cast from (to
+/// `TDim`, from an integer type) and not a model output: the outlet
+/// before the first cast.
+fn round_trip_source(model: &TypedModel, node: &TypedNode) -> Option<OutletId> {
+    let back = node.op_as::<Cast>()?;
+    let there = model.node(node.inputs.first()?.node);
+    let source = *there.inputs.first()?;
+    let from = model.outlet_fact(source).ok()?.datum_type;
+    let is_output = model.outputs.contains(&OutletId::new(node.id, 0));
+    (there.op_as::<Cast>()?.to == DatumType::TDim
+        && from == back.to
+        && from.is_integer()
+        && !is_output)
+        .then_some(source)
+}
+
+/// The crate's operator for `node` of `model`, if it has one.
+fn replacement(model: &TypedModel, node: &TypedNode, isa: Isa) -> Option<Box<dyn TypedOp>> {
+    if let Some(product) = node.op_as::<OptMatMul>() {
+        let tie_free = requant::tie_free(model, node, product);
+        if isa.dotprod() {
+            let op = tie_free.as_ref().unwrap_or(product);
+            if let Some(op) = ProductK4::replacing(model, node, op, isa) {
+                return Some(Box::new(op));
+            }
+        }
+        return tie_free.map(|op| Box::new(op) as Box<dyn TypedOp>);
+    }
+    let input = model.outlet_fact(*node.inputs.first()?).ok()?;
+    if let Some(reduce) = node.op_as::<Reduce>() {
+        let &[axis] = reduce.axes.as_slice() else {
+            return None;
+        };
+        (reduce.reducer == Reducer::Mean && input.datum_type == f32::datum_type())
+            .then(|| Box::new(MeanOverAxis { axis }) as Box<dyn TypedOp>)
+    } else if let Some(op) = node.op_as::<TypedBinOp>() {
+        let b = model.outlet_fact(*node.inputs.get(1)?).ok()?;
+        SubRepeated::replacing(op, input, b).map(|op| Box::new(op) as Box<dyn TypedOp>)
+    } else if let Some(op) = node.op_as::<GatherElements>() {
+        ElementGather::replacing(op, input).map(|op| Box::new(op) as Box<dyn TypedOp>)
+    } else if let Some(op) = node.op_as::<Gather>() {
+        RowGather::replacing(op, input).map(|op| Box::new(op) as Box<dyn TypedOp>)
+    } else if let Some(im2col) = node.op_as::<Im2Col>() {
+        let output = &node.outputs.first()?.fact;
+        PatchesK4::replacing(im2col, input, output).map(|op| Box::new(op) as Box<dyn TypedOp>)
+    } else if let Some(pack) = node.op_as::<OptMatMulPack>() {
+        let output = &node.outputs.first()?.fact;
+        PackK4::replacing(pack, input, output).map(|op| Box::new(op) as Box<dyn TypedOp>)
+    } else if let Some(op) = node.op_as::<ElementWiseOp>() {
+        let q = op.0.downcast_ref::<QuantizeLinearU8>()?;
+        let kernel = QuantizeU8 {
+            multiplier: q.scale,
+            zero_point: q.zero_point,
+        };
+        (input.datum_type == f32::datum_type())
+            .then(|| Box::new(ElementWiseOp(Box::new(kernel), op.1)) as Box<dyn TypedOp>)
+    } else {
+        let pool = node.op_as::<OptMaxPool>()?;
+        if MaxOverLastAxis::replaces(pool, input) {
+            Some(Box::new(MaxOverLastAxis))
+        } else {
+            WindowMax::replacing(pool, input).map(|op| Box::new(op) as Box<dyn TypedOp>)
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tract_onnx::tract_core::ops::quant::quantize_linear_u8;
+
+    /// Hand-derived: multiplier 1, zero point 128, each value at every
+    /// position of a vector block and in the tail after the blocks.
+    #[test]
+    fn rounds_ties_to_even_and_saturates() {
+        let q = QuantizeU8 {
+            multiplier: 1.0,
+            zero_point: 128,
+        };
+        let xs = [
+            0.5,
+            1.5,
+            2.5,
+            -0.5,
+            -1.5,
+            -2.5,
+            0.49999997,
+            126.5,
+            127.5,
+            -128.5,
+            -129.0,
+            1e30,
+            f32::NEG_INFINITY,
+            f32::NAN,
+        ];
+        let want = [
+            128, 130, 130, 128, 126, 126, 128, 254, 255, 0, 0, 255, 0, 128,
+        ];
+        let n = 3 * 16 + 5;
+        let xs: Vec<f32> = xs.iter().copied().cycle().take(n).collect();
+        let want: Vec<u8> = want.iter().copied().cycle().take(n).collect();
+        let mut ys = vec![0u8; n];
+        q.run(&xs, &mut ys);
+        assert_eq!(ys, want);
+    }
+
+    /// Every value of a dense grid, ties included, against tract's own
+    /// operator, through the graph substitution.
+    #[test]
+    fn substitute_matches_tract_quantize_linear() -> TractResult<()> {
+        let xs: Vec<f32> = (-40_000..40_007).map(|i| i as f32 * 0.0125).collect();
+        let input = tensor1(&xs);
+        for (scale, zero_point) in [(0.1f32, 0u8), (0.05, 128), (0.0173, 3), (2.0, 255)] {
+            let mut model = TypedModel::default();
+            let source = model.add_source("x", f32::fact([xs.len()]))?;
+            let tract_op = quantize_linear_u8(scale.recip(), zero_point);
+            let out = model.wire_node("q", tract_op, &[source])?;
+            model.select_output_outlets(&out)?;
+            let want = model
+                .clone()
+                .into_runnable()?
+                .run(tvec!(input.clone().into()))?;
+            assert_eq!(substitute(&mut model, Isa::best()), 1);
+            assert_eq!(model.node(1).op.name(), "QuantizeU8");
+            let got = model.into_runnable()?.run(tvec!(input.clone().into()))?;
+            assert_eq!(got[0].datum_type(), u8::datum_type());
+            assert_eq!(
+                got[0].try_as_plain_ram()?.as_slice::<u8>()?,
+                want[0].try_as_plain_ram()?.as_slice::<u8>()?,
+                "scale {scale} zero point {zero_point}"
+            );
+        }
+        Ok(())
+    }
+
+    /// tract's `Reduce<Mean>` of one axis, optimised, against the
+    /// substitute: every axis of a rank-3 tensor, the export's shapes (512
+    /// points' coordinates, 256 channels of 512 points), rows that are no
+    /// multiple of the eight lanes; and by hand, the mean of 1 to 4.
+    #[test]
+    fn substitute_matches_tract_mean() -> TractResult<()> {
+        let cases: [(&[usize], usize); 7] = [
+            (&[4, 5, 6], 0),
+            (&[4, 5, 6], 1),
+            (&[4, 5, 6], 2),
+            (&[1, 512, 3], 1),
+            (&[256, 512], 1),
+            (&[3, 17], 1),
+            (&[2, 1, 9], 1),
+        ];
+        for (shape, axis) in cases {
+            let n: usize = shape.iter().product();
+            let xs = testing::values(n, 6);
+            let input = Tensor::from_shape(shape, &xs)?;
+            let mut model = TypedModel::default();
+            let source = model.add_source("x", f32::fact(shape))?;
+            let mean = Reduce::new(tvec![axis], Reducer::Mean);
+            let out = model.wire_node("mean", mean, &[source])?;
+            model.select_output_outlets(&out)?;
+            let model = model.into_optimized()?;
+            let want = model
+                .clone()
+                .into_runnable()?
+                .run(tvec!(input.clone().into()))?;
+            let mut ours = model;
+            assert_eq!(
+                substitute(&mut ours, Isa::best()),
+                1,
+                "{shape:?} axis {axis}"
+            );
+            let got = ours.into_runnable()?.run(tvec!(input.into()))?;
+            testing::assert_close(&got[0], &want[0], 1e-6, &format!("{shape:?} axis {axis}"))?;
+        }
+        let mean = MeanOverAxis { axis: 0 }.run(&tensor1(&[1.0f32, 2.0, 3.0, 4.0]))?;
+        assert_eq!(mean.try_as_plain_ram()?.as_slice::<f32>()?, [2.5]);
+        let wrong = MeanOverAxis { axis: 1 }.run(&tensor1(&[1.0f32]));
+        assert!(wrong.is_err_and(|e| e.to_string().contains("[1]")));
+        Ok(())
+    }
+
+    /// tract's own max pool, optimised (`OptMaxPool`), against the
+    /// substitute, on the (1, K) windows of the export: values with ties,
+    /// NaN and infinities for f32, the whole range for u8 and i8.
+    #[test]
+    fn substitute_matches_tract_max_pool() -> TractResult<()> {
+        let (c, m) = (3, 5);
+        for (dt, k) in [
+            (DatumType::F32, 16),
+            (DatumType::F32, 11),
+            (DatumType::U8, 32),
+            (DatumType::U8, 16),
+            (DatumType::U8, 5),
+            (DatumType::I8, 9),
+            (DatumType::I8, 16),
+        ] {
+            let n = 2 * c * m * k;
+            let ints: Vec<i32> = (0..n as i32).map(|i| (i * 7919 + 13) % 251 - 125).collect();
+            let input = match dt {
+                DatumType::F32 => {
+                    let mut xs: Vec<f32> = ints.iter().map(|&i| i as f32 * 0.25).collect();
+                    xs[3] = f32::NAN;
+                    xs[k + 1] = f32::INFINITY;
+                    xs[2 * k..3 * k].fill(f32::NEG_INFINITY);
+                    xs[3 * k..4 * k].fill(f32::NAN);
+                    tensor1(&xs)
+                }
+                DatumType::U8 => {
+                    tensor1(&ints.iter().map(|&i| (i + 125) as u8).collect::<Vec<_>>())
+                }
+                _ => tensor1(&ints.iter().map(|&i| i as i8).collect::<Vec<_>>()),
+            }
+            .into_shape(&[2, c, m, k])?;
+            let mut model = TypedModel::default();
+            let source = model.add_source("x", dt.fact([2, c, m, k]))?;
+            let pool = MaxOverLastAxis::tract_pool(c, k);
+            let out = model.wire_node("pool", pool, &[source])?;
+            model.select_output_outlets(&out)?;
+            let mut model = model.into_optimized()?;
+            let want = model
+                .clone()
+                .into_runnable()?
+                .run(tvec!(input.clone().into()))?;
+            assert_eq!(substitute(&mut model, Isa::best()), 1, "{dt:?} k {k}");
+            let got = model.into_runnable()?.run(tvec!(input.clone().into()))?;
+            assert_eq!(got[0].shape(), &[2, c, m, 1]);
+            assert_eq!(got[0].datum_type(), dt);
+            // Equal values (a NaN-only row gives the type's lowest in both).
+            match dt {
+                DatumType::F32 => assert_eq!(
+                    got[0].try_as_plain_ram()?.as_slice::<f32>()?,
+                    want[0].try_as_plain_ram()?.as_slice::<f32>()?
+                ),
+                DatumType::U8 => assert_eq!(
+                    got[0].try_as_plain_ram()?.as_slice::<u8>()?,
+                    want[0].try_as_plain_ram()?.as_slice::<u8>()?
+                ),
+                _ => assert_eq!(
+                    got[0].try_as_plain_ram()?.as_slice::<i8>()?,
+                    want[0].try_as_plain_ram()?.as_slice::<i8>()?
+                ),
+            }
+        }
+        Ok(())
+    }
+
+    /// tract's own `Sub`, optimised, against the substitute: the repeated
+    /// axis first, in the middle (the export's grouped points) and last,
+    /// with NaN, infinities and signed zeros. A scalar `b` (tract's plan
+    /// has its own kernel for it) is left to tract.
+    #[test]
+    fn substitute_matches_tract_sub() -> TractResult<()> {
+        use tract_onnx::tract_core::ops::math::sub;
+        for (a_shape, b_shape, substituted) in [
+            (vec![2, 5, 7, 16], vec![2, 5, 1, 16], 1),
+            (vec![4, 3, 5], vec![1, 3, 5], 1),
+            (vec![3, 4, 5], vec![3, 4, 1], 1),
+            (vec![6, 9], vec![6, 1], 1),
+            (vec![6, 9], vec![1, 1], 0),
+        ] {
+            let values = |shape: &[usize], seed: usize| -> TractResult<Tensor> {
+                tensor1(&special_values(shape.iter().product(), seed)).into_shape(shape)
+            };
+            let (a, b) = (values(&a_shape, 1)?, values(&b_shape, 5)?);
+            let mut model = TypedModel::default();
+            let x = model.add_source("a", f32::fact(&a_shape))?;
+            let y = model.add_source("b", f32::fact(&b_shape))?;
+            let out = model.wire_node("sub", sub(), &[x, y])?;
+            model.select_output_outlets(&out)?;
+            let mut model = model.into_optimized()?;
+            let inputs = tvec!(a.into_tvalue(), b.into_tvalue());
+            let want = model.clone().into_runnable()?.run(inputs.clone())?;
+            assert_eq!(
+                substitute(&mut model, Isa::best()),
+                substituted,
+                "{a_shape:?} - {b_shape:?}"
+            );
+            let got = model.into_runnable()?.run(inputs)?;
+            let bits = |t: &Tensor| -> TractResult<Vec<u32>> {
+                let plain = t.try_as_plain_ram()?;
+                Ok(plain
+                    .as_slice::<f32>()?
+                    .iter()
+                    .map(|v| v.to_bits())
+                    .collect())
+            };
+            assert_eq!(got[0].shape(), &a_shape[..]);
+            assert_eq!(bits(&got[0])?, bits(&want[0])?, "{a_shape:?} - {b_shape:?}");
+        }
+        Ok(())
+    }
+
+    /// `n` values in [-39, 39), a NaN first, an infinity in the middle
+    /// and a negative zero last.
+    fn special_values(n: usize, seed: usize) -> Vec<f32> {
+        let mut v: Vec<f32> = (0..n)
+            .map(|i| ((i * 7919 + seed) % 211) as f32 * 0.37 - 39.0)
+            .collect();
+        v[0] = f32::NAN;
+        v[n / 2] = f32::INFINITY;
+        v[n - 1] = -0.0;
+        v
+    }
+
+    /// A `Sub` of a repeated row followed by tract's `Max` with zero
+    /// (decluttered) becomes one [`SubRepeated`] with its ReLU, with
+    /// tract's values (NaN, infinities and a negative zero among them);
+    /// left to tract with another floor or where the differences are read
+    /// elsewhere too.
+    #[test]
+    fn takes_the_relu_after_sub() -> TractResult<()> {
+        use tract_onnx::tract_core::ops::math::{add, max, sub};
+        for (floor, read_twice, taken) in [
+            (0.0f32, false, true),
+            (0.5, false, false),
+            (0.0, true, false),
+        ] {
+            let case = format!("max with {floor}, read twice {read_twice}");
+            let (a_shape, b_shape) = ([6, 5, 8], [6, 1, 8]);
+            let a = Tensor::from_shape(&a_shape, &special_values(240, 1))?;
+            let b = Tensor::from_shape(&b_shape, &special_values(48, 5))?;
+            let mut model = TypedModel::default();
+            let x = model.add_source("a", f32::fact(a_shape))?;
+            let y = model.add_source("b", f32::fact(b_shape))?;
+            let difference = model.wire_node("sub", sub(), &[x, y])?;
+            let zero = model.add_const("floor", tensor3(&[[[floor]]]))?;
+            let relu = model.wire_node("relu", max(), &[difference[0], zero])?;
+            let out = if read_twice {
+                model.wire_node("add", add(), &[relu[0], difference[0]])?
+            } else {
+                relu
+            };
+            model.select_output_outlets(&out)?;
+            let found = testing::against_tract(model, tvec!(a.into_tvalue(), b.into_tvalue()))?;
+            let fused = found
+                .model
+                .nodes()
+                .iter()
+                .any(|node| node.op_as::<SubRepeated>().is_some_and(|op| op.relu));
+            assert_eq!(fused, taken, "{case}");
+            testing::assert_close(&found.ours, &found.tract, 0.0, &case)?;
+        }
+        Ok(())
+    }
+
+    /// Hand-derived: rows of three, repeated twice, two outer indices.
+    #[test]
+    fn sub_repeated_by_hand() -> TractResult<()> {
+        let a = tensor1(&[1f32, 2., 3., 4., 5., 6., 10., 20., 30., 40., 50., 60.])
+            .into_shape(&[2, 2, 3])?;
+        let b = tensor1(&[1f32, 1., 1., 10., 10., 10.]).into_shape(&[2, 1, 3])?;
+        let got = SubRepeated {
+            axis: 1,
+            relu: false,
+        }
+        .run(&a, &b)?;
+        let want = [0f32, 1., 2., 3., 4., 5., 0., 10., 20., 30., 40., 50.];
+        assert_eq!(got.try_as_plain_ram()?.as_slice::<f32>()?, want);
+        let wrong = tensor1(&[1f32; 4]).into_shape(&[2, 1, 2])?;
+        let err = SubRepeated {
+            axis: 1,
+            relu: false,
+        }
+        .run(&a, &wrong)
+        .map(|_| ())
+        .unwrap_err();
+        assert!(
+            err.to_string().contains("[2, 2, 3] minus [2, 1, 2]"),
+            "{err}"
+        );
+        // No rows to repeat over: an empty result, no panic.
+        let empty = Tensor::zero::<f32>(&[2, 0, 3])?;
+        assert_eq!(
+            SubRepeated {
+                axis: 1,
+                relu: false
+            }
+            .run(&empty, &b)?
+            .shape(),
+            &[2, 0, 3]
+        );
+        Ok(())
+    }
+
+    /// On two threads ([`on_two_threads`]) the passes of at least
+    /// `SPLIT_VALUES` outputs go in two halves ([`in_halves`]) with the
+    /// values of one thread bit for bit: the resizing's products of rows
+    /// and of columns, the grouped points' subtraction with its ReLU,
+    /// the grouping's gathers (three blocks, the second half starting
+    /// inside the second); an index outside the axis is the same error.
+    #[test]
+    fn splits_passes_across_two_threads() -> TractResult<()> {
+        let both = |run: &dyn Fn() -> TractResult<Tensor>| -> TractResult<(Tensor, Tensor)> {
+            Ok((run()?, on_two_threads(run)?))
+        };
+        let tensor = |shape: &[usize], seed: usize| {
+            Tensor::from_shape(shape, &testing::values(shape.iter().product(), seed))
+        };
+        let entries = |o: usize, k: usize| {
+            if k == o / 2 {
+                0.75
+            } else if k == o / 2 + 1 {
+                0.25
+            } else {
+                0.0
+            }
+        };
+        let rows =
+            SparseProduct::new(Contracted::Rows, 96, 48, entries, Isa::best()).context("rows")?;
+        let columns = SparseProduct::new(Contracted::Columns, 96, 48, entries, Isa::best())
+            .context("columns")?;
+        let (x_rows, x_columns) = (tensor(&[64, 48, 96], 1)?, tensor(&[4096, 48], 2)?);
+        let (a, b) = (tensor(&[4, 512, 16, 32], 3)?, tensor(&[4, 512, 1, 32], 4)?);
+        let sub = SubRepeated {
+            axis: 2,
+            relu: true,
+        };
+        let data = tensor(&[3, 500, 16], 5)?;
+        let at: Vec<i64> = (0..6001).map(|i| (i * 37 % 1000) as i64 - 500).collect();
+        let indices = tensor1(&at);
+        let gather = RowGather { axis: 1 };
+        let runs: [(&str, &dyn Fn() -> TractResult<Tensor>); 4] = [
+            ("rows", &|| rows.run(&x_rows)),
+            ("columns", &|| columns.run(&x_columns)),
+            ("subtraction", &|| sub.run(&a, &b)),
+            ("gather", &|| gather.run(&data, &indices)),
+        ];
+        for (name, run) in runs {
+            let (one, two) = both(run)?;
+            assert!(one.len() >= SPLIT_VALUES, "{name}: {} values", one.len());
+            assert_eq!(one, two, "{name}");
+        }
+        let mut bad = at.clone();
+        bad[5000] = 500;
+        let bad = tensor1(&bad);
+        let errors = [false, true].map(|two| {
+            let run = || gather.run(&data, &bad);
+            let result = if two { on_two_threads(run) } else { run() };
+            result.map(|_| ()).map_err(|e| e.to_string())
+        });
+        assert!(
+            errors[0]
+                .as_ref()
+                .is_err_and(|e| e.contains("index 500 at [5000]")),
+            "{errors:?}"
+        );
+        assert_eq!(errors[0], errors[1]);
+        Ok(())
+    }
+
+    /// A model of int64 indices of `shape` cast to `TDim`, and that cast.
+    fn indices_as_tdim(shape: &[usize]) -> TractResult<(TypedModel, OutletId)> {
+        let mut model = TypedModel::default();
+        let idx = model.add_source("idx", i64::fact(shape))?;
+        let cast = Cast {
+            to: DatumType::TDim,
+        };
+        let there = model.wire_node("to_tdim", cast, &[idx])?[0];
+        Ok((model, there))
+    }
+
+    /// int64 indices cast to `TDim` and back before a gather (the export's
+    /// pattern): the gather reads the indices themselves, the casts leave
+    /// the plan, the values stay.
+    #[test]
+    fn skips_index_round_trips() -> TractResult<()> {
+        use tract_onnx::tract_core::ops::array::Gather;
+        let (mut model, there) = indices_as_tdim(&[2, 3])?;
+        let back = model.wire_node("to_i64", Cast { to: DatumType::I64 }, &[there])?;
+        let table = model.add_const("table", tensor1(&[10f32, 11., 12., 13., 14.]))?;
+        let out = model.wire_node("gather", Gather::new(0), &[table, back[0]])?;
+        model.select_output_outlets(&out)?;
+        let idx = tensor2(&[[4i64, 0, 2], [1, 1, 3]]);
+        let want = model
+            .clone()
+            .into_runnable()?
+            .run(tvec!(idx.clone().into()))?;
+        assert_eq!(substitute(&mut model, Isa::best()), 1);
+        let plan = model.into_runnable()?;
+        let ran: Vec<_> = plan
+            .order_without_consts()
+            .iter()
+            .map(|&n| plan.model().node(n).name.clone())
+            .collect();
+        assert_eq!(ran, ["idx", "gather"]);
+        let got = plan.run(tvec!(idx.into()))?;
+        assert_eq!(got[0], want[0]);
+        assert_eq!(
+            got[0],
+            tensor2(&[[14f32, 10., 12.], [11., 11., 13.]]).into_tvalue()
+        );
+        Ok(())
+    }
+
+    /// A batch's int64 indices cast to `TDim`, offset by a constant per
+    /// object, flattened and cast back before a gather (the export's
+    /// pattern at a batch of three): the gather reads the sum computed in
+    /// int64, no `TDim` value is left on its way, and the values are
+    /// tract's and the hand-derived ones (object b's index i reads row
+    /// 4·b + i).
+    #[test]
+    fn offsets_indices_in_their_own_type() -> TractResult<()> {
+        use tract_onnx::tract_core::ops::array::Gather;
+        let (mut model, there) = indices_as_tdim(&[3, 2])?;
+        let offsets = tensor2(&[[0i64], [4], [8]])
+            .cast_to_dt(DatumType::TDim)?
+            .into_owned();
+        let offsets = model.add_const("offsets", offsets)?;
+        let sum = model.wire_node("offset", add(), &[there, offsets])?;
+        let flat = AxisOp::Reshape(0, tvec![3.to_dim(), 2.to_dim()], tvec![6.to_dim()]);
+        let flat = model.wire_node("flat", flat, &sum)?;
+        let back = model.wire_node("to_i64", Cast { to: DatumType::I64 }, &flat)?;
+        let rows: Vec<f32> = (0..12).map(|r| r as f32).collect();
+        let table = model.add_const("table", tensor1(&rows))?;
+        let out = model.wire_node("gather", Gather::new(0), &[table, back[0]])?;
+        model.select_output_outlets(&out)?;
+        let idx = tensor2(&[[3i64, 0], [1, 2], [0, 3]]);
+        let want = model
+            .clone()
+            .into_runnable()?
+            .run(tvec!(idx.clone().into()))?;
+        assert_eq!(substitute_decluttered(&mut model, Isa::best())?, 1);
+        let gather = model.node(model.outputs[0].node);
+        let mut at = gather.inputs[1];
+        while model.node(at.node).op_is::<AxisOp>() {
+            at = model.node(at.node).inputs[0];
+        }
+        let offset = model.node(at.node);
+        assert!(
+            offset
+                .op_as::<TypedBinOp>()
+                .is_some_and(|op| op.0.is::<Add>())
+                && model.outlet_fact(at)?.datum_type == DatumType::I64
+                && offset.inputs.iter().all(|input| model
+                    .outlet_fact(*input)
+                    .is_ok_and(|f| f.datum_type == DatumType::I64)),
+            "{offset}"
+        );
+        let got = model.into_runnable()?.run(tvec!(idx.into()))?;
+        assert_eq!(got[0], want[0]);
+        assert_eq!(got[0], tensor1(&[3f32, 0., 5., 6., 8., 11.]).into_tvalue());
+        Ok(())
+    }
+
+    /// Hand-derived: the lanes and the remainder both count, NaN never
+    /// wins, an all-NaN row gives the lowest value.
+    #[test]
+    fn row_maxima_by_hand() {
+        let mut xs = vec![0f32; 30];
+        // k = 10: eight lanes, then a remainder of two.
+        xs[9] = 4.0; // row 0, in the remainder
+        xs[10] = 2.0; // row 1, lanes 0 to 2
+        xs[11] = 5.0;
+        xs[12] = f32::NAN;
+        xs[20..30].fill(f32::NAN);
+        let mut ys = [0f32; 3];
+        row_maxima(&xs, 10, f32::MIN, &mut ys);
+        assert_eq!(ys, [4.0, 5.0, f32::MIN]);
+    }
+
+    #[test]
+    fn leaves_other_operators() -> TractResult<()> {
+        let mut model = TypedModel::default();
+        let source = model.add_source("x", f32::fact([4]))?;
+        let out = model.wire_node("abs", tract_onnx::tract_core::ops::math::abs(), &[source])?;
+        model.select_output_outlets(&out)?;
+        assert_eq!(substitute(&mut model, Isa::best()), 0);
+        Ok(())
+    }
+}

@@ -1,0 +1,888 @@
+//! The `PackedI8K4` panels of tract's int8 dot-product kernels, written
+//! in place of tract's own writers: [`PatchesK4`] for `Im2col` (the
+//! patches of a quantized 2-D convolution), [`PackK4`] for
+//! `OptMatMulPack` (the activations of a quantized 1x1 convolution or
+//! matrix product).
+//!
+//! tract's int8 kernels (SDOT on aarch64, VNNI and AMX on x86) read their
+//! activations in `PackedI8K4` panels: for each group of four rows of the
+//! k x mn matrix (for a convolution, rows are input channel × kernel tap,
+//! columns output pixels), the four values of one column side by side,
+//! `r` columns per panel. tract writes that layout one byte at a time
+//! through strided writers (its `Im2col` alone is a third of the `chain`
+//! recipe's aarch64 instructions); here four rows are taken whole (input
+//! slices, or for patches copied with the padding filled around them) and
+//! each panel's block written from them with vector loads and one
+//! interleaving store ([`PanelWriter`]).
+
+use std::ops::Range;
+
+use tract_linalg::mmm::{EagerPackedInput, MMMInputValue, PackedExoticFact, PackedMatrixStorage};
+use tract_linalg::pack::PackedI8K4;
+use tract_onnx::tract_core::internal::*;
+use tract_onnx::tract_core::ops::cnn::conv::Im2Col;
+use tract_onnx::tract_core::ops::cnn::PoolSpec;
+use tract_onnx::tract_core::ops::matmul::pack::{DynPackedExoticFact, OptMatMulPack};
+use tract_onnx::tract_core::{as_op, op_as_typed_op, op_out_of_plan};
+
+/// Where the taps of one 2-D convolution read its input, for one input
+/// shape: channels × rows × columns, any axis order, batched or not.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+struct Geometry {
+    batches: usize,
+    channels: usize,
+    /// Input rows and columns.
+    input: [usize; 2],
+    /// Output rows and columns.
+    output: [usize; 2],
+    kernel: [usize; 2],
+    strides: [usize; 2],
+    dilations: [usize; 2],
+    /// Padding before the first row and column.
+    padding: [usize; 2],
+    /// Element strides of the input: batch, channel, row, column.
+    batch_stride: usize,
+    channel_stride: usize,
+    input_strides: [usize; 2],
+}
+
+impl Geometry {
+    /// The geometry of a convolution with `spec` and `group` groups on an
+    /// input of `shape`, if it is a 2-D convolution with one group.
+    fn of(spec: &PoolSpec, group: usize, shape: &[usize]) -> Option<Geometry> {
+        if group != 1 || spec.kernel_shape.len() != 2 {
+            return None;
+        }
+        let data = spec
+            .data_format
+            .shape(shape.iter().copied().collect::<TVec<_>>())
+            .ok()?;
+        let hw = data.hw_dims();
+        let padding = spec.computed_padding(hw);
+        let pair = |v: &[usize]| [v[0], v[1]];
+        Some(Geometry {
+            batches: data.n().copied().unwrap_or(1),
+            channels: *data.c(),
+            input: pair(hw),
+            output: [padding[0].convoluted, padding[1].convoluted],
+            kernel: pair(&spec.kernel_shape),
+            strides: pair(&spec.strides()),
+            dilations: pair(&spec.dilations()),
+            padding: [padding[0].pad_before, padding[1].pad_before],
+            batch_stride: data.n_stride().copied().unwrap_or(0),
+            channel_stride: *data.c_stride(),
+            input_strides: pair(data.hw_strides()),
+        })
+    }
+
+    /// Rows of the im2col matrix: channels × taps.
+    fn k(&self) -> usize {
+        self.channels * self.kernel[0] * self.kernel[1]
+    }
+
+    /// Columns of the im2col matrix: output pixels.
+    fn mn(&self) -> usize {
+        self.output[0] * self.output[1]
+    }
+
+    /// Row `row` of batch `batch`'s im2col matrix into `out` (at least
+    /// [`mn`](Self::mn) long): the input under one tap for every output
+    /// pixel, `pad` where the tap falls outside the input.
+    fn fill_row(&self, input: &[u8], batch: usize, row: usize, pad: u8, out: &mut [u8]) {
+        let taps = self.kernel[0] * self.kernel[1];
+        let (channel, tap) = (row / taps, row % taps);
+        let (ky, kx) = (tap / self.kernel[1], tap % self.kernel[1]);
+        let base = batch * self.batch_stride + channel * self.channel_stride;
+        let [sy, sx] = self.strides;
+        let [in_h, in_w] = self.input;
+        let [out_h, out_w] = self.output;
+        let [row_stride, column_stride] = self.input_strides;
+        // Output pixel (y, x) reads input (y·sy + first_y, x·sx + first_x),
+        // inside the input for y in rows and x in columns.
+        let first_y = (ky * self.dilations[0]) as isize - self.padding[0] as isize;
+        let first_x = (kx * self.dilations[1]) as isize - self.padding[1] as isize;
+        let rows = first_valid(first_y, sy, out_h)..first_valid(first_y - in_h as isize, sy, out_h);
+        let columns =
+            first_valid(first_x, sx, out_w)..first_valid(first_x - in_w as isize, sx, out_w);
+        let out = &mut out[..out_h * out_w];
+        if rows.is_empty() || columns.is_empty() {
+            out.fill(pad);
+            return;
+        }
+        out[..rows.start * out_w].fill(pad);
+        out[rows.end * out_w..].fill(pad);
+        let at = |y: usize, x: usize| {
+            let y = (y * sy) as isize + first_y;
+            let x = (x * sx) as isize + first_x;
+            (base as isize + y * row_stride as isize + x * column_stride as isize) as usize
+        };
+        if sy == 1 && sx == 1 && column_stride == 1 && row_stride == out_w && in_w == out_w {
+            // Output rows are input rows shifted by a constant: one copy
+            // for all of them, then the columns outside the input (which
+            // the copy filled from the neighbouring rows) set to pad.
+            let from = rows.start * out_w + columns.start;
+            let to = (rows.end - 1) * out_w + columns.end;
+            let src = at(rows.start, columns.start);
+            out[from..to].copy_from_slice(&input[src..src + (to - from)]);
+            pad_columns(out, out_w, rows, columns, pad);
+            return;
+        }
+        let step = sx * column_stride;
+        for y in rows.clone() {
+            let valid = &mut out[y * out_w + columns.start..y * out_w + columns.end];
+            let src = at(y, columns.start);
+            let span = &input[src..src + (valid.len() - 1) * step + 1];
+            match step {
+                1 => valid.copy_from_slice(span),
+                2 => every_second(span, valid),
+                _ => {
+                    for (o, &v) in valid.iter_mut().zip(span.iter().step_by(step)) {
+                        *o = v;
+                    }
+                }
+            }
+        }
+        pad_columns(out, out_w, rows, columns, pad);
+    }
+}
+
+/// `out[i] = span[2·i]` (`span` 2·len − 1 long): the stride-2
+/// convolutions' rows, in pairs the compiler deinterleaves in vector
+/// registers (`ld2` on aarch64), where a step-by iterator copies a byte at
+/// a time.
+fn every_second(span: &[u8], out: &mut [u8]) {
+    let (pairs, _) = span.as_chunks::<2>();
+    for (o, pair) in out.iter_mut().zip(pairs) {
+        *o = pair[0];
+    }
+    if let (Some(o), Some(&v)) = (out.get_mut(pairs.len()), span.get(2 * pairs.len())) {
+        *o = v;
+    }
+}
+
+/// Sets the columns outside `columns` of rows `rows` of `out` (rows
+/// `width` long) to `pad`, one column at a time down the rows: a row at a
+/// time, each row's one or two padding values would cost a call to the C
+/// library's `memset`.
+fn pad_columns(out: &mut [u8], width: usize, rows: Range<usize>, columns: Range<usize>, pad: u8) {
+    for x in (0..columns.start).chain(columns.end..width) {
+        let column = out[rows.start * width + x..].iter_mut().step_by(width);
+        for value in column.take(rows.len()) {
+            *value = pad;
+        }
+    }
+}
+
+/// The first output column x (of `width`) with x·stride + offset ≥ 0.
+fn first_valid(offset: isize, stride: usize, width: usize) -> usize {
+    if offset >= 0 {
+        0
+    } else {
+        ((-offset) as usize).div_ceil(stride).min(width)
+    }
+}
+
+/// Four rows of `mn` values (at least) into their block of `4·R` bytes
+/// in each panel of `blocks` (`R` columns per panel): the four values of a
+/// column side by side, as `PackedI8K4` lays them out. Each block is
+/// written straight from the rows' `R` columns (vector loads and one
+/// interleaving store, `st4` on aarch64); the last, partial panel from
+/// copies padded with zeros (tract's padding columns).
+fn interleave<const R: usize>(rows: [&[u8]; 4], mn: usize, blocks: &mut [u8], panel_len: usize) {
+    let full = mn / R;
+    let [a, b, c, d] = rows.map(|row| row[..full * R].as_chunks::<R>().0);
+    for ((((block, a), b), c), d) in blocks.chunks_mut(panel_len).zip(a).zip(b).zip(c).zip(d) {
+        write_block([a, b, c, d], block);
+    }
+    if let Some(block) = blocks.chunks_mut(panel_len).nth(full) {
+        // Column by column (R is a constant): a copy of the row's tail
+        // would call the C library's `memcpy` for a few bytes.
+        let tail: [[u8; R]; 4] = rows.map(|row| {
+            let row = &row[full * R..mn];
+            std::array::from_fn(|i| row.get(i).copied().unwrap_or(0))
+        });
+        write_block(tail.each_ref(), block);
+    }
+}
+
+/// One panel's block of four rows: column `i` of the four at `4·i`,
+/// eight columns at a time ([`interleave_eight`]).
+#[inline(always)]
+fn write_block<const R: usize>(columns: [&[u8; R]; 4], block: &mut [u8]) {
+    let (groups, rest) = block[..4 * R].as_chunks_mut::<32>();
+    let [a, b, c, d] = columns.map(|column| column.as_chunks::<8>().0);
+    for ((((out, a), b), c), d) in groups.iter_mut().zip(a).zip(b).zip(c).zip(d) {
+        interleave_eight([a, b, c, d], out);
+    }
+    let done = 8 * groups.len();
+    for (i, out) in rest.as_chunks_mut::<4>().0.iter_mut().enumerate() {
+        *out = columns.map(|column| column[done + i]);
+    }
+}
+
+/// Eight columns of four rows, the four values of each side by side: one
+/// interleaving store (`st4`) on aarch64.
+#[cfg(target_arch = "aarch64")]
+#[inline(always)]
+fn interleave_eight(rows: [&[u8; 8]; 4], out: &mut [u8; 32]) {
+    use std::arch::aarch64::*;
+    // SAFETY: NEON is part of every aarch64 target; each row holds the 8
+    // bytes loaded, `out` the 32 stored.
+    unsafe {
+        let [a, b, c, d] = rows.map(|row| vld1_u8(row.as_ptr()));
+        vst4_u8(out.as_mut_ptr(), uint8x8x4_t(a, b, c, d));
+    }
+}
+
+/// Eight columns of four rows, the four values of each side by side:
+/// byte then word unpacks (SSE2, part of every x86-64 target).
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn interleave_eight(rows: [&[u8; 8]; 4], out: &mut [u8; 32]) {
+    use std::arch::x86_64::*;
+    // SAFETY: SSE2 is part of every x86-64 target; each row holds the 8
+    // bytes loaded, `out` the 32 stored (unaligned accesses).
+    unsafe {
+        let [a, b, c, d] = rows.map(|row| _mm_loadl_epi64(row.as_ptr().cast()));
+        let (ab, cd) = (_mm_unpacklo_epi8(a, b), _mm_unpacklo_epi8(c, d));
+        let out = out.as_mut_ptr().cast::<__m128i>();
+        _mm_storeu_si128(out, _mm_unpacklo_epi16(ab, cd));
+        _mm_storeu_si128(out.add(1), _mm_unpackhi_epi16(ab, cd));
+    }
+}
+
+/// Eight columns of four rows, the four values of each side by side.
+#[cfg(not(any(target_arch = "aarch64", target_arch = "x86_64")))]
+#[inline(always)]
+fn interleave_eight(rows: [&[u8; 8]; 4], out: &mut [u8; 32]) {
+    for (i, word) in out.as_chunks_mut::<4>().0.iter_mut().enumerate() {
+        *word = rows.map(|row| row[i]);
+    }
+}
+
+/// One `PackedI8K4` value under construction: `k` rows of `mn` columns,
+/// written four rows at a time.
+struct PanelWriter<'f> {
+    format: &'f PackedI8K4,
+    k: usize,
+    mn: usize,
+    panel_len: usize,
+    /// The rows past k.
+    zeros: Vec<u8>,
+}
+
+impl<'f> PanelWriter<'f> {
+    fn new(format: &'f PackedI8K4, k: usize, mn: usize) -> PanelWriter<'f> {
+        PanelWriter {
+            format,
+            k,
+            mn,
+            panel_len: format.single_panel_len(k),
+            zeros: vec![0; mn],
+        }
+    }
+
+    /// The bytes of one value: zeroed, or with `whole` (the caller calls
+    /// [`write`](Self::write) for every block of four rows, which writes
+    /// every byte) as the allocator leaves them.
+    fn buffer(&self, whole: bool) -> TractResult<Tensor> {
+        let len = self.format.len(self.k, self.mn);
+        let align = self.format.alignment();
+        if whole {
+            // SAFETY: the caller writes every byte before the value is read.
+            unsafe { Tensor::uninitialized_aligned::<u8>(&[len], align) }
+        } else {
+            Tensor::zero_aligned::<u8>(&[len], align)
+        }
+    }
+
+    /// Rows `4·block .. 4·block + 4` (each at least mn long) into
+    /// `packed` (from [`buffer`](Self::buffer)); `None` for the rows past
+    /// k.
+    fn write(&self, packed: &mut [u8], block: usize, rows: [Option<&[u8]>; 4]) -> TractResult<()> {
+        let r = self.format.r;
+        let rows = rows.map(|row| row.unwrap_or(&self.zeros));
+        let (mn, blocks, len) = (self.mn, &mut packed[block * 4 * r..], self.panel_len);
+        match r {
+            4 => interleave::<4>(rows, mn, blocks, len),
+            8 => interleave::<8>(rows, mn, blocks, len),
+            16 => interleave::<16>(rows, mn, blocks, len),
+            32 => interleave::<32>(rows, mn, blocks, len),
+            _ => bail!("no PackedI8K4 interleave for panels of {r} columns"),
+        }
+        Ok(())
+    }
+
+    /// Where the four values of column `m` in rows `4·block ..` start.
+    fn word(&self, m: usize, block: usize) -> usize {
+        let r = self.format.r;
+        (m / r) * self.panel_len + block * 4 * r + (m % r) * 4
+    }
+
+    /// `packed`, written, as the value tract's products read.
+    fn value(&self, packed: Tensor) -> TractResult<Box<dyn MMMInputValue>> {
+        Ok(Box::new(EagerPackedInput {
+            fact: PackedExoticFact {
+                format: Box::new(self.format.clone()),
+                k: self.k,
+                mn: self.mn.to_dim(),
+            },
+            packed: Arc::new(packed.into_blob()?),
+            panel_bytes: self.panel_len,
+            mn: self.mn,
+        }))
+    }
+}
+
+/// tract's `Im2col` of a 2-D convolution (one group, 8-bit input) that
+/// writes `PackedI8K4` panels, for one input shape; the same bytes.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct PatchesK4 {
+    geometry: Geometry,
+    format: PackedI8K4,
+}
+
+impl PatchesK4 {
+    /// The replacement for `im2col`, whose input is `input` and whose
+    /// output is `output`, if it is one this kernel writes.
+    pub fn replacing(im2col: &Im2Col, input: &TypedFact, output: &TypedFact) -> Option<PatchesK4> {
+        let shape = input.shape.as_concrete()?;
+        let packed = output.exotic_fact()?.downcast_ref::<PackedExoticFact>()?;
+        let format = packed.format.downcast_ref::<PackedI8K4>()?;
+        let geometry = Geometry::of(&im2col.pool_spec, im2col.group, shape)?;
+        (input.datum_type.size_of() == 1
+            && geometry.k() == packed.k
+            && packed.mn.to_usize().ok() == Some(geometry.mn())
+            && geometry.mn() > 0)
+            .then(|| PatchesK4 {
+                geometry,
+                format: format.clone(),
+            })
+    }
+
+    /// The packed patches of each batch of `input` (bytes in the input's
+    /// layout), `pad` outside the input.
+    pub fn run(&self, input: &[u8], pad: u8) -> TractResult<TVec<Box<dyn MMMInputValue>>> {
+        let g = &self.geometry;
+        let (k, mn) = (g.k(), g.mn());
+        let last = (g.batches.max(1) - 1) * g.batch_stride
+            + (g.channels - 1) * g.channel_stride
+            + (g.input[0] - 1) * g.input_strides[0]
+            + (g.input[1] - 1) * g.input_strides[1];
+        ensure!(
+            last < input.len(),
+            "PatchesK4: input of {} bytes, geometry {g:?}",
+            input.len()
+        );
+        let writer = PanelWriter::new(&self.format, k, mn);
+        // Four im2col rows at a time.
+        let mut rows = vec![0u8; 4 * mn];
+        let mut values: TVec<Box<dyn MMMInputValue>> = tvec!();
+        for batch in 0..g.batches {
+            let mut packed = writer.buffer(true)?;
+            for block in 0..k.div_ceil(4) {
+                let first = 4 * block;
+                for (i, row) in rows.chunks_exact_mut(mn).enumerate() {
+                    if first + i < k {
+                        g.fill_row(input, batch, first + i, pad, row);
+                    }
+                }
+                let four =
+                    std::array::from_fn(|i| (first + i < k).then(|| &rows[i * mn..(i + 1) * mn]));
+                writer.write(packed.as_bytes_mut(), block, four)?;
+            }
+            values.push(writer.value(packed)?);
+        }
+        Ok(values)
+    }
+}
+
+impl Op for PatchesK4 {
+    fn name(&self) -> StaticName {
+        "PatchesK4".into()
+    }
+
+    op_as_typed_op!();
+}
+
+impl EvalOp for PatchesK4 {
+    op_out_of_plan!();
+
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        let input = inputs.first().context("PatchesK4: no input")?;
+        let pad = match inputs.get(1) {
+            Some(pad) => *pad
+                .try_as_plain_ram()?
+                .as_bytes()
+                .first()
+                .context("PatchesK4: empty pad value")?,
+            None => 0,
+        };
+        let values = self.run(input.try_as_plain_ram()?.as_bytes(), pad)?;
+        let storage = PackedMatrixStorage::new_batched(&[self.geometry.batches, 1], values);
+        Ok(tvec!(storage.into_tensor(input.datum_type()).into_tvalue()))
+    }
+}
+
+impl TypedOp for PatchesK4 {
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        let input = inputs.first().context("PatchesK4: no input")?;
+        let packed = PackedExoticFact {
+            format: Box::new(self.format.clone()),
+            k: self.geometry.k(),
+            mn: self.geometry.mn().to_dim(),
+        };
+        Ok(tvec!(input
+            .datum_type
+            .fact([self.geometry.batches, 1])
+            .with_exotic_fact(packed)))
+    }
+
+    as_op!();
+}
+
+/// tract's `OptMatMulPack` of an 8-bit operand into `PackedI8K4` panels
+/// (the activations of a quantized 1x1 convolution or matrix product),
+/// where the mn or the k axis is contiguous, for one input shape; the same
+/// bytes. tract copies one byte at a time (`PackedI8K4::pack_view`); here
+/// contiguous rows are interleaved four at a time, contiguous columns
+/// copied four values at a time.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct PackK4 {
+    format: PackedI8K4,
+    shape: TVec<usize>,
+    k_axis: usize,
+    mn_axis: usize,
+}
+
+impl PackK4 {
+    /// The replacement for `pack`, an `OptMatMulPack` whose input is
+    /// `input` and whose output is `output`, if it is one this kernel
+    /// writes. tract keeps the operator's axes to itself but states them
+    /// in its description ("k axis: K, mn axis: M"); they must have the
+    /// output's k and mn lengths and leave the output's shape.
+    pub fn replacing(
+        pack: &OptMatMulPack,
+        input: &TypedFact,
+        output: &TypedFact,
+    ) -> Option<PackK4> {
+        let shape = input.shape.as_concrete()?;
+        let packed = output
+            .exotic_fact()?
+            .downcast_ref::<DynPackedExoticFact>()?;
+        let [format] = packed.packers.as_slice() else {
+            return None;
+        };
+        let format = format.downcast_ref::<PackedI8K4>()?;
+        let (k, mn) = (packed.k.to_usize().ok()?, packed.mn.to_usize().ok()?);
+        let (k_axis, mn_axis) = stated_axes(pack)?;
+        let kernel = PackK4 {
+            format: format.clone(),
+            shape: shape.into(),
+            k_axis,
+            mn_axis,
+        };
+        let fits = k_axis != mn_axis
+            && shape.get(k_axis) == Some(&k)
+            && shape.get(mn_axis) == Some(&mn)
+            && output.shape.as_concrete() == Some(&kernel.output_shape()[..]);
+        // `run` reads contiguous rows or contiguous columns (the axes
+        // after one of the two have length 1). Elsewhere tract's copy is
+        // as fast as a gather here would be.
+        let contiguous = |axis: usize| shape[axis + 1..].iter().all(|&d| d == 1);
+        (input.datum_type.size_of() == 1
+            && fits
+            && k > 0
+            && mn > 0
+            && (contiguous(mn_axis) || contiguous(k_axis)))
+        .then_some(kernel)
+    }
+
+    /// The panels of every k x mn matrix of `input` (bytes of a contiguous
+    /// tensor of the shape this was made for), in the order of the other
+    /// axes.
+    pub fn run(&self, input: &[u8]) -> TractResult<TVec<Box<dyn MMMInputValue>>> {
+        let len: usize = self.shape.iter().product();
+        ensure!(
+            input.len() == len,
+            "PackK4: input of {} bytes for shape {:?}",
+            input.len(),
+            self.shape
+        );
+        let stride = |a: usize| self.shape[a + 1..].iter().product::<usize>();
+        let (k, mn) = (self.shape[self.k_axis], self.shape[self.mn_axis]);
+        let (k_stride, mn_stride) = (stride(self.k_axis), stride(self.mn_axis));
+        // The offset of every coordinate of the other axes, row-major: one
+        // matrix each, in the order of the output.
+        let mut offsets = vec![0usize];
+        for a in self.other_axes() {
+            offsets = offsets
+                .iter()
+                .flat_map(|&o| (0..self.shape[a]).map(move |i| o + i * stride(a)))
+                .collect();
+        }
+        let writer = PanelWriter::new(&self.format, k, mn);
+        let mut values: TVec<Box<dyn MMMInputValue>> = tvec!();
+        for base in offsets {
+            let mut packed = writer.buffer(mn_stride == 1)?;
+            if mn_stride == 1 {
+                // Each row is contiguous.
+                for block in 0..k.div_ceil(4) {
+                    let four = std::array::from_fn(|i| {
+                        let row = 4 * block + i;
+                        (row < k).then(|| &input[base + row * k_stride..][..mn])
+                    });
+                    writer.write(packed.as_bytes_mut(), block, four)?;
+                }
+            } else {
+                // Each column's k values are contiguous: four at a time
+                // straight into their place in the panels.
+                let bytes = packed.as_bytes_mut();
+                for m in 0..mn {
+                    let (words, tail) = input[base + m * mn_stride..][..k].as_chunks::<4>();
+                    for (block, word) in words.iter().enumerate() {
+                        let at = writer.word(m, block);
+                        bytes[at..at + 4].copy_from_slice(word);
+                    }
+                    for (i, &v) in tail.iter().enumerate() {
+                        bytes[writer.word(m, words.len()) + i] = v;
+                    }
+                }
+            }
+            values.push(writer.value(packed)?);
+        }
+        Ok(values)
+    }
+
+    /// The input's axes other than k and mn, in order: the output's.
+    fn other_axes(&self) -> impl Iterator<Item = usize> + '_ {
+        (0..self.shape.len()).filter(|&a| a != self.k_axis && a != self.mn_axis)
+    }
+
+    fn output_shape(&self) -> TVec<usize> {
+        self.other_axes().map(|a| self.shape[a]).collect()
+    }
+}
+
+/// The k and mn axes `pack` states in its description (tract 0.23: "…
+/// k axis: K, mn axis: M"); `None` if it says otherwise.
+fn stated_axes(pack: &OptMatMulPack) -> Option<(usize, usize)> {
+    let info = pack.info().ok()?;
+    let (_, axes) = info.first()?.rsplit_once("k axis: ")?;
+    let (k, mn) = axes.split_once(", mn axis: ")?;
+    Some((k.trim().parse().ok()?, mn.trim().parse().ok()?))
+}
+
+impl Op for PackK4 {
+    fn name(&self) -> StaticName {
+        "PackK4".into()
+    }
+
+    op_as_typed_op!();
+}
+
+impl EvalOp for PackK4 {
+    op_out_of_plan!();
+
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        let input = inputs.first().context("PackK4: no input")?;
+        let values = self.run(input.try_as_plain_ram()?.as_bytes())?;
+        let storage = PackedMatrixStorage::new_batched(&self.output_shape(), values);
+        Ok(tvec!(storage.into_tensor(input.datum_type()).into_tvalue()))
+    }
+}
+
+impl TypedOp for PackK4 {
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        let input = inputs.first().context("PackK4: no input")?;
+        let packed = DynPackedExoticFact {
+            k: self.shape[self.k_axis].to_dim(),
+            mn: self.shape[self.mn_axis].to_dim(),
+            packers: vec![Box::new(self.format.clone())],
+        };
+        Ok(tvec!(input
+            .datum_type
+            .fact(self.output_shape())
+            .with_exotic_fact(packed)))
+    }
+
+    as_op!();
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::substitute;
+    use crate::Isa;
+    use tract_linalg::mmm::MatMatMul;
+    use tract_onnx::tract_core::ops::cnn::PaddingSpec;
+    use tract_onnx::tract_core::ops::einsum::EinSum;
+    use tract_onnx::tract_core::ops::matmul::pack::OptMatMulPack;
+    use tract_onnx::tract_core::ops::nn::DataFormat;
+
+    /// One kernel of this build per panel width whose int8 activations are
+    /// `PackedI8K4` panels (whether or not this CPU runs it: `Im2col` only
+    /// reads its packing), with that packing's index.
+    fn k4_kernels() -> Vec<(Box<dyn MatMatMul>, usize)> {
+        let mut kernels: Vec<(Box<dyn MatMatMul>, usize)> = vec![];
+        for routine in tract_linalg::mmm_routines::declared() {
+            let kernel = (routine.make)();
+            let packing = kernel
+                .packings()
+                .iter()
+                .position(|(_, b)| b.is::<PackedI8K4>());
+            if let Some(packing) = packing {
+                let r = |k: &dyn MatMatMul, p: usize| {
+                    k.packings()[p].1.downcast_ref::<PackedI8K4>().map(|f| f.r)
+                };
+                if kernels
+                    .iter()
+                    .all(|(k, p)| r(&**k, *p) != r(&*kernel, packing))
+                {
+                    kernels.push((kernel, packing));
+                }
+            }
+        }
+        kernels
+    }
+
+    fn spec(
+        data_format: DataFormat,
+        channels: usize,
+        kernel: [usize; 2],
+        padding: PaddingSpec,
+        strides: [usize; 2],
+        dilations: [usize; 2],
+    ) -> PoolSpec {
+        PoolSpec {
+            data_format,
+            kernel_shape: tvec![kernel[0], kernel[1]],
+            padding,
+            dilations: Some(tvec![dilations[0], dilations[1]]),
+            strides: Some(tvec![strides[0], strides[1]]),
+            input_channels: channels,
+            output_channels: 4,
+        }
+    }
+
+    /// The packed bytes of each value of an `Im2col`-like output.
+    fn packed_bytes(t: &Tensor) -> TractResult<Vec<Vec<u8>>> {
+        let storage = t.try_storage_as::<PackedMatrixStorage>()?;
+        storage
+            .values()
+            .iter()
+            .map(|v| {
+                let v = v
+                    .downcast_ref::<EagerPackedInput>()
+                    .context("not eagerly packed")?;
+                Ok(v.packed.as_bytes().to_vec())
+            })
+            .collect()
+    }
+
+    /// tract's own `Im2col`, for each `PackedI8K4` panel width this build
+    /// has, against the substitute, byte for byte: padding (explicit,
+    /// asymmetric, same), strides, dilations, rows past k (k not a multiple
+    /// of 4), columns past mn, a non-zero pad value, i8 and u8, batched
+    /// and not.
+    #[test]
+    fn substitute_matches_tract_im2col() -> TractResult<()> {
+        let kernels = k4_kernels();
+        assert!(!kernels.is_empty(), "no PackedI8K4 kernel in this build");
+        let explicit = |b: usize, a: usize| PaddingSpec::Explicit(tvec![b, b], tvec![a, a]);
+        let cases = [
+            (
+                tvec![2, 8, 7, 9],
+                spec(DataFormat::NCHW, 8, [3, 3], explicit(1, 1), [1, 1], [1, 1]),
+            ),
+            (
+                tvec![1, 3, 10, 11],
+                spec(DataFormat::NCHW, 3, [7, 7], explicit(3, 3), [2, 2], [1, 1]),
+            ),
+            (
+                tvec![1, 5, 12, 12],
+                spec(DataFormat::NCHW, 5, [3, 3], explicit(4, 4), [1, 1], [4, 4]),
+            ),
+            (
+                tvec![2, 4, 6, 5],
+                spec(DataFormat::NCHW, 4, [3, 3], explicit(1, 1), [2, 2], [1, 1]),
+            ),
+            (
+                tvec![1, 6, 5, 8],
+                spec(
+                    DataFormat::NCHW,
+                    6,
+                    [1, 3],
+                    PaddingSpec::SameUpper,
+                    [1, 1],
+                    [1, 1],
+                ),
+            ),
+            (
+                tvec![3, 5, 6],
+                spec(DataFormat::CHW, 3, [2, 3], explicit(0, 2), [1, 2], [1, 1]),
+            ),
+            (
+                tvec![1, 6, 7, 3],
+                spec(DataFormat::NHWC, 3, [3, 3], explicit(1, 1), [1, 1], [1, 1]),
+            ),
+            (
+                tvec![1, 2, 4, 4],
+                spec(
+                    DataFormat::NCHW,
+                    2,
+                    [3, 3],
+                    PaddingSpec::Valid,
+                    [1, 1],
+                    [1, 1],
+                ),
+            ),
+        ];
+        for (kernel, packing) in &kernels {
+            for (shape, spec) in &cases {
+                for (dt, pad) in [(DatumType::I8, None), (DatumType::U8, Some(131u8))] {
+                    let len: usize = shape.iter().product();
+                    let bytes: Vec<u8> = (0..len).map(|i| (i * 37 + 11) as u8).collect();
+                    let input = match dt {
+                        DatumType::U8 => tensor1(&bytes),
+                        _ => tensor1(&bytes.iter().map(|&b| b as i8).collect::<Vec<_>>()),
+                    }
+                    .into_shape(shape)?;
+                    let channels = spec.input_channels;
+                    let k = channels * spec.kernel_shape.iter().product::<usize>();
+                    let full_shape = ShapeFact::from_dims(shape.iter().map(|&d| d.to_dim()));
+                    let im2col =
+                        Im2Col::new(spec.clone(), 1, k, &full_shape, kernel.clone(), *packing)?;
+                    let mut model = TypedModel::default();
+                    let mut inputs = tvec![model.add_source("x", dt.fact(shape))?];
+                    if let Some(pad) = pad {
+                        inputs.push(model.add_const("pad", tensor0(pad))?);
+                    }
+                    let out = model.wire_node("im2col", im2col, &inputs)?;
+                    model.select_output_outlets(&out)?;
+                    let want = model
+                        .clone()
+                        .into_runnable()?
+                        .run(tvec!(input.clone().into()))?;
+                    let what = format!("{} on {shape:?} {dt:?} {spec:?}", kernel.name());
+                    assert_eq!(substitute(&mut model, Isa::best()), 1, "{what}");
+                    assert_eq!(model.node(out[0].node).op.name(), "PatchesK4");
+                    let got = model.into_runnable()?.run(tvec!(input.into()))?;
+                    assert_eq!(got[0].shape(), want[0].shape(), "{what}");
+                    assert_eq!(packed_bytes(&got[0])?, packed_bytes(&want[0])?, "{what}");
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// A (1, 2) window over one channel of 2 x 2, in 8-column panels.
+    fn two_by_two() -> TractResult<PatchesK4> {
+        let valid = PaddingSpec::Valid;
+        let spec = spec(DataFormat::NCHW, 1, [1, 2], valid, [1, 1], [1, 1]);
+        let geometry = Geometry::of(&spec, 1, &[1, 1, 2, 2]).context("2-D geometry")?;
+        Ok(PatchesK4 {
+            geometry,
+            format: PackedI8K4::new(8),
+        })
+    }
+
+    /// Hand-derived: input [[1, 2], [3, 4]] under a (1, 2) window: two
+    /// output pixels, im2col rows [1, 3] (left tap) and [2, 4] (right tap);
+    /// in 8-column panels, column 0 is (1, 2, 0, 0), column 1 is (3, 4, 0,
+    /// 0), everything else 0.
+    #[test]
+    fn packs_by_hand() -> TractResult<()> {
+        let values = two_by_two()?.run(&[1, 2, 3, 4], 0)?;
+        let packed = values[0]
+            .downcast_ref::<EagerPackedInput>()
+            .context("eagerly packed")?;
+        let mut want = [0u8; 32];
+        want[..8].copy_from_slice(&[1, 2, 0, 0, 3, 4, 0, 0]);
+        assert_eq!(packed.packed.as_bytes(), &want);
+        assert_eq!((packed.mn, packed.panel_bytes), (2, 32));
+        Ok(())
+    }
+
+    #[test]
+    fn refuses_a_short_input() -> TractResult<()> {
+        let err = two_by_two()?
+            .run(&[1, 2, 3], 0)
+            .err()
+            .context("a 3-byte input")?;
+        assert!(err.to_string().contains("input of 3 bytes"), "{err}");
+        Ok(())
+    }
+
+    /// tract's int8 matrix product (`EinSum` of i8 operands into i32,
+    /// optimised: its operands packed by `OptMatMulPack`), with and
+    /// without the substitute for the packs that write `PackedI8K4`:
+    /// exactly the same products, through tract's own kernels, with the
+    /// mn axis contiguous, the k axis contiguous, batch axes before and
+    /// after (tract moves the latter first), k and mn not multiples of 4
+    /// or of the panel width, and axes of equal lengths (k = mn, a batch
+    /// axis as long as mn: the axes tract states decide).
+    #[test]
+    fn substitute_matches_tract_pack() -> TractResult<()> {
+        let cases = [
+            ("mk,kn->mn", tvec![24, 70], tvec![70, 37]),
+            ("mk,nk->mn", tvec![16, 66], tvec![21, 66]),
+            ("bmk,bkn->bmn", tvec![2, 9, 13], tvec![2, 13, 50]),
+            ("mk,knb->mnb", tvec![8, 12], tvec![12, 40, 3]),
+            ("km,kn->mn", tvec![70, 24], tvec![70, 37]),
+            ("bkm,bkn->bmn", tvec![2, 13, 9], tvec![2, 13, 50]),
+            ("km,nk->mn", tvec![5, 3], tvec![2, 5]),
+            ("mk,kn->mn", tvec![24, 37], tvec![37, 37]),
+            ("mk,nk->mn", tvec![20, 37], tvec![37, 37]),
+            ("mk,bkn->bmn", tvec![16, 32], tvec![12, 32, 12]),
+        ];
+        let mut replaced = 0;
+        for (expr, a_shape, b_shape) in cases {
+            let bytes = |shape: &[usize], seed: usize| {
+                let n: usize = shape.iter().product();
+                let v: Vec<i8> = (0..n)
+                    .map(|i| ((i * 37 + seed) % 255) as u8 as i8)
+                    .collect();
+                tensor1(&v).into_shape(shape)
+            };
+            let (a, b) = (bytes(&a_shape, 3)?, bytes(&b_shape, 11)?);
+            let mut model = TypedModel::default();
+            let x = model.add_source("a", i8::fact(&a_shape))?;
+            let y = model.add_source("b", i8::fact(&b_shape))?;
+            let op = EinSum::new(expr.parse()?, i32::datum_type());
+            let out = model.wire_node("product", op, &[x, y])?;
+            model.select_output_outlets(&out)?;
+            let mut model = model.into_optimized()?;
+            let k4_packs = |model: &TypedModel| {
+                let k4 = |n: &&TypedNode| {
+                    let fact = n.outputs[0].fact.exotic_fact();
+                    let packed = fact.and_then(|f| f.downcast_ref::<DynPackedExoticFact>());
+                    packed.is_some_and(|p| p.packers.iter().all(|f| f.is::<PackedI8K4>()))
+                };
+                let packs = model.nodes().iter().filter(|n| n.op_is::<OptMatMulPack>());
+                packs.filter(k4).count()
+            };
+            let before = k4_packs(&model);
+            let inputs = tvec!(a.into_tvalue(), b.into_tvalue());
+            let want = model.clone().into_runnable()?.run(inputs.clone())?;
+            let substituted = substitute(&mut model, Isa::best());
+            assert_eq!(
+                substituted, before,
+                "{expr}: the PackedI8K4 packs, nothing else"
+            );
+            assert_eq!(
+                k4_packs(&model),
+                0,
+                "{expr}: every PackedI8K4 pack replaced"
+            );
+            let got = model.into_runnable()?.run(inputs)?;
+            assert_eq!(got[0], want[0], "{expr}");
+            replaced += substituted;
+        }
+        // On a CPU without int8 dot-product kernels tract packs otherwise.
+        if replaced == 0 {
+            eprintln!("no PackedI8K4 pack in tract's plans on this CPU: nothing compared");
+        }
+        Ok(())
+    }
+}

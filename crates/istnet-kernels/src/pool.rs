@@ -1,0 +1,304 @@
+//! f32 max pools of NCHW images over a window of rows and columns, any
+//! stride and padding (the ResNet stem's 3x3, stride 2, padding 1):
+//! [`WindowMax`].
+//!
+//! tract 0.23 runs such a pool (`OptMaxPool`) through its generic patch
+//! visitor, one window and one value at a time. Here each output
+//! row is first the maximum, value by value, of its window's input rows
+//! (whole rows at once, which the compiler makes vector maxima), then
+//! each output the maximum of its window's columns in that row, a column
+//! of the window at a time (for strides 1 and 2 a constant stride, whose
+//! loads the compiler vectorises; `cargo bench --bench kernels --
+//! window_max` compares the two).
+//!
+//! The maxima are tract's: from `f32::MIN`, a value replaces the running
+//! maximum only when greater (so NaN never does), over the window's
+//! values inside the image only (the padding is no value). Of equal
+//! values tract keeps the first by rows of the window, this kernel the
+//! first by columns: only a zero's sign can tell them apart.
+
+use std::cell::RefCell;
+use std::ops::Range;
+
+use super::strided;
+
+use tract_onnx::tract_core::internal::*;
+use tract_onnx::tract_core::ops::cnn::{OptMaxPool, PoolSpec};
+use tract_onnx::tract_core::ops::nn::DataFormat;
+
+/// A max pool of f32 NCHW images of one size: `window` rows by columns,
+/// moved by `stride`, the window of output (0, 0) starting `before` rows
+/// above and columns left of the image.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct WindowMax {
+    window: [usize; 2],
+    stride: [usize; 2],
+    before: [usize; 2],
+    /// Input height and width.
+    input: [usize; 2],
+    /// Output height and width.
+    output: [usize; 2],
+}
+
+thread_local! {
+    /// One row of maxima over a window's input rows, reused.
+    static ROW: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+}
+
+impl WindowMax {
+    /// The pool of tract's `spec` on NCHW images of `input` (height,
+    /// width), if it is f32's with no dilation; `None` for what it does not
+    /// compute.
+    pub fn new(spec: &PoolSpec, input: [usize; 2]) -> Option<WindowMax> {
+        let ones = |v: &Option<TVec<usize>>| v.as_ref().is_none_or(|v| v.iter().all(|&d| d == 1));
+        let &[rows, columns] = spec.kernel_shape.as_slice() else {
+            return None;
+        };
+        let stride = match &spec.strides {
+            None => [1, 1],
+            Some(s) => match s.as_slice() {
+                &[y, x] => [y, x],
+                _ => return None,
+            },
+        };
+        if spec.data_format != DataFormat::NCHW || !ones(&spec.dilations) || stride.contains(&0) {
+            return None;
+        }
+        let padded = spec
+            .padding
+            .compute(&input, &spec.kernel_shape, &[1, 1], &stride);
+        let [y, x] = padded.as_slice() else {
+            return None;
+        };
+        Some(WindowMax {
+            window: [rows, columns],
+            stride,
+            before: [y.pad_before, x.pad_before],
+            input,
+            output: [y.convoluted, x.convoluted],
+        })
+    }
+
+    /// The substitute for tract's `pool` on `input`, if it is a max pool
+    /// of f32 NCHW images with no index output.
+    pub(super) fn replacing(pool: &OptMaxPool, input: &TypedFact) -> Option<WindowMax> {
+        let shape = input.shape.as_concrete()?;
+        let &[_, _, height, width] = shape else {
+            return None;
+        };
+        (pool.with_index_outputs.is_none() && input.datum_type == f32::datum_type())
+            .then_some(())?;
+        WindowMax::new(&pool.pool_spec, [height, width])
+    }
+
+    /// The input rows of output row `y`'s window inside the image.
+    fn rows(&self, y: usize) -> Range<usize> {
+        let start = y * self.stride[0];
+        let first = start.saturating_sub(self.before[0]);
+        let end = (start + self.window[0]).saturating_sub(self.before[0]);
+        first.min(self.input[0])..end.min(self.input[0])
+    }
+
+    /// The pool of `input`, `[N, C, H, W]` f32 of the size it was made for.
+    pub fn run(&self, input: &Tensor) -> TractResult<Tensor> {
+        let shape = input.shape();
+        let &[n, c, height, width] = shape else {
+            bail!("WindowMax: input of shape {shape:?}, wanted NCHW");
+        };
+        ensure!(
+            [height, width] == self.input && input.datum_type() == f32::datum_type(),
+            "WindowMax: input {:?} of {shape:?}, wanted f32 of {:?} by {:?}",
+            input.datum_type(),
+            self.input[0],
+            self.input[1]
+        );
+        let [rows, columns] = self.output;
+        let mut output = Tensor::zero::<f32>(&[n, c, rows, columns])?;
+        let xs = input.try_as_plain_ram()?;
+        let xs = xs.as_slice::<f32>()?;
+        let mut ys = output.try_as_plain_ram_mut()?;
+        let ys = ys.as_slice_mut::<f32>()?;
+        if xs.is_empty() || ys.is_empty() {
+            return Ok(output);
+        }
+        ROW.with_borrow_mut(|row| {
+            row.resize(width, f32::MIN);
+            for (image, pooled) in xs
+                .chunks_exact(height * width)
+                .zip(ys.chunks_exact_mut(rows * columns))
+            {
+                for (y, pooled) in pooled.chunks_exact_mut(columns).enumerate() {
+                    row.fill(f32::MIN);
+                    let lines = self.rows(y);
+                    for line in image[lines.start * width..lines.end * width].chunks_exact(width) {
+                        for (max, &v) in row.iter_mut().zip(line) {
+                            *max = if v > *max { v } else { *max };
+                        }
+                    }
+                    pooled.fill(f32::MIN);
+                    for k in 0..self.window[1] {
+                        let (stride, before) = (self.stride[1], self.before[1]);
+                        let outputs = strided::inside(stride, before, width, k, columns);
+                        if outputs.is_empty() {
+                            continue;
+                        }
+                        let first = outputs.start * stride + k - before;
+                        strided::each(&mut pooled[outputs], &row[first..], stride, |max, v| {
+                            *max = if v > *max { v } else { *max };
+                        });
+                    }
+                }
+            }
+        });
+        Ok(output)
+    }
+}
+
+impl Op for WindowMax {
+    fn name(&self) -> StaticName {
+        "WindowMax".into()
+    }
+
+    fn info(&self) -> TractResult<Vec<String>> {
+        Ok(vec![format!(
+            "{:?} window, stride {:?}, from {:?}, {:?} to {:?}",
+            self.window, self.stride, self.before, self.input, self.output
+        )])
+    }
+
+    op_as_typed_op!();
+}
+
+eval_by_run!(WindowMax);
+
+impl TypedOp for WindowMax {
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        let input = inputs.first().context("WindowMax: no input")?;
+        let mut shape = input.shape.clone();
+        ensure!(
+            shape.rank() == 4,
+            "WindowMax: input of rank {}",
+            shape.rank()
+        );
+        shape.set(2, self.output[0].to_dim());
+        shape.set(3, self.output[1].to_dim());
+        Ok(tvec!(f32::fact(shape)))
+    }
+
+    as_op!();
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::substitute;
+    use crate::Isa;
+    use tract_onnx::tract_core::ops::cnn::{MaxPool, PaddingSpec};
+
+    /// tract's max pool, optimised, against the substitute: windows with
+    /// and without padding, strides 1 and 2, an output row whose window
+    /// reaches past the image (ONNX's ceil mode); values of both signs
+    /// (a padding read as 0 would show), NaN, infinities, and a window of
+    /// negative infinity and NaN only (`f32::MIN`, as tract gives).
+    #[test]
+    fn matches_tract_max_pool() -> TractResult<()> {
+        let cases = [
+            (
+                [3, 3],
+                [2, 2],
+                PaddingSpec::Explicit(tvec![1, 1], tvec![1, 1]),
+                [11, 12],
+            ),
+            (
+                [3, 3],
+                [1, 1],
+                PaddingSpec::Explicit(tvec![1, 1], tvec![1, 1]),
+                [7, 5],
+            ),
+            ([2, 2], [2, 2], PaddingSpec::Valid, [8, 6]),
+            (
+                [3, 2],
+                [2, 1],
+                PaddingSpec::Explicit(tvec![0, 1], tvec![2, 0]),
+                [9, 4],
+            ),
+            (
+                [3, 3],
+                [2, 2],
+                PaddingSpec::ExplicitOnnxPool(tvec![0, 0], tvec![0, 0], true),
+                [8, 8],
+            ),
+        ];
+        for (window, stride, padding, [height, width]) in cases {
+            let case = format!("{window:?} by {stride:?}, {padding:?}, {height} x {width}");
+            let shape = [2, 3, height, width];
+            let mut xs: Vec<f32> = (0..shape.iter().product::<usize>())
+                .map(|i| ((i * 7919 + 13) % 251) as f32 * 0.25 - 31.0)
+                .collect();
+            xs[5] = f32::NAN;
+            xs[width + 2] = f32::INFINITY;
+            xs[2 * width * height + 1] = f32::NEG_INFINITY;
+            xs[..2].fill(f32::NEG_INFINITY);
+            xs[width..width + 2].fill(f32::NAN);
+            let input = Tensor::from_shape(&shape, &xs)?;
+            let pool = MaxPool {
+                pool_spec: PoolSpec {
+                    data_format: DataFormat::NCHW,
+                    kernel_shape: window[..].into(),
+                    padding,
+                    dilations: None,
+                    strides: Some(stride[..].into()),
+                    input_channels: 3,
+                    output_channels: 3,
+                },
+                with_index_outputs: None,
+            };
+            let mut model = TypedModel::default();
+            let source = model.add_source("x", f32::fact(shape))?;
+            let out = model.wire_node("pool", pool, &[source])?;
+            model.select_output_outlets(&out)?;
+            let mut model = model.into_optimized()?;
+            let want = model
+                .clone()
+                .into_runnable()?
+                .run(tvec!(input.clone().into()))?;
+            assert_eq!(substitute(&mut model, Isa::best()), 1, "{case}");
+            let got = model.into_runnable()?.run(tvec!(input.into()))?;
+            assert_eq!(got[0].shape(), want[0].shape(), "{case}");
+            let got = got[0].try_as_plain_ram()?;
+            let want = want[0].try_as_plain_ram()?;
+            assert_eq!(got.as_slice::<f32>()?, want.as_slice::<f32>()?, "{case}");
+        }
+        Ok(())
+    }
+
+    /// Hand-derived: 3x3, stride 2, padding 1 on one 3 x 4 image of
+    /// negative values: output (0, 0) is the maximum of the top-left 2 x 2
+    /// (the padding no value), output (1, 1) that of rows 1 and 2, columns
+    /// 1 to 3.
+    #[test]
+    fn pools_a_hand_case() -> TractResult<()> {
+        let spec = PoolSpec {
+            data_format: DataFormat::NCHW,
+            kernel_shape: tvec![3, 3],
+            padding: PaddingSpec::Explicit(tvec![1, 1], tvec![1, 1]),
+            dilations: None,
+            strides: Some(tvec![2, 2]),
+            input_channels: 1,
+            output_channels: 1,
+        };
+        let pool = WindowMax::new(&spec, [3, 4]).context("a pool")?;
+        let xs = [
+            -1.0f32, -2.0, -3.0, -4.0, -5.0, -6.0, -7.0, -8.0, -9.0, -10.0, -11.0, -12.0,
+        ];
+        let y = pool.run(&Tensor::from_shape(&[1, 1, 3, 4], &xs)?)?;
+        assert_eq!(y.shape(), &[1, 1, 2, 2]);
+        assert_eq!(
+            y.try_as_plain_ram()?.as_slice::<f32>()?,
+            [-1.0, -2.0, -5.0, -6.0]
+        );
+        let wrong = pool.run(&Tensor::zero::<f32>(&[1, 1, 4, 4])?);
+        assert!(wrong.is_err_and(|e| e.to_string().contains("[1, 1, 4, 4]")));
+        Ok(())
+    }
+}

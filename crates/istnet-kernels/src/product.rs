@@ -1,0 +1,1301 @@
+//! tract's int8 products that end in a requantization to uint8, run in
+//! one pass per product: [`ProductK4`].
+//!
+//! tract runs every int8 product of a quantized graph as 8 x 8 tiles of
+//! its dot-product kernel, and for each tile matches every fused
+//! operation (per-channel constants, the scaling, the output zero point,
+//! the clamps, the store) to the tile's pointers, then dispatches them one
+//! by one inside the kernel, and stores the tile a byte at a time. On
+//! aarch64 that is as many instructions per tile around the products'
+//! own as the products of the edge graphs take (their depths are small:
+//! 16 to 1152). Here the per-channel constants are summed once per
+//! product, and each tile is the same SDOT loop as tract's (two blocks
+//! per turn), started from the constants and followed by one epilogue in
+//! NEON registers: tract's rounding multiplication in two instructions
+//! per four values, saturating narrowings to bytes, the clamps. The
+//! tile's lanes run along the output's contiguous axis, so each of its
+//! rows is one 8-byte store; where that axis is a batch axis of the
+//! product (the grouped points' convolutions, batched over the
+//! neighbours), eight batches' tiles are transposed together and stored
+//! eight bytes at a time.
+
+use tract_linalg::mmm::{
+    EagerPackedInput, MMMInputFormat, MMMInputValue, OutputStoreSpec, PackedMatrixStorage,
+    RoundingPolicy,
+};
+use tract_linalg::pack::PackedI8K4;
+use tract_linalg::BinOp;
+use tract_onnx::tract_core::internal::*;
+use tract_onnx::tract_core::ops::matmul::optimized::{
+    MapOutputAxisToInput, MatMulOperand, OptMatMul, ProtoFusedSpec,
+};
+use tract_onnx::tract_core::ops::matmul::ModePicker;
+use tract_onnx::tract_core::{as_op, op_as_typed_op, op_out_of_plan};
+
+use super::constant_input;
+use crate::Isa;
+
+/// Columns per panel of the `PackedI8K4` operands this product reads, and
+/// the tile's width on both axes.
+const R: usize = 8;
+
+/// Bytes of one block of a panel: four k values of each of its R columns.
+const BLOCK: usize = 4 * R;
+
+/// One operand's panels: an input of the node (with the mapping of the
+/// output's axes to the input's batch axes) or a constant.
+#[derive(Debug, Clone, PartialEq, Eq)]
+enum Operand {
+    Input {
+        slot: usize,
+        mapping: TVec<(usize, usize)>,
+    },
+    Const(EagerPackedInput),
+}
+
+impl Operand {
+    fn of(operand: &MatMulOperand, mapping: &MapOutputAxisToInput) -> Option<Operand> {
+        Some(match operand {
+            MatMulOperand::Input(slot) => Operand::Input {
+                slot: *slot,
+                mapping: mapping.0.clone(),
+            },
+            MatMulOperand::Const(value) => {
+                Operand::Const(value.downcast_ref::<EagerPackedInput>()?.clone())
+            }
+        })
+    }
+
+    /// The panels for the output coordinates `coords`.
+    fn panels<'t>(
+        &'t self,
+        inputs: &'t [TValue],
+        coords: &[usize],
+    ) -> TractResult<&'t EagerPackedInput> {
+        let value: &dyn MMMInputValue = match self {
+            Operand::Const(value) => value,
+            Operand::Input { slot, mapping } => {
+                let storage = inputs
+                    .get(*slot)
+                    .with_context(|| format!("ProductK4: no input {slot}"))?
+                    .try_storage_as::<PackedMatrixStorage>()
+                    .with_context(|| format!("ProductK4: input {slot} is not packed panels"))?;
+                let strides = storage.batch_strides();
+                let mut flat = 0isize;
+                for &(out_axis, in_axis) in mapping {
+                    let stride = strides.get(in_axis).with_context(|| {
+                        format!("ProductK4: input {slot} has no batch axis {in_axis}")
+                    })?;
+                    flat += coords[out_axis] as isize * stride;
+                }
+                let values = storage.values();
+                values
+                    .get(flat as usize)
+                    .with_context(|| {
+                        format!(
+                            "ProductK4: input {slot} has {} values, {flat} wanted",
+                            values.len()
+                        )
+                    })?
+                    .as_ref()
+            }
+        };
+        value
+            .downcast_ref::<EagerPackedInput>()
+            .context("ProductK4: panels not in eager PackedI8K4 form")
+    }
+}
+
+/// The requantization after the sums, as tract's aarch64 kernel computes
+/// it for the rounding rule `PlusInf`: `(2·v·mult + 2^(shift − 1)) >>
+/// shift` (the low 32 bits), plus the zero point, clamped to
+/// `low..=high`, its low byte stored.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Requant {
+    mult: i32,
+    /// The whole right shift, 33 to 62 (tract's shift plus 32).
+    shift: u32,
+    zero_point: i32,
+    high: i32,
+    low: i32,
+}
+
+impl Requant {
+    fn apply(&self, v: i32) -> u8 {
+        let doubled = 2 * i128::from(v) * i128::from(self.mult);
+        let scaled = ((doubled + (1i128 << (self.shift - 1))) >> self.shift) as i32;
+        scaled
+            .wrapping_add(self.zero_point)
+            .min(self.high)
+            .max(self.low) as u8
+    }
+}
+
+/// tract's `OptMatMul` of two `PackedI8K4` operands of 8-column panels,
+/// ending in a requantization to uint8 (per-row and per-column constants
+/// added or subtracted, scaled with ties rounded up, an output zero point,
+/// two clamps, one store), for one output shape; the same bytes.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ProductK4 {
+    /// The instructions of its tiles.
+    isa: Isa,
+    c_shape: TVec<usize>,
+    m_axis: usize,
+    n_axis: usize,
+    k: usize,
+    a: Operand,
+    b: Operand,
+    /// The sum of the per-row constants (the bias, minus the zero-point
+    /// terms), one per row, zeros past m to a whole tile.
+    row_offsets: Vec<i32>,
+    /// The same per column.
+    col_offsets: Vec<i32>,
+    requant: Requant,
+}
+
+impl ProductK4 {
+    /// The replacement for `op`, the operator of `node` in `model`, if its
+    /// operands, fused operations and output are the ones this product
+    /// runs.
+    pub fn replacing(
+        model: &TypedModel,
+        node: &TypedNode,
+        op: &OptMatMul,
+        isa: Isa,
+    ) -> Option<ProductK4> {
+        let c_shape: TVec<usize> = op.c_fact.shape.as_concrete()?.into();
+        let (m_axis, n_axis) = (op.c_m_axis?, op.c_n_axis?);
+        if op.c_fact.datum_type != DatumType::U8
+            || op.mmm.len() != 1
+            || !matches!(op.mode_picker, ModePicker::Single)
+            || m_axis == n_axis
+        {
+            return None;
+        }
+        let (m, n) = (*c_shape.get(m_axis)?, *c_shape.get(n_axis)?);
+        let mut specs = op.micro_ops.iter();
+        let ProtoFusedSpec::AddMatMul {
+            geo,
+            a,
+            b,
+            packings,
+        } = specs.next()?
+        else {
+            return None;
+        };
+        let [(packing, None)] = packings.as_slice() else {
+            return None;
+        };
+        let (a_format, b_format) = op.mmm[0].packings().get(*packing)?;
+        let eight =
+            |f: &dyn MMMInputFormat| f.downcast_ref::<PackedI8K4>().is_some_and(|f| f.r == R);
+        let k = geo.k.to_usize().ok()?;
+        if !eight(&**a_format) || !eight(&**b_format) || k == 0 {
+            return None;
+        }
+        let padded = |len: usize| vec![0i32; len.div_ceil(R) * R];
+        let (mut row_offsets, mut col_offsets) = (padded(m), padded(n));
+        let mut spec = specs.next()?;
+        loop {
+            let (slot, bin, map, offsets, len) = match spec {
+                ProtoFusedSpec::BinPerRow(slot, bin, map) => (slot, bin, map, &mut row_offsets, m),
+                ProtoFusedSpec::BinPerCol(slot, bin, map) => (slot, bin, map, &mut col_offsets, n),
+                _ => break,
+            };
+            let (shape, values) = constant_input::<i32>(model, node, *slot)?;
+            if shape.iter().filter(|&&d| d > 1).count() > 1 {
+                return None;
+            }
+            // The same values for every batch: the mapping moves only
+            // along the tile's own axes.
+            let per_batch = map
+                .0
+                .iter()
+                .any(|&(out, _)| out != m_axis && out != n_axis && c_shape[out] > 1);
+            if values.len() != len || per_batch {
+                return None;
+            }
+            for (offset, v) in offsets.iter_mut().zip(values) {
+                *offset = match bin {
+                    BinOp::Add => offset.wrapping_add(v),
+                    BinOp::SubF => offset.wrapping_sub(v),
+                    _ => return None,
+                };
+            }
+            spec = specs.next()?;
+        }
+        let ProtoFusedSpec::Scaler(scaler) = spec else {
+            return None;
+        };
+        let mult = scaler.mult.filter(|&m| m > 0)?;
+        let shift = u32::try_from(scaler.shift + 32)
+            .ok()
+            .filter(|s| (33..=62).contains(s))?;
+        if scaler.policy != RoundingPolicy::PlusInf {
+            return None;
+        }
+        let byte = |spec: Option<&ProtoFusedSpec>, op: BinOp| -> Option<i32> {
+            match spec? {
+                ProtoFusedSpec::BinScalar(slot, bin) if *bin == op => {
+                    let (_, values) = constant_input::<i32>(model, node, *slot)?;
+                    let [v] = values.as_slice() else { return None };
+                    (0..=255).contains(v).then_some(*v)
+                }
+                _ => None,
+            }
+        };
+        let mut next = specs.next();
+        let zero_point = match byte(next, BinOp::Add) {
+            Some(zp) => {
+                next = specs.next();
+                zp
+            }
+            None => 0,
+        };
+        let high = byte(next, BinOp::Min)?;
+        let low = byte(specs.next(), BinOp::Max)?;
+        let Some(ProtoFusedSpec::Store(stores)) = specs.next() else {
+            return None;
+        };
+        let [OutputStoreSpec::View {
+            m_axis: Some(sm),
+            n_axis: Some(sn),
+            ..
+        }] = stores.as_slice()
+        else {
+            return None;
+        };
+        if specs.next().is_some() || (*sm, *sn) != (m_axis, n_axis) {
+            return None;
+        }
+        Some(ProductK4 {
+            isa,
+            m_axis,
+            n_axis,
+            k,
+            a: Operand::of(a, &geo.c_to_a_axis_mapping)?,
+            b: Operand::of(b, &geo.c_to_b_axis_mapping)?,
+            row_offsets,
+            col_offsets,
+            requant: Requant {
+                mult,
+                shift,
+                zero_point,
+                high,
+                low,
+            },
+            c_shape,
+        })
+    }
+
+    /// The output for `inputs` (the node's inputs, in order).
+    pub fn run(&self, inputs: &[TValue]) -> TractResult<Tensor> {
+        let shape = &self.c_shape;
+        let stride = |axis: usize| shape[axis + 1..].iter().product::<usize>();
+        let (m_stride, n_stride) = (stride(self.m_axis), stride(self.n_axis));
+        // The tile's lanes run along the output's contiguous axis where
+        // one of its two is, so that each of its rows is one 8-byte store.
+        let a_lanes = m_stride == 1 || n_stride != 1;
+        let (lane_offsets, across_offsets, lane_stride, across_stride) = if a_lanes {
+            (&self.row_offsets, &self.col_offsets, m_stride, n_stride)
+        } else {
+            (&self.col_offsets, &self.row_offsets, n_stride, m_stride)
+        };
+        let batch_axes: TVec<usize> = (0..shape.len())
+            .filter(|&a| a != self.m_axis && a != self.n_axis)
+            .collect();
+        // Where neither is but a batch axis is, eight batches' tiles are
+        // computed together and stored transposed: eight bytes along that
+        // axis at a time.
+        let depth = batch_axes
+            .iter()
+            .copied()
+            .find(|&a| lane_stride != 1 && stride(a) == 1 && shape[a].is_multiple_of(R));
+        let layout = Layout {
+            kernel: tile_kernel(self.isa),
+            blocks: self.k.div_ceil(4),
+            requant: self.requant,
+            lane_offsets: lane_offsets.as_chunks().0,
+            across_offsets: across_offsets.as_chunks().0,
+            lane_stride,
+            across_stride,
+        };
+        // SAFETY: every byte is written: each batch's m x n outputs, once.
+        let mut c = unsafe { Tensor::uninitialized::<u8>(shape)? };
+        let mut bytes = c.try_as_plain_ram_mut()?;
+        let out = bytes.as_slice_mut::<u8>()?;
+        let mut coords: TVec<usize> = tvec![0; shape.len()];
+        let outer: TVec<usize> = batch_axes
+            .iter()
+            .copied()
+            .filter(|&a| Some(a) != depth)
+            .collect();
+        for _ in 0..outer.iter().map(|&a| shape[a]).product::<usize>() {
+            let base: usize = outer.iter().map(|&a| coords[a] * stride(a)).sum();
+            match depth {
+                Some(axis) => {
+                    for first in (0..shape[axis]).step_by(R) {
+                        coords[axis] = first;
+                        let (l, a) = self.operands(inputs, &coords, a_lanes, layout.blocks)?;
+                        let (mut lanes, mut across) = ([l; R], [a; R]);
+                        for d in 1..R {
+                            coords[axis] = first + d;
+                            (lanes[d], across[d]) =
+                                self.operands(inputs, &coords, a_lanes, layout.blocks)?;
+                        }
+                        coords[axis] = 0;
+                        layout.run_group(lanes, across, &mut out[base + first..]);
+                    }
+                }
+                None => {
+                    let (lanes, across) = self.operands(inputs, &coords, a_lanes, layout.blocks)?;
+                    layout.run(lanes, across, &mut out[base..]);
+                }
+            }
+            for &axis in outer.iter().rev() {
+                coords[axis] += 1;
+                if coords[axis] < shape[axis] {
+                    break;
+                }
+                coords[axis] = 0;
+            }
+        }
+        Ok(c)
+    }
+
+    /// The panels at `coords` of the operand in a tile's lanes and of the
+    /// one across them, each checked against the product's shape.
+    fn operands<'t>(
+        &'t self,
+        inputs: &'t [TValue],
+        coords: &[usize],
+        a_lanes: bool,
+        blocks: usize,
+    ) -> TractResult<(Panels<'t>, Panels<'t>)> {
+        let (m, n) = (self.c_shape[self.m_axis], self.c_shape[self.n_axis]);
+        let a = Panels::checked(self.a.panels(inputs, coords)?, "a", m, self.k, blocks)?;
+        let b = Panels::checked(self.b.panels(inputs, coords)?, "b", n, self.k, blocks)?;
+        Ok(if a_lanes { (a, b) } else { (b, a) })
+    }
+}
+
+/// One operand's panels for one batch, checked to hold `mn` columns of
+/// `blocks` blocks.
+#[derive(Clone, Copy)]
+struct Panels<'t> {
+    bytes: &'t [u8],
+    panel_bytes: usize,
+    mn: usize,
+    len: usize,
+}
+
+impl<'t> Panels<'t> {
+    fn checked(
+        value: &'t EagerPackedInput,
+        what: &str,
+        mn: usize,
+        k: usize,
+        blocks: usize,
+    ) -> TractResult<Panels<'t>> {
+        let bytes = value.packed.as_bytes();
+        let len = blocks * BLOCK;
+        let format = value.fact.format.downcast_ref::<PackedI8K4>();
+        ensure!(
+            format.is_some_and(|f| f.r == R),
+            "ProductK4: operand {what} in {:?}, PackedI8K4 panels of {R} columns wanted",
+            value.fact.format
+        );
+        ensure!(
+            value.mn == mn
+                && value.fact.k == k
+                && value.panel_bytes >= len
+                && bytes.len() >= mn.div_ceil(R) * value.panel_bytes,
+            "ProductK4: operand {what} holds {} x {} in panels of {} bytes ({} in all), \
+             {k} x {mn} wanted",
+            value.fact.k,
+            value.mn,
+            value.panel_bytes,
+            bytes.len()
+        );
+        Ok(Panels {
+            bytes,
+            panel_bytes: value.panel_bytes,
+            mn,
+            len,
+        })
+    }
+
+    /// Panel `p`'s blocks.
+    fn panel(&self, p: usize) -> &'t [u8] {
+        &self.bytes[p * self.panel_bytes..][..self.len]
+    }
+
+    fn count(&self) -> usize {
+        self.mn.div_ceil(R)
+    }
+
+    /// How many of panel `p`'s columns exist.
+    fn valid(&self, p: usize) -> usize {
+        (self.mn - p * R).min(R)
+    }
+}
+
+/// What a product's tiles share: the kernel, the depth in blocks, the
+/// requantization, the constants of the lanes' and of the rows' columns,
+/// and the strides of both in the output.
+struct Layout<'t> {
+    kernel: TileKernel,
+    blocks: usize,
+    requant: Requant,
+    /// One tile's constants per chunk.
+    lane_offsets: &'t [[i32; R]],
+    across_offsets: &'t [[i32; R]],
+    lane_stride: usize,
+    across_stride: usize,
+}
+
+impl Layout<'_> {
+    /// The tile of lane panel `lp` and row panel `ap`.
+    fn tile(&self, lanes: &[u8], across: &[u8], lp: usize, ap: usize) -> [[u8; R]; R] {
+        (self.kernel)(
+            lanes,
+            across,
+            self.blocks,
+            &self.lane_offsets[lp],
+            &self.across_offsets[ap],
+            &self.requant,
+        )
+    }
+
+    /// One batch's tiles into `out` (from the batch's first output).
+    fn run(&self, lanes: Panels, across: Panels, out: &mut [u8]) {
+        for lp in 0..lanes.count() {
+            let valid_lanes = lanes.valid(lp);
+            for ap in 0..across.count() {
+                let tile = self.tile(lanes.panel(lp), across.panel(ap), lp, ap);
+                let base = lp * R * self.lane_stride + ap * R * self.across_stride;
+                for (j, row) in tile.iter().enumerate().take(across.valid(ap)) {
+                    let at = base + j * self.across_stride;
+                    if self.lane_stride == 1 && valid_lanes == R {
+                        out[at..at + R].copy_from_slice(row);
+                    } else {
+                        for (i, &v) in row.iter().enumerate().take(valid_lanes) {
+                            out[at + i * self.lane_stride] = v;
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// Eight batches' tiles, consecutive along a contiguous output axis,
+    /// into `out` (from the first batch's first output): for each row and
+    /// lane of a tile, the eight batches' values are one 8-byte store.
+    fn run_group(&self, lanes: [Panels; R], across: [Panels; R], out: &mut [u8]) {
+        for lp in 0..lanes[0].count() {
+            let valid_lanes = lanes[0].valid(lp);
+            for ap in 0..across[0].count() {
+                let tiles: [[[u8; R]; R]; R] = std::array::from_fn(|d| {
+                    self.tile(lanes[d].panel(lp), across[d].panel(ap), lp, ap)
+                });
+                let base = lp * R * self.lane_stride + ap * R * self.across_stride;
+                let starts = (0..R).map(|j| (j, base + j * self.across_stride));
+                for (j, at) in starts.take(across[0].valid(ap)) {
+                    let by_lane = transpose(std::array::from_fn(|d| &tiles[d][j]));
+                    for (i, depth) in by_lane.iter().enumerate().take(valid_lanes) {
+                        out[at + i * self.lane_stride..][..R].copy_from_slice(depth);
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// `rows` transposed: `out[i][d] = rows[d][i]`.
+fn transpose(rows: [&[u8; R]; R]) -> [[u8; R]; R] {
+    #[cfg(target_arch = "aarch64")]
+    {
+        neon::transpose(rows)
+    }
+    #[cfg(not(target_arch = "aarch64"))]
+    {
+        std::array::from_fn(|i| std::array::from_fn(|d| rows[d][i]))
+    }
+}
+
+/// A tile's kernel: `tile[j][i]` from the sum over k of column i of
+/// `lanes` times column j of `across` (the first `blocks` blocks of one
+/// panel each; both slices hold them), plus `lane_offsets[i]` and
+/// `across_offsets[j]`, requantized.
+type TileKernel = fn(&[u8], &[u8], usize, &[i32; R], &[i32; R], &Requant) -> [[u8; R]; R];
+
+/// SDOT and NEON at `dotprod`, else [`portable_tile`].
+#[cfg_attr(not(target_arch = "aarch64"), allow(unused_variables))]
+fn tile_kernel(isa: Isa) -> TileKernel {
+    #[cfg(target_arch = "aarch64")]
+    if isa.dotprod() {
+        // SAFETY: an `Isa` at dotprod exists only where the CPU has the
+        // dot-product instructions (`Isa::new`).
+        return |lanes, across, blocks, lane_offsets, across_offsets, requant| unsafe {
+            neon::tile(lanes, across, blocks, lane_offsets, across_offsets, requant)
+        };
+    }
+    portable_tile
+}
+
+/// The tile kernel value by value.
+fn portable_tile(
+    lanes: &[u8],
+    across: &[u8],
+    blocks: usize,
+    lane_offsets: &[i32; R],
+    across_offsets: &[i32; R],
+    requant: &Requant,
+) -> [[u8; R]; R] {
+    let sums = sums(lanes, across, blocks);
+    std::array::from_fn(|j| {
+        std::array::from_fn(|i| {
+            let v = sums[j][i].wrapping_add(lane_offsets[i]);
+            requant.apply(v.wrapping_add(across_offsets[j]))
+        })
+    })
+}
+
+/// `sums[j][i]`: the sum over k of column i of `lanes` times column j of
+/// `across`, value by value.
+fn sums(lanes: &[u8], across: &[u8], blocks: usize) -> [[i32; R]; R] {
+    let mut sums = [[0i32; R]; R];
+    for (l, a) in lanes
+        .chunks_exact(BLOCK)
+        .zip(across.chunks_exact(BLOCK))
+        .take(blocks)
+    {
+        for (j, row) in sums.iter_mut().enumerate() {
+            for (i, sum) in row.iter_mut().enumerate() {
+                let dot: i32 = (0..4)
+                    .map(|t| i32::from(l[4 * i + t] as i8) * i32::from(a[4 * j + t] as i8))
+                    .sum();
+                *sum = sum.wrapping_add(dot);
+            }
+        }
+    }
+    sums
+}
+
+#[cfg(target_arch = "aarch64")]
+mod neon {
+    use super::{Requant, BLOCK, R};
+    use std::arch::aarch64::*;
+    use std::arch::asm;
+
+    /// The tile kernel ([`super::TileKernel`]) in SDOT and NEON.
+    ///
+    /// # Safety
+    /// The CPU has the dot-product instructions.
+    #[target_feature(enable = "dotprod")]
+    pub(super) unsafe fn tile(
+        lanes: &[u8],
+        across: &[u8],
+        blocks: usize,
+        lane_offsets: &[i32; R],
+        across_offsets: &[i32; R],
+        requant: &Requant,
+    ) -> [[u8; R]; R] {
+        let len = blocks * BLOCK;
+        let (lanes, across) = (&lanes[..len], &across[..len]);
+        // SAFETY: `lane_offsets` holds eight i32: two loads of four.
+        let (first, second) = unsafe {
+            (
+                vld1q_s32(lane_offsets.as_ptr()),
+                vld1q_s32(lane_offsets[4..].as_ptr()),
+            )
+        };
+        // The sums start from the constants.
+        let mut s = [first; 16];
+        for (j, pair) in s.chunks_exact_mut(2).enumerate() {
+            let across = vdupq_n_s32(across_offsets[j]);
+            (pair[0], pair[1]) = (vaddq_s32(first, across), vaddq_s32(second, across));
+        }
+        // SAFETY: both slices hold `blocks` blocks.
+        let s = unsafe { sums(s, lanes.as_ptr(), across.as_ptr(), blocks) };
+        let mult = vdupq_n_s32(requant.mult);
+        // sqdmulh is floor(2·v·mult / 2³²), and the rounding shift right
+        // by the rest, floor(x / 2^rest + 1/2), of that floor is that of
+        // 2·v·mult / 2^shift: tract's single rounding.
+        let rest = vdupq_n_s32(32 - requant.shift as i32);
+        let zero_point = vdupq_n_s16(requant.zero_point as i16);
+        let (high, low) = (
+            vdupq_n_u8(requant.high as u8),
+            vdupq_n_u8(requant.low as u8),
+        );
+        let row = |j: usize| {
+            let scale = |v: int32x4_t| vrshlq_s32(vqdmulhq_s32(v, mult), rest);
+            let (v0, v1) = (scale(s[2 * j]), scale(s[2 * j + 1]));
+            vqaddq_s16(vqmovn_high_s32(vqmovn_s32(v0), v1), zero_point)
+        };
+        let mut out = [[0u8; R]; R];
+        for (pair, bytes) in out.as_flattened_mut().chunks_exact_mut(2 * R).enumerate() {
+            let both = vqmovun_high_s16(vqmovun_s16(row(2 * pair)), row(2 * pair + 1));
+            // SAFETY: `bytes` is 16 bytes, two output rows.
+            unsafe { vst1q_u8(bytes.as_mut_ptr(), vmaxq_u8(vminq_u8(both, high), low)) };
+        }
+        out
+    }
+
+    /// `rows` transposed: `out[i][d] = rows[d][i]`, by three levels of
+    /// `trn1`/`trn2` (bytes, pairs, quadruples).
+    pub(super) fn transpose(rows: [&[u8; R]; R]) -> [[u8; R]; R] {
+        // SAFETY: NEON is part of every aarch64 target; each row and each
+        // output row is 8 bytes.
+        unsafe {
+            let r = rows.map(|row| vld1_u8(row.as_ptr()));
+            let bytes = [
+                vtrn_u8(r[0], r[1]),
+                vtrn_u8(r[2], r[3]),
+                vtrn_u8(r[4], r[5]),
+                vtrn_u8(r[6], r[7]),
+            ];
+            let pairs = |x, y| vtrn_u16(vreinterpret_u16_u8(x), vreinterpret_u16_u8(y));
+            // Columns 0 and 4, 2 and 6 (even), 1 and 5, 3 and 7 (odd) of
+            // rows 0 to 3 and of rows 4 to 7.
+            let (even_top, odd_top) =
+                (pairs(bytes[0].0, bytes[1].0), pairs(bytes[0].1, bytes[1].1));
+            let (even_bottom, odd_bottom) =
+                (pairs(bytes[2].0, bytes[3].0), pairs(bytes[2].1, bytes[3].1));
+            let quads = |x, y| vtrn_u32(vreinterpret_u32_u16(x), vreinterpret_u32_u16(y));
+            let c04 = quads(even_top.0, even_bottom.0);
+            let c15 = quads(odd_top.0, odd_bottom.0);
+            let c26 = quads(even_top.1, even_bottom.1);
+            let c37 = quads(odd_top.1, odd_bottom.1);
+            let columns = [c04.0, c15.0, c26.0, c37.0, c04.1, c15.1, c26.1, c37.1];
+            let mut out = [[0u8; R]; R];
+            for (column, row) in columns.iter().zip(out.iter_mut()) {
+                vst1_u8(row.as_mut_ptr(), vreinterpret_u8_u32(*column));
+            }
+            out
+        }
+    }
+
+    /// The sixteen SDOTs of one block: lanes 0 to 3 and 4 to 7 in
+    /// `$l0`, `$l1`, the rows' columns 0 to 3 and 4 to 7 in `$a0`, `$a1`;
+    /// row j's sums in v(16 + 2j) and v(17 + 2j).
+    macro_rules! block {
+        ($l0:literal, $l1:literal, $a0:literal, $a1:literal) => {
+            concat!(
+                "sdot v16.4s, ",
+                $l0,
+                ".16b, ",
+                $a0,
+                ".4b[0]\n",
+                "sdot v17.4s, ",
+                $l1,
+                ".16b, ",
+                $a0,
+                ".4b[0]\n",
+                "sdot v18.4s, ",
+                $l0,
+                ".16b, ",
+                $a0,
+                ".4b[1]\n",
+                "sdot v19.4s, ",
+                $l1,
+                ".16b, ",
+                $a0,
+                ".4b[1]\n",
+                "sdot v20.4s, ",
+                $l0,
+                ".16b, ",
+                $a0,
+                ".4b[2]\n",
+                "sdot v21.4s, ",
+                $l1,
+                ".16b, ",
+                $a0,
+                ".4b[2]\n",
+                "sdot v22.4s, ",
+                $l0,
+                ".16b, ",
+                $a0,
+                ".4b[3]\n",
+                "sdot v23.4s, ",
+                $l1,
+                ".16b, ",
+                $a0,
+                ".4b[3]\n",
+                "sdot v24.4s, ",
+                $l0,
+                ".16b, ",
+                $a1,
+                ".4b[0]\n",
+                "sdot v25.4s, ",
+                $l1,
+                ".16b, ",
+                $a1,
+                ".4b[0]\n",
+                "sdot v26.4s, ",
+                $l0,
+                ".16b, ",
+                $a1,
+                ".4b[1]\n",
+                "sdot v27.4s, ",
+                $l1,
+                ".16b, ",
+                $a1,
+                ".4b[1]\n",
+                "sdot v28.4s, ",
+                $l0,
+                ".16b, ",
+                $a1,
+                ".4b[2]\n",
+                "sdot v29.4s, ",
+                $l1,
+                ".16b, ",
+                $a1,
+                ".4b[2]\n",
+                "sdot v30.4s, ",
+                $l0,
+                ".16b, ",
+                $a1,
+                ".4b[3]\n",
+                "sdot v31.4s, ",
+                $l1,
+                ".16b, ",
+                $a1,
+                ".4b[3]\n",
+            )
+        };
+    }
+
+    /// `s` plus the tile's sums (`s[2j]` lanes 0 to 3 and `s[2j + 1]`
+    /// lanes 4 to 7 of row j): tract's SDOT loop, two blocks per turn.
+    ///
+    /// # Safety
+    /// The CPU has the dot-product instructions; `lanes` and `across`
+    /// point to `blocks` blocks.
+    #[inline(always)]
+    unsafe fn sums(
+        mut s: [int32x4_t; 16],
+        lanes: *const u8,
+        across: *const u8,
+        blocks: usize,
+    ) -> [int32x4_t; 16] {
+        // SAFETY: the loads read `blocks` blocks from each pointer, which
+        // the caller guarantees; SDOT is there (the caller's guarantee
+        // too); the registers written are declared.
+        unsafe {
+            asm!(
+            "cbz {pairs}, 3f",
+            "2:",
+            "ld1 {{v0.16b, v1.16b, v2.16b, v3.16b}}, [{l}], #64",
+            "ld1 {{v4.16b, v5.16b, v6.16b, v7.16b}}, [{a}], #64",
+            block!("v0", "v1", "v4", "v5"),
+            block!("v2", "v3", "v6", "v7"),
+            "subs {pairs}, {pairs}, #1",
+            "b.ne 2b",
+            "3:",
+            "cbz {odd}, 4f",
+            "ld1 {{v0.16b, v1.16b}}, [{l}]",
+            "ld1 {{v4.16b, v5.16b}}, [{a}]",
+            block!("v0", "v1", "v4", "v5"),
+            "4:",
+            l = inout(reg) lanes => _,
+            a = inout(reg) across => _,
+            pairs = inout(reg) blocks / 2 => _,
+            odd = in(reg) blocks % 2,
+            inout("v16") s[0], inout("v17") s[1], inout("v18") s[2], inout("v19") s[3],
+            inout("v20") s[4], inout("v21") s[5], inout("v22") s[6], inout("v23") s[7],
+            inout("v24") s[8], inout("v25") s[9], inout("v26") s[10], inout("v27") s[11],
+            inout("v28") s[12], inout("v29") s[13], inout("v30") s[14], inout("v31") s[15],
+            out("v0") _, out("v1") _, out("v2") _, out("v3") _,
+            out("v4") _, out("v5") _, out("v6") _, out("v7") _,
+            options(nostack, readonly),
+            );
+        }
+        s
+    }
+}
+
+impl Op for ProductK4 {
+    fn name(&self) -> StaticName {
+        "ProductK4".into()
+    }
+
+    op_as_typed_op!();
+}
+
+impl EvalOp for ProductK4 {
+    op_out_of_plan!();
+
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        Ok(tvec!(self.run(&inputs)?.into_tvalue()))
+    }
+}
+
+impl TypedOp for ProductK4 {
+    fn output_facts(&self, _inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        Ok(tvec!(u8::fact(&*self.c_shape)))
+    }
+
+    as_op!();
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::substitute;
+    use tract_linalg::mmm::PackedExoticFact;
+    use tract_onnx::tract_core::ops::cnn::{Conv, KernelFormat, PaddingSpec, PoolSpec};
+    use tract_onnx::tract_core::ops::einsum::EinSum;
+    use tract_onnx::tract_core::ops::nn::DataFormat;
+
+    /// A deterministic spread of bytes.
+    fn bytes(len: usize, seed: u32) -> Vec<u8> {
+        let mut x = seed.wrapping_mul(2_654_435_761).wrapping_add(1);
+        (0..len)
+            .map(|_| {
+                x ^= x << 13;
+                x ^= x >> 17;
+                x ^= x << 5;
+                (x >> 24) as u8
+            })
+            .collect()
+    }
+
+    /// Hand-derived: mult 2³⁰ with the whole shift 33 scales by 1/4, ties
+    /// up (1.5 → 2, −1.5 → −1), then the zero point 10 and the clamps to
+    /// 3..=200.
+    #[test]
+    fn requantizes_by_hand() {
+        let requant = Requant {
+            mult: 1 << 30,
+            shift: 33,
+            zero_point: 10,
+            high: 200,
+            low: 3,
+        };
+        let cases = [
+            (6, 12),
+            (-6, 9),
+            (5, 11),
+            (7, 12),
+            (-7, 8),
+            (-29, 3),
+            (-30, 3),
+            (0, 10),
+            (2000, 200),
+            (758, 200),
+            (756, 199),
+            (i32::MAX, 200),
+            (i32::MIN, 3),
+        ];
+        for (v, want) in cases {
+            assert_eq!(requant.apply(v), want, "{v}");
+        }
+    }
+
+    /// Two `k x mn` matrices of i8 (row-major) as 8-column `PackedI8K4`
+    /// panels of `blocks` blocks (zeros past k and mn).
+    fn panel_of(matrix: &[i8], k: usize, column: usize, blocks: usize) -> Vec<u8> {
+        let mn = matrix.len() / k;
+        let mut panel = vec![0u8; blocks * BLOCK];
+        for c in 0..R.min(mn.saturating_sub(column)) {
+            for row in 0..k {
+                panel[(row / 4) * BLOCK + c * 4 + row % 4] = matrix[row * mn + column + c] as u8;
+            }
+        }
+        panel
+    }
+
+    /// Every tile kernel of this CPU against sums of the unpacked
+    /// matrices and the requantization above: depths of 1 to 6 blocks
+    /// (odd and even, k not a multiple of 4), values at the int8 extremes,
+    /// constants on both axes, scales that saturate both ways.
+    #[test]
+    fn tiles_match_the_sums() {
+        let mut kernels: Vec<(&str, TileKernel)> = vec![("portable", portable_tile)];
+        if Isa::best().dotprod() {
+            kernels.push(("this CPU's", tile_kernel(Isa::best())));
+        }
+        for (case, k) in [1usize, 4, 7, 8, 13, 21, 24].into_iter().enumerate() {
+            let blocks = k.div_ceil(4);
+            let seed = case as u32;
+            let lanes: Vec<i8> = bytes(k * R, seed).into_iter().map(|b| b as i8).collect();
+            let mut across: Vec<i8> = bytes(k * R, seed + 100)
+                .into_iter()
+                .map(|b| b as i8)
+                .collect();
+            across[0] = -128;
+            across[k * R - 1] = 127;
+            let lane_offsets: [i32; R] = std::array::from_fn(|i| i as i32 * 911 - 3000);
+            let across_offsets: [i32; R] = std::array::from_fn(|j| 2000 - j as i32 * 613);
+            for requant in [
+                Requant {
+                    mult: 1_222_290_560,
+                    shift: 40,
+                    zero_point: 0,
+                    high: 255,
+                    low: 0,
+                },
+                Requant {
+                    mult: 1_563_300_864,
+                    shift: 42,
+                    zero_point: 117,
+                    high: 255,
+                    low: 117,
+                },
+                Requant {
+                    mult: 2_000_000_000,
+                    shift: 33,
+                    zero_point: 255,
+                    high: 200,
+                    low: 30,
+                },
+            ] {
+                let want: [[u8; R]; R] = std::array::from_fn(|j| {
+                    std::array::from_fn(|i| {
+                        let dot: i32 = (0..k)
+                            .map(|t| i32::from(lanes[t * R + i]) * i32::from(across[t * R + j]))
+                            .sum();
+                        requant.apply(dot + lane_offsets[i] + across_offsets[j])
+                    })
+                });
+                let (l, a) = (
+                    panel_of(&lanes, k, 0, blocks),
+                    panel_of(&across, k, 0, blocks),
+                );
+                for (name, kernel) in &kernels {
+                    let got = kernel(&l, &a, blocks, &lane_offsets, &across_offsets, &requant);
+                    assert_eq!(got, want, "{name} kernel, k {k}, {requant:?}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn transposes() {
+        let rows: [[u8; R]; R] =
+            std::array::from_fn(|d| std::array::from_fn(|i| (10 * d + i) as u8));
+        let got = transpose(std::array::from_fn(|d| &rows[d]));
+        for (i, row) in got.iter().enumerate() {
+            for (d, &v) in row.iter().enumerate() {
+                assert_eq!(v, (10 * d + i) as u8);
+            }
+        }
+    }
+
+    /// `matrix` (k x mn, row-major) as one `EagerPackedInput` of
+    /// 8-column `PackedI8K4` panels.
+    fn packed(matrix: &[i8], k: usize) -> TractResult<EagerPackedInput> {
+        let (mn, blocks) = (matrix.len() / k, k.div_ceil(4));
+        let bytes: Vec<u8> = (0..mn.div_ceil(R))
+            .flat_map(|p| panel_of(matrix, k, p * R, blocks))
+            .collect();
+        Ok(EagerPackedInput {
+            fact: PackedExoticFact {
+                format: Box::new(PackedI8K4::new(R)),
+                k,
+                mn: mn.to_dim(),
+            },
+            packed: Arc::new(tensor1(&bytes).into_blob()?),
+            panel_bytes: blocks * BLOCK,
+            mn,
+        })
+    }
+
+    /// Products built by hand (constant a, a batched input b) in every
+    /// output layout `run` tells apart, against sums of the unpacked
+    /// matrices: m contiguous (a in the lanes), n contiguous (b in the
+    /// lanes), a contiguous batch axis of 16 (eight batches transposed
+    /// together) and of 5 (a byte at a time); m 10 and n 9, partial tiles
+    /// on both axes; constants per row and per column.
+    #[test]
+    fn runs_every_layout() -> TractResult<()> {
+        let (m, n, k) = (10, 9, 13);
+        let a: Vec<i8> = bytes(k * m, 21).into_iter().map(|b| b as i8).collect();
+        let requant = Requant {
+            mult: 1_452_839_936,
+            shift: 41,
+            zero_point: 20,
+            high: 250,
+            low: 20,
+        };
+        let padded = |len: usize, f: &dyn Fn(usize) -> i32| -> Vec<i32> {
+            (0..len.div_ceil(R) * R)
+                .map(|i| if i < len { f(i) } else { 0 })
+                .collect()
+        };
+        let row_offsets = padded(m, &|i| i as i32 * 1000 - 4000);
+        let col_offsets = padded(n, &|j| 3000 - j as i32 * 700);
+        // (m axis, n axis, batch axis, batches)
+        for (m_axis, n_axis, batch_axis, batches) in
+            [(1, 2, 0, 3), (2, 0, 1, 3), (0, 1, 2, 16), (0, 1, 2, 5)]
+        {
+            let bs: Vec<Vec<i8>> = (0..batches)
+                .map(|b| {
+                    let values = bytes(k * n, 50 + b as u32);
+                    values.into_iter().map(|v| v as i8).collect()
+                })
+                .collect();
+            let values = bs
+                .iter()
+                .map(|b| Ok(Box::new(packed(b, k)?) as Box<dyn MMMInputValue>))
+                .collect::<TractResult<TVec<_>>>()?;
+            let input =
+                PackedMatrixStorage::new_batched(&[batches], values).into_tensor(i8::datum_type());
+            let mut c_shape = tvec![0; 3];
+            (c_shape[m_axis], c_shape[n_axis], c_shape[batch_axis]) = (m, n, batches);
+            let product = ProductK4 {
+                isa: Isa::best(),
+                c_shape: c_shape.clone(),
+                m_axis,
+                n_axis,
+                k,
+                a: Operand::Const(packed(&a, k)?),
+                b: Operand::Input {
+                    slot: 0,
+                    mapping: tvec![(batch_axis, 0)],
+                },
+                row_offsets: row_offsets.clone(),
+                col_offsets: col_offsets.clone(),
+                requant,
+            };
+            let got = product.run(&[input.into_tvalue()])?;
+            let got = got.try_as_plain_ram()?;
+            let got = got.as_slice::<u8>()?;
+            let strides = [c_shape[1] * c_shape[2], c_shape[2], 1];
+            for (batch, b) in bs.iter().enumerate() {
+                for i in 0..m {
+                    for j in 0..n {
+                        let dot: i32 = (0..k)
+                            .map(|t| i32::from(a[t * m + i]) * i32::from(b[t * n + j]))
+                            .sum();
+                        let want = requant.apply(dot + row_offsets[i] + col_offsets[j]);
+                        let at =
+                            i * strides[m_axis] + j * strides[n_axis] + batch * strides[batch_axis];
+                        assert_eq!(
+                            got[at], want,
+                            "{c_shape:?}: batch {batch}, row {i}, column {j}"
+                        );
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Inputs that are not what the product was made for: an error
+    /// naming the product and the input or operand, no panic.
+    #[test]
+    fn refuses_other_inputs() -> TractResult<()> {
+        let k = 4;
+        let a = packed(&[1i8; 4 * 8], k)?;
+        let product = |b: Operand| ProductK4 {
+            isa: Isa::best(),
+            c_shape: tvec![8, 8],
+            m_axis: 0,
+            n_axis: 1,
+            k,
+            a: Operand::Const(a.clone()),
+            b,
+            row_offsets: vec![0; 8],
+            col_offsets: vec![0; 8],
+            requant: Requant {
+                mult: 1 << 30,
+                shift: 33,
+                zero_point: 0,
+                high: 255,
+                low: 0,
+            },
+        };
+        let input = || Operand::Input {
+            slot: 0,
+            mapping: tvec![],
+        };
+        let cases = [
+            (product(input()).run(&[]), "ProductK4: no input 0"),
+            (
+                product(input()).run(&[tensor1(&[0u8; 32]).into_tvalue()]),
+                "ProductK4: input 0 is not packed panels",
+            ),
+            (
+                product(Operand::Const(packed(&[1i8; 8 * 8], 8)?)).run(&[]),
+                "ProductK4: operand b holds 8 x 8",
+            ),
+        ];
+        for (result, want) in cases {
+            let error = result.err().with_context(|| format!("accepted: {want}"))?;
+            assert!(format!("{error:#}").contains(want), "{error:#}");
+        }
+        Ok(())
+    }
+
+    /// A quantized 2-D convolution as the ONNX importer writes one
+    /// (QLinearConv: uint8 input and output, int8 weights, per-tensor
+    /// scales), optimised by tract.
+    fn quantized_conv(
+        input: [usize; 4],
+        outputs: usize,
+        kernel: [usize; 2],
+        strides: [usize; 2],
+        padding: PaddingSpec,
+        zero_points: (i32, i32),
+    ) -> TractResult<TypedModel> {
+        let channels = input[1];
+        let mut model = TypedModel::default();
+        let x = model.add_source("x", u8::fact(input))?;
+        let weights: Vec<i8> = bytes(outputs * channels * kernel[0] * kernel[1], 7)
+            .into_iter()
+            .map(|b| b as i8)
+            .collect();
+        let weights = tensor1(&weights).into_shape(&[outputs, channels, kernel[0], kernel[1]])?;
+        let bias: Vec<i32> = (0..outputs as i32).map(|o| o * 397 - 4000).collect();
+        let consts = [
+            weights,
+            tensor1(&bias),
+            tensor0(zero_points.0),
+            tensor0(0.021_3f32),
+            tensor0(0i32),
+            tensor0(0.003_17f32),
+            tensor0(zero_points.1),
+            tensor0(0.051_1f32),
+        ];
+        let mut wires = tvec![x];
+        for (i, c) in consts.into_iter().enumerate() {
+            wires.push(model.add_const(format!("c{i}"), c)?);
+        }
+        let pool_spec = PoolSpec {
+            data_format: DataFormat::NCHW,
+            kernel_shape: tvec![kernel[0], kernel[1]],
+            padding,
+            dilations: None,
+            strides: Some(tvec![strides[0], strides[1]]),
+            input_channels: channels,
+            output_channels: outputs,
+        };
+        let conv = Conv::new(pool_spec, KernelFormat::OIHW, 1, Some(u8::datum_type()));
+        let y = model.wire_node("conv", conv, &wires)?;
+        model.select_output_outlets(&y)?;
+        model.into_optimized()
+    }
+
+    /// A quantized matrix product `expr` of the constant int8 `a` (m x k)
+    /// and the uint8 input of `b_shape`, with a bias per column of the
+    /// output, optimised by tract.
+    fn quantized_product(
+        expr: &str,
+        m: usize,
+        k: usize,
+        b_shape: [usize; 2],
+    ) -> TractResult<TypedModel> {
+        let mut model = TypedModel::default();
+        let b = model.add_source("b", u8::fact(b_shape))?;
+        let a: Vec<i8> = bytes(m * k, 11).into_iter().map(|b| b as i8).collect();
+        let bias: Vec<i32> = (0..m as i32).map(|o| 3000 - o * 211).collect();
+        let consts = [
+            tensor1(&a).into_shape(&[m, k])?,
+            tensor1(&bias),
+            tensor0(0i32),
+            tensor0(0.003_17f32),
+            tensor0(29i32),
+            tensor0(0.021_3f32),
+            tensor0(5i32),
+            tensor0(0.051_1f32),
+        ];
+        let mut wires: TVec<OutletId> = tvec![];
+        for (i, c) in consts.into_iter().enumerate() {
+            wires.push(model.add_const(format!("c{i}"), c)?);
+        }
+        wires.insert(1, b);
+        let op = EinSum {
+            axes: expr.parse()?,
+            operating_dt: i32::datum_type(),
+            q_params: Some(u8::datum_type()),
+        };
+        let y = model.wire_node("product", op, &wires)?;
+        model.select_output_outlets(&y)?;
+        model.into_optimized()
+    }
+
+    /// tract's plans of quantized convolutions and matrix products with
+    /// and without [`ProductK4`], byte for byte: 3x3 patches (the output
+    /// pixels in the lanes), 1x1 convolutions whose products tract batches
+    /// over the last axis (stored eight batches at a time where that axis
+    /// is a multiple of 8, a byte at a time where not), products whose
+    /// output has the weights' rows contiguous (constant panels in the
+    /// lanes), strides, padding, input and output zero points, m and n not
+    /// multiples of 8, depths of odd and even block counts.
+    #[test]
+    fn substitute_matches_tract_products() -> TractResult<()> {
+        if !Isa::best().dotprod() {
+            eprintln!("ProductK4 does not replace tract's products on this CPU: nothing compared");
+            return Ok(());
+        }
+        let same = PaddingSpec::SameUpper;
+        let valid = PaddingSpec::Valid;
+        let convs = [
+            ([1, 8, 11, 13], 20, [3, 3], [1, 1], same.clone(), (3, 7)),
+            ([1, 5, 12, 9], 9, [3, 3], [2, 2], same, (128, 0)),
+            ([1, 16, 24, 16], 12, [1, 1], [1, 1], valid.clone(), (0, 90)),
+            ([1, 16, 20, 12], 17, [1, 1], [1, 1], valid.clone(), (200, 0)),
+            ([1, 64, 9, 1], 70, [1, 1], [1, 1], valid, (17, 3)),
+        ];
+        let mut cases = vec![];
+        for (input, outputs, kernel, strides, padding, zero_points) in convs {
+            let model = quantized_conv(input, outputs, kernel, strides, padding, zero_points)?;
+            cases.push((
+                format!("{input:?} x {outputs} {kernel:?}"),
+                model,
+                input.to_vec(),
+            ));
+        }
+        for (expr, m, k, b) in [
+            ("mk,kn,m,,,,,,->nm", 20, 40, [40, 13]),
+            ("mk,nk,m,,,,,,->nm", 9, 28, [16, 28]),
+        ] {
+            cases.push((
+                expr.to_string(),
+                quantized_product(expr, m, k, b)?,
+                b.to_vec(),
+            ));
+        }
+        let mut compared = 0;
+        for (name, model, input) in cases {
+            let dot = model
+                .nodes()
+                .iter()
+                .filter_map(|n| n.op_as::<OptMatMul>())
+                .any(|op| {
+                    let formats = op.mmm.first().and_then(|k| k.packings().get(1).cloned());
+                    formats.is_some_and(|(a, b)| {
+                        [a, b]
+                            .iter()
+                            .all(|f| f.downcast_ref::<PackedI8K4>().is_some_and(|f| f.r == R))
+                    })
+                });
+            if !dot {
+                // tract's SVE kernels (qemu's default core) read other panels.
+                continue;
+            }
+            let x = tensor1(&bytes(input.iter().product(), 3)).into_shape(&input)?;
+            let want = model
+                .clone()
+                .into_runnable()?
+                .run(tvec!(x.clone().into()))?;
+            let mut changed = model;
+            substitute(&mut changed, Isa::best());
+            let products = changed
+                .nodes()
+                .iter()
+                .filter(|n| n.op_is::<ProductK4>())
+                .count();
+            assert_eq!(products, 1, "{name}: one ProductK4");
+            let got = changed.into_runnable()?.run(tvec!(x.into()))?;
+            assert_eq!(got[0], want[0], "{name}");
+            compared += 1;
+        }
+        if compared == 0 {
+            eprintln!("tract's int8 products read no 8-column PackedI8K4 panels on this CPU: nothing compared");
+        }
+        Ok(())
+    }
+}

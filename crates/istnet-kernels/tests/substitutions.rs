@@ -1,0 +1,189 @@
+//! What the kernels replace in the exported graphs, counted per kind and
+//! per instruction-set level: a tract upgrade (or an export change) that
+//! stops a pattern from matching fails here by name, instead of running
+//! silently slower.
+//!
+//! Where a kernel replaces one ONNX operator, the count wanted is read
+//! from the ONNX file itself (`GatherElements`, `ReduceMean`, the 3x3
+//! `MaxPool`, the (1, K) `MaxPool`s of PointNet++, `QuantizeLinear`,
+//! `QLinearConv`). Where it replaces a pattern tract's declutter makes
+//! (the convolutions' products, the resizings' products, PointNet++'s
+//! gathers), the count is the graphs' structure, the same for the edge and
+//! paper configurations (docs/MODEL.md, "Kernels").
+//!
+//! The shipped edge graph (models/istnet-edge.onnx) is checked always;
+//! the exported edge and paper graphs and their int8 forms where
+//! `ISTNET_MODELS` holds them (as for tests/tract_models.rs).
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use anyhow::Context;
+use istnet_kernels::{optimise_with_kernels, Isa};
+use tract_onnx::pb::NodeProto;
+use tract_onnx::prelude::*;
+
+#[path = "support/vectors.rs"]
+#[allow(dead_code)]
+mod vectors;
+
+/// The kernels' operators, by name.
+const KINDS: [&str; 13] = [
+    "DirectConv",
+    "SparseProduct",
+    "WeightedGather",
+    "RowGather",
+    "ElementGather",
+    "SubRepeated",
+    "MeanOverAxis",
+    "MaxOverLastAxis",
+    "WindowMax",
+    "QuantizeU8",
+    "PatchesK4",
+    "PackK4",
+    "ProductK4",
+];
+
+/// Nodes per kind of the kernels in `onnx`'s plan at `isa`.
+fn found(onnx: &Path, isa: Isa) -> TractResult<BTreeMap<&'static str, usize>> {
+    let v = vectors::Vectors::read(&onnx.with_extension("vectors"))?;
+    let facts = vectors::facts(v.inputs.iter().map(|n| &n.tensor));
+    let (model, _) = optimise_with_kernels(onnx, &facts, isa)?;
+    let mut counts = BTreeMap::new();
+    for node in model.nodes() {
+        if let Some(kind) = KINDS.iter().find(|k| **k == node.op().name()) {
+            *counts.entry(*kind).or_insert(0) += 1;
+        }
+    }
+    Ok(counts)
+}
+
+/// The ONNX file's nodes that `wanted` picks.
+fn onnx_nodes(onnx: &Path, wanted: impl Fn(&NodeProto) -> bool) -> TractResult<usize> {
+    let proto = tract_onnx::onnx().proto_model_for_path(onnx)?;
+    let graph = proto.graph.context("no graph")?;
+    Ok(graph.node.iter().filter(|n| wanted(n)).count())
+}
+
+/// Whether `node` is a `MaxPool` whose kernel is `(1, K)`.
+fn max_over_neighbours(node: &NodeProto) -> bool {
+    node.op_type == "MaxPool"
+        && node
+            .attribute
+            .iter()
+            .any(|a| a.name == "kernel_shape" && a.ints.first() == Some(&1))
+}
+
+/// Nodes per kind the kernels should replace in `onnx` at `isa`.
+fn wanted(onnx: &Path, isa: Isa) -> TractResult<BTreeMap<&'static str, usize>> {
+    let op = |name: &str| onnx_nodes(onnx, |n| n.op_type == name);
+    let int8_convolutions = op("QLinearConv")?;
+    let float_kernels = isa.avx2();
+    let mut wanted = BTreeMap::from([
+        ("ElementGather", op("GatherElements")?),
+        ("MeanOverAxis", op("ReduceMean")?),
+        (
+            "WindowMax",
+            onnx_nodes(onnx, |n| n.op_type == "MaxPool" && !max_over_neighbours(n))?,
+        ),
+        ("QuantizeU8", op("QuantizeLinear")?),
+        // PointNet++: four levels of grouping, each a gather of the
+        // neighbours' rows and of the centroids' (8), the three-NN
+        // interpolation of four feature propagations (4 weighted, 4
+        // plain rows of the category's features), and the grouped
+        // features minus their centroid's after every first layer but
+        // the first level's single scale.
+        ("RowGather", 12),
+        ("WeightedGather", 4),
+        ("SubRepeated", 9),
+    ]);
+    if float_kernels {
+        // On x86 with AVX2 the float convolution takes the (1, K) max
+        // pools in, after the products it computes.
+        wanted.insert("DirectConv", 84 - int8_convolutions);
+        // The PSP priors' and the upsamplings' bilinear resizings, two
+        // products each, at each of the graph's 14 resizings.
+        wanted.insert("SparseProduct", 28);
+    } else {
+        wanted.insert("MaxOverLastAxis", onnx_nodes(onnx, max_over_neighbours)?);
+    }
+    // The int8 products' packed operands (the activations of each
+    // quantized 1x1 convolution), where tract's int8 kernels read panels
+    // of four rows: those of the dot-product and VNNI instructions
+    // (tract's, which follow the CPU or `TRACT_CPU_ISA`, not the level).
+    if int8_convolutions > 0 && tract_reads_k4_panels() {
+        wanted.insert("PackK4", int8_convolutions);
+    }
+    if isa.dotprod() && int8_convolutions > 0 {
+        wanted.insert("ProductK4", int8_convolutions);
+    }
+    Ok(wanted)
+}
+
+/// Whether tract's int8 kernels on this CPU read `PackedI8K4` panels.
+fn tract_reads_k4_panels() -> bool {
+    use tract_linalg::isa::{native, Isa as Tract};
+    let k4 = [
+        Tract::Aarch64DotProd,
+        Tract::X86_64Avx512Vnni,
+        Tract::X86_64AvxVnni,
+    ];
+    k4.into_iter().any(|isa| native().has(isa))
+}
+
+/// Every level's counts against the wanted ones, all mismatches in one
+/// message.
+fn check(onnx: &Path) -> Vec<String> {
+    let mut wrong = vec![];
+    for isa in Isa::supported() {
+        let (found, wanted) = match (found(onnx, isa), wanted(onnx, isa)) {
+            (Ok(f), Ok(w)) => (f, w),
+            (Err(e), _) | (_, Err(e)) => {
+                wrong.push(format!("{} at {isa}: {e:?}", onnx.display()));
+                continue;
+            }
+        };
+        for kind in KINDS {
+            let (f, w) = (found.get(kind).copied(), wanted.get(kind).copied());
+            if f.unwrap_or(0) != w.unwrap_or(0) {
+                wrong.push(format!(
+                    "{} at {isa}: {kind} replaced {} times, wanted {}",
+                    onnx.display(),
+                    f.unwrap_or(0),
+                    w.unwrap_or(0)
+                ));
+            }
+        }
+        println!("{} at {isa}: {found:?}", onnx.display());
+    }
+    wrong
+}
+
+#[test]
+fn shipped_edge_graph() {
+    let wrong = check(&vectors::in_workspace("models/istnet-edge.onnx"));
+    assert!(wrong.is_empty(), "{}", wrong.join("\n"));
+}
+
+#[test]
+#[ignore = "needs models exported by training/ (see tests/tract_models.rs)"]
+fn exported_graphs() {
+    let dir =
+        vectors::in_workspace(&std::env::var("ISTNET_MODELS").unwrap_or("target/models".into()));
+    let mut wrong = vec![];
+    let mut checked = 0;
+    for name in [
+        "istnet-edge",
+        "istnet-edge-int8",
+        "istnet-paper",
+        "istnet-paper-int8",
+    ] {
+        let onnx = dir.join(name).with_extension("onnx");
+        if onnx.exists() {
+            wrong.extend(check(&onnx));
+            checked += 1;
+        }
+    }
+    assert!(checked > 0, "no exported graphs in {}", dir.display());
+    assert!(wrong.is_empty(), "{}", wrong.join("\n"));
+}
