@@ -6,7 +6,9 @@
 //! CPUs. It patches tract's internals (`OptMatMul` micro-ops, packed int8
 //! formats), so it pins the exact tract release it was written against;
 //! `tests/substitutions.rs` counts what it replaces in the exported graphs
-//! and fails when a tract upgrade stops a pattern from matching.
+//! and fails when a tract upgrade stops a pattern from matching. Which
+//! instructions the kernels use is decided once per plan ([`Isa`]: the
+//! CPU's best level, or the one `ISTNET_ISA` names; the [`isa`] module).
 //!
 //! The replacements for tract operators that tract 0.23 runs one
 //! value at a time (or, for [`DirectConv`], as products that gather their
