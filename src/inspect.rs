@@ -7,7 +7,7 @@ use std::path::Path;
 use crate::annotation::{Annotation, BACKGROUND};
 use crate::frame::{Frame, Intrinsics};
 use crate::math::Vec3;
-use crate::pose::Category;
+use crate::pose::{Category, Pose};
 use crate::recording::{Recording, RecordingError};
 
 /// Totals over a recording.
@@ -195,10 +195,19 @@ pub fn overlay(frame: &Frame, ann: &Annotation) -> Vec<u8> {
             }
         }
     }
+    let poses: Vec<Pose> = ann.instances.iter().filter_map(|i| i.pose()).collect();
+    draw_poses(&mut rgb, &k, &poses);
+    rgb
+}
+
+/// Draws each pose's projected 3D box (in its category's colour) and
+/// canonical axes (x red, y green, z blue) onto `rgb` (RGB8, the size of
+/// `k`).
+pub fn draw_poses(rgb: &mut [u8], k: &Intrinsics, poses: &[Pose]) {
     let mut canvas = Canvas {
         w: k.width as i64,
         h: k.height as i64,
-        rgb: &mut rgb,
+        rgb,
     };
     // Edges of the corner order of `Pose::box_corners` (bit 2: x, 1: y, 0: z).
     const EDGES: [(usize, usize); 12] = [
@@ -215,9 +224,8 @@ pub fn overlay(frame: &Frame, ann: &Annotation) -> Vec<u8> {
         (2, 6),
         (3, 7),
     ];
-    for inst in &ann.instances {
-        let Some(pose) = inst.pose() else { continue };
-        let c = category_color(inst.category);
+    for pose in poses {
+        let c = category_color(Some(pose.category));
         let corners = pose.box_corners().map(|p| k.project(p));
         for (a, b) in EDGES {
             if let (Some(pa), Some(pb)) = (corners[a], corners[b]) {
@@ -237,7 +245,6 @@ pub fn overlay(frame: &Frame, ann: &Annotation) -> Vec<u8> {
             }
         }
     }
-    rgb
 }
 
 /// Reads frame `index` of `dir` and writes its overlay to `out`.

@@ -20,9 +20,19 @@
 //!   runtime and the training data writer.
 //! - [`dataset`]: training samples through [`prep`], with targets and
 //!   augmentations, as `.npy` shards (`istnet dataset`).
+//! - [`segment`]: the [`Segmenter`](segment::Segmenter) trait (frame in,
+//!   instance masks out) and the recorded-mask segmenter.
 //! - [`model`]: the network in tract: an exported graph made into a
 //!   runnable plan, with kernels for the operators tract runs slowly: the
 //!   `istnet-kernels` crate (feature `model`, on by default).
+//! - [`estimator`]: an exported model checked, made into plans once, and
+//!   run on a frame's prepared objects in batches.
+//! - [`post`]: raw outputs to poses, or the reason they are not.
+//! - [`tracker`]: object ids across frames, optional smoothing.
+//! - [`pipeline`]: source, inference and output threads joined by
+//!   latest-wins hand-offs; faults counted; the run's summary.
+//! - [`output`]: where poses go: the serial protocol, JSON lines,
+//!   `istnet eval`'s results file, overlay pictures.
 //! - [`protocol`]: the serial pose stream's wire format, encoder and
 //!   streaming decoder: the `istnet-protocol` crate (no_std, no
 //!   allocation; docs/PROTOCOL.md), which controller firmware uses alone.
@@ -45,6 +55,8 @@ pub mod annotation;
 pub mod camera;
 #[cfg(feature = "std")]
 pub mod dataset;
+#[cfg(feature = "model")]
+pub mod estimator;
 #[cfg(feature = "std")]
 pub mod eval;
 #[cfg(feature = "std")]
@@ -53,13 +65,23 @@ pub mod frame;
 pub mod inspect;
 #[cfg(feature = "model")]
 pub use istnet_kernels as model;
+#[cfg(feature = "model")]
+pub mod output;
+#[cfg(feature = "model")]
+pub mod pipeline;
+#[cfg(feature = "model")]
+pub mod post;
 #[cfg(feature = "std")]
 pub mod prep;
 #[cfg(feature = "std")]
 pub mod recording;
+#[cfg(feature = "std")]
+pub mod segment;
 #[cfg(feature = "std")]
 pub mod sim;
 #[cfg(feature = "std")]
 pub mod sink;
 #[cfg(feature = "std")]
 pub mod spec;
+#[cfg(feature = "model")]
+pub mod tracker;

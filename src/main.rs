@@ -18,6 +18,7 @@ use istnet_edge::dataset::{self, Augment, DatasetSpec, FrameSource};
 use istnet_edge::eval::{self, IouMode};
 use istnet_edge::frame::{Frame, Intrinsics};
 use istnet_edge::inspect;
+use istnet_edge::output::Wire;
 use istnet_edge::pose::Category;
 use istnet_edge::prep::PrepConfig;
 use istnet_edge::protocol::{Decoder, Message, QUATERNION_SCALE, SIZE_UNIT_M, TRANSLATION_UNIT_M};
@@ -25,7 +26,7 @@ use istnet_edge::recording::{Provenance, RecordingWriter};
 use istnet_edge::sim::sensor::SensorModel;
 use istnet_edge::sim::shapes::Split;
 use istnet_edge::sim::{SimConfig, GENERATOR_VERSION};
-use istnet_edge::sink::serial::{SerialConfig, SerialSink};
+use istnet_edge::sink::serial::SerialConfig;
 use istnet_edge::sink::{Counters, PoseStream, ReportedPose};
 use istnet_edge::spec::{OutputSpec, SourceSpec};
 
@@ -53,6 +54,45 @@ enum SplitArg {
 
 #[derive(Subcommand)]
 enum Command {
+    /// The main job: frames from a source through segmentation, the model
+    /// (tract), post-processing and tracking to poses on an output. With no
+    /// arguments: the shipped model on the simulator, one JSON line per pose.
+    Run {
+        /// `sim[:SEED]` (paced at 30 fps), `replay:DIR` (every frame, as fast
+        /// as it runs; --realtime for its recorded rate), `realsense[:SERIAL]`
+        /// or `oak[:MXID]`.
+        #[arg(long, default_value = "sim")]
+        source: String,
+        /// An ONNX model training/ exported (default: the shipped edge model).
+        #[arg(long)]
+        model: Option<PathBuf>,
+        /// `jsonl[:FILE]` (one JSON object per pose), `serial:PORT[@BAUD][,OPTION...]`
+        /// or `file:PATH` (the serial protocol, docs/PROTOCOL.md), or `-`
+        /// (protocol bytes to stdout).
+        #[arg(long, default_value = "jsonl")]
+        output: String,
+        /// Also write `istnet eval`'s results format here.
+        #[arg(long)]
+        results: Option<PathBuf>,
+        /// Draw the poses on every Nth frame (--overlay-every) into PNGs here.
+        #[arg(long)]
+        overlay: Option<PathBuf>,
+        #[arg(long, default_value_t = 30)]
+        overlay_every: u64,
+        /// Stop after this many frames from the source.
+        #[arg(long)]
+        max_frames: Option<u64>,
+        /// Threads for the model: 1, or 2 (the kernels split their work).
+        #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=2))]
+        threads: u8,
+        /// Replay a recording at its recorded rate, newest frame winning.
+        #[arg(long)]
+        realtime: bool,
+        /// Pose smoothing weight α in (0, 1]: 1 is none; the pose lags by
+        /// (1 − α)/α frames.
+        #[arg(long, default_value_t = 1.0)]
+        smoothing: f64,
+    },
     /// Render simulated tabletop RGB-D frames with ground truth into a
     /// recording (NOCS layout: colour, depth, mask, coord, meta, labels).
     Sim {
@@ -298,7 +338,7 @@ type Opener = Box<dyn FnOnce() -> Result<Box<dyn Source>, SourceError> + Send>;
 /// What `--source` opens: the simulator (paced like a camera), a recording
 /// (at its recorded rate), or a camera wrapped to survive unplugging. The
 /// source is opened later, on the capture thread.
-fn source_opener(spec: &str, mode: CameraMode) -> Result<(Opener, Provenance)> {
+fn source_opener(spec: &str, mode: CameraMode, replay: ReplayRate) -> Result<(Opener, Provenance)> {
     let parsed: SourceSpec = spec.parse().map_err(|e| anyhow::anyhow!("--source {e}"))?;
     match parsed {
         SourceSpec::Sim { seed } => {
@@ -326,7 +366,7 @@ fn source_opener(spec: &str, mode: CameraMode) -> Result<(Opener, Provenance)> {
         SourceSpec::Replay { dir } => {
             let details = format!("from {}", dir.display());
             let open: Opener = Box::new(move || {
-                let source = ReplaySource::open(&dir, ReplayRate::Recorded, false)?;
+                let source = ReplaySource::open(&dir, replay, false)?;
                 Ok(Box::new(source) as Box<dyn Source>)
             });
             Ok((open, provenance("replay", details)))
@@ -394,7 +434,7 @@ fn run_record(
     if mode.fps == 0 {
         bail!("--fps must be positive");
     }
-    let (open, mut provenance) = source_opener(spec, mode)?;
+    let (open, mut provenance) = source_opener(spec, mode, ReplayRate::Recorded)?;
     let (capture, info) = Capture::spawn(open, 4).with_context(|| format!("--source {spec}"))?;
     let name = info.name;
     provenance.details = provenance.details.map(|d| format!("{name}: {d}"));
@@ -565,6 +605,138 @@ fn run_sim(
     Ok(())
 }
 
+/// `istnet run`'s arguments.
+struct RunArgs {
+    source: String,
+    model: Option<PathBuf>,
+    output: String,
+    results: Option<PathBuf>,
+    overlay: Option<PathBuf>,
+    overlay_every: u64,
+    max_frames: Option<u64>,
+    threads: u8,
+    realtime: bool,
+    smoothing: f64,
+}
+
+/// The shipped model: models/ under the working directory, else beside
+/// the binary's workspace (target/release/istnet → models/).
+fn shipped_model() -> PathBuf {
+    let name = Path::new("models").join("istnet-edge.onnx");
+    let beside_binary = std::env::current_exe().ok().and_then(|exe| {
+        exe.ancestors()
+            .skip(1)
+            .map(|d| d.join(&name))
+            .find(|p| p.is_file())
+    });
+    match beside_binary {
+        Some(p) if !name.is_file() => p,
+        _ => name,
+    }
+}
+
+fn run_pipeline(args: RunArgs) -> Result<()> {
+    use istnet_edge::estimator::{Estimator, EstimatorOptions, Threads};
+    use istnet_edge::output::{JsonLines, Outputs, Overlay, ProtocolOutput, ResultsFile};
+    use istnet_edge::pipeline::{self, Delivery, Output, PipelineConfig};
+    use istnet_edge::segment::RecordedMasks;
+    use istnet_edge::tracker::TrackerConfig;
+
+    if !(args.smoothing > 0.0 && args.smoothing <= 1.0) {
+        bail!(
+            "--smoothing {}: expected a weight in (0, 1]",
+            args.smoothing
+        );
+    }
+    let spec: SourceSpec = args
+        .source
+        .parse()
+        .map_err(|e| anyhow::anyhow!("--source {e}"))?;
+    let replay = matches!(spec, SourceSpec::Replay { .. });
+    let delivery = if replay && !args.realtime {
+        Delivery::Every
+    } else {
+        Delivery::Latest
+    };
+    let rate = if args.realtime {
+        ReplayRate::Recorded
+    } else {
+        ReplayRate::Unlimited
+    };
+    let output_spec: OutputSpec = args
+        .output
+        .parse()
+        .map_err(|e| anyhow::anyhow!("--output {e}"))?;
+    let model = args.model.unwrap_or_else(shipped_model);
+    let options = EstimatorOptions {
+        threads: if args.threads == 2 {
+            Threads::Two
+        } else {
+            Threads::One
+        },
+        ..EstimatorOptions::default()
+    };
+    istnet_edge::model::keep_freed_memory();
+    let estimator = Estimator::load(&model, options)?;
+    let (open, _) = source_opener(&args.source, CameraMode::default(), rate)?;
+
+    let mut outputs: Vec<Box<dyn Output>> = Vec::new();
+    match &output_spec {
+        OutputSpec::JsonLines(path) => outputs.push(Box::new(JsonLines::open(path.as_ref())?)),
+        wire => {
+            let wire = Wire::open(wire).with_context(|| format!("--output {}", args.output))?;
+            outputs.push(Box::new(ProtocolOutput::new(wire)));
+        }
+    }
+    if let Some(path) = args.results {
+        outputs.push(Box::new(ResultsFile::create(path)?));
+    }
+    let keep_images_every = match args.overlay {
+        Some(dir) => {
+            outputs.push(Box::new(Overlay::create(dir)?));
+            Some(args.overlay_every.max(1))
+        }
+        None => None,
+    };
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    {
+        let stop = stop.clone();
+        ctrlc::set_handler(move || stop.store(true, std::sync::atomic::Ordering::Relaxed))
+            .context("installing the Ctrl-C handler")?;
+    }
+    let info = estimator.info();
+    eprintln!(
+        "istnet run: {} ({} {}, {} weights), {} thread(s), kernels at {:?}",
+        model.display(),
+        info.config,
+        info.precision,
+        info.weights,
+        args.threads,
+        options.isa.level()
+    );
+    let config = PipelineConfig {
+        delivery,
+        max_frames: args.max_frames,
+        keep_images_every,
+        tracker: TrackerConfig {
+            smoothing: args.smoothing,
+            ..TrackerConfig::default()
+        },
+        ..PipelineConfig::default()
+    };
+    let summary = pipeline::run(
+        open,
+        Box::new(RecordedMasks),
+        estimator,
+        Box::new(Outputs(outputs)),
+        config,
+        stop,
+    )
+    .with_context(|| format!("--source {}", args.source))?;
+    eprintln!("{}", summary.describe());
+    Ok(())
+}
+
 fn run_replay_poses(source: &str, output: &str, realtime: bool, looping: bool) -> Result<()> {
     let Ok(SourceSpec::Replay { dir }) = source.parse() else {
         bail!("--source {source}: expected replay:DIR");
@@ -575,7 +747,10 @@ fn run_replay_poses(source: &str, output: &str, realtime: bool, looping: bool) -
         ReplayRate::Unlimited
     };
     let mut src = ReplaySource::open(&dir, rate, looping)?;
-    let mut out = PoseOutput::open(output)?;
+    let spec: OutputSpec = output
+        .parse()
+        .map_err(|e| anyhow::anyhow!("--output {e}"))?;
+    let mut out = Wire::open(&spec).with_context(|| format!("--output {output}"))?;
     let mut frame = Frame::new(src.intrinsics());
     let mut ann = Annotation::default();
     let mut stream = PoseStream::new();
@@ -585,51 +760,18 @@ fn run_replay_poses(source: &str, output: &str, realtime: bool, looping: bool) -
         poses.clear();
         poses.extend(ann.instances.iter().filter_map(ReportedPose::ground_truth));
         counters.frames += 1;
-        if let PoseOutput::Serial(sink) = &out {
-            counters.dropped_messages = sink.stats().dropped() as u32;
-        }
+        counters.dropped_messages = out.dropped() as u32;
         let bytes = stream.frame(frame.sequence, frame.timestamp_us, &poses, &counters);
         out.send(bytes)
             .with_context(|| format!("writing to {output}"))?;
     }
-    if let PoseOutput::Serial(sink) = out {
-        let s = sink.close();
+    if let Some(s) = out.close() {
         eprintln!(
             "{output}: {} frames written, {} replaced (latest wins), {} lost, {} reconnects",
             s.written, s.replaced, s.lost, s.reconnects
         );
     }
     Ok(())
-}
-
-/// Where `replay-poses` sends its bytes.
-enum PoseOutput {
-    Serial(SerialSink),
-    Writer(Box<dyn Write>),
-}
-
-impl PoseOutput {
-    fn open(spec: &str) -> Result<PoseOutput> {
-        let parsed: OutputSpec = spec.parse().map_err(|e| anyhow::anyhow!("--output {e}"))?;
-        Ok(match parsed {
-            OutputSpec::Stdout => PoseOutput::Writer(Box::new(std::io::stdout().lock())),
-            OutputSpec::File(path) => {
-                let f = std::fs::File::create(&path).with_context(|| format!("--output {spec}"))?;
-                PoseOutput::Writer(Box::new(f))
-            }
-            OutputSpec::Serial(config) => PoseOutput::Serial(SerialSink::start(config)),
-        })
-    }
-
-    fn send(&mut self, bytes: &[u8]) -> std::io::Result<()> {
-        match self {
-            PoseOutput::Serial(sink) => {
-                sink.send(bytes);
-                Ok(())
-            }
-            PoseOutput::Writer(w) => w.write_all(bytes).and_then(|()| w.flush()),
-        }
-    }
 }
 
 fn message_json(m: &Message) -> serde_json::Value {
@@ -790,6 +932,29 @@ fn run(cli: Cli) -> Result<()> {
             );
             Ok(())
         }
+        Command::Run {
+            source,
+            model,
+            output,
+            results,
+            overlay,
+            overlay_every,
+            max_frames,
+            threads,
+            realtime,
+            smoothing,
+        } => run_pipeline(RunArgs {
+            source,
+            model,
+            output,
+            results,
+            overlay,
+            overlay_every,
+            max_frames,
+            threads,
+            realtime,
+            smoothing,
+        }),
         Command::ReplayPoses {
             source,
             output,

@@ -99,15 +99,19 @@ impl fmt::Display for SourceSpec {
 pub enum OutputSpec {
     /// A serial port ([`SerialConfig::parse`]).
     Serial(SerialConfig),
-    /// A file, created or truncated.
+    /// Protocol bytes to a file, created or truncated.
     File(PathBuf),
-    /// Standard output.
+    /// Protocol bytes to standard output.
     Stdout,
+    /// One JSON object per pose, to a file or standard output (`istnet
+    /// run` only: other commands send protocol bytes).
+    JsonLines(Option<PathBuf>),
 }
 
 impl OutputSpec {
     /// The forms an output spec takes.
-    pub const EXPECTED: &'static str = "serial:PORT[@BAUD][,OPTION...], file:PATH or -";
+    pub const EXPECTED: &'static str =
+        "serial:PORT[@BAUD][,OPTION...], file:PATH, - (stdout) or jsonl[:FILE]";
 }
 
 impl FromStr for OutputSpec {
@@ -121,6 +125,15 @@ impl FromStr for OutputSpec {
             return match path {
                 "" => Err(error(spec, "expected file:PATH")),
                 _ => Ok(OutputSpec::File(path.into())),
+            };
+        }
+        if spec == "jsonl" {
+            return Ok(OutputSpec::JsonLines(None));
+        }
+        if let Some(path) = spec.strip_prefix("jsonl:") {
+            return match path {
+                "" => Err(error(spec, "expected jsonl:FILE")),
+                _ => Ok(OutputSpec::JsonLines(Some(path.into()))),
             };
         }
         if spec.starts_with("serial:") {
@@ -190,6 +203,15 @@ mod tests {
     #[test]
     fn outputs_parse() {
         assert_eq!("-".parse::<OutputSpec>(), Ok(OutputSpec::Stdout));
+        assert_eq!(
+            "jsonl".parse::<OutputSpec>(),
+            Ok(OutputSpec::JsonLines(None))
+        );
+        assert_eq!(
+            "jsonl:poses.jsonl".parse::<OutputSpec>(),
+            Ok(OutputSpec::JsonLines(Some("poses.jsonl".into())))
+        );
+        assert!("jsonl:".parse::<OutputSpec>().is_err());
         assert_eq!(
             "file:/tmp/poses.bin".parse::<OutputSpec>(),
             Ok(OutputSpec::File("/tmp/poses.bin".into()))

@@ -107,17 +107,31 @@ impl PoseStream {
             .last_status_us
             .is_none_or(|last| timestamp_us.saturating_sub(last) >= STATUS_PERIOD_US);
         if due {
-            self.last_status_us = Some(timestamp_us);
-            let status = Status {
-                uptime_ms: (timestamp_us.saturating_sub(start) / 1000) as u32,
-                frames: counters.frames,
-                dropped_frames: counters.dropped_frames,
-                dropped_messages: counters.dropped_messages,
-                errors: counters.errors,
-            };
-            self.push(Message::Status(self.header(timestamp_us), status));
+            self.push_status(start, timestamp_us, counters);
         }
         &self.bytes
+    }
+
+    /// A status message alone, at `timestamp_us` on the stream's clock:
+    /// the heartbeat while no frames arrive. Returns its bytes (valid
+    /// until the next call).
+    pub fn status(&mut self, timestamp_us: u64, counters: &Counters) -> &[u8] {
+        self.bytes.clear();
+        let start = *self.start_us.get_or_insert(timestamp_us);
+        self.push_status(start, timestamp_us, counters);
+        &self.bytes
+    }
+
+    fn push_status(&mut self, start: u64, timestamp_us: u64, counters: &Counters) {
+        self.last_status_us = Some(timestamp_us);
+        let status = Status {
+            uptime_ms: (timestamp_us.saturating_sub(start) / 1000) as u32,
+            frames: counters.frames,
+            dropped_frames: counters.dropped_frames,
+            dropped_messages: counters.dropped_messages,
+            errors: counters.errors,
+        };
+        self.push(Message::Status(self.header(timestamp_us), status));
     }
 }
 

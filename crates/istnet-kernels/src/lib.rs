@@ -178,6 +178,8 @@ pub use panels::{PackK4, PatchesK4};
 pub use plan::{keep_freed_memory, optimise, optimise_with_kernels, plan, plan_for};
 pub use pool::WindowMax;
 pub use product::ProductK4;
+/// The tract these kernels patch, for callers that run their plans.
+pub use tract_onnx;
 
 use std::cell::Cell;
 use std::ops::Range;

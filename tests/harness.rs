@@ -1,0 +1,221 @@
+//! The simulation harness: the recorded frames of tests/fixtures/sim_test_8
+//! through the whole pipeline (replay source → recorded masks → Prep →
+//! tract → post → tracker → the serial protocol on a pseudo-terminal and
+//! `istnet eval`'s results file), with the shipped model.
+//!
+//! Checked against things computed elsewhere:
+//! - every pose against PyTorch's for the same frames
+//!   (tests/fixtures/sim_test_8_pytorch.jsonl, `python -m
+//!   training.predict`), within float tolerance;
+//! - the stream decoded from the tty: every pose of every frame, in order;
+//! - two threads giving one thread's poses exactly;
+//! - the evaluator's eight columns (legacy IoU) at or above the model
+//!   card's simulated-test figures less [`MARGIN`] points.
+//!
+//! Named `pty_*`: qemu-user cannot set a tty's baud rate (cross/build.sh
+//! skips these under emulation).
+
+#[path = "support/pty.rs"]
+mod pty;
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+use std::time::Duration;
+
+use istnet_edge::camera::{ReplayRate, ReplaySource};
+use istnet_edge::estimator::{Estimator, EstimatorOptions, Threads};
+use istnet_edge::eval::{self, Grids, IouMode};
+use istnet_edge::output::{Outputs, ProtocolOutput, ResultsFile, Wire};
+use istnet_edge::pipeline::{self, Delivery, Output, PipelineConfig, Summary};
+use istnet_edge::protocol::Message;
+use istnet_edge::segment::RecordedMasks;
+use istnet_edge::sink::serial::{SerialConfig, SerialSink};
+
+const FIXTURE: &str = "tests/fixtures/sim_test_8";
+
+/// Points below the model card a fixture column may fall. The fixture's
+/// 8 frames hold 31 objects, 2 to 9 a category, where the card scores
+/// 2000 frames: its columns sit up to 6.5 points from the card's (3D50)
+/// with the pipeline exactly PyTorch's. 10 points passes that spread and
+/// still fails a pipeline that is wrong (a swapped channel or axis costs
+/// tens of points).
+const MARGIN: f64 = 10.0;
+
+fn in_crate(path: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(path)
+}
+
+/// The model card's row `edge float, legacy IoU`: the eight columns.
+fn model_card_row() -> [f64; 8] {
+    let card = std::fs::read_to_string(in_crate("models/MODEL_CARD.md")).expect("model card");
+    let line = card
+        .lines()
+        .find(|l| l.starts_with("| edge float, legacy IoU |"))
+        .expect("the card's legacy row");
+    let values: Vec<f64> = line
+        .split('|')
+        .skip(2)
+        .filter_map(|v| v.trim().parse().ok())
+        .collect();
+    values.try_into().expect("eight columns")
+}
+
+/// One pose of a results file: category, rotation, translation, size.
+type Pose = (String, [[f64; 3]; 3], [f64; 3], [f64; 3]);
+
+fn read_results(path: &Path) -> Vec<(u64, Vec<Pose>)> {
+    let text = std::fs::read_to_string(path).expect("results file");
+    text.lines()
+        .map(|line| {
+            let v: serde_json::Value = serde_json::from_str(line).expect("a JSON line");
+            let image = v["image"].as_u64().expect("image number");
+            let poses = v["predictions"]
+                .as_array()
+                .expect("predictions")
+                .iter()
+                .map(|p| {
+                    let f = |x: &serde_json::Value| x.as_f64().expect("a number");
+                    let triple = |x: &serde_json::Value| -> [f64; 3] {
+                        let a: Vec<f64> = x.as_array().expect("three").iter().map(f).collect();
+                        a.try_into().expect("three")
+                    };
+                    let r: Vec<[f64; 3]> = p["rotation"]
+                        .as_array()
+                        .expect("rotation")
+                        .iter()
+                        .map(triple)
+                        .collect();
+                    (
+                        p["category"].as_str().expect("category").to_string(),
+                        r.try_into().expect("3 rows"),
+                        triple(&p["translation"]),
+                        triple(&p["size"]),
+                    )
+                })
+                .collect();
+            (image, poses)
+        })
+        .collect()
+}
+
+fn run_fixture(threads: Threads, outputs: Vec<Box<dyn Output>>) -> Summary {
+    let options = EstimatorOptions {
+        threads,
+        ..EstimatorOptions::default()
+    };
+    let estimator =
+        Estimator::load(&in_crate("models/istnet-edge.onnx"), options).expect("shipped model");
+    let dir = in_crate(FIXTURE);
+    pipeline::run(
+        move || ReplaySource::open(&dir, ReplayRate::Unlimited, false).map_err(Into::into),
+        Box::new(RecordedMasks),
+        estimator,
+        Box::new(Outputs(outputs)),
+        PipelineConfig {
+            delivery: Delivery::Every,
+            ..PipelineConfig::default()
+        },
+        Arc::new(AtomicBool::new(false)),
+    )
+    .expect("the run")
+}
+
+#[test]
+fn pty_harness_poses_match_pytorch_reach_the_tty_and_score_above_the_floor() {
+    let pty = pty::open_pty();
+    let messages = pty::reader(pty.master);
+    let mut serial = SerialConfig::new(pty.slave_path.to_str().expect("utf-8"), 921_600);
+    serial.backoff_min = Duration::from_millis(10);
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let results = tmp.path().join("results.jsonl");
+    let outputs: Vec<Box<dyn Output>> = vec![
+        Box::new(ProtocolOutput::new(Wire::Serial(SerialSink::start(serial)))),
+        Box::new(ResultsFile::create(results.clone()).expect("results file")),
+    ];
+    let summary = run_fixture(Threads::One, outputs);
+    assert_eq!(summary.counters.frames_out, 8, "{}", summary.describe());
+    assert_eq!(summary.skips.objects(), 0, "{}", summary.describe());
+    assert_eq!(summary.counters.dropped_frames(), 0);
+
+    // Against PyTorch, frame by frame and object by object.
+    let ours = read_results(&results);
+    let torch = read_results(&in_crate("tests/fixtures/sim_test_8_pytorch.jsonl"));
+    assert_eq!(ours.len(), torch.len());
+    let mut poses = 0;
+    for ((i, a), (j, b)) in ours.iter().zip(&torch) {
+        assert_eq!(i, j);
+        assert_eq!(a.len(), b.len(), "frame {i}");
+        for (p, q) in a.iter().zip(b) {
+            assert_eq!(p.0, q.0, "frame {i}");
+            let worst = |x: &[f64], y: &[f64]| {
+                x.iter()
+                    .zip(y)
+                    .map(|(u, v)| (u - v).abs())
+                    .fold(0.0, f64::max)
+            };
+            assert!(
+                worst(p.1.as_flattened(), q.1.as_flattened()) < 1e-4,
+                "frame {i} rotation"
+            );
+            assert!(worst(&p.2, &q.2) < 1e-5, "frame {i} translation");
+            assert!(worst(&p.3, &q.3) < 1e-5, "frame {i} size");
+            poses += 1;
+        }
+    }
+    assert_eq!(poses as u64, summary.objects);
+
+    // Two threads: the same poses, bit for bit.
+    let two = tmp.path().join("two.jsonl");
+    let outputs: Vec<Box<dyn Output>> =
+        vec![Box::new(ResultsFile::create(two.clone()).expect("results"))];
+    run_fixture(Threads::Two, outputs);
+    assert_eq!(read_results(&two), ours);
+
+    // The tty: each frame's poses, then its end of frame.
+    let mut per_frame = Vec::new();
+    let mut count = 0u8;
+    while per_frame.len() < 8 {
+        match messages.recv_timeout(Duration::from_secs(10)) {
+            Ok(Ok(Message::Pose(..))) => count += 1,
+            Ok(Ok(Message::EndOfFrame(_, e))) => {
+                assert_eq!(e.objects, count, "frame {}", e.frame_sequence);
+                per_frame.push((e.frame_sequence, count));
+                count = 0;
+            }
+            Ok(Ok(_)) => {}
+            Ok(Err(e)) => panic!("a bad frame on the tty: {e:?}"),
+            Err(_) => panic!("the tty went quiet after {} frames", per_frame.len()),
+        }
+    }
+    let expected: Vec<(u32, u8)> = torch
+        .iter()
+        .map(|(i, p)| (*i as u32, p.len() as u8))
+        .collect();
+    assert_eq!(per_frame, expected);
+
+    // Scored: at or above the model card's row less the margin.
+    let loaded = eval::input::load_recording_and_results(&in_crate(FIXTURE), &results)
+        .expect("the evaluator reads the results file");
+    let e = eval::evaluate(&loaded.images, IouMode::Legacy, &Grids::published());
+    let mean = &e.mean;
+    let got = [
+        e.iou_ap(mean, 0.25),
+        e.iou_ap(mean, 0.5),
+        e.iou_ap(mean, 0.75),
+        e.pose_ap(mean, 5.0, 2.0),
+        e.pose_ap(mean, 5.0, 5.0),
+        e.pose_ap(mean, 10.0, 2.0),
+        e.pose_ap(mean, 10.0, 5.0),
+        e.pose_ap(mean, 10.0, 10.0),
+    ]
+    .map(|v| 100.0 * v.expect("a column"));
+    let card = model_card_row();
+    for (k, (g, c)) in got.iter().zip(card).enumerate() {
+        assert!(
+            *g >= c - MARGIN,
+            "column {k}: {g:.1} on the fixture, the card says {c:.1} (floor {:.1}); all: {got:.1?}",
+            c - MARGIN
+        );
+    }
+}
