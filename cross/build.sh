@@ -56,6 +56,8 @@ for t in "${targets[@]}"; do
         runner=$(sed -n "/^\[target.$t\]/,/^\[/s/^runner = \"\(.*\)\"/\1/p" cross/config.toml)
         # pty_* tests open pseudo-terminals through serialport, whose
         # TCSETS2 ioctl qemu-user does not emulate (ENOSYS): native only.
+        # pipeline_* tests run the whole pipeline on many frames (minutes
+        # under emulation); the tract checks cover the model on aarch64.
         # With ISTNET_MODELS (exported by training/), the tract check on
         # those models runs too (ignored otherwise).
         models=()
@@ -64,7 +66,7 @@ for t in "${targets[@]}"; do
         # not the examples (tract_check alone is a large link for nothing
         # tested).
         ISTNET_CLI_RUNNER="$runner" cargo_cross test --release --locked --target "$t" "${features[@]}" \
-            --lib --tests -- --skip pty_ "${models[@]}"
+            --lib --tests -- --skip pty_ --skip pipeline_ "${models[@]}"
         echo "== $t test suite under qemu, with its build: $(( $(date +%s) - start )) s"
     else
         echo "== build $t"

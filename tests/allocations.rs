@@ -234,3 +234,246 @@ fn preparing_objects_allocates_nothing_after_the_first() {
     }
     assert_eq!(allocations() - before, 0, "allocations while preparing");
 }
+
+/// The fixture's frames, held in memory and played round and round; records
+/// how often its thread allocated outside `next_frame` (the pipeline's own
+/// code on the source thread), from frame `from` on.
+struct Looping {
+    frames: Vec<(Frame, Annotation)>,
+    next: usize,
+    limit: usize,
+    from: usize,
+    left_at: u64,
+    outside: Arc<AtomicU64>,
+}
+
+impl Source for Looping {
+    fn describe(&self) -> String {
+        "looping fixture".into()
+    }
+
+    fn intrinsics(&self) -> Intrinsics {
+        self.frames[0].0.intrinsics
+    }
+
+    fn frame_rate(&self) -> f64 {
+        30.0
+    }
+
+    fn next_frame(&mut self, frame: &mut Frame, ann: &mut Annotation) -> Result<bool, SourceError> {
+        if self.next > self.from {
+            self.outside
+                .fetch_add(allocations() - self.left_at, Ordering::SeqCst);
+        }
+        if self.next == self.limit {
+            return Ok(false);
+        }
+        let (f, a) = &self.frames[self.next % self.frames.len()];
+        frame.clone_from(f);
+        frame.sequence = self.next as u64;
+        ann.clone_from(a);
+        self.next += 1;
+        self.left_at = allocations();
+        Ok(true)
+    }
+}
+
+/// Recorded masks that note the inference thread's allocation count at the
+/// start of each frame.
+struct CountingSegmenter {
+    at_frame: Arc<Vec<AtomicU64>>,
+    frame: usize,
+}
+
+impl istnet_edge::segment::Segmenter for CountingSegmenter {
+    fn describe(&self) -> String {
+        "counting recorded masks".into()
+    }
+
+    fn segment(
+        &mut self,
+        frame: &Frame,
+        truth: &Annotation,
+        out: &mut istnet_edge::segment::Segmentation,
+    ) -> Result<(), istnet_edge::segment::SegmentError> {
+        if let Some(slot) = self.at_frame.get(self.frame) {
+            slot.store(allocations(), Ordering::SeqCst);
+        }
+        self.frame += 1;
+        istnet_edge::segment::RecordedMasks.segment(frame, truth, out)
+    }
+}
+
+/// The real outputs (the protocol to a discarding writer, the results
+/// file), counting the output thread's allocations from frame `from` on.
+struct CountingOutputs {
+    inner: istnet_edge::output::Outputs,
+    seen: usize,
+    from: usize,
+    counted: Arc<AtomicU64>,
+    last: u64,
+}
+
+impl istnet_edge::pipeline::Output for CountingOutputs {
+    fn frame(
+        &mut self,
+        r: &istnet_edge::pipeline::FrameResult,
+        c: &istnet_edge::pipeline::Counters,
+    ) -> anyhow::Result<()> {
+        let result = self.inner.frame(r, c);
+        let now = allocations();
+        if self.seen > self.from {
+            self.counted.fetch_add(now - self.last, Ordering::SeqCst);
+        }
+        self.seen += 1;
+        self.last = allocations();
+        result
+    }
+
+    fn idle(&mut self, e: Duration, c: &istnet_edge::pipeline::Counters) -> anyhow::Result<()> {
+        self.inner.idle(e, c)
+    }
+
+    fn finish(&mut self) -> anyhow::Result<()> {
+        self.inner.finish()
+    }
+}
+
+#[test]
+fn pipeline_allocates_only_inside_tracts_runs_in_steady_state() {
+    use istnet_edge::camera::{ReplayRate, ReplaySource};
+    use istnet_edge::estimator::{Estimator, EstimatorOptions};
+    use istnet_edge::output::{Outputs, ProtocolOutput, ResultsFile, Wire};
+    use istnet_edge::pipeline::{self, Delivery, PipelineConfig};
+    use istnet_edge::prep::Prep;
+    use istnet_edge::sim::rng::Rng;
+
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let model = root.join("models/istnet-edge.onnx");
+    let mut replay = ReplaySource::open(
+        &root.join("tests/fixtures/sim_test_8"),
+        ReplayRate::Unlimited,
+        false,
+    )
+    .expect("fixture");
+    let mut frames = Vec::new();
+    loop {
+        let mut f = Frame::new(replay.intrinsics());
+        let mut a = Annotation::default();
+        if !replay.next_frame(&mut f, &mut a).expect("frame") {
+            break;
+        }
+        frames.push((f, a));
+    }
+    let objects: Vec<usize> = frames
+        .iter()
+        .map(|(_, a)| a.instances.iter().filter(|l| l.category.is_some()).count())
+        .collect();
+
+    // tract's own allocations in one run of each batch size.
+    let mut estimator = Estimator::load(&model, EstimatorOptions::default()).expect("model");
+    let mut prep = Prep::new(estimator.info().prep.clone());
+    let (frame, ann) = &frames[0];
+    let label = ann
+        .instances
+        .iter()
+        .find(|l| l.category.is_some())
+        .expect("object");
+    prep.prepare(frame, &ann.mask, label.id, &mut Rng::new(1))
+        .expect("prepared");
+    let category = label.category.expect("category");
+    let mut per_run = [0u64; 5];
+    for b in [1, 2, 4] {
+        let mut counts = Vec::new();
+        for _ in 0..6 {
+            estimator.clear();
+            for _ in 0..b {
+                estimator.push(&prep, category);
+            }
+            let before = allocations();
+            estimator.run().expect("run");
+            counts.push(allocations() - before);
+        }
+        // The first runs of a plan allocate what later runs reuse.
+        assert!(
+            counts[3..].iter().all(|&c| c == counts[3]),
+            "batch {b}: runs allocated {counts:?}"
+        );
+        per_run[b] = counts[3];
+        eprintln!("tract, batch of {b}: {counts:?} allocations in its first runs");
+    }
+    let runs = |n: usize| -> u64 {
+        let (mut left, mut total) = (n, 0);
+        for b in [4, 2, 1] {
+            while left >= b {
+                total += per_run[b];
+                left -= b;
+            }
+        }
+        total
+    };
+
+    let (warm, measured) = (16usize, 100usize);
+    let limit = warm + measured + 1;
+    let source_outside = Arc::new(AtomicU64::new(0));
+    let at_frame: Arc<Vec<AtomicU64>> = Arc::new((0..limit).map(|_| AtomicU64::new(0)).collect());
+    let output_counted = Arc::new(AtomicU64::new(0));
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let outputs = CountingOutputs {
+        inner: Outputs(vec![
+            Box::new(ProtocolOutput::new(Wire::Writer(Box::new(std::io::sink())))),
+            Box::new(ResultsFile::create(tmp.path().join("results.jsonl")).expect("results")),
+        ]),
+        seen: 0,
+        from: warm,
+        counted: output_counted.clone(),
+        last: 0,
+    };
+    let source = Looping {
+        frames: frames.clone(),
+        next: 0,
+        limit,
+        from: warm,
+        left_at: 0,
+        outside: source_outside.clone(),
+    };
+    let summary = pipeline::run(
+        move || Ok(source),
+        Box::new(CountingSegmenter {
+            at_frame: at_frame.clone(),
+            frame: 0,
+        }),
+        Estimator::load(&model, EstimatorOptions::default()).expect("model"),
+        Box::new(outputs),
+        PipelineConfig {
+            delivery: Delivery::Every,
+            ..PipelineConfig::default()
+        },
+        Arc::new(std::sync::atomic::AtomicBool::new(false)),
+    )
+    .expect("run");
+    assert_eq!(summary.counters.frames_out, limit as u64);
+
+    let mut extra = Vec::new();
+    for i in warm..warm + measured {
+        let used = at_frame[i + 1].load(Ordering::SeqCst) - at_frame[i].load(Ordering::SeqCst);
+        let tract = runs(objects[i % objects.len()]);
+        if used != tract {
+            extra.push((i, used, tract));
+        }
+    }
+    assert!(
+        extra.is_empty(),
+        "inference thread (frame, allocations, tract's): {extra:?}"
+    );
+    let source = source_outside.load(Ordering::SeqCst);
+    assert_eq!(
+        source, 0,
+        "source thread: {source} allocations in {measured} frames"
+    );
+    let output = output_counted.load(Ordering::SeqCst);
+    assert_eq!(
+        output, 0,
+        "output thread: {output} allocations in {measured} frames"
+    );
+}
