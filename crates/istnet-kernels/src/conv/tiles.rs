@@ -89,54 +89,75 @@ pub(super) fn max_of(sums: &[f32], activation: impl Fn(f32) -> f32) -> f32 {
 /// The fastest tile of `isa`. [`substitute_decluttered`](super::substitute_decluttered)
 /// puts [`DirectConv`] in tract's place at `avx2` and `avx512` only.
 pub(super) fn tile_kernel(isa: Isa) -> TileKernel {
-    tile_kernels(isa)[0]
+    #[cfg(target_arch = "x86_64")]
+    {
+        if isa.avx512() {
+            return AVX512;
+        }
+        if isa.avx2() {
+            return AVX2;
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = isa;
+    PORTABLE
 }
 
 /// Every tile of `isa`, fastest first, the portable one last.
-#[cfg_attr(not(target_arch = "x86_64"), allow(unused_variables))]
+#[cfg(test)]
 pub(super) fn tile_kernels(isa: Isa) -> Vec<TileKernel> {
     let mut kernels = vec![];
     #[cfg(target_arch = "x86_64")]
     {
         if isa.avx512() {
-            kernels.push(TileKernel {
-                tile: 3 * 16,
-                lanes: 16,
-                run: |tile| {
-                    // SAFETY: an `Isa` at avx512 exists only where the CPU
-                    // has AVX-512F, AVX2 and FMA (`Isa::new`).
-                    unsafe { x86::tile_avx512(tile) }
-                },
-                convolve: |conv, part, kernel| {
-                    // SAFETY: as above.
-                    unsafe { x86::convolve_avx512(conv, part, kernel) }
-                },
-                max_runs: |runs, ys, out_row, activation| {
-                    // SAFETY: as above.
-                    unsafe { x86::max_runs_avx512(runs, ys, out_row, activation) }
-                },
-            });
+            kernels.push(AVX512);
         }
         if isa.avx2() {
-            kernels.push(TileKernel {
-                tile: 3 * 8,
-                lanes: 8,
-                run: |tile| {
-                    // SAFETY: an `Isa` at avx2 or avx512 exists only where
-                    // the CPU has AVX2 and FMA (`Isa::new`).
-                    unsafe { x86::tile_avx2(tile) }
-                },
-                convolve: |conv, part, kernel| {
-                    // SAFETY: as above.
-                    unsafe { x86::convolve_avx2(conv, part, kernel) }
-                },
-                max_runs: |_, _, _, _| false,
-            });
+            kernels.push(AVX2);
         }
     }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = isa;
     kernels.push(PORTABLE);
     kernels
 }
+
+#[cfg(target_arch = "x86_64")]
+const AVX512: TileKernel = TileKernel {
+    tile: 3 * 16,
+    lanes: 16,
+    run: |tile| {
+        // SAFETY: an `Isa` at avx512 exists only where the CPU has
+        // AVX-512F, AVX2 and FMA (`Isa::new`), and only such an `Isa`
+        // selects this tile (`tile_kernel`).
+        unsafe { x86::tile_avx512(tile) }
+    },
+    convolve: |conv, part, kernel| {
+        // SAFETY: as above.
+        unsafe { x86::convolve_avx512(conv, part, kernel) }
+    },
+    max_runs: |runs, ys, out_row, activation| {
+        // SAFETY: as above.
+        unsafe { x86::max_runs_avx512(runs, ys, out_row, activation) }
+    },
+};
+
+#[cfg(target_arch = "x86_64")]
+const AVX2: TileKernel = TileKernel {
+    tile: 3 * 8,
+    lanes: 8,
+    run: |tile| {
+        // SAFETY: an `Isa` at avx2 or avx512 exists only where the CPU has
+        // AVX2 and FMA (`Isa::new`), and only such an `Isa` selects this
+        // tile (`tile_kernel`).
+        unsafe { x86::tile_avx2(tile) }
+    },
+    convolve: |conv, part, kernel| {
+        // SAFETY: as above.
+        unsafe { x86::convolve_avx2(conv, part, kernel) }
+    },
+    max_runs: |_, _, _, _| false,
+};
 
 /// Positions per portable tile.
 pub(super) const PORTABLE_TILE: usize = 8;
