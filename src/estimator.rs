@@ -314,6 +314,27 @@ impl Estimator {
         self.objects += 1;
     }
 
+    /// Writes the staged objects' inputs as a vectors directory
+    /// (`manifest.json` and a raw little-endian `NAME.bin` per input, the
+    /// layout training/export.py reads), for running them elsewhere.
+    pub fn write_staged(&self, dir: &Path) -> std::io::Result<()> {
+        std::fs::create_dir_all(dir)?;
+        let mut entries = Vec::new();
+        for (input, staged) in self.inputs.iter().zip(&self.staged) {
+            let (dtype, bytes): (&str, Vec<u8>) = match staged {
+                Staged::F32(v) => ("f32", v.iter().flat_map(|x| x.to_le_bytes()).collect()),
+                Staged::I64(v) => ("i64", v.iter().flat_map(|x| x.to_le_bytes()).collect()),
+            };
+            std::fs::write(dir.join(format!("{}.bin", input.name)), bytes)?;
+            let shape: Vec<usize> = std::iter::once(self.objects)
+                .chain(input.dims.iter().copied())
+                .collect();
+            entries.push(serde_json::json!({"name": input.name, "dtype": dtype, "shape": shape}));
+        }
+        let manifest = serde_json::json!({"inputs": entries, "outputs": []});
+        std::fs::write(dir.join("manifest.json"), format!("{manifest:#}\n"))
+    }
+
     /// Runs the network on every staged object; their estimates in push
     /// order.
     pub fn run(&mut self) -> Result<&[Estimate], ModelError> {

@@ -1,0 +1,292 @@
+//! The pipeline's figures, on simulated test-split frames with exactly 5
+//! objects each (held in memory, so the source's rendering or decoding is
+//! not timed), with the shipped model:
+//!
+//! 1. per-object latency of each inference stage (segmenter, Prep,
+//!    estimator, post with tracking), frames of 1 and of 5 objects, one and
+//!    two threads (medians over the frames);
+//! 2. frames per second of the whole pipeline (`pipeline::run`: source,
+//!    inference and output threads, every frame, the serial protocol
+//!    written to a discarding writer), one and two threads;
+//! 3. the estimator against ONNX Runtime on the same ONNX file, inputs and
+//!    threads, in interleaved rounds (ONNX Runtime runs in a child,
+//!    `training.onnxruntime_peer`, where training/.venv exists).
+//!
+//! `cargo bench --bench pipeline`
+
+use std::io::{BufRead, BufReader, Write};
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+use std::time::Instant;
+
+use istnet_edge::annotation::Annotation;
+use istnet_edge::camera::{Rate, SimSource, Source, SourceError};
+use istnet_edge::estimator::{Estimator, EstimatorOptions, Threads};
+use istnet_edge::frame::{Frame, Intrinsics};
+use istnet_edge::output::{ProtocolOutput, Wire};
+use istnet_edge::pipeline::{self, Delivery, FrameResult, Inference, PipelineConfig};
+use istnet_edge::prep::Prep;
+use istnet_edge::segment::RecordedMasks;
+use istnet_edge::sim::rng::{derive, Rng};
+use istnet_edge::sim::shapes::Split;
+use istnet_edge::sim::SimConfig;
+use istnet_edge::tracker::TrackerConfig;
+
+const FRAMES: usize = 24;
+const ROUNDS: usize = 5;
+
+fn root() -> &'static Path {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// Test-split frames whose five categorised objects each show at least
+/// 400 pixels.
+fn five_object_frames() -> Vec<(Frame, Annotation)> {
+    let config = SimConfig {
+        split: Split::Test,
+        ..SimConfig::default()
+    };
+    let mut sim = SimSource::new(config, 11, None, 30.0, Rate::Unlimited);
+    let mut frames = Vec::new();
+    while frames.len() < FRAMES {
+        let mut f = Frame::new(sim.intrinsics());
+        let mut a = Annotation::default();
+        sim.next_frame(&mut f, &mut a).expect("sim");
+        let objects: Vec<_> = a.instances.iter().filter(|l| l.category.is_some()).collect();
+        if objects.len() == 5 && objects.iter().all(|l| l.visible_pixels >= 400) {
+            f.sequence = frames.len() as u64;
+            frames.push((f, a));
+        }
+    }
+    frames
+}
+
+/// The frames with only their first object.
+fn one_object(frames: &[(Frame, Annotation)]) -> Vec<(Frame, Annotation)> {
+    frames
+        .iter()
+        .map(|(f, a)| {
+            let mut a = a.clone();
+            let first = a
+                .instances
+                .iter()
+                .position(|l| l.category.is_some())
+                .expect("an object");
+            a.instances = vec![a.instances.swap_remove(first)];
+            (f.clone(), a)
+        })
+        .collect()
+}
+
+fn estimator(threads: Threads) -> Estimator {
+    let options = EstimatorOptions {
+        threads,
+        ..EstimatorOptions::default()
+    };
+    Estimator::load(&root().join("models/istnet-edge.onnx"), options).expect("shipped model")
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// Median per-object milliseconds of each stage over the frames.
+fn stages(frames: &[(Frame, Annotation)], threads: Threads) -> [f64; 4] {
+    let mut inference = Inference::new(
+        Box::new(RecordedMasks),
+        estimator(threads),
+        TrackerConfig::default(),
+    );
+    let mut out = FrameResult {
+        sequence: 0,
+        timestamp_us: 0,
+        intrinsics: Intrinsics::REAL275,
+        poses: Vec::new(),
+        skips: Default::default(),
+        error: None,
+        times: Default::default(),
+        rgb: Vec::new(),
+        arrived: Instant::now(),
+    };
+    let mut per_stage: [Vec<f64>; 4] = Default::default();
+    for round in 0..2 {
+        for (f, a) in frames {
+            inference.process(f, a, &mut out);
+            let n = out.poses.len().max(1) as f64;
+            let t = out.times;
+            if round == 1 {
+                for (v, us) in per_stage
+                    .iter_mut()
+                    .zip([t.segment_us, t.prep_us, t.estimate_us, t.post_us])
+                {
+                    v.push(us as f64 / 1000.0 / n);
+                }
+            }
+        }
+    }
+    per_stage.map(median)
+}
+
+/// The frames round and round, `limit` of them.
+struct Looping {
+    frames: Vec<(Frame, Annotation)>,
+    next: usize,
+    limit: usize,
+}
+
+impl Source for Looping {
+    fn describe(&self) -> String {
+        "five-object frames".into()
+    }
+
+    fn intrinsics(&self) -> Intrinsics {
+        self.frames[0].0.intrinsics
+    }
+
+    fn frame_rate(&self) -> f64 {
+        30.0
+    }
+
+    fn next_frame(&mut self, frame: &mut Frame, ann: &mut Annotation) -> Result<bool, SourceError> {
+        if self.next == self.limit {
+            return Ok(false);
+        }
+        let (f, a) = &self.frames[self.next % self.frames.len()];
+        frame.clone_from(f);
+        ann.clone_from(a);
+        frame.sequence = self.next as u64;
+        self.next += 1;
+        Ok(true)
+    }
+}
+
+fn frames_per_second(frames: &[(Frame, Annotation)], threads: Threads) -> (f64, String) {
+    let source = Looping {
+        frames: frames.to_vec(),
+        next: 0,
+        limit: 4 * frames.len(),
+    };
+    let summary = pipeline::run(
+        move || Ok(source),
+        Box::new(RecordedMasks),
+        estimator(threads),
+        Box::new(ProtocolOutput::new(Wire::Writer(Box::new(std::io::sink())))),
+        PipelineConfig {
+            delivery: Delivery::Every,
+            ..PipelineConfig::default()
+        },
+        Arc::new(AtomicBool::new(false)),
+    )
+    .expect("run");
+    (summary.frames_per_second(), summary.total.describe())
+}
+
+/// ONNX Runtime in a child process, answering `BATCH RUNS` with a median.
+struct Peer {
+    child: std::process::Child,
+    lines: BufReader<std::process::ChildStdout>,
+}
+
+impl Peer {
+    fn start(vectors: &Path, threads: usize) -> Option<Peer> {
+        let python = root().join("training/.venv/bin/python");
+        if !python.is_file() {
+            return None;
+        }
+        let mut child = Command::new(python)
+            .args(["-m", "training.onnxruntime_peer"])
+            .arg(root().join("models/istnet-edge.onnx"))
+            .arg(vectors)
+            .args(["--threads", &threads.to_string()])
+            .current_dir(root())
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .spawn()
+            .ok()?;
+        let mut lines = BufReader::new(child.stdout.take()?);
+        let mut ready = String::new();
+        lines.read_line(&mut ready).ok()?;
+        (ready.trim() == "ready").then_some(Peer { child, lines })
+    }
+
+    fn median_ms(&mut self, batch: usize, runs: usize) -> f64 {
+        let stdin = self.child.stdin.as_mut().expect("stdin");
+        writeln!(stdin, "{batch} {runs}").expect("peer");
+        let mut line = String::new();
+        self.lines.read_line(&mut line).expect("peer");
+        line.trim().parse().expect("a median")
+    }
+}
+
+/// Per-object milliseconds of the estimator and of ONNX Runtime on the
+/// first frame's objects, in interleaved rounds: the medians of the
+/// rounds' medians, and the median of the rounds' ratios.
+fn against_onnxruntime(frame: &(Frame, Annotation), threads: Threads) -> Option<[f64; 3]> {
+    let mut est = estimator(threads);
+    let mut prep = Prep::new(est.info().prep.clone());
+    let (f, a) = frame;
+    for label in a.instances.iter().filter(|l| l.category.is_some()) {
+        let mut rng = Rng::new(derive(derive(0, f.sequence), label.id as u64));
+        prep.prepare(f, &a.mask, label.id, &mut rng).expect("object");
+        est.push(&prep, label.category.expect("category"));
+    }
+    let objects = est.staged();
+    let vectors = root().join("target/bench-pipeline/five.vectors");
+    est.write_staged(&vectors).expect("vectors");
+    let n = if threads == Threads::Two { 2 } else { 1 };
+    let mut peer = Peer::start(&vectors, n)?;
+    let runs = 20;
+    let (mut ours, mut theirs, mut ratios) = (Vec::new(), Vec::new(), Vec::new());
+    est.run().expect("run");
+    for _ in 0..ROUNDS {
+        let mut times = Vec::new();
+        for _ in 0..runs {
+            let t = Instant::now();
+            est.run().expect("run");
+            times.push(t.elapsed().as_secs_f64() * 1000.0);
+        }
+        let a = median(times) / objects as f64;
+        let b = peer.median_ms(objects, runs) / objects as f64;
+        ours.push(a);
+        theirs.push(b);
+        ratios.push(a / b);
+    }
+    Some([median(ours), median(theirs), median(ratios)])
+}
+
+fn main() {
+    istnet_edge::model::keep_freed_memory();
+    let five = five_object_frames();
+    let one = one_object(&five);
+    println!("{FRAMES} simulated test-split frames of 5 objects (rendering not timed)");
+    println!("\nper-object latency, median over the frames, ms:");
+    println!("| objects | threads | segment | prep | estimate | post + track |");
+    println!("|---:|---:|---:|---:|---:|---:|");
+    for (objects, frames) in [(1, &one), (5, &five)] {
+        for threads in [Threads::One, Threads::Two] {
+            let s = stages(frames, threads);
+            let t = if threads == Threads::Two { 2 } else { 1 };
+            println!(
+                "| {objects} | {t} | {:.3} | {:.2} | {:.2} | {:.3} |",
+                s[0], s[1], s[2], s[3]
+            );
+        }
+    }
+    println!("\nthe whole pipeline, 5 objects a frame:");
+    for threads in [Threads::One, Threads::Two] {
+        let (fps, latency) = frames_per_second(&five, threads);
+        println!("  {threads:?} thread(s): {fps:.1} frames per second; frame in to poses out {latency}");
+    }
+    println!("\nestimator against ONNX Runtime, 5 objects, per object, {ROUNDS} interleaved rounds:");
+    for threads in [Threads::One, Threads::Two] {
+        match against_onnxruntime(&five[0], threads) {
+            Some([ours, theirs, ratio]) => println!(
+                "  {threads:?} thread(s): tract {ours:.2} ms, ONNX Runtime {theirs:.2} ms, ratio {ratio:.3}"
+            ),
+            None => println!("  no ONNX Runtime peer (make training/.venv: bash training/make_venv.sh)"),
+        }
+    }
+}
