@@ -54,7 +54,11 @@ fn five_object_frames() -> Vec<(Frame, Annotation)> {
         let mut f = Frame::new(sim.intrinsics());
         let mut a = Annotation::default();
         sim.next_frame(&mut f, &mut a).expect("sim");
-        let objects: Vec<_> = a.instances.iter().filter(|l| l.category.is_some()).collect();
+        let objects: Vec<_> = a
+            .instances
+            .iter()
+            .filter(|l| l.category.is_some())
+            .collect();
         if objects.len() == 5 && objects.iter().all(|l| l.visible_pixels >= 400) {
             f.sequence = frames.len() as u64;
             frames.push((f, a));
@@ -118,9 +122,10 @@ fn stages(frames: &[(Frame, Annotation)], threads: Threads) -> [f64; 4] {
             let n = out.poses.len().max(1) as f64;
             let t = out.times;
             if round == 1 {
-                for (v, us) in per_stage
-                    .iter_mut()
-                    .zip([t.segment_us, t.prep_us, t.estimate_us, t.post_us])
+                for (v, us) in
+                    per_stage
+                        .iter_mut()
+                        .zip([t.segment_us, t.prep_us, t.estimate_us, t.post_us])
                 {
                     v.push(us as f64 / 1000.0 / n);
                 }
@@ -230,7 +235,8 @@ fn against_onnxruntime(frame: &(Frame, Annotation), threads: Threads) -> Option<
     let (f, a) = frame;
     for label in a.instances.iter().filter(|l| l.category.is_some()) {
         let mut rng = Rng::new(derive(derive(0, f.sequence), label.id as u64));
-        prep.prepare(f, &a.mask, label.id, &mut rng).expect("object");
+        prep.prepare(f, &a.mask, label.id, &mut rng)
+            .expect("object");
         est.push(&prep, label.category.expect("category"));
     }
     let objects = est.staged();
@@ -278,9 +284,13 @@ fn main() {
     println!("\nthe whole pipeline, 5 objects a frame:");
     for threads in [Threads::One, Threads::Two] {
         let (fps, latency) = frames_per_second(&five, threads);
-        println!("  {threads:?} thread(s): {fps:.1} frames per second; frame in to poses out {latency}");
+        println!(
+            "  {threads:?} thread(s): {fps:.1} frames per second; frame in to poses out {latency}"
+        );
     }
-    println!("\nestimator against ONNX Runtime, 5 objects, per object, {ROUNDS} interleaved rounds:");
+    println!(
+        "\nestimator against ONNX Runtime, 5 objects, per object, {ROUNDS} interleaved rounds:"
+    );
     for threads in [Threads::One, Threads::Two] {
         match against_onnxruntime(&five[0], threads) {
             Some([ours, theirs, ratio]) => println!(

@@ -15,13 +15,13 @@
 //!   the `realsense` and `oak` features), device-buffer conversion, the
 //!   capture thread and hot-unplug reconnection.
 //! - [`inspect`]: recording summaries and overlay pictures for people.
+//! - [`segment`]: the [`Segmenter`](segment::Segmenter) trait (frame in,
+//!   instance masks out) and the recorded-mask segmenter.
 //! - [`prep`]: one object's network inputs from a frame and its mask
 //!   (crop, sampled pixels, points, PointNet++ indices), shared by the
 //!   runtime and the training data writer.
 //! - [`dataset`]: training samples through [`prep`], with targets and
 //!   augmentations, as `.npy` shards (`istnet dataset`).
-//! - [`segment`]: the [`Segmenter`](segment::Segmenter) trait (frame in,
-//!   instance masks out) and the recorded-mask segmenter.
 //! - [`model`]: the network in tract: an exported graph made into a
 //!   runnable plan, with kernels for the operators tract runs slowly: the
 //!   `istnet-kernels` crate (feature `model`, on by default).

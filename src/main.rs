@@ -738,8 +738,11 @@ fn run_pipeline(args: RunArgs) -> Result<()> {
 }
 
 fn run_replay_poses(source: &str, output: &str, realtime: bool, looping: bool) -> Result<()> {
-    let Ok(SourceSpec::Replay { dir }) = source.parse() else {
-        bail!("--source {source}: expected replay:DIR");
+    let spec: SourceSpec = source
+        .parse()
+        .map_err(|e| anyhow::anyhow!("--source {e}"))?;
+    let SourceSpec::Replay { dir } = spec else {
+        bail!("--source {source}: replay-poses streams a recording's labels: expected replay:DIR");
     };
     let rate = if realtime {
         ReplayRate::Recorded
@@ -811,7 +814,7 @@ fn run_listen(port: &str) -> Result<()> {
     let mut input: Box<dyn Read> = if Path::new(port).is_file() {
         Box::new(std::fs::File::open(port).with_context(|| format!("opening {port}"))?)
     } else {
-        let c = SerialConfig::parse(port).map_err(anyhow::Error::msg)?;
+        let c = SerialConfig::parse(port).map_err(|why| anyhow::anyhow!("{port}: {why}"))?;
         let p = serialport::new(&c.path, c.baud_rate)
             .parity(c.parity)
             .flow_control(c.flow_control)

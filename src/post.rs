@@ -104,7 +104,10 @@ mod tests {
     fn a_rotation_becomes_a_pose_with_sizes_of_at_least_a_millimetre() {
         let r = Mat3::rot_y(0.4) * Mat3::rot_x(-1.1);
         let pose = to_pose(&estimate(r), Category::Mug).expect("a rotation");
-        assert!(pose.rotation.angle_to(&r) < 1e-6);
+        let worst = (0..9)
+            .map(|k| (pose.rotation.m[k / 3][k % 3] - r.m[k / 3][k % 3]).abs())
+            .fold(0.0, f64::max);
+        assert!(worst < 1e-7, "{worst}");
         assert_eq!(pose.category, Category::Mug);
         assert!((pose.translation.z - 0.8).abs() < 1e-7);
         assert!((pose.size.y - 0.15).abs() < 1e-7);

@@ -139,10 +139,7 @@ impl FromStr for OutputSpec {
         if spec.starts_with("serial:") {
             return SerialConfig::parse(spec)
                 .map(OutputSpec::Serial)
-                .map_err(|why| {
-                    let prefix = format!("{spec}: ");
-                    error(spec, why.strip_prefix(&prefix).unwrap_or(&why))
-                });
+                .map_err(|why| error(spec, why));
         }
         Err(error(spec, format!("expected {}", OutputSpec::EXPECTED)))
     }

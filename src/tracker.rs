@@ -209,10 +209,11 @@ mod tests {
         );
         let ids: Vec<(u16, bool)> = out.iter().map(|t| (t.object_id, t.tracked)).collect();
         assert_eq!(ids, [(2, true), (1, true)]);
-        // A can where the mug was is another object.
+        // A can where the mug was, 30 cm from the can: another object.
         tracker.update(&[object(Category::Can, 0.03)], &mut out);
-        assert_eq!((out[0].object_id, out[0].tracked), (2, true));
-        // The mug missed one frame so far; two more and it is gone.
+        assert_eq!((out[0].object_id, out[0].tracked), (3, false));
+        // The mug has missed one frame; after a second it is still there,
+        // after a third gone.
         tracker.update(&[], &mut out);
         tracker.update(&[object(Category::Mug, 0.03)], &mut out);
         assert_eq!((out[0].object_id, out[0].tracked), (1, true));

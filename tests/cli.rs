@@ -68,6 +68,43 @@ fn bad_arguments_are_reported_with_what_and_where() {
     let (ok, _, stderr) = common::run(&["sim", "--out", out_s, "--split", "validation"]);
     assert!(!ok);
     assert!(stderr.contains("validation"), "{stderr}");
+    let (ok, _, stderr) = common::run(&["run", "--model", "/no/such/model.onnx"]);
+    assert!(!ok);
+    assert!(
+        stderr.contains("/no/such/model.onnx") && stderr.contains("cannot read the model"),
+        "{stderr}"
+    );
+    let (ok, _, stderr) = common::run(&["run", "--output", "jsonl:"]);
+    assert!(!ok);
+    assert!(stderr.contains("expected jsonl:FILE"), "{stderr}");
+}
+
+#[test]
+fn pipeline_run_prints_a_json_line_per_pose_and_a_summary() {
+    let fixture = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/sim_test_8");
+    let source = format!("replay:{fixture}");
+    let (ok, stdout, stderr) = common::run(&["run", "--source", &source, "--max-frames", "2"]);
+    assert!(ok, "{stderr}");
+    // The fixture's first two frames hold 6 and 1 objects.
+    let lines: Vec<serde_json::Value> = stdout
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("a JSON line"))
+        .collect();
+    assert_eq!(lines.len(), 7, "{stdout}");
+    for v in &lines {
+        for key in [
+            "frame",
+            "object_id",
+            "category",
+            "rotation",
+            "translation",
+            "size",
+        ] {
+            assert!(!v[key].is_null(), "{key} in {v}");
+        }
+    }
+    assert!(stderr.contains("2 frames in, 2 out"), "{stderr}");
+    assert!(stderr.contains("frame in to poses out"), "{stderr}");
 }
 
 #[test]

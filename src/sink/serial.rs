@@ -43,23 +43,25 @@ impl SerialConfig {
 
     /// Parses `serial:PATH[@BAUD][,OPTION...]` (the `serial:` prefix is
     /// optional); options: `none`, `even`, `odd` (parity), `rtscts` or
-    /// `xonxoff` (flow control).
+    /// `xonxoff` (flow control). The error says why, not which spec (the
+    /// caller names it).
     pub fn parse(spec: &str) -> Result<SerialConfig, String> {
         let s = spec.strip_prefix("serial:").unwrap_or(spec);
         let mut parts = s.split(',');
         let port = parts.next().unwrap_or_default();
         let (path, baud) = match port.rsplit_once('@') {
             Some((p, b)) => {
-                let baud =
-                    b.parse::<u32>().ok().filter(|&b| b > 0).ok_or_else(|| {
-                        format!("{spec}: baud rate `{b}` is not a positive integer")
-                    })?;
+                let baud = b
+                    .parse::<u32>()
+                    .ok()
+                    .filter(|&b| b > 0)
+                    .ok_or_else(|| format!("baud rate `{b}` is not a positive integer"))?;
                 (p, baud)
             }
             None => (port, Self::DEFAULT_BAUD),
         };
         if path.is_empty() {
-            return Err(format!("{spec}: no port path"));
+            return Err("no port path".into());
         }
         let mut config = SerialConfig::new(path, baud);
         for option in parts {
@@ -71,7 +73,7 @@ impl SerialConfig {
                 "xonxoff" => config.flow_control = serialport::FlowControl::Software,
                 other => {
                     return Err(format!(
-                        "{spec}: unknown option `{other}` (none, even, odd, rtscts, xonxoff)"
+                        "unknown option `{other}` (none, even, odd, rtscts, xonxoff)"
                     ))
                 }
             }
