@@ -22,9 +22,9 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use istnet_edge::annotation::Annotation;
-use istnet_edge::camera::{Rate, SimSource, Source, SourceError};
+use istnet_edge::camera::{MemorySource, Rate, SimSource, Source};
 use istnet_edge::estimator::{Estimator, EstimatorOptions, Threads};
-use istnet_edge::frame::{Frame, Intrinsics};
+use istnet_edge::frame::Frame;
 use istnet_edge::output::{ProtocolOutput, Wire};
 use istnet_edge::pipeline::{self, Delivery, FrameResult, Inference, PipelineConfig};
 use istnet_edge::prep::Prep;
@@ -104,17 +104,7 @@ fn stages(frames: &[(Frame, Annotation)], threads: Threads) -> [f64; 4] {
         estimator(threads),
         TrackerConfig::default(),
     );
-    let mut out = FrameResult {
-        sequence: 0,
-        timestamp_us: 0,
-        intrinsics: Intrinsics::REAL275,
-        poses: Vec::new(),
-        skips: Default::default(),
-        error: None,
-        times: Default::default(),
-        rgb: Vec::new(),
-        arrived: Instant::now(),
-    };
+    let mut out = FrameResult::new();
     let mut per_stage: [Vec<f64>; 4] = Default::default();
     for round in 0..2 {
         for (f, a) in frames {
@@ -135,45 +125,8 @@ fn stages(frames: &[(Frame, Annotation)], threads: Threads) -> [f64; 4] {
     per_stage.map(median)
 }
 
-/// The frames round and round, `limit` of them.
-struct Looping {
-    frames: Vec<(Frame, Annotation)>,
-    next: usize,
-    limit: usize,
-}
-
-impl Source for Looping {
-    fn describe(&self) -> String {
-        "five-object frames".into()
-    }
-
-    fn intrinsics(&self) -> Intrinsics {
-        self.frames[0].0.intrinsics
-    }
-
-    fn frame_rate(&self) -> f64 {
-        30.0
-    }
-
-    fn next_frame(&mut self, frame: &mut Frame, ann: &mut Annotation) -> Result<bool, SourceError> {
-        if self.next == self.limit {
-            return Ok(false);
-        }
-        let (f, a) = &self.frames[self.next % self.frames.len()];
-        frame.clone_from(f);
-        ann.clone_from(a);
-        frame.sequence = self.next as u64;
-        self.next += 1;
-        Ok(true)
-    }
-}
-
 fn frames_per_second(frames: &[(Frame, Annotation)], threads: Threads) -> (f64, String) {
-    let source = Looping {
-        frames: frames.to_vec(),
-        next: 0,
-        limit: 4 * frames.len(),
-    };
+    let source = MemorySource::new(frames.to_vec(), 30.0).playing(4 * frames.len());
     let summary = pipeline::run(
         move || Ok(source),
         Box::new(RecordedMasks),

@@ -57,42 +57,7 @@ enum Command {
     /// The main job: frames from a source through segmentation, the model
     /// (tract), post-processing and tracking to poses on an output. With no
     /// arguments: the shipped model on the simulator, one JSON line per pose.
-    Run {
-        /// `sim[:SEED]` (paced at 30 fps), `replay:DIR` (every frame, as fast
-        /// as it runs; --realtime for its recorded rate), `realsense[:SERIAL]`
-        /// or `oak[:MXID]`.
-        #[arg(long, default_value = "sim")]
-        source: String,
-        /// An ONNX model training/ exported (default: the shipped edge model).
-        #[arg(long)]
-        model: Option<PathBuf>,
-        /// `jsonl[:FILE]` (one JSON object per pose), `serial:PORT[@BAUD][,OPTION...]`
-        /// or `file:PATH` (the serial protocol, docs/PROTOCOL.md), or `-`
-        /// (protocol bytes to stdout).
-        #[arg(long, default_value = "jsonl")]
-        output: String,
-        /// Also write `istnet eval`'s results format here.
-        #[arg(long)]
-        results: Option<PathBuf>,
-        /// Draw the poses on every Nth frame (--overlay-every) into PNGs here.
-        #[arg(long)]
-        overlay: Option<PathBuf>,
-        #[arg(long, default_value_t = 30)]
-        overlay_every: u64,
-        /// Stop after this many frames from the source.
-        #[arg(long)]
-        max_frames: Option<u64>,
-        /// Threads for the model: 1, or 2 (the kernels split their work).
-        #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=2))]
-        threads: u8,
-        /// Replay a recording at its recorded rate, newest frame winning.
-        #[arg(long)]
-        realtime: bool,
-        /// Pose smoothing weight α in (0, 1]: 1 is none; the pose lags by
-        /// (1 − α)/α frames.
-        #[arg(long, default_value_t = 1.0)]
-        smoothing: f64,
-    },
+    Run(RunArgs),
     /// Render simulated tabletop RGB-D frames with ground truth into a
     /// recording (NOCS layout: colour, depth, mask, coord, meta, labels).
     Sim {
@@ -606,16 +571,42 @@ fn run_sim(
 }
 
 /// `istnet run`'s arguments.
+#[derive(clap::Args)]
 struct RunArgs {
+    /// `sim[:SEED]` (paced at 30 fps), `replay:DIR` (every frame, as fast
+    /// as it runs; --realtime for its recorded rate), `realsense[:SERIAL]`
+    /// or `oak[:MXID]`.
+    #[arg(long, default_value = "sim")]
     source: String,
+    /// An ONNX model training/ exported (default: the shipped edge model).
+    #[arg(long)]
     model: Option<PathBuf>,
+    /// `jsonl[:FILE]` (one JSON object per pose), `serial:PORT[@BAUD][,OPTION...]`
+    /// or `file:PATH` (the serial protocol, docs/PROTOCOL.md), or `-`
+    /// (protocol bytes to stdout).
+    #[arg(long, default_value = "jsonl")]
     output: String,
+    /// Also write `istnet eval`'s results format here.
+    #[arg(long)]
     results: Option<PathBuf>,
+    /// Draw the poses on every Nth frame (--overlay-every) into PNGs here.
+    #[arg(long)]
     overlay: Option<PathBuf>,
+    /// With --overlay: draw every Nth frame.
+    #[arg(long, default_value_t = 30)]
     overlay_every: u64,
+    /// Stop after this many frames from the source.
+    #[arg(long)]
     max_frames: Option<u64>,
+    /// Threads for the model: 1, or 2 (the kernels split their work).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=2))]
     threads: u8,
+    /// Replay a recording at its recorded rate, newest frame winning.
+    #[arg(long)]
     realtime: bool,
+    /// Pose smoothing weight α in (0, 1]: 1 is none; the pose lags by
+    /// (1 − α)/α frames.
+    #[arg(long, default_value_t = 1.0)]
     smoothing: f64,
 }
 
@@ -935,29 +926,7 @@ fn run(cli: Cli) -> Result<()> {
             );
             Ok(())
         }
-        Command::Run {
-            source,
-            model,
-            output,
-            results,
-            overlay,
-            overlay_every,
-            max_frames,
-            threads,
-            realtime,
-            smoothing,
-        } => run_pipeline(RunArgs {
-            source,
-            model,
-            output,
-            results,
-            overlay,
-            overlay_every,
-            max_frames,
-            threads,
-            realtime,
-            smoothing,
-        }),
+        Command::Run(args) => run_pipeline(args),
         Command::ReplayPoses {
             source,
             output,

@@ -313,7 +313,8 @@ pub struct FrameResult {
 }
 
 impl FrameResult {
-    fn new() -> FrameResult {
+    /// An empty result with room for 64 poses.
+    pub fn new() -> FrameResult {
         FrameResult {
             sequence: 0,
             timestamp_us: 0,
@@ -325,6 +326,12 @@ impl FrameResult {
             rgb: Vec::new(),
             arrived: Instant::now(),
         }
+    }
+}
+
+impl Default for FrameResult {
+    fn default() -> Self {
+        FrameResult::new()
     }
 }
 

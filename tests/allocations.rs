@@ -235,13 +235,12 @@ fn preparing_objects_allocates_nothing_after_the_first() {
     assert_eq!(allocations() - before, 0, "allocations while preparing");
 }
 
-/// The fixture's frames, held in memory and played round and round; records
-/// how often its thread allocated outside `next_frame` (the pipeline's own
-/// code on the source thread), from frame `from` on.
+/// Frames held in memory, played round and round; records how often its
+/// thread allocated outside `next_frame` (the pipeline's own code on the
+/// source thread), from frame `from` on.
 struct Looping {
-    frames: Vec<(Frame, Annotation)>,
-    next: usize,
-    limit: usize,
+    frames: istnet_edge::camera::MemorySource,
+    delivered: usize,
     from: usize,
     left_at: u64,
     outside: Arc<AtomicU64>,
@@ -249,11 +248,11 @@ struct Looping {
 
 impl Source for Looping {
     fn describe(&self) -> String {
-        "looping fixture".into()
+        self.frames.describe()
     }
 
     fn intrinsics(&self) -> Intrinsics {
-        self.frames[0].0.intrinsics
+        self.frames.intrinsics()
     }
 
     fn frame_rate(&self) -> f64 {
@@ -261,20 +260,14 @@ impl Source for Looping {
     }
 
     fn next_frame(&mut self, frame: &mut Frame, ann: &mut Annotation) -> Result<bool, SourceError> {
-        if self.next > self.from {
+        if self.delivered > self.from {
             self.outside
                 .fetch_add(allocations() - self.left_at, Ordering::SeqCst);
         }
-        if self.next == self.limit {
-            return Ok(false);
-        }
-        let (f, a) = &self.frames[self.next % self.frames.len()];
-        frame.clone_from(f);
-        frame.sequence = self.next as u64;
-        ann.clone_from(a);
-        self.next += 1;
+        let more = self.frames.next_frame(frame, ann)?;
+        self.delivered += 1;
         self.left_at = allocations();
-        Ok(true)
+        Ok(more)
     }
 }
 
@@ -341,7 +334,7 @@ impl istnet_edge::pipeline::Output for CountingOutputs {
 
 #[test]
 fn pipeline_allocates_only_inside_tracts_runs_in_steady_state() {
-    use istnet_edge::camera::{ReplayRate, ReplaySource};
+    use istnet_edge::camera::{MemorySource, ReplayRate, ReplaySource};
     use istnet_edge::estimator::{Estimator, EstimatorOptions};
     use istnet_edge::output::{Outputs, ProtocolOutput, ResultsFile, Wire};
     use istnet_edge::pipeline::{self, Delivery, PipelineConfig};
@@ -356,15 +349,8 @@ fn pipeline_allocates_only_inside_tracts_runs_in_steady_state() {
         false,
     )
     .expect("fixture");
-    let mut frames = Vec::new();
-    loop {
-        let mut f = Frame::new(replay.intrinsics());
-        let mut a = Annotation::default();
-        if !replay.next_frame(&mut f, &mut a).expect("frame") {
-            break;
-        }
-        frames.push((f, a));
-    }
+    let memory = MemorySource::read(&mut replay, usize::MAX).expect("frames");
+    let frames = memory.frames();
     let objects: Vec<usize> = frames
         .iter()
         .map(|(_, a)| a.instances.iter().filter(|l| l.category.is_some()).count())
@@ -430,9 +416,8 @@ fn pipeline_allocates_only_inside_tracts_runs_in_steady_state() {
         last: 0,
     };
     let source = Looping {
-        frames: frames.clone(),
-        next: 0,
-        limit,
+        frames: memory.clone().playing(limit),
+        delivered: 0,
         from: warm,
         left_at: 0,
         outside: source_outside.clone(),

@@ -13,7 +13,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use istnet_edge::annotation::{Annotation, InstanceLabel};
-use istnet_edge::camera::{ReplayRate, ReplaySource, Source, SourceError};
+use istnet_edge::camera::{MemorySource, ReplayRate, ReplaySource, Source, SourceError};
 use istnet_edge::estimator::{Estimator, EstimatorOptions};
 use istnet_edge::frame::{Frame, Intrinsics};
 use istnet_edge::model::tract_onnx::pb::ModelProto;
@@ -51,15 +51,8 @@ fn fixture_frames() -> Vec<(Frame, Annotation)> {
         false,
     )
     .expect("fixture");
-    let mut frames = Vec::new();
-    loop {
-        let mut f = Frame::new(replay.intrinsics());
-        let mut a = Annotation::default();
-        if !replay.next_frame(&mut f, &mut a).expect("frame") {
-            return frames;
-        }
-        frames.push((f, a));
-    }
+    let memory = MemorySource::read(&mut replay, usize::MAX).expect("frames");
+    memory.frames().to_vec()
 }
 
 fn load_error(path: &Path) -> String {
@@ -186,7 +179,7 @@ fn pipeline_objects_without_depth_or_pixels_are_counted_skips_and_border_objects
         estimator(),
         TrackerConfig::default(),
     );
-    let mut out = pipeline_result();
+    let mut out = FrameResult::new();
     inference.process(&frame, &truth, &mut out);
     assert_eq!(out.skips.too_few_pixels, 1, "{:?}", out.skips);
     assert_eq!(out.skips.empty_mask, 1, "{:?}", out.skips);
@@ -216,26 +209,11 @@ fn pipeline_objects_without_depth_or_pixels_are_counted_skips_and_border_objects
     assert_eq!((out.poses.len(), out.skips.unsegmented_frames), (0, 1));
 }
 
-/// A result buffer as the pipeline's output thread gets it.
-fn pipeline_result() -> FrameResult {
-    FrameResult {
-        sequence: 0,
-        timestamp_us: 0,
-        intrinsics: Intrinsics::REAL275,
-        poses: Vec::new(),
-        skips: Default::default(),
-        error: None,
-        times: Default::default(),
-        rgb: Vec::new(),
-        arrived: std::time::Instant::now(),
-    }
-}
-
-/// The fixture's frames with a gap: after frame `lost_at` the device is
-/// lost, and away for `away` calls of `pause` each, then back.
+/// Frames with a gap: before frame `lost_at` the device is lost, and
+/// away for `away` calls of `pause` each, then back.
 struct Flaky {
-    frames: Vec<(Frame, Annotation)>,
-    next: usize,
+    frames: MemorySource,
+    delivered: usize,
     lost_at: usize,
     away: usize,
     pause: Duration,
@@ -247,7 +225,7 @@ impl Source for Flaky {
     }
 
     fn intrinsics(&self) -> Intrinsics {
-        self.frames[0].0.intrinsics
+        self.frames.intrinsics()
     }
 
     fn frame_rate(&self) -> f64 {
@@ -255,7 +233,7 @@ impl Source for Flaky {
     }
 
     fn next_frame(&mut self, frame: &mut Frame, ann: &mut Annotation) -> Result<bool, SourceError> {
-        if self.next == self.lost_at && self.away > 0 {
+        if self.delivered == self.lost_at && self.away > 0 {
             self.away -= 1;
             std::thread::sleep(self.pause);
             return Err(SourceError::Unavailable {
@@ -264,13 +242,9 @@ impl Source for Flaky {
                 last_error: "unplugged".into(),
             });
         }
-        let Some((f, a)) = self.frames.get(self.next) else {
-            return Ok(false);
-        };
-        frame.clone_from(f);
-        ann.clone_from(a);
-        self.next += 1;
-        Ok(true)
+        let more = self.frames.next_frame(frame, ann)?;
+        self.delivered += more as usize;
+        Ok(more)
     }
 }
 
@@ -309,8 +283,8 @@ fn run(source: Flaky, output: Box<dyn Output>, delivery: Delivery) -> Summary {
 fn pipeline_a_lost_camera_is_waited_for_with_heartbeats_and_counted() {
     let bytes = Shared::default();
     let source = Flaky {
-        frames: fixture_frames(),
-        next: 0,
+        frames: MemorySource::new(fixture_frames(), 30.0),
+        delivered: 0,
         lost_at: 3,
         away: 8,
         pause: Duration::from_millis(100),
@@ -366,18 +340,10 @@ impl Output for Slow {
 
 #[test]
 fn pipeline_a_slow_output_costs_counted_frames_never_the_source() {
-    let frames = fixture_frames();
-    let mut many = Vec::new();
-    for _ in 0..4 {
-        many.extend(frames.iter().cloned());
-    }
-    for (i, (f, _)) in many.iter_mut().enumerate() {
-        f.sequence = i as u64;
-    }
     let seen = Arc::new(Mutex::new(Vec::new()));
     let source = Flaky {
-        frames: many,
-        next: 0,
+        frames: MemorySource::new(fixture_frames(), 30.0).playing(32),
+        delivered: 0,
         lost_at: usize::MAX,
         away: 0,
         pause: Duration::ZERO,

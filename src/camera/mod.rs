@@ -5,11 +5,12 @@
 //! pipeline that reuses them allocates nothing per frame for pixels.
 //! [`convert`] turns device buffers into frames, [`capture`] runs a source
 //! on its own thread over a frame pool, [`Reconnecting`] survives a camera
-//! being unplugged; `realsense` and `oak` are the camera drivers
-//! (docs/CAMERAS.md).
+//! being unplugged; [`MemorySource`] plays frames held in memory;
+//! `realsense` and `oak` are the camera drivers (docs/CAMERAS.md).
 
 pub mod capture;
 pub mod convert;
+mod memory;
 #[cfg(feature = "oak")]
 pub mod oak;
 #[cfg(feature = "realsense")]
@@ -23,6 +24,7 @@ use std::time::{Duration, Instant};
 use crate::annotation::Annotation;
 use crate::frame::{Frame, Intrinsics};
 
+pub use memory::MemorySource;
 pub use reconnect::{ReconnectStats, Reconnecting, RetryPolicy};
 pub use replay::{ReplayRate, ReplaySource};
 pub use sim::SimSource;
