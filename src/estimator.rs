@@ -426,6 +426,25 @@ impl Estimator {
     }
 }
 
+/// The shipped model: models/istnet-edge.onnx under the working
+/// directory, else in a folder above the running binary (a checkout's
+/// target/release/istnet finds the checkout's models/).
+pub fn shipped_model() -> PathBuf {
+    let name = Path::new("models").join("istnet-edge.onnx");
+    if name.is_file() {
+        return name;
+    }
+    std::env::current_exe()
+        .ok()
+        .and_then(|exe| {
+            exe.ancestors()
+                .skip(1)
+                .map(|d| d.join(&name))
+                .find(|p| p.is_file())
+        })
+        .unwrap_or(name)
+}
+
 fn read_proto(path: &Path) -> Result<ModelProto, ModelError> {
     if let Err(e) = std::fs::metadata(path) {
         return Err(ModelError::Read {

@@ -610,26 +610,10 @@ struct RunArgs {
     smoothing: f64,
 }
 
-/// The shipped model: models/ under the working directory, else beside
-/// the binary's workspace (target/release/istnet → models/).
-fn shipped_model() -> PathBuf {
-    let name = Path::new("models").join("istnet-edge.onnx");
-    let beside_binary = std::env::current_exe().ok().and_then(|exe| {
-        exe.ancestors()
-            .skip(1)
-            .map(|d| d.join(&name))
-            .find(|p| p.is_file())
-    });
-    match beside_binary {
-        Some(p) if !name.is_file() => p,
-        _ => name,
-    }
-}
-
 fn run_pipeline(args: RunArgs) -> Result<()> {
     use istnet_edge::estimator::{Estimator, EstimatorOptions, Threads};
-    use istnet_edge::output::{JsonLines, Outputs, Overlay, ProtocolOutput, ResultsFile};
-    use istnet_edge::pipeline::{self, Delivery, Output, PipelineConfig};
+    use istnet_edge::output::Outputs;
+    use istnet_edge::pipeline::{self, Delivery, PipelineConfig};
     use istnet_edge::segment::RecordedMasks;
     use istnet_edge::tracker::TrackerConfig;
 
@@ -643,12 +627,7 @@ fn run_pipeline(args: RunArgs) -> Result<()> {
         .source
         .parse()
         .map_err(|e| anyhow::anyhow!("--source {e}"))?;
-    let replay = matches!(spec, SourceSpec::Replay { .. });
-    let delivery = if replay && !args.realtime {
-        Delivery::Every
-    } else {
-        Delivery::Latest
-    };
+    let delivery = Delivery::for_source(&spec, args.realtime);
     let rate = if args.realtime {
         ReplayRate::Recorded
     } else {
@@ -658,7 +637,9 @@ fn run_pipeline(args: RunArgs) -> Result<()> {
         .output
         .parse()
         .map_err(|e| anyhow::anyhow!("--output {e}"))?;
-    let model = args.model.unwrap_or_else(shipped_model);
+    let model = args
+        .model
+        .unwrap_or_else(istnet_edge::estimator::shipped_model);
     let options = EstimatorOptions {
         threads: if args.threads == 2 {
             Threads::Two
@@ -671,24 +652,9 @@ fn run_pipeline(args: RunArgs) -> Result<()> {
     let estimator = Estimator::load(&model, options)?;
     let (open, _) = source_opener(&args.source, CameraMode::default(), rate)?;
 
-    let mut outputs: Vec<Box<dyn Output>> = Vec::new();
-    match &output_spec {
-        OutputSpec::JsonLines(path) => outputs.push(Box::new(JsonLines::open(path.as_ref())?)),
-        wire => {
-            let wire = Wire::open(wire).with_context(|| format!("--output {}", args.output))?;
-            outputs.push(Box::new(ProtocolOutput::new(wire)));
-        }
-    }
-    if let Some(path) = args.results {
-        outputs.push(Box::new(ResultsFile::create(path)?));
-    }
-    let keep_images_every = match args.overlay {
-        Some(dir) => {
-            outputs.push(Box::new(Overlay::create(dir)?));
-            Some(args.overlay_every.max(1))
-        }
-        None => None,
-    };
+    let keep_images_every = args.overlay.is_some().then_some(args.overlay_every.max(1));
+    let outputs = Outputs::open(&output_spec, args.results, args.overlay)
+        .with_context(|| format!("--output {}", args.output))?;
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     {
         let stop = stop.clone();
@@ -719,7 +685,7 @@ fn run_pipeline(args: RunArgs) -> Result<()> {
         open,
         Box::new(RecordedMasks),
         estimator,
-        Box::new(Outputs(outputs)),
+        Box::new(outputs),
         config,
         stop,
     )

@@ -344,6 +344,29 @@ impl Output for Overlay {
 /// Several outputs, in order; the first error ends the frame.
 pub struct Outputs(pub Vec<Box<dyn Output>>);
 
+impl Outputs {
+    /// `istnet run`'s outputs: the poses to `spec` (JSON lines or the
+    /// protocol), and optionally a results file and overlay pictures.
+    pub fn open(
+        spec: &OutputSpec,
+        results: Option<PathBuf>,
+        overlay: Option<PathBuf>,
+    ) -> anyhow::Result<Outputs> {
+        let mut outputs: Vec<Box<dyn Output>> = Vec::new();
+        match spec {
+            OutputSpec::JsonLines(path) => outputs.push(Box::new(JsonLines::open(path.as_ref())?)),
+            wire => outputs.push(Box::new(ProtocolOutput::new(Wire::open(wire)?))),
+        }
+        if let Some(path) = results {
+            outputs.push(Box::new(ResultsFile::create(path)?));
+        }
+        if let Some(dir) = overlay {
+            outputs.push(Box::new(Overlay::create(dir)?));
+        }
+        Ok(Outputs(outputs))
+    }
+}
+
 impl Output for Outputs {
     fn frame(&mut self, r: &FrameResult, c: &Counters) -> anyhow::Result<()> {
         self.0.iter_mut().try_for_each(|o| o.frame(r, c))

@@ -49,6 +49,18 @@ pub enum Delivery {
     Every,
 }
 
+impl Delivery {
+    /// What suits a source: every frame of a recording played as fast as
+    /// it runs, the newest frame of a live one (or of a recording played
+    /// at its recorded rate, `realtime`).
+    pub fn for_source(spec: &crate::spec::SourceSpec, realtime: bool) -> Delivery {
+        match spec {
+            crate::spec::SourceSpec::Replay { .. } if !realtime => Delivery::Every,
+            _ => Delivery::Latest,
+        }
+    }
+}
+
 /// Items a [`Handoff`] circulates.
 pub const HANDOFF_BUFFERS: usize = 3;
 
