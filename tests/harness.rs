@@ -33,6 +33,8 @@ use istnet_edge::segment::RecordedMasks;
 use istnet_edge::sink::serial::{SerialConfig, SerialSink};
 
 const FIXTURE: &str = "tests/fixtures/sim_test_8";
+const FLOAT: &str = "models/istnet-edge.onnx";
+const INT8: &str = "models/istnet-edge-int8.onnx";
 
 /// Points below the model card a fixture column may fall. The fixture's
 /// 8 frames hold 31 objects, 2 to 9 a category, where the card scores
@@ -99,13 +101,12 @@ fn read_results(path: &Path) -> Vec<(u64, Vec<Pose>)> {
         .collect()
 }
 
-fn run_fixture(threads: Threads, outputs: Vec<Box<dyn Output>>) -> Summary {
+fn run_fixture(model: &str, threads: Threads, outputs: Vec<Box<dyn Output>>) -> Summary {
     let options = EstimatorOptions {
         threads,
         ..EstimatorOptions::default()
     };
-    let estimator =
-        Estimator::load(&in_crate("models/istnet-edge.onnx"), options).expect("shipped model");
+    let estimator = Estimator::load(&in_crate(model), options).expect("shipped model");
     let dir = in_crate(FIXTURE);
     pipeline::run(
         move || ReplaySource::open(&dir, ReplayRate::Unlimited, false).map_err(Into::into),
@@ -133,43 +134,21 @@ fn pty_harness_poses_match_pytorch_reach_the_tty_and_score_above_the_floor() {
         Box::new(ProtocolOutput::new(Wire::Serial(SerialSink::start(serial)))),
         Box::new(ResultsFile::create(results.clone()).expect("results file")),
     ];
-    let summary = run_fixture(Threads::One, outputs);
+    let summary = run_fixture(FLOAT, Threads::One, outputs);
     assert_eq!(summary.counters.frames_out, 8, "{}", summary.describe());
     assert_eq!(summary.skips.objects(), 0, "{}", summary.describe());
     assert_eq!(summary.counters.dropped_frames(), 0);
 
-    // Against PyTorch, frame by frame and object by object.
     let ours = read_results(&results);
     let torch = read_results(&in_crate("tests/fixtures/sim_test_8_pytorch.jsonl"));
-    assert_eq!(ours.len(), torch.len());
-    let mut poses = 0;
-    for ((i, a), (j, b)) in ours.iter().zip(&torch) {
-        assert_eq!(i, j);
-        assert_eq!(a.len(), b.len(), "frame {i}");
-        for (p, q) in a.iter().zip(b) {
-            assert_eq!(p.0, q.0, "frame {i}");
-            let worst = |x: &[f64], y: &[f64]| {
-                x.iter()
-                    .zip(y)
-                    .map(|(u, v)| (u - v).abs())
-                    .fold(0.0, f64::max)
-            };
-            assert!(
-                worst(p.1.as_flattened(), q.1.as_flattened()) < 1e-4,
-                "frame {i} rotation"
-            );
-            assert!(worst(&p.2, &q.2) < 1e-5, "frame {i} translation");
-            assert!(worst(&p.3, &q.3) < 1e-5, "frame {i} size");
-            poses += 1;
-        }
-    }
+    let poses = compare(&ours, &torch, 1e-4, 1e-5);
     assert_eq!(poses as u64, summary.objects);
 
     // Two threads: the same poses, bit for bit.
     let two = tmp.path().join("two.jsonl");
     let outputs: Vec<Box<dyn Output>> =
         vec![Box::new(ResultsFile::create(two.clone()).expect("results"))];
-    run_fixture(Threads::Two, outputs);
+    run_fixture(FLOAT, Threads::Two, outputs);
     assert_eq!(read_results(&two), ours);
 
     // The tty: each frame's poses, then its end of frame.
@@ -194,8 +173,46 @@ fn pty_harness_poses_match_pytorch_reach_the_tty_and_score_above_the_floor() {
         .collect();
     assert_eq!(per_frame, expected);
 
+    score(&results);
+}
+
+/// Checks `ours` against `torch` frame by frame and object by object:
+/// rotation entries within `rotation`, translation and size within
+/// `metres`. The number of poses.
+fn compare(
+    ours: &[(u64, Vec<Pose>)],
+    torch: &[(u64, Vec<Pose>)],
+    rotation: f64,
+    metres: f64,
+) -> usize {
+    assert_eq!(ours.len(), torch.len());
+    let mut poses = 0;
+    for ((i, a), (j, b)) in ours.iter().zip(torch) {
+        assert_eq!(i, j);
+        assert_eq!(a.len(), b.len(), "frame {i}");
+        for (p, q) in a.iter().zip(b) {
+            assert_eq!(p.0, q.0, "frame {i}");
+            let worst = |x: &[f64], y: &[f64]| {
+                x.iter()
+                    .zip(y)
+                    .map(|(u, v)| (u - v).abs())
+                    .fold(0.0, f64::max)
+            };
+            let r = worst(p.1.as_flattened(), q.1.as_flattened());
+            assert!(r < rotation, "frame {i} rotation: {r}");
+            assert!(worst(&p.2, &q.2) < metres, "frame {i} translation");
+            assert!(worst(&p.3, &q.3) < metres, "frame {i} size");
+            poses += 1;
+        }
+    }
+    poses
+}
+
+/// The results file scored: each of the eight columns (legacy IoU) at or
+/// above the model card's less the margin.
+fn score(results: &Path) {
     // Scored: at or above the model card's row less the margin.
-    let loaded = eval::input::load_recording_and_results(&in_crate(FIXTURE), &results)
+    let loaded = eval::input::load_recording_and_results(&in_crate(FIXTURE), results)
         .expect("the evaluator reads the results file");
     let e = eval::evaluate(&loaded.images, IouMode::Legacy, &Grids::published());
     let mean = &e.mean;
@@ -218,4 +235,22 @@ fn pty_harness_poses_match_pytorch_reach_the_tty_and_score_above_the_floor() {
             c - MARGIN
         );
     }
+}
+
+/// The int8 model on the same frames: PyTorch's float poses within what
+/// int8 moves them (the vectors' largest differences, ONNX Runtime's
+/// int8 against the float graph, are 0.03° and 0.5 mm; the bounds leave
+/// room for the fixture's objects), and the same floor.
+#[test]
+fn pipeline_int8_model_keeps_the_float_poses_and_the_floor() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let results = tmp.path().join("int8.jsonl");
+    let outputs: Vec<Box<dyn Output>> = vec![Box::new(
+        ResultsFile::create(results.clone()).expect("results"),
+    )];
+    let summary = run_fixture(INT8, Threads::One, outputs);
+    assert_eq!(summary.skips.objects(), 0, "{}", summary.describe());
+    let torch = read_results(&in_crate("tests/fixtures/sim_test_8_pytorch.jsonl"));
+    compare(&read_results(&results), &torch, 0.02, 2e-3);
+    score(&results);
 }
