@@ -180,3 +180,37 @@ fn replay_poses_streams_every_ground_truth_pose_in_order() {
     assert!(it.next().is_none());
     assert!(messages.iter().any(|m| matches!(m, Message::Status(..))));
 }
+
+#[test]
+fn pipeline_ctrl_c_ends_a_live_run_with_its_summary() {
+    let mut child = common::istnet()
+        .args(["run", "--source", "sim:3", "--output", "jsonl:/dev/null"])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("istnet run");
+    // Long enough to load the model and run some frames.
+    std::thread::sleep(std::time::Duration::from_secs(4));
+    let pid = i32::try_from(child.id()).expect("a pid");
+    // SAFETY: kill only sends a signal to the child started above.
+    assert_eq!(unsafe { libc::kill(pid, libc::SIGINT) }, 0);
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(20);
+    let status = loop {
+        if let Some(status) = child.try_wait().expect("wait") {
+            break status;
+        }
+        if std::time::Instant::now() > deadline {
+            let _ = child.kill();
+            panic!("istnet run did not stop on Ctrl-C");
+        }
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    };
+    let mut stderr = String::new();
+    std::io::Read::read_to_string(&mut child.stderr.take().expect("stderr"), &mut stderr)
+        .expect("stderr");
+    assert!(status.success(), "{stderr}");
+    assert!(
+        stderr.contains("frames in") && stderr.contains("frame in to poses out"),
+        "{stderr}"
+    );
+}
