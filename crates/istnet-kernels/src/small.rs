@@ -1,0 +1,529 @@
+//! The small operators: uint8 quantization ([`QuantizeU8`]), the
+//! subtraction of a repeated row ([`SubRepeated`]), and the maximum
+//! ([`MaxOverLastAxis`]) and mean ([`MeanOverAxis`]) over one axis, each
+//! giving tract's values where tract takes passes of its own.
+
+use tract_onnx::tract_core::internal::*;
+use tract_onnx::tract_core::ops::binary::TypedBinOp;
+use tract_onnx::tract_core::ops::cnn::{MaxPool, OptMaxPool, PaddingSpec, PoolSpec};
+use tract_onnx::tract_core::ops::element_wise::ElementWiseMiniOp;
+use tract_onnx::tract_core::ops::math::{Max, Sub};
+use tract_onnx::tract_core::ops::nn::DataFormat;
+
+use crate::{constant_input, in_halves, Replacement};
+
+/// `round(x · multiplier) + zero_point`, saturated to `0..=255`, of f32
+/// values: ONNX QuantizeLinear to uint8, `multiplier` being 1/scale.
+#[derive(Debug, Clone, PartialEq)]
+pub struct QuantizeU8 {
+    pub multiplier: f32,
+    pub zero_point: u8,
+}
+
+impl Eq for QuantizeU8 {}
+
+/// 1.5·2²³: for |x| < 2²², `x + ROUND` is x rounded to the nearest
+/// integer, ties to even, plus ROUND (the sum lies where one ulp is 1), so
+/// its bits minus ROUND's bits are that integer.
+const ROUND: f32 = 12_582_912.0;
+
+/// Beyond ±512 every zero point saturates; clamping there keeps `ROUND`
+/// exact.
+const LIMIT: f32 = 512.0;
+
+impl QuantizeU8 {
+    /// Quantizes `xs` into `ys` (same length). NaN gives the zero point, as
+    /// in tract.
+    pub fn run(&self, xs: &[f32], ys: &mut [u8]) {
+        #[cfg(target_arch = "aarch64")]
+        let (xs, ys) = {
+            let whole = xs.len().min(ys.len()) / 16 * 16;
+            let (xs, tail_xs) = xs.split_at(whole);
+            let (ys, tail_ys) = ys.split_at_mut(whole);
+            self.run_neon(xs, ys);
+            (tail_xs, tail_ys)
+        };
+        self.run_scalar(xs, ys);
+    }
+
+    /// Sixteen values at a time in NEON registers: `fcvtns` rounds to
+    /// nearest, ties to even, saturates, and turns NaN into 0; saturating
+    /// narrowings to i16, the zero point added with saturation, and a
+    /// saturating narrowing to u8 give the scalar path's values.
+    #[cfg(target_arch = "aarch64")]
+    fn run_neon(&self, xs: &[f32], ys: &mut [u8]) {
+        use std::arch::aarch64::*;
+        // SAFETY: NEON is part of every aarch64 target; each `x` holds 16
+        // f32 and each `y` 16 bytes (chunks_exact).
+        unsafe {
+            let multiplier = vdupq_n_f32(self.multiplier);
+            let zero_point = vdupq_n_s16(i16::from(self.zero_point));
+            let round = |v| vcvtnq_s32_f32(vmulq_f32(v, multiplier));
+            for (x, y) in xs.chunks_exact(16).zip(ys.chunks_exact_mut(16)) {
+                let v = vld1q_f32_x4(x.as_ptr());
+                let low = vqmovn_high_s32(vqmovn_s32(round(v.0)), round(v.1));
+                let high = vqmovn_high_s32(vqmovn_s32(round(v.2)), round(v.3));
+                let low = vqaddq_s16(low, zero_point);
+                let high = vqaddq_s16(high, zero_point);
+                vst1q_u8(y.as_mut_ptr(), vqmovun_high_s16(vqmovun_s16(low), high));
+            }
+        }
+    }
+
+    fn run_scalar(&self, xs: &[f32], ys: &mut [u8]) {
+        let zero_point = i32::from(self.zero_point);
+        for (x, y) in xs.iter().zip(ys.iter_mut()) {
+            let scaled = x * self.multiplier;
+            let scaled = if scaled.is_nan() {
+                0.0
+            } else {
+                scaled.clamp(-LIMIT, LIMIT)
+            };
+            // The sum's low mantissa bits are the rounded value, offset.
+            let rounded = (scaled + ROUND).to_bits() as i32 - ROUND.to_bits() as i32;
+            *y = (rounded + zero_point).clamp(0, 255) as u8;
+        }
+    }
+}
+
+impl ElementWiseMiniOp for QuantizeU8 {
+    fn name(&self) -> String {
+        "QuantizeU8".into()
+    }
+
+    fn output_type(&self, input_type: DatumType) -> Option<DatumType> {
+        (input_type == f32::datum_type()).then(u8::datum_type)
+    }
+
+    fn eval_out_of_place(&self, t: &Tensor, _out_dt: Option<DatumType>) -> TractResult<Tensor> {
+        // SAFETY: `run` writes every value of `out` (as long as `t`).
+        let mut out = unsafe { Tensor::uninitialized::<u8>(t.shape())? };
+        let xs = t.try_as_plain_ram()?;
+        let mut ys = out.try_as_plain_ram_mut()?;
+        self.run(xs.as_slice::<f32>()?, ys.as_slice_mut::<u8>()?);
+        Ok(out)
+    }
+
+    fn info(&self) -> TractResult<Vec<String>> {
+        Ok(vec![format!(
+            "multiplier: {} zero_point: {}",
+            self.multiplier, self.zero_point
+        )])
+    }
+}
+
+/// The maximum over the last axis of a tensor, that axis kept with length
+/// 1: tract's `OptMaxPool` of an NCHW tensor whose window is its whole
+/// width, with no padding, dilation or index output. f32, u8 and i8.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct MaxOverLastAxis;
+
+/// The maxima of consecutive rows of `k` values, as tract computes them:
+/// from the type's lowest value, a value replaces the running maximum only
+/// when greater (so NaN never does). Eight running maxima per row, for
+/// vector registers, then the greatest of them. For floats; integers take
+/// [`integer_row_maxima`].
+fn row_maxima<T: Copy + PartialOrd>(xs: &[T], k: usize, lowest: T, ys: &mut [T]) {
+    const LANES: usize = 8;
+    for (row, y) in xs.chunks_exact(k).zip(ys.iter_mut()) {
+        let mut lanes = [lowest; LANES];
+        let mut chunks = row.chunks_exact(LANES);
+        for chunk in &mut chunks {
+            for (lane, &v) in lanes.iter_mut().zip(chunk) {
+                if v > *lane {
+                    *lane = v;
+                }
+            }
+        }
+        let mut max = lowest;
+        for &v in lanes.iter().chain(chunks.remainder()) {
+            if v > max {
+                max = v;
+            }
+        }
+        *y = max;
+    }
+}
+
+/// [`row_maxima`] for integers, where the maximum is a plain `max` that
+/// the compiler turns into vector maxima and one horizontal maximum per
+/// row (`umaxv` on aarch64) when the row length is a constant: rows of 8,
+/// 16, 32 and 64 (the export's neighbour counts) get their own copy.
+fn integer_row_maxima<T: Copy + Ord>(xs: &[T], k: usize, lowest: T, ys: &mut [T]) {
+    fn rows<T: Copy + Ord, const K: usize>(xs: &[T], lowest: T, ys: &mut [T]) {
+        for (row, y) in xs.as_chunks::<K>().0.iter().zip(ys.iter_mut()) {
+            *y = row.iter().copied().fold(lowest, T::max);
+        }
+    }
+    match k {
+        8 => rows::<T, 8>(xs, lowest, ys),
+        16 => rows::<T, 16>(xs, lowest, ys),
+        32 => rows::<T, 32>(xs, lowest, ys),
+        64 => rows::<T, 64>(xs, lowest, ys),
+        _ => {
+            for (row, y) in xs.chunks_exact(k).zip(ys.iter_mut()) {
+                *y = row.iter().copied().fold(lowest, T::max);
+            }
+        }
+    }
+}
+
+impl MaxOverLastAxis {
+    /// `input`'s maxima over its last axis.
+    pub fn run(&self, input: &Tensor) -> TractResult<Tensor> {
+        let shape = input.shape();
+        let (&k, outer) = shape
+            .split_last()
+            .context("MaxOverLastAxis: a scalar has no last axis")?;
+        ensure!(k > 0, "MaxOverLastAxis: empty last axis in {shape:?}");
+        let mut out_shape: TVec<usize> = outer.into();
+        out_shape.push(1);
+        let mut out = Tensor::zero_dt(input.datum_type(), &out_shape)?;
+        let xs = input.try_as_plain_ram()?;
+        let mut ys = out.try_as_plain_ram_mut()?;
+        match input.datum_type() {
+            DatumType::F32 => row_maxima(xs.as_slice()?, k, f32::MIN, ys.as_slice_mut()?),
+            DatumType::U8 => integer_row_maxima(xs.as_slice()?, k, u8::MIN, ys.as_slice_mut()?),
+            DatumType::I8 => integer_row_maxima(xs.as_slice()?, k, i8::MIN, ys.as_slice_mut()?),
+            dt => bail!("MaxOverLastAxis: no kernel for {dt:?}"),
+        }
+        Ok(out)
+    }
+
+    /// The max pool this replaces, before tract optimises it into an
+    /// `OptMaxPool`: `channels` channels, a (1, `k`) window and stride
+    /// over an input whose last axis is `k` long (what the export writes).
+    pub fn tract_pool(channels: usize, k: usize) -> MaxPool {
+        let pool_spec = PoolSpec {
+            data_format: DataFormat::NCHW,
+            kernel_shape: tvec![1, k],
+            padding: PaddingSpec::Valid,
+            dilations: None,
+            strides: Some(tvec![1, k]),
+            input_channels: channels,
+            output_channels: channels,
+        };
+        MaxPool {
+            pool_spec,
+            with_index_outputs: None,
+        }
+    }
+
+    /// Whether `pool`, on `input`, is a maximum over the whole last axis
+    /// of a type [`run`](Self::run) has a kernel for.
+    pub(crate) fn replaces(pool: &OptMaxPool, input: &TypedFact) -> bool {
+        let Some(shape) = input.shape.as_concrete() else {
+            return false;
+        };
+        let spec = &pool.pool_spec;
+        let ones = |v: &Option<TVec<usize>>| v.as_ref().is_none_or(|v| v.iter().all(|&d| d == 1));
+        matches!(
+            input.datum_type,
+            DatumType::F32 | DatumType::U8 | DatumType::I8
+        ) && pool.with_index_outputs.is_none()
+            && spec.data_format == DataFormat::NCHW
+            && shape.len() == 4
+            && matches!(spec.padding, PaddingSpec::Valid)
+            && ones(&spec.dilations)
+            && spec.kernel_shape.len() == 2
+            && spec.kernel_shape[0] == 1
+            && Some(&spec.kernel_shape[1]) == shape.last()
+            && spec
+                .strides
+                .as_ref()
+                .is_none_or(|s| s.len() == 2 && s[0] == 1)
+    }
+}
+
+impl Op for MaxOverLastAxis {
+    fn name(&self) -> StaticName {
+        "MaxOverLastAxis".into()
+    }
+
+    op_as_typed_op!();
+}
+
+eval_by_run!(MaxOverLastAxis);
+
+impl TypedOp for MaxOverLastAxis {
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        let input = inputs.first().context("MaxOverLastAxis: no input")?;
+        let mut shape = input.shape.to_tvec();
+        let last = shape
+            .last_mut()
+            .context("MaxOverLastAxis: a scalar has no last axis")?;
+        *last = 1.to_dim();
+        Ok(tvec!(input.datum_type.fact(shape)))
+    }
+
+    as_op!();
+}
+
+/// `a − b` of f32 tensors where `b` has `a`'s shape but for one axis of
+/// length 1, repeated along `a`'s: the rows of `a` after that axis minus
+/// the one row of `b`, for every index before it; through a ReLU where
+/// tract's `Max` with zero follows (PointNet++'s first layer of each
+/// grouping, after the first-layer rewrite: left to tract, 9 passes of
+/// their own).
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct SubRepeated {
+    /// The axis `b` is repeated along.
+    pub axis: usize,
+    /// Whether the differences go through a ReLU.
+    pub relu: bool,
+}
+
+impl SubRepeated {
+    /// `a − b`, `b` of length 1 on [`axis`](Self::axis) and otherwise of
+    /// `a`'s shape, into a new tensor of `a`'s shape.
+    pub fn run(&self, a: &Tensor, b: &Tensor) -> TractResult<Tensor> {
+        let (shape, axis) = (a.shape(), self.axis);
+        ensure!(
+            axis < shape.len()
+                && b.rank() == shape.len()
+                && b.shape()
+                    .iter()
+                    .enumerate()
+                    .all(|(i, &d)| d == if i == axis { 1 } else { shape[i] }),
+            "SubRepeated: {:?} minus {:?} repeated on axis {axis}",
+            shape,
+            b.shape()
+        );
+        let row: usize = shape[axis + 1..].iter().product();
+        let repeats = shape[axis];
+        // SAFETY: every value is written before it is read: the rows below
+        // write every value (`a` is whole blocks of `repeats` rows, `b`
+        // one row per block).
+        let mut out = unsafe { Tensor::uninitialized::<f32>(shape)? };
+        let (xs, ys) = (a.try_as_plain_ram()?, b.try_as_plain_ram()?);
+        let (xs, ys) = (xs.as_slice::<f32>()?, ys.as_slice::<f32>()?);
+        let block = row * repeats;
+        if block == 0 {
+            return Ok(out);
+        }
+        let mut zs = out.try_as_plain_ram_mut()?;
+        let zs = zs.as_slice_mut::<f32>()?;
+        // By blocks, each `repeats` rows of `a` and one of `b`.
+        in_halves(zs, block, |blocks, zs| {
+            let xs = &xs[blocks.start * block..blocks.end * block];
+            let ys = &ys[blocks.start * row..blocks.end * row];
+            for ((xs, zs), y) in xs
+                .chunks_exact(block)
+                .zip(zs.chunks_exact_mut(block))
+                .zip(ys.chunks_exact(row))
+            {
+                for (xs, zs) in xs.chunks_exact(row).zip(zs.chunks_exact_mut(row)) {
+                    let rows = xs.iter().zip(zs.iter_mut()).zip(y);
+                    if self.relu {
+                        for ((x, z), y) in rows {
+                            *z = relu(x - y);
+                        }
+                    } else {
+                        for ((x, z), y) in rows {
+                            *z = x - y;
+                        }
+                    }
+                }
+            }
+            Ok(())
+        })?;
+        Ok(out)
+    }
+
+    /// The kernel for tract's `op` on `a` and `b`, if it is a `Sub` of
+    /// f32 with `b` repeated along one axis of `a`.
+    pub(crate) fn replacing(op: &TypedBinOp, a: &TypedFact, b: &TypedFact) -> Option<Self> {
+        let f32_only = a.datum_type == DatumType::F32
+            && b.datum_type == DatumType::F32
+            && op.1.is_none_or(|dt| dt == DatumType::F32);
+        let (a, b) = (a.shape.as_concrete()?, b.shape.as_concrete()?);
+        if !op.0.is::<Sub>() || !f32_only || a.len() != b.len() {
+            return None;
+        }
+        let mut differing = (0..a.len()).filter(|&i| a[i] != b[i]);
+        let axis = differing.next()?;
+        (differing.next().is_none() && b[axis] == 1).then_some(SubRepeated { axis, relu: false })
+    }
+
+    /// Where `node` of a decluttered `model` is tract's `Max` of a
+    /// constant zero (of length 1 on every axis) and a `Sub` read nowhere
+    /// else that [`replacing`](Self::replacing) takes: the kernel with
+    /// its ReLU, reading the `Sub`'s inputs, for the `Max`'s outlet.
+    pub(crate) fn with_relu(model: &TypedModel, node: &TypedNode) -> Option<Replacement<Self>> {
+        let max = node.op_as::<TypedBinOp>().filter(|op| op.0.is::<Max>())?;
+        let (slot, (shape, values)) =
+            (0..2).find_map(|slot| Some((slot, constant_input::<f32>(model, node, 1 - slot)?)))?;
+        let sub_node = model.node(node.inputs.get(slot)?.node);
+        let sub = sub_node.op_as::<TypedBinOp>()?;
+        let (a, b) = (
+            model.outlet_fact(*sub_node.inputs.first()?).ok()?,
+            model.outlet_fact(*sub_node.inputs.get(1)?).ok()?,
+        );
+        let op = SubRepeated::replacing(sub, a, b)?;
+        let single = sub_node.outputs.first()?.successors.len() == 1;
+        let output = &node.outputs.first()?.fact;
+        (single
+            && max.1.is_none()
+            && values == [0.0]
+            && shape.iter().all(|&d| d == 1)
+            && output.shape == a.shape
+            && output.datum_type == f32::datum_type())
+        .then(|| Replacement {
+            op: SubRepeated { relu: true, ..op },
+            inputs: sub_node.inputs.iter().copied().collect(),
+            replaced: OutletId::new(node.id, 0),
+        })
+    }
+}
+
+/// tract's `Max` of `x` with zero on this CPU: a NaN gives zero on x86
+/// (`maxps` returns its second operand), stays NaN on aarch64 (`fmax`).
+fn relu(x: f32) -> f32 {
+    if cfg!(target_arch = "aarch64") && x.is_nan() {
+        x
+    } else {
+        x.max(0.0)
+    }
+}
+
+impl Op for SubRepeated {
+    fn name(&self) -> StaticName {
+        "SubRepeated".into()
+    }
+
+    fn info(&self) -> TractResult<Vec<String>> {
+        let relu = if self.relu { ", then ReLU" } else { "" };
+        Ok(vec![format!("axis: {}{relu}", self.axis)])
+    }
+
+    op_as_typed_op!();
+}
+
+eval_by_run_of_two!(SubRepeated);
+
+impl TypedOp for SubRepeated {
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        let a = inputs.first().context("SubRepeated: no input")?;
+        Ok(tvec!(f32::fact(a.shape.clone())))
+    }
+
+    as_op!();
+}
+
+/// The mean of an f32 tensor over one axis, kept with length 1: tract's
+/// `Reduce<Mean>` of one axis, which for any axis but the first walks an
+/// ndarray view per output. Here the rows along the axis are summed into the output,
+/// each row a vector addition, or (the last axis) each row into eight
+/// partial sums; then times outputs / inputs, as tract scales them.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct MeanOverAxis {
+    /// The axis the mean is over.
+    pub axis: usize,
+}
+
+impl MeanOverAxis {
+    /// The mean of `x` over [`axis`](Self::axis), into a new tensor of
+    /// `x`'s shape with that axis of length 1.
+    pub fn run(&self, x: &Tensor) -> TractResult<Tensor> {
+        let shape = x.shape();
+        ensure!(
+            self.axis < shape.len() && x.datum_type() == f32::datum_type(),
+            "MeanOverAxis: {:?} of {shape:?}, wanted f32 with an axis {}",
+            x.datum_type(),
+            self.axis
+        );
+        let mut output_shape: TVec<usize> = shape.into();
+        output_shape[self.axis] = 1;
+        let mut out = Tensor::zero::<f32>(&output_shape)?;
+        let (length, inner) = (
+            shape[self.axis],
+            shape[self.axis + 1..].iter().product::<usize>(),
+        );
+        if out.len() == 0 || length == 0 {
+            return Ok(out);
+        }
+        let xs = x.try_as_plain_ram()?;
+        let xs = xs.as_slice::<f32>()?;
+        let mut ys = out.try_as_plain_ram_mut()?;
+        let ys = ys.as_slice_mut::<f32>()?;
+        for (xs, ys) in xs
+            .chunks_exact(length * inner)
+            .zip(ys.chunks_exact_mut(inner))
+        {
+            if inner == 1 {
+                const LANES: usize = 8;
+                let mut lanes = [0.0f32; LANES];
+                let mut chunks = xs.chunks_exact(LANES);
+                for chunk in &mut chunks {
+                    for (lane, x) in lanes.iter_mut().zip(chunk) {
+                        *lane += x;
+                    }
+                }
+                ys[0] = lanes.iter().sum::<f32>() + chunks.remainder().iter().sum::<f32>();
+            } else {
+                for row in xs.chunks_exact(inner) {
+                    for (y, x) in ys.iter_mut().zip(row) {
+                        *y += x;
+                    }
+                }
+            }
+        }
+        let scale = out.len() as f32 / x.len() as f32;
+        let mut ys = out.try_as_plain_ram_mut()?;
+        for y in ys.as_slice_mut::<f32>()? {
+            *y *= scale;
+        }
+        Ok(out)
+    }
+}
+
+impl Op for MeanOverAxis {
+    fn name(&self) -> StaticName {
+        "MeanOverAxis".into()
+    }
+
+    fn info(&self) -> TractResult<Vec<String>> {
+        Ok(vec![format!("axis: {}", self.axis)])
+    }
+
+    op_as_typed_op!();
+}
+
+eval_by_run!(MeanOverAxis);
+
+impl TypedOp for MeanOverAxis {
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        let x = inputs.first().context("MeanOverAxis: no input")?;
+        let mut shape = x.shape.clone();
+        ensure!(
+            self.axis < shape.len(),
+            "MeanOverAxis: axis {} of {shape:?}",
+            self.axis
+        );
+        shape.set(self.axis, 1.to_dim());
+        Ok(tvec!(f32::fact(shape)))
+    }
+
+    as_op!();
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Hand-derived: the lanes and the remainder both count, NaN never
+    /// wins, an all-NaN row gives the lowest value.
+    #[test]
+    fn row_maxima_by_hand() {
+        let mut xs = vec![0f32; 30];
+        // k = 10: eight lanes, then a remainder of two.
+        xs[9] = 4.0; // row 0, in the remainder
+        xs[10] = 2.0; // row 1, lanes 0 to 2
+        xs[11] = 5.0;
+        xs[12] = f32::NAN;
+        xs[20..30].fill(f32::NAN);
+        let mut ys = [0f32; 3];
+        row_maxima(&xs, 10, f32::MIN, &mut ys);
+        assert_eq!(ys, [4.0, 5.0, f32::MIN]);
+    }
+}
