@@ -216,11 +216,36 @@ fn against_onnxruntime(frame: &(Frame, Annotation), threads: Threads) -> Option<
     Some([median(ours), median(theirs), median(ratios)])
 }
 
+/// The frames as a recording, for timing `istnet run` on a replay.
+fn write_recording(frames: &[(Frame, Annotation)], dir: &Path) {
+    use istnet_edge::recording::{Provenance, RecordingWriter};
+    let provenance = Provenance {
+        source: "sim".into(),
+        crate_version: env!("CARGO_PKG_VERSION").into(),
+        generator_version: Some(istnet_edge::sim::GENERATOR_VERSION),
+        seed: Some(11),
+        split: Some("test".into()),
+        details: Some("frames of exactly five objects (benches/pipeline.rs)".into()),
+    };
+    let mut w =
+        RecordingWriter::create(dir, frames[0].0.intrinsics, 30.0, provenance).expect("recording");
+    for (f, a) in frames {
+        w.write(f, a).expect("frame");
+    }
+    w.finish().expect("recording");
+}
+
 fn main() {
     istnet_edge::model::keep_freed_memory();
     let five = five_object_frames();
     let one = one_object(&five);
-    println!("{FRAMES} simulated test-split frames of 5 objects (rendering not timed)");
+    let recording = root().join("target/bench-pipeline/five-objects");
+    write_recording(&five, &recording);
+    println!(
+        "{FRAMES} simulated test-split frames of 5 objects (rendering not timed; also written \
+         to {} for `istnet run --source replay:...`)",
+        recording.display()
+    );
     println!("\nper-object latency, median over the frames, ms:");
     println!("| objects | threads | segment | prep | estimate | post + track |");
     println!("|---:|---:|---:|---:|---:|---:|");
