@@ -862,18 +862,18 @@ fn inference_loop(
     config: PipelineConfig,
     stop: &AtomicBool,
 ) {
+    // The stop flag ends the source; what it delivered before is still
+    // processed and output (the output thread always takes results).
+    let drain = AtomicBool::new(false);
     loop {
         let buf = match frames.next(Duration::from_millis(100)) {
             Next::Item(b) => b,
-            Next::Timeout => {
-                if stop.load(Ordering::Relaxed) {
-                    break;
-                }
-                continue;
-            }
+            // A source stuck in its driver after a stop: leave it.
+            Next::Timeout if stop.load(Ordering::Relaxed) => break,
+            Next::Timeout => continue,
             Next::Closed => break,
         };
-        let Some(mut out) = results.take_free(stop) else {
+        let Some(mut out) = results.take_free(&drain) else {
             frames.recycle(buf);
             break;
         };
@@ -890,7 +890,7 @@ fn inference_loop(
             out.rgb.extend_from_slice(&buf.frame.rgb);
         }
         frames.recycle(buf);
-        results.publish(out, stop);
+        results.publish(out, &drain);
     }
     results.close();
 }
