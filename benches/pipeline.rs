@@ -25,13 +25,14 @@ use istnet_edge::annotation::Annotation;
 use istnet_edge::camera::{MemorySource, Rate, SimSource, Source};
 use istnet_edge::estimator::{Estimator, EstimatorOptions, Threads};
 use istnet_edge::frame::Frame;
-use istnet_edge::output::{ProtocolOutput, Wire};
+use istnet_edge::output::ProtocolOutput;
 use istnet_edge::pipeline::{self, Delivery, FrameResult, Inference, PipelineConfig};
 use istnet_edge::prep::Prep;
 use istnet_edge::segment::RecordedMasks;
 use istnet_edge::sim::rng::{derive, Rng};
 use istnet_edge::sim::shapes::Split;
 use istnet_edge::sim::SimConfig;
+use istnet_edge::sink::Wire;
 use istnet_edge::tracker::TrackerConfig;
 
 const FRAMES: usize = 24;

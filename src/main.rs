@@ -18,7 +18,6 @@ use istnet_edge::dataset::{self, Augment, DatasetSpec, FrameSource};
 use istnet_edge::eval::{self, IouMode};
 use istnet_edge::frame::{Frame, Intrinsics};
 use istnet_edge::inspect;
-use istnet_edge::output::Wire;
 use istnet_edge::pose::Category;
 use istnet_edge::prep::PrepConfig;
 use istnet_edge::protocol::{Decoder, Message, QUATERNION_SCALE, SIZE_UNIT_M, TRANSLATION_UNIT_M};
@@ -27,7 +26,7 @@ use istnet_edge::sim::sensor::SensorModel;
 use istnet_edge::sim::shapes::Split;
 use istnet_edge::sim::{SimConfig, GENERATOR_VERSION};
 use istnet_edge::sink::serial::SerialConfig;
-use istnet_edge::sink::{Counters, PoseStream, ReportedPose};
+use istnet_edge::sink::{Counters, PoseStream, ReportedPose, Wire};
 use istnet_edge::spec::{OutputSpec, SourceSpec};
 
 #[derive(Parser)]
@@ -610,6 +609,12 @@ struct RunArgs {
     smoothing: f64,
 }
 
+#[cfg(not(feature = "model"))]
+fn run_pipeline(_: RunArgs) -> Result<()> {
+    bail!("this istnet was built without the `model` feature: it cannot run the network")
+}
+
+#[cfg(feature = "model")]
 fn run_pipeline(args: RunArgs) -> Result<()> {
     use istnet_edge::estimator::{Estimator, EstimatorOptions, Threads};
     use istnet_edge::output::Outputs;

@@ -1,7 +1,7 @@
 //! Where a run's poses go ([`crate::pipeline::Output`] implementations):
 //!
 //! - [`ProtocolOutput`]: the serial protocol (docs/PROTOCOL.md) to a
-//!   [`Wire`]: a serial port (latest wins, reconnecting), a file or
+//!   [`Wire`](crate::sink::Wire): a serial port (latest wins, reconnecting), a file or
 //!   standard output. A status message goes out at least once a second,
 //!   also while no frames arrive.
 //! - [`JsonLines`]: one JSON object per pose, for people and scripts.
@@ -21,61 +21,9 @@ use anyhow::Context;
 
 use crate::pipeline::{Counters, FrameResult, Output};
 use crate::protocol::flags;
-use crate::sink::serial::SerialSink;
-use crate::sink::{self, PoseStream, ReportedPose};
+use crate::sink::{self, PoseStream, ReportedPose, Wire};
 use crate::spec::OutputSpec;
 use crate::tracker::TrackedPose;
-
-/// Where protocol bytes go.
-pub enum Wire {
-    Serial(SerialSink),
-    Writer(Box<dyn Write + Send>),
-}
-
-impl Wire {
-    /// Opens `spec` (a JSON lines spec is refused: it is not a wire).
-    pub fn open(spec: &OutputSpec) -> anyhow::Result<Wire> {
-        Ok(match spec {
-            OutputSpec::Stdout => Wire::Writer(Box::new(std::io::stdout())),
-            OutputSpec::File(path) => Wire::Writer(Box::new(
-                std::fs::File::create(path)
-                    .with_context(|| format!("creating {}", path.display()))?,
-            )),
-            OutputSpec::Serial(config) => Wire::Serial(SerialSink::start(config.clone())),
-            OutputSpec::JsonLines(_) => {
-                anyhow::bail!("JSON lines are not protocol bytes: serial:, file: or - here")
-            }
-        })
-    }
-
-    /// Writes (or, to a serial port, queues) one frame's bytes.
-    pub fn send(&mut self, bytes: &[u8]) -> std::io::Result<()> {
-        match self {
-            Wire::Serial(sink) => {
-                sink.send(bytes);
-                Ok(())
-            }
-            Wire::Writer(w) => w.write_all(bytes).and_then(|()| w.flush()),
-        }
-    }
-
-    /// Messages that did not reach the line (serial ports).
-    pub fn dropped(&self) -> u64 {
-        match self {
-            Wire::Serial(sink) => sink.stats().dropped(),
-            Wire::Writer(_) => 0,
-        }
-    }
-
-    /// Closes the port (one last try at what is pending); what the serial
-    /// sink did, for the summary.
-    pub fn close(self) -> Option<sink::serial::SinkStats> {
-        match self {
-            Wire::Serial(sink) => Some(sink.close()),
-            Wire::Writer(_) => None,
-        }
-    }
-}
 
 fn saturate(v: u64) -> u32 {
     v.min(u32::MAX as u64) as u32

@@ -336,10 +336,11 @@ impl istnet_edge::pipeline::Output for CountingOutputs {
 fn pipeline_allocates_only_inside_tracts_runs_in_steady_state() {
     use istnet_edge::camera::{MemorySource, ReplayRate, ReplaySource};
     use istnet_edge::estimator::{Estimator, EstimatorOptions};
-    use istnet_edge::output::{Outputs, ProtocolOutput, ResultsFile, Wire};
+    use istnet_edge::output::{Outputs, ProtocolOutput, ResultsFile};
     use istnet_edge::pipeline::{self, Delivery, PipelineConfig};
     use istnet_edge::prep::Prep;
     use istnet_edge::sim::rng::Rng;
+    use istnet_edge::sink::Wire;
 
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
     let model = root.join("models/istnet-edge.onnx");

@@ -26,11 +26,12 @@ use std::time::Duration;
 use istnet_edge::camera::{ReplayRate, ReplaySource};
 use istnet_edge::estimator::{Estimator, EstimatorOptions, Threads};
 use istnet_edge::eval::{self, Grids, IouMode};
-use istnet_edge::output::{Outputs, ProtocolOutput, ResultsFile, Wire};
+use istnet_edge::output::{Outputs, ProtocolOutput, ResultsFile};
 use istnet_edge::pipeline::{self, Delivery, Output, PipelineConfig, Summary};
 use istnet_edge::protocol::Message;
 use istnet_edge::segment::RecordedMasks;
 use istnet_edge::sink::serial::{SerialConfig, SerialSink};
+use istnet_edge::sink::Wire;
 
 const FIXTURE: &str = "tests/fixtures/sim_test_8";
 const FLOAT: &str = "models/istnet-edge.onnx";

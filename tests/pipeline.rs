@@ -18,13 +18,14 @@ use istnet_edge::estimator::{Estimator, EstimatorOptions};
 use istnet_edge::frame::{Frame, Intrinsics};
 use istnet_edge::model::tract_onnx::pb::ModelProto;
 use istnet_edge::model::tract_onnx::prelude::*;
-use istnet_edge::output::{ProtocolOutput, Wire};
+use istnet_edge::output::ProtocolOutput;
 use istnet_edge::pipeline::{
     self, Counters, Delivery, FrameResult, Inference, Output, PipelineConfig, Summary,
 };
 use istnet_edge::pose::Category;
 use istnet_edge::protocol::{Decoder, Message};
 use istnet_edge::segment::RecordedMasks;
+use istnet_edge::sink::Wire;
 use istnet_edge::tracker::TrackerConfig;
 use prost::Message as _;
 

@@ -1,13 +1,71 @@
 //! Pose outputs. [`PoseStream`] turns one frame's poses into the framed
 //! messages of docs/PROTOCOL.md (poses, then end of frame, and a status
-//! heartbeat at least once a second), reusing one byte buffer; sinks write
-//! those bytes somewhere.
+//! heartbeat at least once a second), reusing one byte buffer; a [`Wire`]
+//! (a serial port, a file, standard output) takes those bytes.
 
 pub mod serial;
+
+use std::io::Write;
+
+use anyhow::Context;
+
+use crate::spec::OutputSpec;
+use serial::SerialSink;
 
 use crate::annotation::InstanceLabel;
 use crate::pose::Pose;
 use crate::protocol::{self, flags, EndOfFrame, Header, Message, Status, MAX_FRAME};
+
+/// Where protocol bytes go.
+pub enum Wire {
+    Serial(SerialSink),
+    Writer(Box<dyn Write + Send>),
+}
+
+impl Wire {
+    /// Opens `spec` (a JSON lines spec is refused: it is not a wire).
+    pub fn open(spec: &OutputSpec) -> anyhow::Result<Wire> {
+        Ok(match spec {
+            OutputSpec::Stdout => Wire::Writer(Box::new(std::io::stdout())),
+            OutputSpec::File(path) => Wire::Writer(Box::new(
+                std::fs::File::create(path)
+                    .with_context(|| format!("creating {}", path.display()))?,
+            )),
+            OutputSpec::Serial(config) => Wire::Serial(SerialSink::start(config.clone())),
+            OutputSpec::JsonLines(_) => {
+                anyhow::bail!("JSON lines are not protocol bytes: serial:, file: or - here")
+            }
+        })
+    }
+
+    /// Writes (or, to a serial port, queues) one frame's bytes.
+    pub fn send(&mut self, bytes: &[u8]) -> std::io::Result<()> {
+        match self {
+            Wire::Serial(sink) => {
+                sink.send(bytes);
+                Ok(())
+            }
+            Wire::Writer(w) => w.write_all(bytes).and_then(|()| w.flush()),
+        }
+    }
+
+    /// Messages that did not reach the line (serial ports).
+    pub fn dropped(&self) -> u64 {
+        match self {
+            Wire::Serial(sink) => sink.stats().dropped(),
+            Wire::Writer(_) => 0,
+        }
+    }
+
+    /// Closes the port (one last try at what is pending); what the serial
+    /// sink did, for the summary.
+    pub fn close(self) -> Option<serial::SinkStats> {
+        match self {
+            Wire::Serial(sink) => Some(sink.close()),
+            Wire::Writer(_) => None,
+        }
+    }
+}
 
 /// One object of a frame as it goes out.
 #[derive(Clone, Copy, Debug, PartialEq)]
