@@ -226,8 +226,8 @@ impl std::fmt::Debug for Estimator {
 const STAGED_OBJECTS: usize = 8;
 
 impl Estimator {
-    /// Reads and checks `path`, then makes its plans (a few hundred
-    /// milliseconds each on a desktop core).
+    /// Reads and checks `path`, then makes its plans (the slow part of
+    /// starting: tract optimises the graph once per batch size).
     pub fn load(path: &Path, options: EstimatorOptions) -> Result<Estimator, ModelError> {
         let proto = read_proto(path)?;
         let info = model_info(path, &proto)?;
@@ -369,14 +369,9 @@ impl Estimator {
             .enumerate()
         {
             let range = start * input.len()..(start + size) * input.len();
-            if Arc::get_mut(tensor).is_none() {
-                // The last run's values still hold it: a new tensor.
-                *tensor = Arc::new(tensor.as_ref().clone());
-            }
-            let Some(t) = Arc::get_mut(tensor) else {
-                anyhow::bail!("input {} is shared", input.name);
-            };
-            let mut plain = t.try_as_plain_ram_mut()?;
+            // In place: the last run released it (a copy only if a value
+            // of that run still held it).
+            let mut plain = Arc::make_mut(tensor).try_as_plain_ram_mut()?;
             match staged {
                 Staged::F32(v) => plain.as_slice_mut::<f32>()?.copy_from_slice(&v[range]),
                 Staged::I64(v) => plain.as_slice_mut::<i64>()?.copy_from_slice(&v[range]),

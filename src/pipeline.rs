@@ -493,8 +493,8 @@ impl Counters {
     }
 }
 
-/// Latencies in 1 % wide bins from 1 µs to over 10 minutes: quantiles to
-/// within 1 %, fixed memory, no allocation per sample.
+/// Latencies in bins 1 % wide from 1 µs up: quantiles to within 1 %,
+/// fixed memory, no allocation per sample.
 #[derive(Clone, Debug)]
 pub struct Latency {
     bins: Box<[u32; LATENCY_BINS]>,

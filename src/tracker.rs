@@ -11,9 +11,8 @@
 //! Smoothing ([`TrackerConfig::smoothing`] = α in (0, 1]) blends a matched
 //! pose with its track's last one: translation and size by
 //! `α · new + (1 − α) · old`, rotation by quaternion slerp with weight α.
-//! At a constant speed the smoothed pose lags by `(1 − α) / α` frames
-//! (α = 0.5: one frame, 33 ms at 30 fps); α = 1 (the default) is no
-//! smoothing and no lag.
+//! At a constant speed the smoothed pose lags by `(1 − α) / α` frames;
+//! α = 1 (the default) is no smoothing and no lag.
 
 use crate::pose::Pose;
 use crate::post::ObjectPose;

@@ -38,11 +38,11 @@ const FLOAT: &str = "models/istnet-edge.onnx";
 const INT8: &str = "models/istnet-edge-int8.onnx";
 
 /// Points below the model card a fixture column may fall. The fixture's
-/// 8 frames hold 31 objects, 2 to 9 a category, where the card scores
-/// 2000 frames: its columns sit up to 6.5 points from the card's (3D50)
-/// with the pipeline exactly PyTorch's. 10 points passes that spread and
-/// still fails a pipeline that is wrong (a swapped channel or axis costs
-/// tens of points).
+/// 8 frames hold a few objects a category where the card scores the
+/// 300-frame test split, so its columns scatter about the card's even
+/// with the pipeline exactly PyTorch's; the margin passes that scatter
+/// and still fails a wrong pipeline (a swapped channel or axis costs far
+/// more). docs/PIPELINE.md, "The harness", has the measured spread.
 const MARGIN: f64 = 10.0;
 
 fn in_crate(path: &str) -> PathBuf {
@@ -239,9 +239,8 @@ fn score(results: &Path) {
 }
 
 /// The int8 model on the same frames: PyTorch's float poses within what
-/// int8 moves them (the vectors' largest differences, ONNX Runtime's
-/// int8 against the float graph, are 0.03° and 0.5 mm; the bounds leave
-/// room for the fixture's objects), and the same floor.
+/// int8 moves them (bounds above the differences models/MODEL_CARD.md
+/// reports for the int8 model), and the same floor.
 #[test]
 fn pipeline_int8_model_keeps_the_float_poses_and_the_floor() {
     let tmp = tempfile::tempdir().expect("tempdir");

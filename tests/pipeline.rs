@@ -307,7 +307,7 @@ fn pipeline_a_lost_camera_is_waited_for_with_heartbeats_and_counted() {
         }
     }
     // While the camera was away (after the third frame), the status went
-    // out every 100 ms with the errors counted so far.
+    // out every status period with the errors counted so far.
     let during: Vec<u32> = statuses
         .iter()
         .filter(|(after, _)| *after == 3)
