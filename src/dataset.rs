@@ -181,6 +181,10 @@ pub struct SkipCounts {
     /// Objects of frames whose mask is missing or of another size.
     #[serde(default)]
     pub no_mask: usize,
+    /// NOCS objects whose pose could not be made from their NOCS map
+    /// (`recording::NocsFrameSkips::unaligned`).
+    #[serde(default)]
+    pub no_pose: usize,
 }
 
 impl SkipCounts {
@@ -189,6 +193,7 @@ impl SkipCounts {
         self.empty_mask += o.empty_mask;
         self.too_few_pixels += o.too_few_pixels;
         self.no_mask += o.no_mask;
+        self.no_pose += o.no_pose;
     }
 }
 
@@ -536,6 +541,27 @@ pub enum FrameSource {
     },
     /// A recording with labels and masks.
     Recording(PathBuf),
+    /// A REAL275 or CAMERA25 folder as the NOCS release lays it out, with
+    /// its `obj_models` folder when not the release's own.
+    Nocs {
+        dir: PathBuf,
+        models: Option<PathBuf>,
+    },
+}
+
+impl FrameSource {
+    /// A recording, or a NOCS folder where `dir` has no `recording.json`
+    /// but NOCS frames.
+    pub fn from_dir(dir: &Path, nocs_models: Option<&Path>) -> FrameSource {
+        if crate::recording::NocsDataset::is_layout(dir) {
+            FrameSource::Nocs {
+                dir: dir.to_path_buf(),
+                models: nocs_models.map(Path::to_path_buf),
+            }
+        } else {
+            FrameSource::Recording(dir.to_path_buf())
+        }
+    }
 }
 
 /// What to write.
@@ -582,6 +608,14 @@ pub fn write_dataset(
                 dir.display().to_string(),
                 split,
                 spec.frames.min(rec.len() as u64),
+            )
+        }
+        FrameSource::Nocs { dir, models } => {
+            let set = open_nocs(dir, models.as_deref())?;
+            (
+                set.describe(),
+                set.subset().to_string(),
+                spec.frames.min(set.len() as u64),
             )
         }
     };
@@ -667,6 +701,16 @@ pub fn write_dataset(
     Ok(manifest)
 }
 
+fn open_nocs(
+    dir: &Path,
+    models: Option<&Path>,
+) -> Result<crate::recording::NocsDataset, DatasetError> {
+    crate::recording::NocsDataset::open(dir, models).map_err(|e| DatasetError::Format {
+        path: dir.display().to_string(),
+        what: e.to_string(),
+    })
+}
+
 fn keep_first(slot: &std::sync::Mutex<Option<DatasetError>>, e: DatasetError) {
     if let Ok(mut g) = slot.lock() {
         g.get_or_insert(e);
@@ -678,6 +722,7 @@ struct Worker {
     writer: SampleWriter,
     sim: Option<crate::sim::Simulator>,
     recording: Option<crate::recording::Recording>,
+    nocs: Option<crate::recording::NocsDataset>,
     frame: Frame,
     ann: Annotation,
     clean_depth: Vec<f32>,
@@ -692,6 +737,7 @@ impl Worker {
                 writer,
                 sim: Some(crate::sim::Simulator::new(*config)),
                 recording: None,
+                nocs: None,
                 frame: Frame::new(config.intrinsics),
                 ann: Annotation::default(),
                 clean_depth: Vec::new(),
@@ -708,6 +754,20 @@ impl Worker {
                     sim: None,
                     frame: Frame::new(rec.info.intrinsics),
                     recording: Some(rec),
+                    nocs: None,
+                    ann: Annotation::default(),
+                    clean_depth: Vec::new(),
+                    seed: 0,
+                }
+            }
+            FrameSource::Nocs { dir, models } => {
+                let set = open_nocs(dir, models.as_deref())?;
+                Worker {
+                    writer,
+                    sim: None,
+                    recording: None,
+                    frame: Frame::new(set.release().intrinsics()),
+                    nocs: Some(set),
                     ann: Annotation::default(),
                     clean_depth: Vec::new(),
                     seed: 0,
@@ -740,6 +800,15 @@ impl Worker {
                         path: rec.dir().display().to_string(),
                         what: format!("frame {i}: {e}"),
                     })?;
+            } else if let Some(set) = &mut self.nocs {
+                let skips = set
+                    .read_frame(i as usize, &mut self.frame, &mut self.ann)
+                    .map_err(|e| DatasetError::Format {
+                        path: set.dir().display().to_string(),
+                        what: format!("frame {i}: {e}"),
+                    })?;
+                self.writer.skipped.no_category += skips.distractors;
+                self.writer.skipped.no_pose += skips.unaligned;
             }
             self.writer
                 .add_frame(&self.frame, &self.ann, i, derive(scene_seed, 0xDA7A));
@@ -759,6 +828,7 @@ impl Worker {
                 empty_mask: after.empty_mask - before.empty_mask,
                 too_few_pixels: after.too_few_pixels - before.too_few_pixels,
                 no_mask: after.no_mask - before.no_mask,
+                no_pose: after.no_pose - before.no_pose,
             },
         ))
     }

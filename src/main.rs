@@ -87,10 +87,15 @@ enum Command {
     /// frames through the runtime's input preparation, with its targets,
     /// as shards of .npy arrays and a manifest.
     Dataset {
-        /// `sim:SEED` (rendered in memory) or a recording directory with
-        /// masks and labels.
+        /// `sim:SEED` (rendered in memory), a recording directory with
+        /// masks and labels, or a REAL275 / CAMERA25 folder as the NOCS
+        /// release lays it out (`Real/train`, `CAMERA/val`, one scene).
         #[arg(long)]
         from: String,
+        /// The NOCS release's `obj_models` folder (default: next to the
+        /// `Real` and `CAMERA` folders).
+        #[arg(long)]
+        nocs_models: Option<PathBuf>,
         /// Number of frames (all of a recording's by default).
         #[arg(long)]
         frames: Option<u64>,
@@ -837,6 +842,7 @@ fn run(cli: Cli) -> Result<()> {
         ),
         Command::Dataset {
             from,
+            nocs_models,
             frames,
             split,
             config,
@@ -863,11 +869,11 @@ fn run(cli: Cli) -> Result<()> {
                     seed,
                 }
             } else {
-                FrameSource::Recording(PathBuf::from(&from))
+                FrameSource::from_dir(Path::new(&from), nocs_models.as_deref())
             };
             let frames = match (&source, frames) {
                 (_, Some(n)) => n,
-                (FrameSource::Recording(_), None) => u64::MAX,
+                (FrameSource::Recording(_) | FrameSource::Nocs { .. }, None) => u64::MAX,
                 (FrameSource::Sim { .. }, None) => bail!("--frames is needed with --from sim:SEED"),
             };
             let spec = DatasetSpec {
@@ -885,7 +891,7 @@ fn run(cli: Cli) -> Result<()> {
             let manifest = dataset::write_dataset(&spec, &|done| bar.set_position(done))?;
             bar.finish_and_clear();
             println!(
-                "wrote {} samples of {} frames ({}) to {}; skipped: {} without category, {} empty masks, {} with too few pixels, {} without a mask",
+                "wrote {} samples of {} frames ({}) to {}; skipped: {} without category, {} empty masks, {} with too few pixels, {} without a mask, {} without a pose",
                 manifest.samples,
                 manifest.frames,
                 manifest.source,
@@ -893,7 +899,8 @@ fn run(cli: Cli) -> Result<()> {
                 manifest.skipped.no_category,
                 manifest.skipped.empty_mask,
                 manifest.skipped.too_few_pixels,
-                manifest.skipped.no_mask
+                manifest.skipped.no_mask,
+                manifest.skipped.no_pose
             );
             Ok(())
         }

@@ -3,9 +3,12 @@
 //! `NNNN_mask.png`, `NNNN_coord.png`, `NNNN_meta.txt`, `NNNN_label.json`;
 //! one `recording.json` for the whole recording.
 //!
-//! [`RecordingWriter`] writes them, [`Recording`] reads and validates them.
+//! [`RecordingWriter`] writes them, [`Recording`] reads and validates them;
+//! [`NocsDataset`] reads the NOCS release's own folders (REAL275, CAMERA25),
+//! which have no labels, making each instance's pose from its NOCS map.
 //! Every reader error names the file and what is wrong with it.
 
+mod nocs;
 mod png_io;
 mod reader;
 mod writer;
@@ -16,6 +19,10 @@ use serde::{Deserialize, Serialize};
 
 use crate::frame::Intrinsics;
 
+pub use nocs::{
+    align_similarity, umeyama, AlignScratch, NocsDataset, NocsFrameSkips, NocsRelease, Similarity,
+    MIN_ALIGN_PIXELS,
+};
 pub use reader::Recording;
 pub use writer::RecordingWriter;
 
@@ -71,6 +78,8 @@ pub struct MetaLine {
     pub instance: u8,
     /// NOCS class id, 0 = distractor/background.
     pub class_id: u8,
+    /// CAMERA25's ShapeNet synset (the four-column form), else `None`.
+    pub synset: Option<String>,
     pub model: String,
 }
 
@@ -137,6 +146,7 @@ pub fn parse_meta(path: &Path, text: &str) -> Result<Vec<MetaLine>, RecordingErr
         out.push(MetaLine {
             instance,
             class_id,
+            synset: (fields.len() == 4).then(|| fields[2].to_string()),
             model: fields[fields.len() - 1].to_string(),
         });
     }

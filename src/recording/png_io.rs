@@ -7,6 +7,9 @@ use std::path::Path;
 
 use super::RecordingError;
 
+/// The value CAMERA25's RGB-encoded depth gives pixels without depth.
+const CAMERA25_NO_DEPTH: u16 = 32001;
+
 /// What a decoded PNG must be.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum PixelKind {
@@ -17,6 +20,10 @@ pub enum PixelKind {
     /// 8-bit single channel (RGB accepted: the first channel is used, as the
     /// NOCS tools read 3-channel masks).
     Gray8,
+    /// Depth in millimetres: 16-bit single channel, or CAMERA25's 8-bit
+    /// RGB encoding (`256 · G + R`, 32001 = no depth), decoded into
+    /// big-endian 16-bit samples like `Gray16`.
+    Depth,
 }
 
 impl PixelKind {
@@ -25,6 +32,7 @@ impl PixelKind {
             PixelKind::Rgb8 => "8-bit RGB",
             PixelKind::Gray16 => "16-bit grayscale",
             PixelKind::Gray8 => "8-bit grayscale",
+            PixelKind::Depth => "16-bit grayscale or 8-bit RGB-encoded depth",
         }
     }
 }
@@ -41,7 +49,7 @@ pub fn write_png(
     let mut enc = png::Encoder::new(BufWriter::new(file), width, height);
     let (color, depth) = match kind {
         PixelKind::Rgb8 => (png::ColorType::Rgb, png::BitDepth::Eight),
-        PixelKind::Gray16 => (png::ColorType::Grayscale, png::BitDepth::Sixteen),
+        PixelKind::Gray16 | PixelKind::Depth => (png::ColorType::Grayscale, png::BitDepth::Sixteen),
         PixelKind::Gray8 => (png::ColorType::Grayscale, png::BitDepth::Eight),
     };
     enc.set_color(color);
@@ -85,6 +93,8 @@ pub fn read_png(
         (PixelKind::Gray16, png::ColorType::Grayscale, png::BitDepth::Sixteen) => 1,
         (PixelKind::Gray8, png::ColorType::Grayscale, png::BitDepth::Eight) => 1,
         (PixelKind::Gray8, png::ColorType::Rgb, png::BitDepth::Eight) => 3,
+        (PixelKind::Depth, png::ColorType::Grayscale, png::BitDepth::Sixteen) => 1,
+        (PixelKind::Depth, png::ColorType::Rgb, png::BitDepth::Eight) => 3,
         _ => {
             return Err(bad(format!(
                 "expected {} but the PNG is {:?} at {} bits",
@@ -104,7 +114,10 @@ pub fn read_png(
     let n = width as usize * height as usize;
     out.clear();
     match (kind, channels) {
-        (PixelKind::Rgb8, 3) | (PixelKind::Gray16, _) | (PixelKind::Gray8, 1) => {
+        (PixelKind::Rgb8, 3)
+        | (PixelKind::Gray16, _)
+        | (PixelKind::Gray8, 1)
+        | (PixelKind::Depth, 1) => {
             out.extend_from_slice(&scratch[..size]);
         }
         (PixelKind::Rgb8, _) => {
@@ -116,6 +129,16 @@ pub fn read_png(
         (PixelKind::Gray8, _) => {
             out.reserve(n);
             out.extend(scratch[..size].chunks_exact(3).map(|px| px[0]));
+        }
+        (PixelKind::Depth, _) => {
+            out.reserve(n * 2);
+            for px in scratch[..size].chunks_exact(3) {
+                let mm = match u16::from_be_bytes([px[1], px[0]]) {
+                    CAMERA25_NO_DEPTH => 0,
+                    v => v,
+                };
+                out.extend_from_slice(&mm.to_be_bytes());
+            }
         }
     }
     Ok(())
