@@ -60,6 +60,25 @@ impl InstanceLabel {
     }
 }
 
+#[cfg(test)]
+impl InstanceLabel {
+    /// A label with an identity pose one metre ahead, for unit tests.
+    pub(crate) fn for_test(id: u8, category: Option<Category>, bbox: [u32; 4]) -> InstanceLabel {
+        InstanceLabel {
+            id,
+            category,
+            model: String::new(),
+            rotation: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+            translation: [0.0, 0.0, 1.0],
+            size: [0.1; 3],
+            scale: 0.17,
+            bbox,
+            visible_pixels: 1,
+            handle_visible: None,
+        }
+    }
+}
+
 /// Per-frame ground truth. Empty buffers mean "unknown" (a camera source).
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Annotation {

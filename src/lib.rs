@@ -16,7 +16,8 @@
 //!   capture thread and hot-unplug reconnection.
 //! - [`inspect`]: recording summaries and overlay pictures for people.
 //! - [`segment`]: the [`Segmenter`](segment::Segmenter) trait (frame in,
-//!   instance masks out) and the recorded-mask segmenter.
+//!   instance masks out), the recorded-mask segmenter, and the tabletop
+//!   regions found from depth alone ([`segment::tabletop`]).
 //! - [`prep`]: one object's network inputs from a frame and its mask
 //!   (crop, sampled pixels, points, PointNet++ indices), shared by the
 //!   runtime and the training data writer.

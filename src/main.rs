@@ -21,7 +21,7 @@ use istnet_edge::inspect;
 use istnet_edge::pose::Category;
 use istnet_edge::prep::PrepConfig;
 use istnet_edge::protocol::{Decoder, Message, QUATERNION_SCALE, SIZE_UNIT_M, TRANSLATION_UNIT_M};
-use istnet_edge::recording::{Provenance, RecordingWriter};
+use istnet_edge::recording::{Provenance, Recording, RecordingWriter};
 use istnet_edge::sim::sensor::SensorModel;
 use istnet_edge::sim::shapes::Split;
 use istnet_edge::sim::{SimConfig, GENERATOR_VERSION};
@@ -198,6 +198,16 @@ enum Command {
     /// Score pose predictions with the REAL275 protocol (docs/EVALUATION.md)
     /// and print the paper's table (3D25 ... 10°10cm, per category and
     /// mean) as Markdown.
+    /// Segment a recording from its depth alone (the tabletop segmenter)
+    /// and measure the masks against the recording's ground truth.
+    Segment {
+        /// Recording with masks and labels.
+        #[arg(long)]
+        gt: PathBuf,
+        /// Frames to use (all by default).
+        #[arg(long)]
+        frames: Option<u32>,
+    },
     Eval {
         /// Predictions: JSON lines `{"image", "predictions"}` when --gt is
         /// given; otherwise one JSON list of `{"image", "gt", "pred"}`.
@@ -946,6 +956,7 @@ fn run(cli: Cli) -> Result<()> {
             CameraMode { width, height, fps },
         ),
         Command::Devices => run_devices(),
+        Command::Segment { gt, frames } => run_segment(&gt, frames),
         Command::Eval {
             results,
             gt,
@@ -960,6 +971,55 @@ fn run(cli: Cli) -> Result<()> {
             plots.as_deref(),
         ),
     }
+}
+
+/// `istnet segment`: the tabletop segmenter over a recording, its masks
+/// scored against the recording's, its time per frame.
+fn run_segment(gt: &Path, frames: Option<u32>) -> Result<()> {
+    use istnet_edge::eval::masks::{MaskEvaluation, ScoredRegion};
+    use istnet_edge::segment::tabletop::{Tabletop, TabletopConfig};
+    let mut rec = Recording::open(gt)?;
+    let n = frames.map_or(rec.len(), |f| f.min(rec.len()));
+    let mut frame = Frame::new(rec.info.intrinsics);
+    let mut truth = Annotation::default();
+    let mut tabletop = Tabletop::new(TabletopConfig::default());
+    let mut mask = Vec::new();
+    let mut regions = Vec::new();
+    let mut eval = MaskEvaluation::default();
+    let mut times = Vec::with_capacity(n as usize);
+    let bar = progress(n as u64, "frames");
+    for i in 0..n {
+        rec.read_frame(i, &mut frame, &mut truth)?;
+        if !truth.is_known() {
+            bail!("{}: frame {i} has no masks to score against", gt.display());
+        }
+        let (w, h) = (frame.intrinsics.width, frame.intrinsics.height);
+        let start = std::time::Instant::now();
+        let found = tabletop.find(&frame, &mut mask);
+        times.push(start.elapsed().as_secs_f64() * 1e3);
+        match found {
+            Ok(found) => {
+                regions.clear();
+                regions.extend(found.iter().map(|r| ScoredRegion {
+                    id: r.id,
+                    class: None,
+                }));
+                eval.add(&truth, &mask, &regions, w, h);
+            }
+            Err(_) => eval.add_failed(&truth, w, h),
+        }
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    times.sort_by(f64::total_cmp);
+    let pick = |q: f64| times.get(((times.len() as f64 - 1.0) * q).round() as usize);
+    print!("{}", eval.markdown());
+    if let (Some(median), Some(p95)) = (pick(0.5), pick(0.95)) {
+        println!(
+            "tabletop per frame: median {median:.2} ms, 95th percentile {p95:.2} ms (one thread)"
+        );
+    }
+    Ok(())
 }
 
 fn main() -> ExitCode {

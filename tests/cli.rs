@@ -214,3 +214,33 @@ fn pipeline_ctrl_c_ends_a_live_run_with_its_summary() {
         "{stderr}"
     );
 }
+
+#[test]
+fn segment_scores_the_tabletop_regions_against_the_recorded_masks() {
+    let fixture = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/sim_test_8");
+    let (ok, stdout, stderr) = common::run(&["segment", "--gt", fixture]);
+    assert!(ok, "{stderr}");
+    // The fixture's 31 objects of a category, every category listed.
+    let all = stdout
+        .lines()
+        .find(|l| l.starts_with("| all |"))
+        .unwrap_or_else(|| panic!("no totals in\n{stdout}"));
+    let cells: Vec<&str> = all.split('|').map(str::trim).collect();
+    assert_eq!(cells[2], "31", "{all}");
+    let found: usize = cells[3].parse().expect("found");
+    assert!(found >= 25, "{all}");
+    for needle in ["| laptop |", "frames: 8", "tabletop per frame"] {
+        assert!(stdout.contains(needle), "missing {needle:?} in\n{stdout}");
+    }
+    // A recording without masks (a camera's) has nothing to score against.
+    let dir = tempfile::tempdir().expect("tempdir");
+    for entry in std::fs::read_dir(fixture).expect("fixture").flatten() {
+        let name = entry.file_name().into_string().expect("utf-8");
+        if name == "recording.json" || name.ends_with("_color.png") || name.ends_with("_depth.png")
+        {
+            std::fs::copy(entry.path(), dir.path().join(&name)).expect("copy");
+        }
+    }
+    let (ok, _, stderr) = common::run(&["segment", "--gt", dir.path().to_str().expect("utf-8")]);
+    assert!(!ok && stderr.contains("frame 0 has no masks"), "{stderr}");
+}

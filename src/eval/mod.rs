@@ -12,12 +12,13 @@
 //! Layers: [`iou`] and [`clip`] (box overlap), [`ap`] (average precision),
 //! this module (matching and the AP grids), [`input`] (results files and
 //! ground truth from recordings), [`report`] (Markdown, JSON) and [`plot`]
-//! (PNG curves).
+//! (PNG curves). [`masks`] scores a segmenter's instance masks.
 
 pub mod ap;
 pub mod clip;
 pub mod input;
 pub mod iou;
+pub mod masks;
 pub mod plot;
 pub mod report;
 

@@ -5,6 +5,10 @@
 //! [`Instance`] per value) so that nothing is allocated per frame.
 //! [`RecordedMasks`] is the implementation for sources that carry ground
 //! truth (recordings, the simulator): their masks and categories, score 1.
+//! [`tabletop`] finds the objects standing on a support plane from the
+//! depth image alone, for cameras.
+
+pub mod tabletop;
 
 use crate::annotation::{Annotation, BACKGROUND};
 use crate::frame::Frame;
@@ -124,21 +128,6 @@ mod tests {
     use crate::annotation::InstanceLabel;
     use crate::frame::Intrinsics;
 
-    fn label(id: u8, category: Option<Category>) -> InstanceLabel {
-        InstanceLabel {
-            id,
-            category,
-            model: String::new(),
-            rotation: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
-            translation: [0.0, 0.0, 1.0],
-            size: [0.1; 3],
-            scale: 0.17,
-            bbox: [0; 4],
-            visible_pixels: 1,
-            handle_visible: None,
-        }
-    }
-
     #[test]
     fn recorded_masks_give_the_categorised_instances() {
         let frame = Frame::new(Intrinsics::REAL275);
@@ -146,7 +135,10 @@ mod tests {
             mask: vec![BACKGROUND; frame.intrinsics.pixel_count()],
             ..Annotation::default()
         };
-        truth.instances = vec![label(1, Some(Category::Mug)), label(2, None)];
+        truth.instances = vec![
+            InstanceLabel::for_test(1, Some(Category::Mug), [0; 4]),
+            InstanceLabel::for_test(2, None, [0; 4]),
+        ];
         let mut out = Segmentation::default();
         RecordedMasks
             .segment(&frame, &truth, &mut out)
