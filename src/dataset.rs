@@ -181,6 +181,9 @@ pub struct SkipCounts {
     /// Objects of frames whose mask is missing or of another size.
     #[serde(default)]
     pub no_mask: usize,
+    /// Region datasets: frames in which the segmenter found no table.
+    #[serde(default)]
+    pub no_table: usize,
     /// NOCS objects whose pose could not be made from their NOCS map
     /// (`recording::NocsFrameSkips::unaligned`).
     #[serde(default)]
@@ -193,6 +196,7 @@ impl SkipCounts {
         self.empty_mask += o.empty_mask;
         self.too_few_pixels += o.too_few_pixels;
         self.no_mask += o.no_mask;
+        self.no_table += o.no_table;
         self.no_pose += o.no_pose;
     }
 }
@@ -409,16 +413,161 @@ impl SampleWriter {
 
     /// Writes the shard's `.npy` files into `dir` and empties the buffers.
     pub fn write(&mut self, dir: &Path) -> Result<usize, DatasetError> {
-        fs::create_dir_all(dir).map_err(|e| DatasetError::io(dir, e))?;
-        for (field, column) in self.fields.iter().zip(&mut self.columns) {
-            let mut shape = vec![self.samples];
-            shape.extend(&field.shape);
-            let path = dir.join(format!("{}.npy", field.name));
-            write_npy(&path, &field.dtype, &shape, column)?;
-            column.clear();
-        }
+        write_columns(dir, &self.fields, &mut self.columns, self.samples)?;
         Ok(std::mem::take(&mut self.samples))
     }
+}
+
+/// What a dataset worker fills, shard by shard.
+trait ShardWriter: Send {
+    fn add_frame(&mut self, frame: &Frame, ann: &Annotation, index: u64, seed: u64);
+    fn write(&mut self, dir: &Path) -> Result<usize, DatasetError>;
+    fn skipped(&self) -> &SkipCounts;
+    fn skipped_mut(&mut self) -> &mut SkipCounts;
+}
+
+impl ShardWriter for SampleWriter {
+    fn add_frame(&mut self, frame: &Frame, ann: &Annotation, index: u64, seed: u64) {
+        SampleWriter::add_frame(self, frame, ann, index, seed);
+    }
+    fn write(&mut self, dir: &Path) -> Result<usize, DatasetError> {
+        SampleWriter::write(self, dir)
+    }
+    fn skipped(&self) -> &SkipCounts {
+        &self.skipped
+    }
+    fn skipped_mut(&mut self) -> &mut SkipCounts {
+        &mut self.skipped
+    }
+}
+
+/// The fields of a region dataset's samples, in manifest order.
+pub fn region_fields() -> Vec<Field> {
+    let s = crate::classify::CROP;
+    vec![
+        Field::new("rgb", "|u1", &[s, s, 3]),
+        Field::new("mask", "|u1", &[s, s]),
+        Field::new("geometry", "<f4", &[crate::classify::GEOMETRY]),
+        Field::new("label", "|u1", &[]),
+        Field::new("iou", "<f4", &[]),
+        Field::new("frame", "<u4", &[]),
+        Field::new("region", "|u1", &[]),
+    ]
+}
+
+/// Writes one sample per tabletop region into a shard's column buffers,
+/// labelled by the frame's ground truth: the category of the instance the
+/// region is (mask IoU ≥ 0.5), else `other`.
+pub struct RegionWriter {
+    tabletop: crate::segment::tabletop::Tabletop,
+    prep: crate::classify::RegionPrep,
+    overlap: crate::eval::masks::Overlap,
+    mask: Vec<u8>,
+    regions: Vec<crate::segment::tabletop::Region>,
+    fields: Vec<Field>,
+    columns: Vec<Vec<u8>>,
+    pub samples: usize,
+    pub skipped: SkipCounts,
+}
+
+impl Default for RegionWriter {
+    fn default() -> Self {
+        RegionWriter::new()
+    }
+}
+
+impl RegionWriter {
+    pub fn new() -> RegionWriter {
+        let fields = region_fields();
+        RegionWriter {
+            tabletop: crate::segment::tabletop::Tabletop::new(Default::default()),
+            prep: crate::classify::RegionPrep::new(),
+            overlap: crate::eval::masks::Overlap::default(),
+            mask: Vec::new(),
+            regions: Vec::new(),
+            columns: vec![Vec::new(); fields.len()],
+            fields,
+            samples: 0,
+            skipped: SkipCounts::default(),
+        }
+    }
+}
+
+impl ShardWriter for RegionWriter {
+    fn add_frame(&mut self, frame: &Frame, ann: &Annotation, index: u64, seed: u64) {
+        use crate::eval::masks::RegionTruth;
+        if !ann.is_known() {
+            self.skipped.no_mask += 1;
+            return;
+        }
+        let Ok(found) = self.tabletop.find(frame, &mut self.mask) else {
+            self.skipped.no_table += 1;
+            return;
+        };
+        self.regions.clear();
+        self.regions.extend_from_slice(found);
+        let Some(plane) = self.tabletop.plane() else {
+            return;
+        };
+        self.overlap.compute(&ann.mask, &self.mask);
+        for region in &self.regions {
+            let (label, iou) = match self.overlap.judge(region.id, ann) {
+                RegionTruth::Object { category, iou, .. } => {
+                    (crate::classify::class_of(category), iou)
+                }
+                _ => (crate::classify::OTHER, 0.0),
+            };
+            let mut rng = Rng::new(derive(seed, region.id as u64));
+            if self
+                .prep
+                .prepare(frame, &self.mask, region, &plane, &mut rng)
+                .is_err()
+            {
+                self.skipped.too_few_pixels += 1;
+                continue;
+            }
+            let c = &mut self.columns;
+            c[0].extend_from_slice(self.prep.rgb_u8());
+            c[1].extend_from_slice(self.prep.mask_u8());
+            c[2].extend_from_slice(&f32_bytes(self.prep.geometry()));
+            c[3].push(label as u8);
+            c[4].extend_from_slice(&(iou as f32).to_le_bytes());
+            c[5].extend_from_slice(&(index as u32).to_le_bytes());
+            c[6].push(region.id);
+            self.samples += 1;
+        }
+    }
+
+    fn write(&mut self, dir: &Path) -> Result<usize, DatasetError> {
+        write_columns(dir, &self.fields, &mut self.columns, self.samples)?;
+        Ok(std::mem::take(&mut self.samples))
+    }
+
+    fn skipped(&self) -> &SkipCounts {
+        &self.skipped
+    }
+
+    fn skipped_mut(&mut self) -> &mut SkipCounts {
+        &mut self.skipped
+    }
+}
+
+/// Writes each field's column as `.npy` into `dir` and empties them.
+fn write_columns(
+    dir: &Path,
+    fields: &[Field],
+    columns: &mut [Vec<u8>],
+    samples: usize,
+) -> Result<(), DatasetError> {
+    fs::create_dir_all(dir).map_err(|e| DatasetError::io(dir, e))?;
+    for (field, column) in fields.iter().zip(columns) {
+        let mut shape = vec![samples];
+        shape.extend(&field.shape);
+        let path = dir.join(format!("{}.npy", field.name));
+        write_npy(&path, &field.dtype, &shape, column)?;
+        column.clear();
+    }
+    Ok(())
 }
 
 fn u16_bytes(v: &[u32]) -> Vec<u8> {
@@ -564,12 +713,40 @@ impl FrameSource {
     }
 }
 
+/// Which samples a dataset holds.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DatasetKind {
+    /// One sample per object with a category: the pose network's inputs
+    /// and targets.
+    Poses,
+    /// One sample per tabletop region: the classifier's inputs and the
+    /// class the ground truth gives the region (`crate::classify`).
+    Regions,
+}
+
+impl DatasetKind {
+    /// The preparation the samples are made with.
+    fn prep(self, poses: &PrepConfig) -> PrepConfig {
+        match self {
+            DatasetKind::Poses => poses.clone(),
+            DatasetKind::Regions => PrepConfig {
+                n_points: crate::classify::POINTS,
+                crop: crate::classify::CROP,
+                levels: Vec::new(),
+                rgb_mean: poses.rgb_mean,
+                rgb_std: poses.rgb_std,
+            },
+        }
+    }
+}
+
 /// What to write.
 pub struct DatasetSpec {
     pub source: FrameSource,
     pub frames: u64,
     pub prep: PrepConfig,
     pub config_name: String,
+    pub kind: DatasetKind,
     pub augment: Option<Augment>,
     pub out: PathBuf,
     /// Frames per shard.
@@ -679,8 +856,8 @@ pub fn write_dataset(
     let manifest = Manifest {
         format_version: FORMAT_VERSION,
         config: spec.config_name.clone(),
-        n_points: spec.prep.n_points,
-        crop: spec.prep.crop,
+        n_points: spec.kind.prep(&spec.prep).n_points,
+        crop: spec.kind.prep(&spec.prep).crop,
         rgb_mean: spec.prep.rgb_mean,
         rgb_std: spec.prep.rgb_std,
         source: source_name,
@@ -689,7 +866,10 @@ pub fn write_dataset(
         augment: spec.augment,
         samples: shards.iter().map(|s| s.samples).sum(),
         skipped,
-        fields: fields(&spec.prep),
+        fields: match spec.kind {
+            DatasetKind::Poses => fields(&spec.prep),
+            DatasetKind::Regions => region_fields(),
+        },
         shards,
     };
     let path = spec.out.join(MANIFEST);
@@ -719,7 +899,7 @@ fn keep_first(slot: &std::sync::Mutex<Option<DatasetError>>, e: DatasetError) {
 
 /// One thread's frame source and writer.
 struct Worker {
-    writer: SampleWriter,
+    writer: Box<dyn ShardWriter>,
     sim: Option<crate::sim::Simulator>,
     recording: Option<crate::recording::Recording>,
     nocs: Option<crate::recording::NocsDataset>,
@@ -731,7 +911,10 @@ struct Worker {
 
 impl Worker {
     fn new(spec: &DatasetSpec) -> Result<Worker, DatasetError> {
-        let writer = SampleWriter::new(spec.prep.clone(), spec.augment);
+        let writer: Box<dyn ShardWriter> = match spec.kind {
+            DatasetKind::Poses => Box::new(SampleWriter::new(spec.prep.clone(), spec.augment)),
+            DatasetKind::Regions => Box::new(RegionWriter::new()),
+        };
         Ok(match &spec.source {
             FrameSource::Sim { config, seed } => Worker {
                 writer,
@@ -783,7 +966,7 @@ impl Worker {
         range: [u64; 2],
         tick: &dyn Fn(),
     ) -> Result<(ShardInfo, SkipCounts), DatasetError> {
-        let before = self.writer.skipped;
+        let before = *self.writer.skipped();
         for i in range[0]..range[1] {
             let scene_seed = derive(self.seed, i);
             if let Some(sim) = &mut self.sim {
@@ -807,8 +990,9 @@ impl Worker {
                         path: set.dir().display().to_string(),
                         what: format!("frame {i}: {e}"),
                     })?;
-                self.writer.skipped.no_category += skips.distractors;
-                self.writer.skipped.no_pose += skips.unaligned;
+                let skipped = self.writer.skipped_mut();
+                skipped.no_category += skips.distractors;
+                skipped.no_pose += skips.unaligned;
             }
             self.writer
                 .add_frame(&self.frame, &self.ann, i, derive(scene_seed, 0xDA7A));
@@ -816,7 +1000,7 @@ impl Worker {
         }
         let dir = format!("shard-{shard:05}");
         let samples = self.writer.write(&spec.out.join(&dir))?;
-        let after = self.writer.skipped;
+        let after = *self.writer.skipped();
         Ok((
             ShardInfo {
                 dir,
@@ -828,6 +1012,7 @@ impl Worker {
                 empty_mask: after.empty_mask - before.empty_mask,
                 too_few_pixels: after.too_few_pixels - before.too_few_pixels,
                 no_mask: after.no_mask - before.no_mask,
+                no_table: after.no_table - before.no_table,
                 no_pose: after.no_pose - before.no_pose,
             },
         ))

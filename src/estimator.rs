@@ -425,7 +425,13 @@ impl Estimator {
 /// directory, else in a folder above the running binary (a checkout's
 /// target/release/istnet finds the checkout's models/).
 pub fn shipped_model() -> PathBuf {
-    let name = Path::new("models").join("istnet-edge.onnx");
+    shipped("istnet-edge.onnx")
+}
+
+/// models/FILE under the working directory, else in a folder above the
+/// running binary.
+pub fn shipped(file: &str) -> PathBuf {
+    let name = Path::new("models").join(file);
     if name.is_file() {
         return name;
     }
@@ -440,7 +446,7 @@ pub fn shipped_model() -> PathBuf {
         .unwrap_or(name)
 }
 
-fn read_proto(path: &Path) -> Result<ModelProto, ModelError> {
+pub(crate) fn read_proto(path: &Path) -> Result<ModelProto, ModelError> {
     if let Err(e) = std::fs::metadata(path) {
         return Err(ModelError::Read {
             path: path.into(),
@@ -456,7 +462,7 @@ fn read_proto(path: &Path) -> Result<ModelProto, ModelError> {
 }
 
 /// The metadata property `key`.
-fn property<'a>(
+pub(crate) fn property<'a>(
     path: &Path,
     proto: &'a ModelProto,
     key: &'static str,

@@ -18,6 +18,8 @@
 //! - [`segment`]: the [`Segmenter`](segment::Segmenter) trait (frame in,
 //!   instance masks out), the recorded-mask segmenter, and the tabletop
 //!   regions found from depth alone ([`segment::tabletop`]).
+//! - [`classify`]: a tabletop region's classifier inputs (crop, mask,
+//!   shape against the plane) and the seven classes.
 //! - [`prep`]: one object's network inputs from a frame and its mask
 //!   (crop, sampled pixels, points, PointNet++ indices), shared by the
 //!   runtime and the training data writer.
@@ -54,6 +56,8 @@ pub use istnet_protocol as protocol;
 pub mod annotation;
 #[cfg(feature = "std")]
 pub mod camera;
+#[cfg(feature = "std")]
+pub mod classify;
 #[cfg(feature = "std")]
 pub mod dataset;
 #[cfg(feature = "model")]

@@ -14,7 +14,7 @@ use istnet_edge::camera::capture::{Capture, Event};
 use istnet_edge::camera::{
     CameraMode, DeviceInfo, Rate, ReplayRate, ReplaySource, SimSource, Source, SourceError,
 };
-use istnet_edge::dataset::{self, Augment, DatasetSpec, FrameSource};
+use istnet_edge::dataset::{self, Augment, DatasetKind, DatasetSpec, FrameSource};
 use istnet_edge::eval::{self, IouMode};
 use istnet_edge::frame::{Frame, Intrinsics};
 use istnet_edge::inspect;
@@ -112,6 +112,11 @@ enum Command {
         /// Leave the points as measured (no jitter, stretch or rotation).
         #[arg(long)]
         no_augment: bool,
+        /// Write the category classifier's samples instead: one per region
+        /// the tabletop segmenter finds, labelled by the ground truth
+        /// (docs/SEGMENTATION.md).
+        #[arg(long)]
+        regions: bool,
         /// Camera intrinsics of simulated frames: `real275`, `camera25`
         /// or a JSON file.
         #[arg(long, default_value = "real275")]
@@ -207,6 +212,10 @@ enum Command {
         /// Frames to use (all by default).
         #[arg(long)]
         frames: Option<u32>,
+        /// Name the regions with this classifier (`training.classifier
+        /// export`) and score the mask AP per category.
+        #[arg(long)]
+        classifier: Option<PathBuf>,
     },
     Eval {
         /// Predictions: JSON lines `{"image", "predictions"}` when --gt is
@@ -229,6 +238,12 @@ enum Command {
         #[arg(long)]
         plots: Option<PathBuf>,
     },
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum SegmenterArg {
+    Recorded,
+    Tabletop,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -622,11 +637,39 @@ struct RunArgs {
     /// (1 − α)/α frames.
     #[arg(long, default_value_t = 1.0)]
     smoothing: f64,
+    /// `recorded` (the source's own masks: replay, sim) or `tabletop`
+    /// (objects found from depth and named by the classifier,
+    /// docs/SEGMENTATION.md). Default: recorded where the source carries
+    /// masks, tabletop for cameras.
+    #[arg(long, value_enum)]
+    segmenter: Option<SegmenterArg>,
+    /// The tabletop segmenter's classifier (default: the shipped
+    /// models/istnet-classifier.onnx).
+    #[arg(long)]
+    classifier: Option<PathBuf>,
 }
 
 #[cfg(not(feature = "model"))]
 fn run_pipeline(_: RunArgs) -> Result<()> {
     bail!("this istnet was built without the `model` feature: it cannot run the network")
+}
+
+/// The tabletop segmenter with `classifier` (default: the shipped one).
+#[cfg(feature = "model")]
+fn tabletop_segmenter(
+    classifier: Option<&Path>,
+    isa: istnet_edge::model::Isa,
+) -> Result<Box<dyn istnet_edge::segment::Segmenter>> {
+    use istnet_edge::classify::{Classifier, TabletopSegmenter};
+    let path = classifier.map_or_else(
+        || istnet_edge::estimator::shipped("istnet-classifier.onnx"),
+        Path::to_path_buf,
+    );
+    let classifier = Classifier::load(&path, isa)?;
+    Ok(Box::new(TabletopSegmenter::new(
+        Default::default(),
+        classifier,
+    )))
 }
 
 #[cfg(feature = "model")]
@@ -671,6 +714,16 @@ fn run_pipeline(args: RunArgs) -> Result<()> {
     istnet_edge::model::keep_freed_memory();
     let estimator = Estimator::load(&model, options)?;
     let (open, _) = source_opener(&args.source, CameraMode::default(), rate)?;
+    let carries_masks = matches!(spec, SourceSpec::Sim { .. } | SourceSpec::Replay { .. });
+    let segmenter: Box<dyn istnet_edge::segment::Segmenter> = match args.segmenter {
+        Some(SegmenterArg::Recorded) => Box::new(RecordedMasks),
+        Some(SegmenterArg::Tabletop) => {
+            tabletop_segmenter(args.classifier.as_deref(), options.isa)?
+        }
+        None if carries_masks => Box::new(RecordedMasks),
+        None => tabletop_segmenter(args.classifier.as_deref(), options.isa)?,
+    };
+    eprintln!("istnet run: segmentation by {}", segmenter.describe());
 
     let keep_images_every = args.overlay.is_some().then_some(args.overlay_every.max(1));
     let outputs = Outputs::open(&output_spec, args.results, args.overlay)
@@ -701,15 +754,8 @@ fn run_pipeline(args: RunArgs) -> Result<()> {
         },
         ..PipelineConfig::default()
     };
-    let summary = pipeline::run(
-        open,
-        Box::new(RecordedMasks),
-        estimator,
-        Box::new(outputs),
-        config,
-        stop,
-    )
-    .with_context(|| format!("--source {}", args.source))?;
+    let summary = pipeline::run(open, segmenter, estimator, Box::new(outputs), config, stop)
+        .with_context(|| format!("--source {}", args.source))?;
     eprintln!("{}", summary.describe());
     Ok(())
 }
@@ -858,6 +904,7 @@ fn run(cli: Cli) -> Result<()> {
             config,
             out,
             no_augment,
+            regions,
             intrinsics,
             ir_shadow,
             shard_frames,
@@ -890,8 +937,14 @@ fn run(cli: Cli) -> Result<()> {
                 source,
                 frames,
                 prep,
-                config_name: config,
-                augment: (split == Split::Train && !no_augment).then_some(Augment::TRAINING),
+                config_name: if regions { "regions".into() } else { config },
+                kind: if regions {
+                    DatasetKind::Regions
+                } else {
+                    DatasetKind::Poses
+                },
+                augment: (split == Split::Train && !no_augment && !regions)
+                    .then_some(Augment::TRAINING),
                 out: out.clone(),
                 shard_frames,
                 threads: threads
@@ -901,7 +954,7 @@ fn run(cli: Cli) -> Result<()> {
             let manifest = dataset::write_dataset(&spec, &|done| bar.set_position(done))?;
             bar.finish_and_clear();
             println!(
-                "wrote {} samples of {} frames ({}) to {}; skipped: {} without category, {} empty masks, {} with too few pixels, {} without a mask, {} without a pose",
+                "wrote {} samples of {} frames ({}) to {}; skipped: {} without category, {} empty masks, {} with too few pixels, {} without a mask, {} without a pose, {} frames without a table",
                 manifest.samples,
                 manifest.frames,
                 manifest.source,
@@ -910,7 +963,8 @@ fn run(cli: Cli) -> Result<()> {
                 manifest.skipped.empty_mask,
                 manifest.skipped.too_few_pixels,
                 manifest.skipped.no_mask,
-                manifest.skipped.no_pose
+                manifest.skipped.no_pose,
+                manifest.skipped.no_table
             );
             Ok(())
         }
@@ -956,7 +1010,11 @@ fn run(cli: Cli) -> Result<()> {
             CameraMode { width, height, fps },
         ),
         Command::Devices => run_devices(),
-        Command::Segment { gt, frames } => run_segment(&gt, frames),
+        Command::Segment {
+            gt,
+            frames,
+            classifier,
+        } => run_segment(&gt, frames, classifier.as_deref()),
         Command::Eval {
             results,
             gt,
@@ -974,16 +1032,18 @@ fn run(cli: Cli) -> Result<()> {
 }
 
 /// `istnet segment`: the tabletop segmenter over a recording, its masks
-/// scored against the recording's, its time per frame.
-fn run_segment(gt: &Path, frames: Option<u32>) -> Result<()> {
+/// (and with a classifier their classes) scored against the recording's,
+/// its time per frame.
+fn run_segment(gt: &Path, frames: Option<u32>, classifier: Option<&Path>) -> Result<()> {
     use istnet_edge::eval::masks::{MaskEvaluation, ScoredRegion};
     use istnet_edge::segment::tabletop::{Tabletop, TabletopConfig};
+    use istnet_edge::segment::Segmentation;
     let mut rec = Recording::open(gt)?;
     let n = frames.map_or(rec.len(), |f| f.min(rec.len()));
     let mut frame = Frame::new(rec.info.intrinsics);
     let mut truth = Annotation::default();
-    let mut tabletop = Tabletop::new(TabletopConfig::default());
-    let mut mask = Vec::new();
+    let mut segmenter = RegionSegmenter::new(classifier)?;
+    let mut out = Segmentation::default();
     let mut regions = Vec::new();
     let mut eval = MaskEvaluation::default();
     let mut times = Vec::with_capacity(n as usize);
@@ -995,17 +1055,10 @@ fn run_segment(gt: &Path, frames: Option<u32>) -> Result<()> {
         }
         let (w, h) = (frame.intrinsics.width, frame.intrinsics.height);
         let start = std::time::Instant::now();
-        let found = tabletop.find(&frame, &mut mask);
+        let found = segmenter.segment(&frame, &mut out, &mut regions);
         times.push(start.elapsed().as_secs_f64() * 1e3);
         match found {
-            Ok(found) => {
-                regions.clear();
-                regions.extend(found.iter().map(|r| ScoredRegion {
-                    id: r.id,
-                    class: None,
-                }));
-                eval.add(&truth, &mask, &regions, w, h);
-            }
+            Ok(()) => eval.add(&truth, &out.mask, &regions, w, h),
             Err(_) => eval.add_failed(&truth, w, h),
         }
         bar.inc(1);
@@ -1016,10 +1069,85 @@ fn run_segment(gt: &Path, frames: Option<u32>) -> Result<()> {
     print!("{}", eval.markdown());
     if let (Some(median), Some(p95)) = (pick(0.5), pick(0.95)) {
         println!(
-            "tabletop per frame: median {median:.2} ms, 95th percentile {p95:.2} ms (one thread)"
+            "{} per frame: median {median:.2} ms, 95th percentile {p95:.2} ms (one thread)",
+            segmenter.describe()
         );
     }
-    Ok(())
+    return Ok(());
+
+    /// The tabletop regions, with the classifier's classes where there is
+    /// one.
+    enum RegionSegmenter {
+        Regions(Box<Tabletop>),
+        #[cfg(feature = "model")]
+        Classified(Box<istnet_edge::classify::TabletopSegmenter>),
+    }
+
+    impl RegionSegmenter {
+        #[cfg_attr(not(feature = "model"), allow(unused_variables))]
+        fn new(classifier: Option<&Path>) -> Result<RegionSegmenter> {
+            #[cfg(feature = "model")]
+            if let Some(path) = classifier {
+                let isa = istnet_edge::model::Isa::from_env()?;
+                let c = istnet_edge::classify::Classifier::load(path, isa)?;
+                return Ok(RegionSegmenter::Classified(Box::new(
+                    istnet_edge::classify::TabletopSegmenter::new(TabletopConfig::default(), c),
+                )));
+            }
+            #[cfg(not(feature = "model"))]
+            if classifier.is_some() {
+                bail!("--classifier: this istnet was built without the `model` feature");
+            }
+            Ok(RegionSegmenter::Regions(Box::new(Tabletop::new(
+                TabletopConfig::default(),
+            ))))
+        }
+
+        fn describe(&self) -> String {
+            match self {
+                RegionSegmenter::Regions(_) => "tabletop regions".into(),
+                #[cfg(feature = "model")]
+                RegionSegmenter::Classified(s) => {
+                    use istnet_edge::segment::Segmenter;
+                    s.describe()
+                }
+            }
+        }
+
+        fn segment(
+            &mut self,
+            frame: &Frame,
+            out: &mut Segmentation,
+            regions: &mut Vec<ScoredRegion>,
+        ) -> Result<()> {
+            regions.clear();
+            match self {
+                RegionSegmenter::Regions(t) => {
+                    let found = t.find(frame, &mut out.mask)?;
+                    regions.extend(found.iter().map(|r| ScoredRegion {
+                        id: r.id,
+                        class: None,
+                    }));
+                }
+                #[cfg(feature = "model")]
+                RegionSegmenter::Classified(s) => {
+                    use istnet_edge::segment::Segmenter;
+                    s.segment(frame, &Annotation::default(), out)?;
+                    regions.extend(s.regions().iter().map(|r| {
+                        ScoredRegion {
+                            id: r.id,
+                            class: out
+                                .instances
+                                .iter()
+                                .find(|i| i.id == r.id)
+                                .map(|i| (i.category, i.score)),
+                        }
+                    }));
+                }
+            }
+            Ok(())
+        }
+    }
 }
 
 fn main() -> ExitCode {

@@ -235,6 +235,50 @@ fn preparing_objects_allocates_nothing_after_the_first() {
     assert_eq!(allocations() - before, 0, "allocations while preparing");
 }
 
+#[test]
+fn tabletop_regions_and_their_inputs_allocate_nothing_after_the_first_frames() {
+    use istnet_edge::classify::RegionPrep;
+    use istnet_edge::recording::Recording;
+    use istnet_edge::segment::tabletop::{Tabletop, TabletopConfig};
+    use istnet_edge::sim::rng::Rng;
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/sim_test_8");
+    let mut rec = Recording::open(&dir).expect("fixture");
+    let frames: Vec<Frame> = (0..rec.len())
+        .map(|i| {
+            let mut frame = Frame::new(rec.info.intrinsics);
+            rec.read_frame(i, &mut frame, &mut Annotation::default())
+                .expect("frame");
+            frame
+        })
+        .collect();
+    let mut tabletop = Tabletop::new(TabletopConfig::default());
+    let mut prep = RegionPrep::new();
+    let mut mask = Vec::new();
+    let mut rng = Rng::new(5);
+    let mut pass = |tabletop: &mut Tabletop, mask: &mut Vec<u8>| {
+        let mut prepared = 0;
+        for frame in &frames {
+            let Ok(count) = tabletop.find(frame, mask).map(|r| r.len()) else {
+                continue;
+            };
+            let plane = tabletop.plane().expect("a plane with the regions");
+            for i in 0..count {
+                let region = tabletop.regions()[i];
+                prepared += prep.prepare(frame, mask, &region, &plane, &mut rng).is_ok() as usize;
+            }
+        }
+        prepared
+    };
+    // The first pass over all frames sizes every buffer.
+    let first = pass(&mut tabletop, &mut mask);
+    assert!(first > 30, "{first} regions prepared");
+    let before = allocations();
+    for _ in 0..3 {
+        assert_eq!(pass(&mut tabletop, &mut mask), first);
+    }
+    assert_eq!(allocations() - before, 0, "allocations in steady state");
+}
+
 /// Frames held in memory, played round and round; records how often its
 /// thread allocated outside `next_frame` (the pipeline's own code on the
 /// source thread), from frame `from` on.

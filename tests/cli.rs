@@ -105,6 +105,53 @@ fn pipeline_run_prints_a_json_line_per_pose_and_a_summary() {
     }
     assert!(stderr.contains("2 frames in, 2 out"), "{stderr}");
     assert!(stderr.contains("frame in to poses out"), "{stderr}");
+    assert!(
+        stderr.contains("segmentation by recorded masks"),
+        "{stderr}"
+    );
+    // The same frames segmented from depth: the first frame's six objects
+    // found and named again (the second frame's one object stands at the
+    // border of a view with too little table).
+    let (ok, stdout, stderr) = common::run(&[
+        "run",
+        "--source",
+        &source,
+        "--max-frames",
+        "1",
+        "--segmenter",
+        "tabletop",
+    ]);
+    assert!(ok, "{stderr}");
+    assert!(
+        stderr.contains("segmentation by tabletop segmenter"),
+        "{stderr}"
+    );
+    let mut categories: Vec<String> = stdout
+        .lines()
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).expect("a JSON line");
+            v["category"].as_str().expect("category").to_string()
+        })
+        .collect();
+    categories.sort();
+    assert_eq!(
+        categories,
+        ["bottle", "bowl", "camera", "can", "laptop", "mug"],
+        "{stdout}"
+    );
+    let (ok, _, stderr) = common::run(&[
+        "run",
+        "--source",
+        &source,
+        "--segmenter",
+        "tabletop",
+        "--classifier",
+        "/nonexistent/classifier.onnx",
+    ]);
+    assert!(
+        !ok && stderr.contains("/nonexistent/classifier.onnx"),
+        "{stderr}"
+    );
 }
 
 #[test]
@@ -229,9 +276,26 @@ fn segment_scores_the_tabletop_regions_against_the_recorded_masks() {
     assert_eq!(cells[2], "31", "{all}");
     let found: usize = cells[3].parse().expect("found");
     assert!(found >= 25, "{all}");
-    for needle in ["| laptop |", "frames: 8", "tabletop per frame"] {
+    for needle in ["| laptop |", "frames: 8", "tabletop regions per frame"] {
         assert!(stdout.contains(needle), "missing {needle:?} in\n{stdout}");
     }
+    // With the shipped classifier the regions have classes: a mask AP per
+    // category.
+    let classifier = concat!(env!("CARGO_MANIFEST_DIR"), "/models/istnet-classifier.onnx");
+    let (ok, stdout, stderr) =
+        common::run(&["segment", "--gt", fixture, "--classifier", classifier]);
+    assert!(ok, "{stderr}");
+    let mug = stdout
+        .lines()
+        .find(|l| l.starts_with("| mug |"))
+        .unwrap_or_else(|| panic!("no mug row in\n{stdout}"));
+    let ap: f64 = mug
+        .split('|')
+        .map(str::trim)
+        .nth(5)
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no mask AP in {mug}"));
+    assert!(ap > 50.0, "{mug}");
     // A recording without masks (a camera's) has nothing to score against.
     let dir = tempfile::tempdir().expect("tempdir");
     for entry in std::fs::read_dir(fixture).expect("fixture").flatten() {

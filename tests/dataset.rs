@@ -5,7 +5,9 @@
 
 use std::path::{Path, PathBuf};
 
-use istnet_edge::dataset::{self, read_npy, verify, Augment, DatasetSpec, FrameSource};
+use istnet_edge::dataset::{
+    self, read_npy, verify, Augment, DatasetKind, DatasetSpec, FrameSource,
+};
 use istnet_edge::prep::PrepConfig;
 use istnet_edge::recording::Recording;
 
@@ -19,6 +21,7 @@ fn write(out: &Path, threads: usize, augment: Option<Augment>) -> dataset::Manif
         frames: u64::MAX,
         prep: PrepConfig::edge(),
         config_name: "edge".into(),
+        kind: DatasetKind::Poses,
         augment,
         out: out.to_path_buf(),
         shard_frames: 3,
@@ -314,6 +317,7 @@ fn nocs_folders_make_datasets_and_name_what_is_missing() {
         frames: u64::MAX,
         prep: PrepConfig::edge(),
         config_name: "edge".into(),
+        kind: DatasetKind::Poses,
         augment: None,
         out: dir.path().join(out),
         shard_frames: 4,

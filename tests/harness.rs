@@ -29,7 +29,7 @@ use istnet_edge::eval::{self, Grids, IouMode};
 use istnet_edge::output::{Outputs, ProtocolOutput, ResultsFile};
 use istnet_edge::pipeline::{self, Delivery, Output, PipelineConfig, Summary};
 use istnet_edge::protocol::Message;
-use istnet_edge::segment::RecordedMasks;
+use istnet_edge::segment::{RecordedMasks, Segmenter};
 use istnet_edge::sink::serial::{SerialConfig, SerialSink};
 use istnet_edge::sink::Wire;
 
@@ -51,11 +51,16 @@ fn in_crate(path: &str) -> PathBuf {
 
 /// The model card's row `edge float, legacy IoU`: the eight columns.
 fn model_card_row() -> [f64; 8] {
+    card_row("| edge float, legacy IoU |")
+}
+
+/// The eight columns of the model card's row that starts with `start`.
+fn card_row(start: &str) -> [f64; 8] {
     let card = std::fs::read_to_string(in_crate("models/MODEL_CARD.md")).expect("model card");
     let line = card
         .lines()
-        .find(|l| l.starts_with("| edge float, legacy IoU |"))
-        .expect("the card's legacy row");
+        .find(|l| l.starts_with(start))
+        .unwrap_or_else(|| panic!("the card's row {start}"));
     let values: Vec<f64> = line
         .split('|')
         .skip(2)
@@ -103,6 +108,15 @@ fn read_results(path: &Path) -> Vec<(u64, Vec<Pose>)> {
 }
 
 fn run_fixture(model: &str, threads: Threads, outputs: Vec<Box<dyn Output>>) -> Summary {
+    run_fixture_with(model, threads, Box::new(RecordedMasks), outputs)
+}
+
+fn run_fixture_with(
+    model: &str,
+    threads: Threads,
+    segmenter: Box<dyn Segmenter>,
+    outputs: Vec<Box<dyn Output>>,
+) -> Summary {
     let options = EstimatorOptions {
         threads,
         ..EstimatorOptions::default()
@@ -111,7 +125,7 @@ fn run_fixture(model: &str, threads: Threads, outputs: Vec<Box<dyn Output>>) -> 
     let dir = in_crate(FIXTURE);
     pipeline::run(
         move || ReplaySource::open(&dir, ReplayRate::Unlimited, false).map_err(Into::into),
-        Box::new(RecordedMasks),
+        segmenter,
         estimator,
         Box::new(Outputs(outputs)),
         PipelineConfig {
@@ -212,6 +226,10 @@ fn compare(
 /// The results file scored: each of the eight columns (legacy IoU) at or
 /// above the model card's less the margin.
 fn score(results: &Path) {
+    score_against(results, model_card_row());
+}
+
+fn score_against(results: &Path, card: [f64; 8]) {
     // Scored: at or above the model card's row less the margin.
     let loaded = eval::input::load_recording_and_results(&in_crate(FIXTURE), results)
         .expect("the evaluator reads the results file");
@@ -228,7 +246,6 @@ fn score(results: &Path) {
         e.pose_ap(mean, 10.0, 10.0),
     ]
     .map(|v| 100.0 * v.expect("a column"));
-    let card = model_card_row();
     for (k, (g, c)) in got.iter().zip(card).enumerate() {
         assert!(
             *g >= c - MARGIN,
@@ -253,4 +270,29 @@ fn pipeline_int8_model_keeps_the_float_poses_and_the_floor() {
     let torch = read_results(&in_crate("tests/fixtures/sim_test_8_pytorch.jsonl"));
     compare(&read_results(&results), &torch, 0.02, 2e-3);
     score(&results);
+}
+
+/// The same frames with no masks used: the tabletop segmenter and the
+/// shipped classifier find and name the objects. The floor is the model
+/// card's tabletop row (the test split, unseen instances) less the margin.
+#[test]
+fn pipeline_tabletop_segmenter_scores_above_its_floor() {
+    use istnet_edge::classify::{Classifier, TabletopSegmenter};
+    let classifier = Classifier::load(
+        &in_crate("models/istnet-classifier.onnx"),
+        istnet_edge::model::Isa::from_env().expect("isa"),
+    )
+    .expect("shipped classifier");
+    let segmenter = TabletopSegmenter::new(Default::default(), classifier);
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let results = tmp.path().join("tabletop.jsonl");
+    let outputs: Vec<Box<dyn Output>> = vec![Box::new(
+        ResultsFile::create(results.clone()).expect("results"),
+    )];
+    let summary = run_fixture_with(FLOAT, Threads::One, Box::new(segmenter), outputs);
+    assert_eq!(summary.counters.frames_in, 8, "{}", summary.describe());
+    score_against(
+        &results,
+        card_row("| edge float, tabletop segmenter, legacy IoU |"),
+    );
 }

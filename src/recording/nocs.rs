@@ -3,11 +3,13 @@
 //! gives, so that `istnet dataset --from DIR` makes training samples of
 //! them exactly as of simulated frames (docs/TRAINING.md, "NOCS data").
 //!
-//!     ROOT/Real/{train,test}/scene_K/NNNN_{color,depth,mask,coord}.png, NNNN_meta.txt
-//!     ROOT/CAMERA/{train,val}/SSSSS/NNNN_{color,depth,mask,coord}.png, NNNN_meta.txt
-//!     ROOT/camera_full_depths/{train,val}/SSSSS/NNNN_composed.png
-//!     ROOT/obj_models/real_{train,test}/MODEL.txt           box extents
-//!     ROOT/obj_models/{train,val}/SYNSET/MODEL/bbox.txt     box corners
+//! ```text
+//! ROOT/Real/{train,test}/scene_K/NNNN_{color,depth,mask,coord}.png, NNNN_meta.txt
+//! ROOT/CAMERA/{train,val}/SSSSS/NNNN_{color,depth,mask,coord}.png, NNNN_meta.txt
+//! ROOT/camera_full_depths/{train,val}/SSSSS/NNNN_composed.png
+//! ROOT/obj_models/real_{train,test}/MODEL.txt           box extents
+//! ROOT/obj_models/{train,val}/SYNSET/MODEL/bbox.txt     box corners
+//! ```
 //!
 //! The image folders hold no poses. They are made here as NOCS made its
 //! own: each instance's NOCS map aligned to its back-projected depth by a

@@ -50,6 +50,16 @@ pub enum SegmentError {
         "{segmenter}: frame {frame} has no recorded masks (a camera source needs a live segmenter)"
     )]
     NoMasks { segmenter: String, frame: u64 },
+    /// The tabletop segmenter found no support plane.
+    #[error("{segmenter}: {why}")]
+    NoTable { segmenter: String, why: String },
+    /// The classifier failed on a frame's regions.
+    #[error("{segmenter}: frame {frame}: the classifier failed: {why}")]
+    Classifier {
+        segmenter: String,
+        frame: u64,
+        why: String,
+    },
     /// A mask of the wrong size.
     #[error("{segmenter}: frame {frame}: a mask of {len} values for {pixels} pixels")]
     MaskSize {

@@ -157,8 +157,8 @@ pub enum NoTable {
 pub struct Tabletop {
     config: TabletopConfig,
     samples: Vec<Vec3>,
-    /// Whether each sample lies at the image border.
-    sample_at_border: Vec<bool>,
+    /// Each sample's pixel (column, row).
+    sample_pixel: Vec<[u16; 2]>,
     /// Inliers in plane coordinates, and whether at the image border.
     on_plane: Vec<([f64; 2], bool)>,
     hull: Vec<([f64; 2], bool)>,
@@ -183,7 +183,7 @@ impl Tabletop {
         Tabletop {
             config,
             samples: Vec::new(),
-            sample_at_border: Vec::new(),
+            sample_pixel: Vec::new(),
             on_plane: Vec::new(),
             hull: Vec::new(),
             edges: Vec::new(),
@@ -223,7 +223,7 @@ impl Tabletop {
         self.plane = None;
         let plane = self.fit_plane(frame)?;
         self.plane = Some(plane);
-        self.table_outline(&plane);
+        self.table_outline(&plane, k.width as usize, k.height as usize);
         self.candidates(frame, &plane);
         self.grow(frame);
         self.write_mask(frame, mask);
@@ -242,15 +242,14 @@ impl Tabletop {
         let (w, h) = (k.width as usize, k.height as usize);
         let stride = c.stride.max(1);
         self.samples.clear();
-        self.sample_at_border.clear();
+        self.sample_pixel.clear();
         let mut sampled = 0;
         for v in (stride / 2..h).step_by(stride) {
             for u in (stride / 2..w).step_by(stride) {
                 sampled += 1;
                 if let Some(p) = Self::back_project(frame, u, v) {
                     self.samples.push(p);
-                    self.sample_at_border
-                        .push(u < stride || v < stride || u + stride >= w || v + stride >= h);
+                    self.sample_pixel.push([u as u16, v as u16]);
                 }
             }
         }
@@ -375,18 +374,42 @@ impl Tabletop {
     /// The convex hull of the inliers in plane coordinates (Andrew's
     /// monotone chain), as outward edge normals and offsets. An edge
     /// between two inliers at the image border is where the view, not the
-    /// table, ends: it does not bound the table.
-    fn table_outline(&mut self, plane: &Plane) {
+    /// table, ends: it does not bound the table. The image of a convex
+    /// region is convex, so each sample row's first and last inlier give
+    /// the same hull as all of them.
+    fn table_outline(&mut self, plane: &Plane, width: usize, height: usize) {
         let c = self.config;
+        let stride = c.stride.max(1);
         let (e1, e2) = Self::basis(plane);
         self.on_plane.clear();
-        for (&p, &border) in self.samples.iter().zip(&self.sample_at_border) {
-            if plane.height(p).abs() < c.plane_tolerance_m + c.plane_sigmas * c.sigma(p.z) {
-                self.on_plane.push(([e1.dot(p), e2.dot(p)], border));
+        let mut row: Option<(u16, usize, usize)> = None;
+        let flush = |row: Option<(u16, usize, usize)>, out: &mut Vec<([f64; 2], bool)>| {
+            if let Some((_, first, last)) = row {
+                let ends = [first, last];
+                for &i in &ends[..if first == last { 1 } else { 2 }] {
+                    let (p, [u, v]) = (self.samples[i], self.sample_pixel[i]);
+                    let (u, v) = (u as usize, v as usize);
+                    let border =
+                        u < stride || v < stride || u + stride >= width || v + stride >= height;
+                    out.push(([e1.dot(p), e2.dot(p)], border));
+                }
             }
+        };
+        for (i, (&p, px)) in self.samples.iter().zip(&self.sample_pixel).enumerate() {
+            if plane.height(p).abs() >= c.plane_tolerance_m + c.plane_sigmas * c.sigma(p.z) {
+                continue;
+            }
+            row = match row {
+                Some((v, first, _)) if v == px[1] => Some((v, first, i)),
+                other => {
+                    flush(other, &mut self.on_plane);
+                    Some((px[1], i, i))
+                }
+            };
         }
+        flush(row, &mut self.on_plane);
         let pts = &mut self.on_plane;
-        pts.sort_by(|a, b| a.0[0].total_cmp(&b.0[0]).then(a.0[1].total_cmp(&b.0[1])));
+        pts.sort_unstable_by(|a, b| a.0[0].total_cmp(&b.0[0]).then(a.0[1].total_cmp(&b.0[1])));
         let cross = |o: [f64; 2], a: [f64; 2], b: [f64; 2]| {
             (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
         };
