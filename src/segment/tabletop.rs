@@ -170,6 +170,8 @@ pub struct Tabletop {
     state: Vec<u32>,
     stack: Vec<u32>,
     sizes: Vec<u32>,
+    /// Each found region's pixel box `[x0, y0, x1, y1]`, inclusive.
+    boxes: Vec<[u32; 4]>,
     ids: Vec<u8>,
     regions: Vec<Region>,
     plane: Option<Plane>,
@@ -192,6 +194,7 @@ impl Tabletop {
             state: Vec::new(),
             stack: Vec::new(),
             sizes: Vec::new(),
+            boxes: Vec::new(),
             ids: Vec::new(),
             regions: Vec::new(),
             plane: None,
@@ -507,6 +510,7 @@ impl Tabletop {
         let k = frame.intrinsics;
         let (w, h) = (k.width as usize, k.height as usize);
         self.sizes.clear();
+        self.boxes.clear();
         let depth = &frame.depth_mm;
         let (column, row) = (&self.column, &self.row);
         let foot = |i: usize| {
@@ -524,9 +528,17 @@ impl Tabletop {
             self.stack.clear();
             self.stack.push(start as u32);
             let mut size = 0u32;
+            let mut bbox = [u32::MAX, u32::MAX, 0, 0];
             while let Some(i) = self.stack.pop() {
                 let i = i as usize;
                 size += 1;
+                let (x, y) = ((i % w) as u32, (i / w) as u32);
+                bbox = [
+                    bbox[0].min(x),
+                    bbox[1].min(y),
+                    bbox[2].max(x),
+                    bbox[3].max(y),
+                ];
                 let z = depth[i] as f64 / 1000.0;
                 let step = c.continuity_m
                     + c.continuity_per_m * z
@@ -564,40 +576,49 @@ impl Tabletop {
                 }
             }
             self.sizes.push(size);
+            self.boxes.push(bbox);
         }
     }
 
-    /// Gives pixels without depth to the region on both sides of them, in
-    /// runs of up to `bridge_px` along rows and columns.
-    fn fill_holes(&self, frame: &Frame, mask: &mut [u8]) {
-        let k = frame.intrinsics;
-        let (w, h) = (k.width as usize, k.height as usize);
+    /// Gives pixels without depth inside `area` (`[x0, y0, x1, y1]`,
+    /// inclusive) to the region on both sides of them, in runs of up to
+    /// `bridge_px` along rows and columns.
+    fn fill_holes(&self, frame: &Frame, mask: &mut [u8], area: [usize; 4]) {
+        let w = frame.intrinsics.width as usize;
         let max = self.config.bridge_px;
-        let lines = [(h, w, w, 1usize), (w, h, 1, w)];
-        for (lines_n, len, line_step, along) in lines {
-            for line in 0..lines_n {
-                let at = |t: usize| line * line_step + t * along;
-                let mut t = 0;
-                while t < len {
-                    if frame.depth_mm[at(t)] != 0 || t == 0 {
+        let [x0, y0, x1, y1] = area;
+        // (lines, first and last position along a line, index of a position)
+        let rows = (y0..=y1, x0, x1, |line: usize, t: usize| line * w + t);
+        let cols = (x0..=x1, y0, y1, |line: usize, t: usize| t * w + line);
+        let fill = |lines: std::ops::RangeInclusive<usize>,
+                    first: usize,
+                    last: usize,
+                    at: &dyn Fn(usize, usize) -> usize,
+                    mask: &mut [u8]| {
+            for line in lines {
+                let mut t = first + 1;
+                while t <= last {
+                    if frame.depth_mm[at(line, t)] != 0 {
                         t += 1;
                         continue;
                     }
                     let run_start = t;
-                    while t < len && frame.depth_mm[at(t)] == 0 {
+                    while t <= last && frame.depth_mm[at(line, t)] == 0 {
                         t += 1;
                     }
-                    if t < len && t - run_start <= max {
-                        let (a, b) = (mask[at(run_start - 1)], mask[at(t)]);
+                    if t <= last && t - run_start <= max {
+                        let (a, b) = (mask[at(line, run_start - 1)], mask[at(line, t)]);
                         if a == b && a != BACKGROUND {
                             for s in run_start..t {
-                                mask[at(s)] = a;
+                                mask[at(line, s)] = a;
                             }
                         }
                     }
                 }
             }
-        }
+        };
+        fill(rows.0, rows.1, rows.2, &rows.3, mask);
+        fill(cols.0, cols.1, cols.2, &cols.3, mask);
     }
 
     /// Writes the kept regions' ids (with their rim holes) into `mask`.
@@ -619,33 +640,65 @@ impl Tabletop {
                 *m = self.ids[(s - 2) as usize];
             }
         }
-        self.fill_holes(frame, mask);
+        // Everything below happens near the kept regions: their boxes,
+        // grown by how far the fills reach.
+        let reach = (self.config.bridge_px + self.config.rim_fill) as u32;
+        let area = |b: [u32; 4]| {
+            [
+                b[0].saturating_sub(reach) as usize,
+                b[1].saturating_sub(reach) as usize,
+                (b[2] + reach).min(w as u32 - 1) as usize,
+                (b[3] + reach).min(h as u32 - 1) as usize,
+            ]
+        };
+        for (k, &id) in self.ids.iter().enumerate() {
+            if id != BACKGROUND {
+                self.fill_holes(frame, mask, area(self.boxes[k]));
+            }
+        }
         for _ in 0..self.config.rim_fill {
             // Fill from the previous pass only: `state` keeps 1 for a hole
             // taken in this pass.
-            for i in 0..w * h {
-                if frame.depth_mm[i] != 0 || mask[i] != BACKGROUND {
+            for (k, &id) in self.ids.iter().enumerate() {
+                if id == BACKGROUND {
                     continue;
                 }
-                let (u, v) = (i % w, i / w);
-                let neighbours = [
-                    (u > 0).then(|| i - 1),
-                    (u + 1 < w).then(|| i + 1),
-                    (v > 0).then(|| i - w),
-                    (v + 1 < h).then(|| i + w),
-                ];
-                if let Some(j) = neighbours
-                    .into_iter()
-                    .flatten()
-                    .find(|&j| mask[j] != BACKGROUND && self.state[j] != 1)
-                {
-                    mask[i] = mask[j];
-                    self.state[i] = 1;
+                let [x0, y0, x1, y1] = area(self.boxes[k]);
+                for v in y0..=y1 {
+                    for u in x0..=x1 {
+                        let i = v * w + u;
+                        if frame.depth_mm[i] != 0 || mask[i] != BACKGROUND {
+                            continue;
+                        }
+                        let neighbours = [
+                            (u > 0).then(|| i - 1),
+                            (u + 1 < w).then(|| i + 1),
+                            (v > 0).then(|| i - w),
+                            (v + 1 < h).then(|| i + w),
+                        ];
+                        if let Some(j) = neighbours
+                            .into_iter()
+                            .flatten()
+                            .find(|&j| mask[j] != BACKGROUND && self.state[j] != 1)
+                        {
+                            mask[i] = mask[j];
+                            self.state[i] = 1;
+                        }
+                    }
                 }
             }
-            for (i, s) in self.state.iter_mut().enumerate() {
-                if *s == 1 && mask[i] != BACKGROUND {
-                    *s = 0;
+            for (k, &id) in self.ids.iter().enumerate() {
+                if id == BACKGROUND {
+                    continue;
+                }
+                let [x0, y0, x1, y1] = area(self.boxes[k]);
+                for v in y0..=y1 {
+                    let row = v * w + x0..=v * w + x1;
+                    for (s, &m) in self.state[row.clone()].iter_mut().zip(&mask[row]) {
+                        if *s == 1 && m != BACKGROUND {
+                            *s = 0;
+                        }
+                    }
                 }
             }
         }
@@ -655,19 +708,25 @@ impl Tabletop {
             bbox: [u32::MAX, u32::MAX, 0, 0],
             at_border: false,
         }));
-        for (i, &m) in mask.iter().enumerate() {
-            if m == BACKGROUND {
+        for (k, &id) in self.ids.iter().enumerate() {
+            if id == BACKGROUND {
                 continue;
             }
-            let r = &mut self.regions[m as usize - 1];
-            let (u, v) = ((i % w) as u32, (i / w) as u32);
-            r.pixels += 1;
-            r.bbox = [
-                r.bbox[0].min(u),
-                r.bbox[1].min(v),
-                r.bbox[2].max(u),
-                r.bbox[3].max(v),
-            ];
+            let [x0, y0, x1, y1] = area(self.boxes[k]);
+            let r = &mut self.regions[id as usize - 1];
+            for v in y0..=y1 {
+                for u in x0..=x1 {
+                    if mask[v * w + u] == id {
+                        r.pixels += 1;
+                        r.bbox = [
+                            r.bbox[0].min(u as u32),
+                            r.bbox[1].min(v as u32),
+                            r.bbox[2].max(u as u32),
+                            r.bbox[3].max(v as u32),
+                        ];
+                    }
+                }
+            }
         }
         for r in &mut self.regions {
             r.at_border = r.bbox[0] == 0
