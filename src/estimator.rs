@@ -429,7 +429,7 @@ pub fn shipped_model() -> PathBuf {
 }
 
 /// models/FILE under the working directory, else in a folder above the
-/// running binary.
+/// running binary (not cargo's `target/`, where exported test models lie).
 pub fn shipped(file: &str) -> PathBuf {
     let name = Path::new("models").join(file);
     if name.is_file() {
@@ -440,6 +440,7 @@ pub fn shipped(file: &str) -> PathBuf {
         .and_then(|exe| {
             exe.ancestors()
                 .skip(1)
+                .filter(|d| d.file_name().is_none_or(|n| n != "target"))
                 .map(|d| d.join(&name))
                 .find(|p| p.is_file())
         })
