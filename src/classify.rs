@@ -96,14 +96,7 @@ impl RegionPrep {
                 inside += m as usize;
             }
         }
-        let n = plane.normal;
-        let helper = if n.x.abs() < 0.9 {
-            crate::math::Vec3::new(1.0, 0.0, 0.0)
-        } else {
-            crate::math::Vec3::new(0.0, 0.0, 1.0)
-        };
-        let e1 = n.cross(helper).normalized();
-        let e2 = n.cross(e1);
+        let (e1, e2) = plane.basis();
         self.heights.clear();
         self.feet.clear();
         let mut depths = [0f32; POINTS];

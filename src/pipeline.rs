@@ -493,8 +493,9 @@ impl Counters {
     }
 }
 
-/// Latencies in bins 1 % wide from 1 µs up: quantiles to within 1 %,
-/// fixed memory, no allocation per sample.
+/// Latencies in geometric bins (each [`LATENCY_BIN_RATIO`] times the one
+/// before, from 1 µs): quantiles to within one bin's width, fixed memory,
+/// no allocation per sample.
 #[derive(Clone, Debug)]
 pub struct Latency {
     bins: Box<[u32; LATENCY_BINS]>,
@@ -503,6 +504,8 @@ pub struct Latency {
 }
 
 const LATENCY_BINS: usize = 2048;
+/// The ratio of a latency bin's upper edge to its lower.
+const LATENCY_BIN_RATIO: f64 = 1.01;
 
 impl Default for Latency {
     fn default() -> Self {
@@ -516,7 +519,7 @@ impl Default for Latency {
 
 impl Latency {
     fn bin(us: u64) -> usize {
-        ((us.max(1) as f64).ln() / 1.01f64.ln()) as usize
+        ((us.max(1) as f64).ln() / LATENCY_BIN_RATIO.ln()) as usize
     }
 
     pub fn record(&mut self, us: u64) {
@@ -540,7 +543,7 @@ impl Latency {
         for (b, &n) in self.bins.iter().enumerate() {
             seen += n as u64;
             if seen >= rank {
-                return (1.01f64.powi(b as i32 + 1) as u64).min(self.max_us);
+                return (LATENCY_BIN_RATIO.powi(b as i32 + 1) as u64).min(self.max_us);
             }
         }
         self.max_us

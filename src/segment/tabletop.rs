@@ -119,6 +119,19 @@ impl Plane {
     pub fn height(&self, p: Vec3) -> f64 {
         self.normal.dot(p) + self.offset
     }
+
+    /// Two unit vectors spanning the plane: its coordinates are a point's
+    /// dot products with them.
+    pub fn basis(&self) -> (Vec3, Vec3) {
+        let n = self.normal;
+        let helper = if n.x.abs() < 0.9 {
+            Vec3::new(1.0, 0.0, 0.0)
+        } else {
+            Vec3::new(0.0, 0.0, 1.0)
+        };
+        let e1 = n.cross(helper).normalized();
+        (e1, n.cross(e1))
+    }
 }
 
 /// One region of a frame.
@@ -362,18 +375,6 @@ impl Tabletop {
         })
     }
 
-    /// A basis of the plane.
-    fn basis(plane: &Plane) -> (Vec3, Vec3) {
-        let n = plane.normal;
-        let helper = if n.x.abs() < 0.9 {
-            Vec3::new(1.0, 0.0, 0.0)
-        } else {
-            Vec3::new(0.0, 0.0, 1.0)
-        };
-        let e1 = n.cross(helper).normalized();
-        (e1, n.cross(e1))
-    }
-
     /// The convex hull of the inliers in plane coordinates (Andrew's
     /// monotone chain), as outward edge normals and offsets. An edge
     /// between two inliers at the image border is where the view, not the
@@ -383,7 +384,7 @@ impl Tabletop {
     fn table_outline(&mut self, plane: &Plane, width: usize, height: usize) {
         let c = self.config;
         let stride = c.stride.max(1);
-        let (e1, e2) = Self::basis(plane);
+        let (e1, e2) = plane.basis();
         self.on_plane.clear();
         let mut row: Option<(u16, usize, usize)> = None;
         let flush = |row: Option<(u16, usize, usize)>, out: &mut Vec<([f64; 2], bool)>| {
@@ -456,7 +457,7 @@ impl Tabletop {
         let c = self.config;
         let k = frame.intrinsics;
         let (w, h) = (k.width as usize, k.height as usize);
-        let (e1, e2) = Self::basis(plane);
+        let (e1, e2) = plane.basis();
         let n = plane.normal;
         // p = z · (ray_u + ray_v + ẑ): every projection separates into a
         // column term and a row term.
