@@ -8,9 +8,11 @@
 //! 2. frames per second of the whole pipeline (`pipeline::run`: source,
 //!    inference and output threads, every frame, the serial protocol
 //!    written to a discarding writer), one and two threads;
-//! 3. the estimator against ONNX Runtime on the same ONNX file, inputs and
-//!    threads, in interleaved rounds (ONNX Runtime runs in a child,
-//!    `training.onnxruntime_peer`, where training/.venv exists).
+//! 3. one object's latency with the shipped float and int8 models, each
+//!    in the estimator (tract) and in ONNX Runtime on the same ONNX file,
+//!    input and threads, all four in each of the interleaved rounds (ONNX
+//!    Runtime runs in a child, `training.onnxruntime_peer`, where
+//!    training/.venv exists).
 //!
 //! `cargo bench --bench pipeline`
 
@@ -85,12 +87,19 @@ fn one_object(frames: &[(Frame, Annotation)]) -> Vec<(Frame, Annotation)> {
         .collect()
 }
 
+const FLOAT: &str = "models/istnet-edge.onnx";
+const INT8: &str = "models/istnet-edge-int8.onnx";
+
 fn estimator(threads: Threads) -> Estimator {
+    estimator_of(FLOAT, threads)
+}
+
+fn estimator_of(model: &str, threads: Threads) -> Estimator {
     let options = EstimatorOptions {
         threads,
         ..EstimatorOptions::default()
     };
-    Estimator::load(&root().join("models/istnet-edge.onnx"), options).expect("shipped model")
+    Estimator::load(&root().join(model), options).expect("shipped model")
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -150,14 +159,14 @@ struct Peer {
 }
 
 impl Peer {
-    fn start(vectors: &Path, threads: usize) -> Option<Peer> {
+    fn start(model: &str, vectors: &Path, threads: usize) -> Option<Peer> {
         let python = root().join("training/.venv/bin/python");
         if !python.is_file() {
             return None;
         }
         let mut child = Command::new(python)
             .args(["-m", "training.onnxruntime_peer"])
-            .arg(root().join("models/istnet-edge.onnx"))
+            .arg(root().join(model))
             .arg(vectors)
             .args(["--threads", &threads.to_string()])
             .current_dir(root())
@@ -180,41 +189,65 @@ impl Peer {
     }
 }
 
-/// Per-object milliseconds of the estimator and of ONNX Runtime on the
-/// first frame's objects, in interleaved rounds: the medians of the
-/// rounds' medians, and the median of the rounds' ratios.
-fn against_onnxruntime(frame: &(Frame, Annotation), threads: Threads) -> Option<[f64; 3]> {
-    let mut est = estimator(threads);
-    let mut prep = Prep::new(est.info().prep.clone());
+/// Per-object milliseconds of tract float, tract int8, ONNX Runtime
+/// float and ONNX Runtime int8 on the first object of `frame`, in
+/// interleaved rounds (each round times all four, each as many runs as
+/// fill about a second, 3 to 20): the medians of the rounds' medians,
+/// and the median of the rounds' ratios of tract int8 to tract float and
+/// to ONNX Runtime int8. None without the ONNX Runtime peer.
+fn float_and_int8(frame: &(Frame, Annotation), threads: Threads) -> Option<([f64; 4], [f64; 2])> {
+    let mut estimators = [estimator_of(FLOAT, threads), estimator_of(INT8, threads)];
+    let mut prep = Prep::new(estimators[0].info().prep.clone());
     let (f, a) = frame;
-    for label in a.instances.iter().filter(|l| l.category.is_some()) {
-        let mut rng = Rng::new(derive(derive(0, f.sequence), label.id as u64));
-        prep.prepare(f, &a.mask, label.id, &mut rng)
-            .expect("object");
+    let label = a.instances.iter().find(|l| l.category.is_some())?;
+    let mut rng = Rng::new(derive(derive(0, f.sequence), label.id as u64));
+    prep.prepare(f, &a.mask, label.id, &mut rng)
+        .expect("object");
+    for est in &mut estimators {
         est.push(&prep, label.category.expect("category"));
     }
-    let objects = est.staged();
-    let vectors = root().join("target/bench-pipeline/five.vectors");
-    est.write_staged(&vectors).expect("vectors");
+    let vectors = root().join("target/bench-pipeline/one.vectors");
+    estimators[0].write_staged(&vectors).expect("vectors");
     let n = if threads == Threads::Two { 2 } else { 1 };
-    let mut peer = Peer::start(&vectors, n)?;
-    let runs = 20;
-    let (mut ours, mut theirs, mut ratios) = (Vec::new(), Vec::new(), Vec::new());
-    est.run().expect("run");
-    for _ in 0..ROUNDS {
-        let mut times = Vec::new();
-        for _ in 0..runs {
-            let t = Instant::now();
-            est.run().expect("run");
-            times.push(t.elapsed().as_secs_f64() * 1000.0);
-        }
-        let a = median(times) / objects as f64;
-        let b = peer.median_ms(objects, runs) / objects as f64;
-        ours.push(a);
-        theirs.push(b);
-        ratios.push(a / b);
+    let mut peers = [
+        Peer::start(FLOAT, &vectors, n)?,
+        Peer::start(INT8, &vectors, n)?,
+    ];
+    // Runs per round, from one warm run of each.
+    let runs_for = |ms: f64| (1000.0 / ms).clamp(3.0, 20.0) as usize;
+    let mut runs = [0; 4];
+    for (k, est) in estimators.iter_mut().enumerate() {
+        est.run().expect("run");
+        let t = Instant::now();
+        est.run().expect("run");
+        runs[k] = runs_for(t.elapsed().as_secs_f64() * 1000.0);
     }
-    Some([median(ours), median(theirs), median(ratios)])
+    for (k, peer) in peers.iter_mut().enumerate() {
+        runs[2 + k] = runs_for(peer.median_ms(1, 1));
+    }
+    let mut times: [Vec<f64>; 4] = Default::default();
+    let mut ratios: [Vec<f64>; 2] = Default::default();
+    for _ in 0..ROUNDS {
+        let mut round = [0.0; 4];
+        for (k, est) in estimators.iter_mut().enumerate() {
+            let mut per_run = Vec::new();
+            for _ in 0..runs[k] {
+                let t = Instant::now();
+                est.run().expect("run");
+                per_run.push(t.elapsed().as_secs_f64() * 1000.0);
+            }
+            round[k] = median(per_run);
+        }
+        for (k, peer) in peers.iter_mut().enumerate() {
+            round[2 + k] = peer.median_ms(1, runs[2 + k]);
+        }
+        for (v, t) in times.iter_mut().zip(round) {
+            v.push(t);
+        }
+        ratios[0].push(round[1] / round[0]);
+        ratios[1].push(round[1] / round[3]);
+    }
+    Some((times.map(median), ratios.map(median)))
 }
 
 /// The frames as a recording, for timing `istnet run` on a replay.
@@ -268,14 +301,25 @@ fn main() {
         );
     }
     println!(
-        "\nestimator against ONNX Runtime, 5 objects, per object, {ROUNDS} interleaved rounds:"
+        "\none object, ms, medians of {ROUNDS} interleaved rounds (kernels at {:?}):",
+        istnet_edge::model::Isa::from_env().expect("isa")
     );
+    println!(
+        "| threads | tract float | tract int8 | ONNX Runtime float | ONNX Runtime int8 \
+         | int8 / float (tract) | tract int8 / ONNX Runtime int8 |"
+    );
+    println!("|---:|---:|---:|---:|---:|---:|---:|");
     for threads in [Threads::One, Threads::Two] {
-        match against_onnxruntime(&five[0], threads) {
-            Some([ours, theirs, ratio]) => println!(
-                "  {threads:?} thread(s): tract {ours:.2} ms, ONNX Runtime {theirs:.2} ms, ratio {ratio:.3}"
+        let t = if threads == Threads::Two { 2 } else { 1 };
+        match float_and_int8(&five[0], threads) {
+            Some((ms, ratio)) => println!(
+                "| {t} | {:.2} | {:.2} | {:.2} | {:.2} | {:.3} | {:.3} |",
+                ms[0], ms[1], ms[2], ms[3], ratio[0], ratio[1]
             ),
-            None => println!("  no ONNX Runtime peer (make training/.venv: bash training/make_venv.sh)"),
+            None => {
+                println!("no ONNX Runtime peer (make training/.venv: bash training/make_venv.sh)");
+                return;
+            }
         }
     }
 }

@@ -428,6 +428,32 @@ pub fn shipped_model() -> PathBuf {
     shipped("istnet-edge.onnx")
 }
 
+/// The shipped int8 model, models/istnet-edge-int8.onnx (found as
+/// [`shipped`] finds files).
+pub fn shipped_int8_model() -> PathBuf {
+    shipped("istnet-edge-int8.onnx")
+}
+
+/// The shipped model `istnet run` takes without `--model`, and why: the
+/// int8 one where the kernels run integer dot products (aarch64 with the
+/// dot-product instructions: `ProductK4`), the float one elsewhere (x86,
+/// where the crate's float kernels outrun tract's int8 products, and
+/// the Cortex-A72, which has no dot product). Both keep the same accuracy
+/// (models/MODEL_CARD.md, "int8").
+pub fn default_model(isa: Isa) -> (PathBuf, &'static str) {
+    if isa.dotprod() {
+        (
+            shipped_int8_model(),
+            "int8: this CPU has the dot-product instructions",
+        )
+    } else {
+        (
+            shipped_model(),
+            "float: no integer dot-product kernels at this level",
+        )
+    }
+}
+
 /// models/FILE under the working directory, else in a folder above the
 /// running binary (not cargo's `target/`, where exported test models lie).
 pub fn shipped(file: &str) -> PathBuf {

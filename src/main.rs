@@ -607,7 +607,8 @@ struct RunArgs {
     /// or `oak[:MXID]`.
     #[arg(long, default_value = "sim")]
     source: String,
-    /// An ONNX model training/ exported (default: the shipped edge model).
+    /// An ONNX model training/ exported, float or int8 (default: the
+    /// shipped edge model, int8 where the CPU has integer dot products).
     #[arg(long)]
     model: Option<PathBuf>,
     /// `jsonl[:FILE]` (one JSON object per pose), `serial:PORT[@BAUD][,OPTION...]`
@@ -700,9 +701,6 @@ fn run_pipeline(args: RunArgs) -> Result<()> {
         .output
         .parse()
         .map_err(|e| anyhow::anyhow!("--output {e}"))?;
-    let model = args
-        .model
-        .unwrap_or_else(istnet_edge::estimator::shipped_model);
     let options = EstimatorOptions {
         threads: if args.threads == 2 {
             Threads::Two
@@ -710,6 +708,14 @@ fn run_pipeline(args: RunArgs) -> Result<()> {
             Threads::One
         },
         ..EstimatorOptions::default()
+    };
+    let model = match args.model {
+        Some(model) => model,
+        None => {
+            let (model, why) = istnet_edge::estimator::default_model(options.isa);
+            eprintln!("istnet run: the shipped model, {why} (--model to choose)");
+            model
+        }
     };
     istnet_edge::model::keep_freed_memory();
     let estimator = Estimator::load(&model, options)?;

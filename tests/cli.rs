@@ -105,6 +105,14 @@ fn pipeline_run_prints_a_json_line_per_pose_and_a_summary() {
     }
     assert!(stderr.contains("2 frames in, 2 out"), "{stderr}");
     assert!(stderr.contains("frame in to poses out"), "{stderr}");
+    // No --model: the shipped one this CPU runs best, said and loaded.
+    let int8 = stderr.contains("the shipped model, int8");
+    assert!(
+        int8 || stderr.contains("the shipped model, float"),
+        "{stderr}"
+    );
+    let loaded = if int8 { "(edge int8," } else { "(edge fp32," };
+    assert!(stderr.contains(loaded), "{stderr}");
     assert!(
         stderr.contains("segmentation by recorded masks"),
         "{stderr}"

@@ -18,24 +18,22 @@
 #[path = "support/pty.rs"]
 mod pty;
 
-use std::path::{Path, PathBuf};
-use std::sync::atomic::AtomicBool;
-use std::sync::Arc;
+#[path = "support/fixture.rs"]
+mod fixture;
+
+use std::path::Path;
 use std::time::Duration;
 
-use istnet_edge::camera::{ReplayRate, ReplaySource};
-use istnet_edge::estimator::{Estimator, EstimatorOptions, Threads};
-use istnet_edge::eval::{self, Grids, IouMode};
-use istnet_edge::output::{Outputs, ProtocolOutput, ResultsFile};
-use istnet_edge::pipeline::{self, Delivery, Output, PipelineConfig, Summary};
+use istnet_edge::estimator::Threads;
+use istnet_edge::output::{ProtocolOutput, ResultsFile};
+use istnet_edge::pipeline::Output;
 use istnet_edge::protocol::Message;
-use istnet_edge::segment::{RecordedMasks, Segmenter};
 use istnet_edge::sink::serial::{SerialConfig, SerialSink};
 use istnet_edge::sink::Wire;
 
-const FIXTURE: &str = "tests/fixtures/sim_test_8";
-const FLOAT: &str = "models/istnet-edge.onnx";
-const INT8: &str = "models/istnet-edge-int8.onnx";
+use fixture::{
+    card_row, fixture_columns, in_crate, read_results, run_fixture, run_fixture_with, Pose, FLOAT,
+};
 
 /// Points below the model card a fixture column may fall. The fixture's
 /// 8 frames hold a few objects a category where the card scores the
@@ -45,96 +43,9 @@ const INT8: &str = "models/istnet-edge-int8.onnx";
 /// more). docs/PIPELINE.md, "The harness", has the measured spread.
 const MARGIN: f64 = 10.0;
 
-fn in_crate(path: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join(path)
-}
-
 /// The model card's row `edge float, legacy IoU`: the eight columns.
 fn model_card_row() -> [f64; 8] {
     card_row("| edge float, legacy IoU |")
-}
-
-/// The eight columns of the model card's row that starts with `start`.
-fn card_row(start: &str) -> [f64; 8] {
-    let card = std::fs::read_to_string(in_crate("models/MODEL_CARD.md")).expect("model card");
-    let line = card
-        .lines()
-        .find(|l| l.starts_with(start))
-        .unwrap_or_else(|| panic!("the card's row {start}"));
-    let values: Vec<f64> = line
-        .split('|')
-        .skip(2)
-        .filter_map(|v| v.trim().parse().ok())
-        .collect();
-    values.try_into().expect("eight columns")
-}
-
-/// One pose of a results file: category, rotation, translation, size.
-type Pose = (String, [[f64; 3]; 3], [f64; 3], [f64; 3]);
-
-fn read_results(path: &Path) -> Vec<(u64, Vec<Pose>)> {
-    let text = std::fs::read_to_string(path).expect("results file");
-    text.lines()
-        .map(|line| {
-            let v: serde_json::Value = serde_json::from_str(line).expect("a JSON line");
-            let image = v["image"].as_u64().expect("image number");
-            let poses = v["predictions"]
-                .as_array()
-                .expect("predictions")
-                .iter()
-                .map(|p| {
-                    let f = |x: &serde_json::Value| x.as_f64().expect("a number");
-                    let triple = |x: &serde_json::Value| -> [f64; 3] {
-                        let a: Vec<f64> = x.as_array().expect("three").iter().map(f).collect();
-                        a.try_into().expect("three")
-                    };
-                    let r: Vec<[f64; 3]> = p["rotation"]
-                        .as_array()
-                        .expect("rotation")
-                        .iter()
-                        .map(triple)
-                        .collect();
-                    (
-                        p["category"].as_str().expect("category").to_string(),
-                        r.try_into().expect("3 rows"),
-                        triple(&p["translation"]),
-                        triple(&p["size"]),
-                    )
-                })
-                .collect();
-            (image, poses)
-        })
-        .collect()
-}
-
-fn run_fixture(model: &str, threads: Threads, outputs: Vec<Box<dyn Output>>) -> Summary {
-    run_fixture_with(model, threads, Box::new(RecordedMasks), outputs)
-}
-
-fn run_fixture_with(
-    model: &str,
-    threads: Threads,
-    segmenter: Box<dyn Segmenter>,
-    outputs: Vec<Box<dyn Output>>,
-) -> Summary {
-    let options = EstimatorOptions {
-        threads,
-        ..EstimatorOptions::default()
-    };
-    let estimator = Estimator::load(&in_crate(model), options).expect("shipped model");
-    let dir = in_crate(FIXTURE);
-    pipeline::run(
-        move || ReplaySource::open(&dir, ReplayRate::Unlimited, false).map_err(Into::into),
-        segmenter,
-        estimator,
-        Box::new(Outputs(outputs)),
-        PipelineConfig {
-            delivery: Delivery::Every,
-            ..PipelineConfig::default()
-        },
-        Arc::new(AtomicBool::new(false)),
-    )
-    .expect("the run")
 }
 
 #[test]
@@ -149,7 +60,7 @@ fn pty_harness_poses_match_pytorch_reach_the_tty_and_score_above_the_floor() {
         Box::new(ProtocolOutput::new(Wire::Serial(SerialSink::start(serial)))),
         Box::new(ResultsFile::create(results.clone()).expect("results file")),
     ];
-    let summary = run_fixture(FLOAT, Threads::One, outputs);
+    let summary = run_fixture(Path::new(FLOAT), Threads::One, outputs);
     assert_eq!(summary.counters.frames_out, 8, "{}", summary.describe());
     assert_eq!(summary.skips.objects(), 0, "{}", summary.describe());
     assert_eq!(summary.counters.dropped_frames(), 0);
@@ -163,7 +74,7 @@ fn pty_harness_poses_match_pytorch_reach_the_tty_and_score_above_the_floor() {
     let two = tmp.path().join("two.jsonl");
     let outputs: Vec<Box<dyn Output>> =
         vec![Box::new(ResultsFile::create(two.clone()).expect("results"))];
-    run_fixture(FLOAT, Threads::Two, outputs);
+    run_fixture(Path::new(FLOAT), Threads::Two, outputs);
     assert_eq!(read_results(&two), ours);
 
     // The tty: each frame's poses, then its end of frame.
@@ -230,22 +141,7 @@ fn score(results: &Path) {
 }
 
 fn score_against(results: &Path, card: [f64; 8]) {
-    // Scored: at or above the model card's row less the margin.
-    let loaded = eval::input::load_recording_and_results(&in_crate(FIXTURE), results)
-        .expect("the evaluator reads the results file");
-    let e = eval::evaluate(&loaded.images, IouMode::Legacy, &Grids::published());
-    let mean = &e.mean;
-    let got = [
-        e.iou_ap(mean, 0.25),
-        e.iou_ap(mean, 0.5),
-        e.iou_ap(mean, 0.75),
-        e.pose_ap(mean, 5.0, 2.0),
-        e.pose_ap(mean, 5.0, 5.0),
-        e.pose_ap(mean, 10.0, 2.0),
-        e.pose_ap(mean, 10.0, 5.0),
-        e.pose_ap(mean, 10.0, 10.0),
-    ]
-    .map(|v| 100.0 * v.expect("a column"));
+    let got = fixture_columns(results);
     for (k, (g, c)) in got.iter().zip(card).enumerate() {
         assert!(
             *g >= c - MARGIN,
@@ -253,23 +149,6 @@ fn score_against(results: &Path, card: [f64; 8]) {
             c - MARGIN
         );
     }
-}
-
-/// The int8 model on the same frames: PyTorch's float poses within what
-/// int8 moves them (bounds above the differences models/MODEL_CARD.md
-/// reports for the int8 model), and the same floor.
-#[test]
-fn pipeline_int8_model_keeps_the_float_poses_and_the_floor() {
-    let tmp = tempfile::tempdir().expect("tempdir");
-    let results = tmp.path().join("int8.jsonl");
-    let outputs: Vec<Box<dyn Output>> = vec![Box::new(
-        ResultsFile::create(results.clone()).expect("results"),
-    )];
-    let summary = run_fixture(INT8, Threads::One, outputs);
-    assert_eq!(summary.skips.objects(), 0, "{}", summary.describe());
-    let torch = read_results(&in_crate("tests/fixtures/sim_test_8_pytorch.jsonl"));
-    compare(&read_results(&results), &torch, 0.02, 2e-3);
-    score(&results);
 }
 
 /// The same frames with no masks used: the tabletop segmenter and the
@@ -289,7 +168,7 @@ fn pipeline_tabletop_segmenter_scores_above_its_floor() {
     let outputs: Vec<Box<dyn Output>> = vec![Box::new(
         ResultsFile::create(results.clone()).expect("results"),
     )];
-    let summary = run_fixture_with(FLOAT, Threads::One, Box::new(segmenter), outputs);
+    let summary = run_fixture_with(Path::new(FLOAT), Threads::One, Box::new(segmenter), outputs);
     assert_eq!(summary.counters.frames_in, 8, "{}", summary.describe());
     score_against(
         &results,

@@ -1,25 +1,27 @@
-"""`python -m training.quantize MODEL.onnx [--recipe NAME] [--out DIR]`: the
-int8 form of an exported IST-Net graph, in the recipe tract runs fastest
-(docs/MODEL.md, "The int8 path", records what each recipe cost).
+"""`python -m training.quantize MODEL.onnx --calibration DIR [--recipe NAME]
+[--out DIR]`: the int8 form of an exported IST-Net graph (docs/MODEL.md,
+"int8", records what each recipe costs and keeps).
 
-Static quantization with ONNX Runtime's quantizer, calibrated (min/max) on
-inputs shaped like real ones (`training.summary.example_inputs`: a
-normalised crop, points in a 20 cm ball 0.7 m away, their PointNet++
-indices) until trained weights and real crops exist. Writes beside the
-model, or into --out, MODEL-int8.onnx (or MODEL-RECIPE.onnx for the other
-recipes) with the float model's metadata, `precision` = `int8` and the
-recipe, and MODEL-int8.vectors/: the float model's test inputs with ONNX
-Runtime's outputs of the quantized graph, which tract is checked against.
+Static post-training quantization with ONNX Runtime's quantizer,
+calibrated on real activations: the per-object inputs of a dataset
+`istnet dataset --no-augment` wrote (the runtime's own preparation,
+src/prep.rs, on simulated or recorded frames), one object at a time.
+Writes beside the model, or into --out, MODEL-int8.onnx (or
+MODEL-RECIPE.onnx for the other recipes) with the float model's
+metadata, `precision` = `int8`, the recipe and its calibration, and
+MODEL-int8.vectors/: the float model's test inputs with ONNX Runtime's
+outputs of the quantized graph, which tract is checked against.
 
 Recipes (all QOperator format: QLinearConv and QLinearMatMul are standard
 ONNX operators tract implements; uint8 activations, int8 weights):
-  fast          the per-point 1x1 convolutions (Conv1d: the implicit
+  chain         every convolution, with everything that only moves values
+                (ReLU folded in, max pool, gathers, reshapes) on uint8
+                between them: the shipped int8 model
+  fast          only the per-point 1x1 convolutions (Conv1d: the implicit
                 transformation's and the estimators') of at least 192
                 channels in and out whose input is no Concat (the edge
                 graph's pose estimator's 256 to 256), per-tensor scales,
-                and the operators that only
-                move uint8 values (ReLU folded in, max pool, gathers,
-                reshapes) between them
+                and the operators that only move uint8 values between them
   all-conv      every convolution, per tensor, no pass-through operators
   per-channel   every convolution, per-channel weight scales
 and, for the record of what was tried (docs/MODEL.md):
@@ -40,12 +42,13 @@ import numpy as np
 import onnx
 import onnxruntime
 from onnx import numpy_helper
-from onnxruntime.quantization import (CalibrationDataReader, QuantFormat, QuantType,
-                                      quant_pre_process, quantize_dynamic, quantize_static)
+from onnxruntime.quantization import (CalibrationDataReader, CalibrationMethod, QuantFormat,
+                                      QuantType, quant_pre_process, quantize_dynamic,
+                                      quantize_static)
 
 from .config import CONFIGS
-from .export import flatten_indices, index_names, read_vectors, write_vectors
-from .summary import example_inputs
+from .data import DatasetError, load, to_batch
+from .export import read_vectors, write_vectors
 
 # Operators ONNX Runtime's quantizer rewrites to act on uint8 values
 # without contrib operators (ReLU disappears into the preceding
@@ -73,11 +76,12 @@ class Recipe:
         else:
             activations = "int8" if self.int8_activations else "uint8"
             weights = "int8 per-channel" if self.per_channel else "int8 per-tensor"
-            calibrated = f"min/max over {calibration} example inputs"
+            calibrated = calibration
         return {"recipe": name, "format": "QDQ" if self.qdq else "QOperator",
                 "activations": activations, "weights": weights, "calibration": calibrated}
 
 
+DEFAULT_RECIPE = "chain"
 RECIPES = {
     "fast": Recipe(moves_uint8=True, only_pointwise=True),
     "all-conv": Recipe(),
@@ -101,21 +105,54 @@ class SkipIndexTensors(logging.Filter):
                     and "elem_type: 7\n" in text)
 
 
-class Calibration(CalibrationDataReader):
-    """`count` single-object inputs from `example_inputs` (seeds 1000...)."""
+# Calibration methods (ONNX Runtime's): the range of each tensor from its
+# extremes, or from a percentile of its values' magnitudes.
+METHODS = {"minmax": CalibrationMethod.MinMax, "percentile": CalibrationMethod.Percentile}
+ONNX_NUMPY = {onnx.TensorProto.FLOAT: np.float32, onnx.TensorProto.INT64: np.int64}
 
-    def __init__(self, cfg, count):
-        self.cfg = cfg
-        self.names = ["rgb", "choose", "points", "category"] + index_names(cfg)
-        self.seeds = iter(range(1000, 1000 + count))
+
+class Calibration(CalibrationDataReader):
+    """The first `count` objects of a dataset, one at a time, as the
+    graph's inputs (`inputs`: name to numpy type): the crop normalised as
+    the runtime does, every index as the graph's integer type."""
+
+    def __init__(self, manifest, arrays, inputs, count):
+        self.manifest, self.arrays, self.inputs = manifest, arrays, inputs
+        self.rows = iter(range(count))
 
     def get_next(self):
-        seed = next(self.seeds, None)
-        if seed is None:
+        row = next(self.rows, None)
+        if row is None:
             return None
-        rgb, choose, points, category, idx = example_inputs(self.cfg, batch=1, seed=seed)
-        values = [rgb, choose, points, category] + flatten_indices(self.cfg, idx)
-        return {n: v.numpy() for n, v in zip(self.names, values)}
+        batch = to_batch(self.manifest, self.arrays, [row])
+        return {name: batch[name].numpy().astype(kind) for name, kind in self.inputs.items()}
+
+
+def calibration_data(directory, model, cfg, count):
+    """(manifest, arrays, inputs, objects) of the dataset `directory` for
+    the float graph `model` of configuration `cfg`; SystemExit naming the
+    dataset where it does not fit the graph."""
+    try:
+        manifest, arrays = load(directory)
+    except DatasetError as e:
+        raise SystemExit(f"--calibration: {e}") from e
+    where = Path(directory) / "manifest.json"
+    if manifest["config"] != cfg.name:
+        raise SystemExit(f"{where}: samples of the {manifest['config']} configuration, "
+                         f"the graph is {cfg.name} (istnet dataset --config {cfg.name})")
+    if manifest.get("augment") is not None:
+        raise SystemExit(f"{where}: augmented samples; calibrate on the points as measured "
+                         "(istnet dataset --no-augment)")
+    inputs = {}
+    for i in model.graph.input:
+        kind = ONNX_NUMPY.get(i.type.tensor_type.elem_type)
+        if i.name not in arrays or kind is None:
+            raise SystemExit(f"{where}: no field for the graph's input {i.name}")
+        inputs[i.name] = kind
+    objects = min(count, manifest["samples"])
+    if objects == 0:
+        raise SystemExit(f"{where}: no samples")
+    return manifest, arrays, inputs, objects
 
 
 def excluded_convolutions(model, recipe):
@@ -150,10 +187,29 @@ def excluded_convolutions(model, recipe):
     return keep
 
 
-def quantize(src, recipe_name="fast", out_dir=None, calibration=16):
-    """Writes the quantized graph and its vectors; returns the graph's path
-    and its outputs' largest differences from the float model's
-    (`float_differences`)."""
+def shared_relus(model):
+    """Names of the Relu nodes whose input feeds other nodes too (the
+    export form of PReLU: relu(x) + a * min(x, 0)). ONNX Runtime's
+    quantizer folds a Relu into the preceding QLinearConv's output range
+    and hands that one uint8 tensor to every consumer, so the other branch
+    (min(x, 0)) would read clipped values, or, where the range keeps the
+    negatives for it, the Relu would vanish: measured on the trained edge
+    model, the poses moved by a median 7.6 degrees and 77 mm in size.
+    These Relus stay float, on the dequantized convolution output."""
+    consumers = {}
+    for node in model.graph.node:
+        for name in node.input:
+            consumers[name] = consumers.get(name, 0) + 1
+    return [n.name for n in model.graph.node
+            if n.op_type == "Relu" and consumers.get(n.input[0], 0) > 1]
+
+
+def quantize(src, calibration, recipe_name=DEFAULT_RECIPE, out_dir=None, objects=600,
+             method="minmax"):
+    """Writes the quantized graph of the float graph `src`, calibrated on
+    the first `objects` samples of the dataset directory `calibration`,
+    and its vectors; returns the graph's path and its outputs' largest
+    differences from the float model's (`float_differences`)."""
     src = Path(src)
     recipe = RECIPES[recipe_name]
     if not src.is_file():
@@ -169,7 +225,7 @@ def quantize(src, recipe_name="fast", out_dir=None, calibration=16):
     cfg = CONFIGS[meta["config"]]
     out_dir = Path(out_dir) if out_dir else src.parent
     out_dir.mkdir(parents=True, exist_ok=True)
-    suffix = "int8" if recipe_name == "fast" else recipe_name
+    suffix = "int8" if recipe_name == DEFAULT_RECIPE else recipe_name
     dst = out_dir / f"{src.stem}-{suffix}.onnx"
     skip = SkipIndexTensors()
     logging.getLogger().addFilter(skip)
@@ -179,14 +235,18 @@ def quantize(src, recipe_name="fast", out_dir=None, calibration=16):
             # Constant folding and Conv + BatchNorm fusion before quantization.
             quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)
             model = onnx.load(str(pre))
+            manifest, arrays, inputs, objects = calibration_data(calibration, model, cfg, objects)
+            calibrated = f"{method} over {objects} objects of {manifest['source']}"
             if recipe.dynamic:
                 quantize_dynamic(str(pre), str(dst), op_types_to_quantize=recipe.ops(),
                                  weight_type=QuantType.QUInt8)
             else:
                 fmt = QuantFormat.QDQ if recipe.qdq else QuantFormat.QOperator
-                quantize_static(str(pre), str(dst), Calibration(cfg, calibration), quant_format=fmt,
+                quantize_static(str(pre), str(dst), Calibration(manifest, arrays, inputs, objects),
+                                quant_format=fmt, calibrate_method=METHODS[method],
                                 op_types_to_quantize=recipe.ops(),
-                                nodes_to_exclude=excluded_convolutions(model, recipe),
+                                nodes_to_exclude=(excluded_convolutions(model, recipe)
+                                                  + shared_relus(model)),
                                 per_channel=recipe.per_channel,
                                 activation_type=(QuantType.QInt8 if recipe.int8_activations
                                                  else QuantType.QUInt8),
@@ -199,7 +259,7 @@ def quantize(src, recipe_name="fast", out_dir=None, calibration=16):
     del quantized.graph.value_info[:]
     del quantized.metadata_props[:]
     meta.update(precision="int8",
-                quantization=json.dumps(recipe.describe(recipe_name, calibration)))
+                quantization=json.dumps(recipe.describe(recipe_name, calibrated)))
     for k, v in meta.items():
         quantized.metadata_props.add(key=k, value=v)
     onnx.save(quantized, str(dst))
@@ -264,14 +324,20 @@ def float_differences(got, want):
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("model", nargs="+", help="float graphs from training.export")
+    parser.add_argument("--calibration", required=True,
+                        help="a dataset of the model's configuration (istnet dataset --no-augment)")
+    parser.add_argument("--objects", type=int, default=600,
+                        help="calibrate on the dataset's first N objects (default 600)")
+    parser.add_argument("--method", choices=sorted(METHODS), default="minmax",
+                        help="how a tensor's range is calibrated (default minmax)")
     parser.add_argument("--recipe", choices=sorted(RECIPES), action="append",
-                        help="default: fast (repeat for several)")
+                        help=f"default: {DEFAULT_RECIPE} (repeat for several)")
     parser.add_argument("--out", help="directory (default: beside each model)")
-    parser.add_argument("--calibration", type=int, default=16, help="calibration inputs")
     args = parser.parse_args()
     for src in args.model:
-        for recipe in args.recipe or ["fast"]:
-            path, differences = quantize(src, recipe, args.out, args.calibration)
+        for recipe in args.recipe or [DEFAULT_RECIPE]:
+            path, differences = quantize(src, args.calibration, recipe, args.out, args.objects,
+                                         args.method)
             print(path, "largest differences from the float model:",
                   ", ".join(f"{k} {v:.4g}" for k, v in differences.items()))
 

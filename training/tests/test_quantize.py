@@ -1,8 +1,13 @@
 """The int8 path: `training.quantize` writes a graph of standard ONNX
-operators (tract has no contrib ops), in the recipe asked for, with
-metadata, and vectors whose outputs ONNX Runtime computed from it."""
+operators (tract has no contrib ops), in the recipe asked for, calibrated
+on samples `istnet dataset` prepared, with metadata, and vectors whose
+outputs ONNX Runtime computed from it.
+
+Needs the `istnet` binary (target/release/istnet, or $ISTNET_BIN)."""
 
 import json
+import os
+import subprocess
 import tempfile
 import unittest
 from collections import Counter
@@ -12,8 +17,20 @@ import numpy as np
 import onnx
 
 from training.export import export
-from training.quantize import MIN_CHANNELS, float_differences, output_steps, quantize
+from training.quantize import (MIN_CHANNELS, float_differences, output_steps, quantize,
+                               shared_relus)
 from training.tests.test_export import run_onnx
+
+ROOT = Path(__file__).resolve().parents[2]
+BIN = Path(os.environ.get("ISTNET_BIN", ROOT / "target/release/istnet"))
+
+
+def calibration_set(out, *extra):
+    """Four simulated frames' objects, unaugmented, as `istnet dataset`
+    writes them."""
+    subprocess.run([str(BIN), "dataset", "--from", "sim:3000", "--frames", "4", "--no-augment",
+                    "--out", str(out), *extra], check=True, capture_output=True)
+    return out
 
 
 class Quantize(unittest.TestCase):
@@ -21,8 +38,11 @@ class Quantize(unittest.TestCase):
     def setUpClass(cls):
         cls.tmp = tempfile.TemporaryDirectory()
         cls.float_path = export("edge", cls.tmp.name)
-        cls.path, cls.differences = quantize(cls.float_path, "fast")
+        cls.calibration = calibration_set(Path(cls.tmp.name) / "calibration")
+        cls.path, cls.differences = quantize(cls.float_path, cls.calibration, "fast")
         cls.model = onnx.load(str(cls.path))
+        cls.chain_path, _ = quantize(cls.float_path, cls.calibration, "chain")
+        cls.chain = onnx.load(str(cls.chain_path))
 
     @classmethod
     def tearDownClass(cls):
@@ -60,6 +80,31 @@ class Quantize(unittest.TestCase):
         recipe = json.loads(meta["quantization"])
         self.assertEqual(recipe["recipe"], "fast")
         self.assertEqual(recipe["weights"], "int8 per-tensor")
+        self.assertRegex(recipe["calibration"], r"^minmax over \d+ objects of sim:seed=3000")
+
+    def test_chain_recipe_keeps_the_shared_relus_float(self):
+        # Every convolution int8; each PReLU's Relu (its input also feeds
+        # the negative branch) on the dequantized convolution output.
+        ops = Counter(n.op_type for n in self.chain.graph.node)
+        self.assertEqual(ops["Conv"], 0)
+        self.assertGreater(ops["QLinearConv"], 60)
+        producers = {o: n.op_type for n in self.chain.graph.node for o in n.output}
+        nodes = {n.name: n for n in self.chain.graph.node}
+        shared = shared_relus(onnx.load(str(self.float_path)))
+        self.assertEqual(len(shared), 4)  # the RGB extractor's PReLUs
+        for name in shared:
+            self.assertEqual(nodes[name].op_type, "Relu", name)
+            self.assertEqual(producers[nodes[name].input[0]], "DequantizeLinear", name)
+
+    def test_refuses_calibration_samples_of_another_configuration_or_augmented(self):
+        paper = calibration_set(Path(self.tmp.name) / "paper", "--config", "paper")
+        with self.assertRaisesRegex(SystemExit, "paper configuration"):
+            quantize(self.float_path, paper, "fast")
+        augmented = Path(self.tmp.name) / "augmented"
+        subprocess.run([str(BIN), "dataset", "--from", "sim:3000", "--frames", "1",
+                        "--out", str(augmented)], check=True, capture_output=True)
+        with self.assertRaisesRegex(SystemExit, "no-augment"):
+            quantize(self.float_path, augmented, "fast")
 
     def test_vectors_are_onnx_runtime_on_the_quantized_graph(self):
         vectors = self.path.with_suffix(".vectors")
@@ -117,9 +162,9 @@ class Quantize(unittest.TestCase):
 
     def test_refuses_a_graph_that_is_not_a_float_export(self):
         with self.assertRaises(SystemExit):
-            quantize(self.path)
+            quantize(self.path, self.calibration)
         with self.assertRaises(SystemExit):
-            quantize(Path(self.tmp.name) / "missing.onnx")
+            quantize(Path(self.tmp.name) / "missing.onnx", self.calibration)
 
 
 if __name__ == "__main__":

@@ -174,9 +174,9 @@ fn exported_graphs() {
     let mut checked = 0;
     for name in [
         "istnet-edge",
-        "istnet-edge-int8",
+        "istnet-edge-fast",
         "istnet-paper",
-        "istnet-paper-int8",
+        "istnet-paper-fast",
     ] {
         let onnx = dir.join(name).with_extension("onnx");
         if onnx.exists() {

@@ -149,18 +149,29 @@ fn precision(onnx: &Path) -> Result<String> {
         .ok_or_else(|| format_err!("{}: no precision metadata", onnx.display()))
 }
 
-/// How far tract may be from an output of the vectors. Float graphs: 1e-4
-/// from PyTorch. Int8 graphs, against ONNX Runtime on the same quantized
-/// graph: the runtimes may round a requantized value to neighbouring
-/// steps, so two quantization steps where the output is a dequantized
-/// tensor, else 1 % of the output's full scale.
-fn tolerance(precision: &str, step: Option<f32>, full_scale: f32) -> f32 {
+/// How far tract may be from the output `name` of the vectors. Float
+/// graphs: 1e-4 from PyTorch. Int8 graphs, against ONNX Runtime on the
+/// same quantized graph: the runtimes may round a requantized value to
+/// neighbouring steps (ONNX Runtime rounds in float, ties to even; tract
+/// in fixed point), so two quantization steps where the output is a
+/// dequantized tensor ([`WORLD_STEPS`] for the world coordinates), else
+/// 1 % of the output's full scale.
+fn tolerance(precision: &str, name: &str, step: Option<f32>, full_scale: f32) -> f32 {
     match (precision, step) {
+        ("int8", Some(step)) if name == "nocs" => WORLD_STEPS * step,
         ("int8", Some(step)) => 2.0 * step,
         ("int8", None) => 0.01 * full_scale,
         _ => 1e-4,
     }
 }
+
+/// The quantization steps the runtimes' world coordinates may differ by
+/// in an int8 graph. They end the implicit transformation, whose every
+/// convolution the `chain` recipe quantizes, and neighbouring steps add up
+/// along it: on the trained edge model they are 5 steps apart in tract
+/// and ONNX Runtime where its pose is 0.12 % of its full scale apart at
+/// most.
+const WORLD_STEPS: f32 = 8.0;
 
 /// How far tract's output is from the vectors' expected one.
 pub struct OutputError {
@@ -234,7 +245,7 @@ pub fn compare(onnx: &Path, vectors: &Vectors, isa: Isa) -> Result<Comparison> {
             Ok(OutputError {
                 name: want.name.clone(),
                 max,
-                allowed: tolerance(&precision, want.step, full_scale),
+                allowed: tolerance(&precision, &want.name, want.step, full_scale),
             })
         })
         .collect::<Result<_>>()?;
