@@ -193,9 +193,9 @@ def shared_relus(model):
     quantizer folds a Relu into the preceding QLinearConv's output range
     and hands that one uint8 tensor to every consumer, so the other branch
     (min(x, 0)) would read clipped values, or, where the range keeps the
-    negatives for it, the Relu would vanish: measured on the trained edge
-    model, the poses moved by a median 7.6 degrees and 77 mm in size.
-    These Relus stay float, on the dequantized convolution output."""
+    negatives for it, the Relu would vanish (docs/MODEL.md, "int8", has
+    what that did to the trained model's poses). These Relus stay float,
+    on the dequantized convolution output."""
     consumers = {}
     for node in model.graph.node:
         for name in node.input:
