@@ -187,3 +187,59 @@ fn exported_graphs() {
     assert!(checked > 0, "no exported graphs in {}", dir.display());
     assert!(wrong.is_empty(), "{}", wrong.join("\n"));
 }
+
+/// The shipped int8 graph (every convolution int8): at every level each
+/// of its int8 products is either the crate's `ProductK4` or tract's own,
+/// and at `dotprod` only the matrix-vector ones (one output column, which
+/// tract's matrix-vector kernels take) are tract's; every float-to-uint8
+/// border is `QuantizeU8`.
+#[test]
+fn shipped_int8_graph_runs_its_products_on_integer_kernels() {
+    use tract_onnx::tract_core::internal::DimLike;
+    use tract_onnx::tract_core::ops::matmul::optimized::OptMatMul;
+    let onnx = vectors::in_workspace("models/istnet-edge-int8.onnx");
+    let products = onnx_nodes(&onnx, |n| n.op_type == "QLinearConv").expect("the int8 graph");
+    let borders = onnx_nodes(&onnx, |n| n.op_type == "QuantizeLinear").expect("the int8 graph");
+    assert!(products > 60, "{products} int8 convolutions");
+    let v = vectors::Vectors::read(&onnx.with_extension("vectors")).expect("vectors");
+    let facts = vectors::facts(v.inputs.iter().map(|n| &n.tensor));
+    for isa in Isa::supported() {
+        let (model, _) = optimise_with_kernels(&onnx, &facts, isa).expect("the plan");
+        let (mut ours, mut matvec_by_tract, mut matrices_by_tract, mut quantize) = (0, 0, 0, 0);
+        for node in model.nodes() {
+            match node.op().name().as_ref() {
+                "ProductK4" => ours += 1,
+                "QuantizeU8" => quantize += 1,
+                _ => {}
+            }
+            let Some(op) = node.op_as::<OptMatMul>() else {
+                continue;
+            };
+            if op.c_fact.datum_type != DatumType::U8 {
+                continue;
+            }
+            let columns = op
+                .c_n_axis
+                .and_then(|axis| op.c_fact.shape.get(axis)?.to_usize().ok())
+                .unwrap_or(1);
+            if columns == 1 {
+                matvec_by_tract += 1;
+            } else {
+                matrices_by_tract += 1;
+            }
+        }
+        let at = format!(
+            "at {isa}: {ours} ProductK4, tract {matrices_by_tract} products \
+             and {matvec_by_tract} matrix-vector ones"
+        );
+        assert_eq!(ours + matrices_by_tract + matvec_by_tract, products, "{at}");
+        assert_eq!(quantize, borders, "{at}: QuantizeU8");
+        if isa.dotprod() {
+            assert_eq!(matrices_by_tract, 0, "{at}");
+            assert!(matvec_by_tract <= 3, "{at}");
+        } else {
+            assert_eq!(ours, 0, "{at}");
+        }
+        println!("{at}");
+    }
+}
