@@ -741,6 +741,12 @@ fn run_pipeline(args: RunArgs) -> Result<()> {
             .context("installing the Ctrl-C handler")?;
     }
     let info = estimator.info();
+    if info.precision == "int8" && !options.isa.dotprod() {
+        eprintln!(
+            "istnet run: warning: an int8 model on a CPU without the kernels' integer dot \
+             products runs slower than the float one (docs/MODEL.md, \"int8\")"
+        );
+    }
     eprintln!(
         "istnet run: {} ({} {}, {} weights), {} thread(s), kernels at {:?}",
         model.display(),

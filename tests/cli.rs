@@ -80,6 +80,30 @@ fn bad_arguments_are_reported_with_what_and_where() {
 }
 
 #[test]
+fn pipeline_run_warns_of_an_int8_model_where_the_kernels_lack_dot_products() {
+    let int8 = concat!(env!("CARGO_MANIFEST_DIR"), "/models/istnet-edge-int8.onnx");
+    let (ok, _, stderr) = common::run(&[
+        "run",
+        "--model",
+        int8,
+        "--source",
+        "sim:1",
+        "--max-frames",
+        "1",
+        "--output",
+        "jsonl:/dev/null",
+    ]);
+    assert!(ok, "{stderr}");
+    assert!(stderr.contains("(edge int8,"), "{stderr}");
+    let dotprod = stderr.contains("kernels at Dotprod");
+    assert_eq!(
+        stderr.contains("runs slower than the float one"),
+        !dotprod,
+        "{stderr}"
+    );
+}
+
+#[test]
 fn pipeline_run_prints_a_json_line_per_pose_and_a_summary() {
     let fixture = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/sim_test_8");
     let source = format!("replay:{fixture}");
