@@ -24,11 +24,12 @@ mod fixture;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
+use istnet_edge::eval::{self, Prediction};
 use istnet_edge::model::tract_onnx::pb::ModelProto;
 use istnet_edge::model::tract_onnx::{self, prelude::Framework};
 use prost::Message as _;
 
-use fixture::{fixture_columns, fixture_poses, in_crate, Pose, FLOAT, INT8};
+use fixture::{fixture_columns, fixture_results, in_crate, FIXTURE, FLOAT, INT8};
 
 /// Bounds on how far int8 moves a pose, per measure: (median, largest)
 /// over the fixture's objects, rotation in degrees, translation and size
@@ -45,59 +46,39 @@ const TOLERANCE: [(&str, f64, f64); 3] = [
 /// on the test split, the card's bar is 1 point).
 const COLUMN_DROP: f64 = 5.0;
 
-/// Categories with a symmetry axis (y): the evaluator scores their axis
-/// alone.
-const SYMMETRIC: [&str; 3] = ["bottle", "bowl", "can"];
-
-/// The angle in degrees between two rotations, or between their y axes
-/// for a symmetric category (from the chord, stable for small angles).
-fn rotation_degrees(category: &str, a: &[[f64; 3]; 3], b: &[[f64; 3]; 3]) -> f64 {
-    let distance = |u: [f64; 3], v: [f64; 3]| -> f64 {
-        u.iter()
-            .zip(v)
-            .map(|(x, y)| (x - y) * (x - y))
-            .sum::<f64>()
-            .sqrt()
-    };
-    if SYMMETRIC.contains(&category) {
-        let axis = |r: &[[f64; 3]; 3]| [r[0][1], r[1][1], r[2][1]];
-        // Unit vectors: |u - v| = 2 sin(angle / 2).
-        (2.0 * (distance(axis(a), axis(b)) / 2.0).min(1.0).asin()).to_degrees()
-    } else {
-        // Frobenius: |A - B| = 2 sqrt(2) sin(angle / 2).
-        let chord = distance(a[0], b[0]).powi(2)
-            + distance(a[1], b[1]).powi(2)
-            + distance(a[2], b[2]).powi(2);
-        (2.0 * (chord.sqrt() / (2.0 * 2f64.sqrt())).min(1.0).asin()).to_degrees()
-    }
+/// The predictions of a results file for the fixture, frame by frame
+/// in file order, as the evaluator reads them.
+fn predictions(results: &Path) -> Vec<Prediction> {
+    let loaded = eval::input::load_recording_and_results(&in_crate(FIXTURE), results)
+        .expect("the evaluator reads the results file");
+    loaded
+        .images
+        .into_iter()
+        .flat_map(|image| image.predictions)
+        .collect()
 }
 
 /// Per object: [rotation degrees, translation mm, size mm] from the float
-/// pose to the int8 one. The two runs must give the same objects.
-fn differences(float: &Frames, int8: &Frames) -> Vec<[f64; 3]> {
-    assert_eq!(float.len(), int8.len(), "frames");
-    let mut out = Vec::new();
-    for ((i, a), (j, b)) in float.iter().zip(int8) {
-        assert_eq!((i, a.len()), (j, b.len()), "objects of frame {i}");
-        for (p, q) in a.iter().zip(b) {
-            assert_eq!(p.0, q.0, "frame {i}");
-            let mm = |u: &[f64; 3], v: &[f64; 3], norm: bool| -> f64 {
-                let d = u.iter().zip(v).map(|(x, y)| (x - y).abs());
-                1000.0
-                    * if norm {
-                        d.map(|x| x * x).sum::<f64>().sqrt()
-                    } else {
-                        d.fold(0.0, f64::max)
-                    }
-            };
-            out.push([
-                rotation_degrees(&p.0, &p.1, &q.1),
-                mm(&p.2, &q.2, true),
-                mm(&p.3, &q.3, false),
-            ]);
-        }
-    }
-    out
+/// pose to the int8 one, by the evaluator's pose errors (for bottle, bowl
+/// and can the angle between the y axes). The two runs must give the same
+/// objects.
+fn differences(float: &[Prediction], int8: &[Prediction]) -> Vec<[f64; 3]> {
+    assert_eq!(float.len(), int8.len(), "objects");
+    float
+        .iter()
+        .zip(int8)
+        .map(|(p, q)| {
+            assert_eq!(p.category, q.category);
+            let (a, b) = (
+                p.placement.expect("a finite pose"),
+                q.placement.expect("a finite pose"),
+            );
+            let (degrees, centimetres) = eval::pose_errors(&b, &a, p.category.is_symmetric(true));
+            let d = a.extent - b.extent;
+            let size = [d.x, d.y, d.z].iter().fold(0.0, |m: f64, v| m.max(v.abs()));
+            [degrees, 10.0 * centimetres, 1000.0 * size]
+        })
+        .collect()
 }
 
 /// Median and largest of each measure.
@@ -121,18 +102,15 @@ fn exceeded(differences: &[[f64; 3]]) -> Vec<String> {
         .collect()
 }
 
-/// A results file's poses, frame by frame.
-type Frames = Vec<(u64, Vec<Pose>)>;
-
-/// The float model's poses of the fixture and its eight columns, made
-/// once for both tests.
-fn float_run() -> &'static (Frames, [f64; 8]) {
-    static RUN: OnceLock<(Frames, [f64; 8])> = OnceLock::new();
+/// The float model's predictions of the fixture and its eight columns,
+/// made once for both tests.
+fn float_run() -> &'static (Vec<Prediction>, [f64; 8]) {
+    static RUN: OnceLock<(Vec<Prediction>, [f64; 8])> = OnceLock::new();
     RUN.get_or_init(|| {
         let tmp = tempfile::tempdir().expect("tempdir");
-        let (file, poses, summary) = fixture_poses(Path::new(FLOAT), tmp.path());
+        let (file, summary) = fixture_results(Path::new(FLOAT), tmp.path());
         assert_eq!(summary.skips.objects(), 0, "{}", summary.describe());
-        (poses, fixture_columns(&file))
+        (predictions(&file), fixture_columns(&file))
     })
 }
 
@@ -140,9 +118,9 @@ fn float_run() -> &'static (Frames, [f64; 8]) {
 fn pipeline_int8_poses_stay_within_the_test_splits_differences_of_float() {
     let tmp = tempfile::tempdir().expect("tempdir");
     let (float, f) = float_run();
-    let (int8_file, int8, summary) = fixture_poses(Path::new(INT8), tmp.path());
+    let (int8_file, summary) = fixture_results(Path::new(INT8), tmp.path());
     assert_eq!(summary.skips.objects(), 0, "{}", summary.describe());
-    let d = differences(float, &int8);
+    let d = differences(float, &predictions(&int8_file));
     assert!(d.len() >= 30, "{} objects", d.len());
     let over = exceeded(&d);
     assert!(over.is_empty(), "int8 against float: {over:#?}");
@@ -203,8 +181,8 @@ fn pipeline_int8_with_a_doubled_weight_scale_fails_the_check() {
     // The main estimator's first convolution (the 67th in graph order):
     // its output reaches the pose in a few layers.
     let corrupted = with_weight_scale(tmp.path(), 66, 2.0);
-    let (_, int8, _) = fixture_poses(&corrupted, tmp.path());
-    let over = exceeded(&differences(&float_run().0, &int8));
+    let (file, _) = fixture_results(&corrupted, tmp.path());
+    let over = exceeded(&differences(&float_run().0, &predictions(&file)));
     assert!(!over.is_empty(), "a doubled scale passed the check");
     eprintln!("a doubled weight scale fails the check: {over:#?}");
 }

@@ -72,13 +72,12 @@ class Recipe:
     def describe(self, name, calibration):
         """The `quantization` metadata property."""
         if self.dynamic:
-            activations, weights, calibrated = "uint8, dynamic", "uint8 per-tensor", "none"
+            activations, weights, calibration = "uint8, dynamic", "uint8 per-tensor", "none"
         else:
             activations = "int8" if self.int8_activations else "uint8"
             weights = "int8 per-channel" if self.per_channel else "int8 per-tensor"
-            calibrated = calibration
         return {"recipe": name, "format": "QDQ" if self.qdq else "QOperator",
-                "activations": activations, "weights": weights, "calibration": calibrated}
+                "activations": activations, "weights": weights, "calibration": calibration}
 
 
 DEFAULT_RECIPE = "chain"
@@ -117,7 +116,9 @@ class Calibration(CalibrationDataReader):
     the runtime does, every index as the graph's integer type."""
 
     def __init__(self, manifest, arrays, inputs, count):
-        self.manifest, self.arrays, self.inputs = manifest, arrays, inputs
+        # Only the graph's inputs: the samples' targets are not batched.
+        self.manifest, self.inputs = manifest, inputs
+        self.arrays = {name: arrays[name] for name in inputs}
         self.rows = iter(range(count))
 
     def get_next(self):

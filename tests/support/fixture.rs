@@ -20,7 +20,8 @@ pub const FIXTURE: &str = "tests/fixtures/sim_test_8";
 pub const FLOAT: &str = "models/istnet-edge.onnx";
 pub const INT8: &str = "models/istnet-edge-int8.onnx";
 
-pub fn in_crate(path: &str) -> PathBuf {
+/// `path` in the crate (an absolute one as it is).
+pub fn in_crate(path: impl AsRef<Path>) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join(path)
 }
 
@@ -93,7 +94,7 @@ pub fn run_fixture_with(
         threads,
         ..EstimatorOptions::default()
     };
-    let estimator = Estimator::load(&in_crate(&model.to_string_lossy()), options)
+    let estimator = Estimator::load(&in_crate(model), options)
         .unwrap_or_else(|e| panic!("{}: {e}", model.display()));
     let dir = in_crate(FIXTURE);
     pipeline::run(
@@ -110,18 +111,16 @@ pub fn run_fixture_with(
     .expect("the run")
 }
 
-/// The fixture's poses by `model` (recorded masks, one thread), written
-/// to a results file in `dir` and read back: the file, its poses and the
-/// run's summary.
-pub fn fixture_poses(model: &Path, dir: &Path) -> (PathBuf, Vec<(u64, Vec<Pose>)>, Summary) {
+/// The fixture through the pipeline with `model` (recorded masks, one
+/// thread) into a results file in `dir`: the file and the run's summary.
+pub fn fixture_results(model: &Path, dir: &Path) -> (PathBuf, Summary) {
     let stem = model.file_stem().map(|s| s.to_string_lossy().into_owned());
     let path = dir.join(format!("{}.jsonl", stem.unwrap_or_default()));
     let outputs: Vec<Box<dyn Output>> = vec![Box::new(
         ResultsFile::create(path.clone()).expect("results"),
     )];
     let summary = run_fixture(model, Threads::One, outputs);
-    let poses = read_results(&path);
-    (path, poses, summary)
+    (path, summary)
 }
 
 /// The evaluator's eight columns (legacy IoU, mean over the categories,
