@@ -6,8 +6,18 @@
 #   cross/build.sh aarch64            one target
 #   cross/build.sh --test aarch64     also run the workspace's tests under qemu
 #   cross/build.sh armv7 --run -- ARGS  also run `istnet ARGS` under qemu
+#   cross/build.sh armv7 --check MODEL.onnx
+#                                     the tract check (the tract_check example:
+#                                     the model against its vectors) under qemu
 #
 #   FEATURES=std cross/build.sh armv7  only these features (default: the crate's defaults)
+#
+#   cross/build.sh --board NAME       the bundle for boards/NAME.toml in dist/NAME/
+#                                     (docs/BOARDS.md): its target, target-cpu and
+#                                     features, the size-tuned `dist` profile
+#   cross/build.sh --board NAME --binary PATH
+#                                     the bundle around a binary built elsewhere
+#                                     (on the board, with a camera's SDK)
 #
 # Binaries land in target/cross/<triple>/release/istnet.
 set -euo pipefail
@@ -16,18 +26,25 @@ cd "$(dirname "$0")/.."
 run_tests=0
 run_args=()
 targets=()
+board=""
+binary=""
+check=()
 while [ $# -gt 0 ]; do
     case "$1" in
+        --board) board="${2:?--board NAME}"; shift ;;
+        --binary) binary="${2:?--binary PATH}"; shift ;;
+        --check) check+=("${2:?--check MODEL.onnx}"); shift ;;
         --test) run_tests=1 ;;
         --run) ;;
         --) shift; run_args=("$@"); break ;;
         aarch64) targets+=(aarch64-unknown-linux-gnu) ;;
         armv7) targets+=(armv7-unknown-linux-gnueabihf) ;;
-        *) echo "cross/build.sh: unknown argument '$1' (aarch64, armv7, --test, --run -- ARGS)" >&2; exit 2 ;;
+        *) echo "cross/build.sh: unknown argument '$1' (aarch64, armv7, --test, --run -- ARGS, --board NAME [--binary PATH])" >&2; exit 2 ;;
     esac
     shift
 done
 [ ${#targets[@]} -gt 0 ] || targets=(aarch64-unknown-linux-gnu armv7-unknown-linux-gnueabihf)
+[ -z "$binary" ] || [ -n "$board" ] || { echo "cross/build.sh: --binary goes with --board" >&2; exit 2; }
 
 bash cross/install.sh
 
@@ -38,11 +55,80 @@ cargo_cross() {
     local sub="$1"
     shift
     RUSTC=/usr/bin/rustc RUSTDOC=/usr/bin/rustdoc /usr/bin/cargo "$sub" \
-        --config cross/config.toml --target-dir target/cross "$@"
+        --config cross/config.toml --target-dir "${target_dir:-target/cross}" "$@"
 }
 
 features=()
 [ -n "${FEATURES:-}" ] && features=(--no-default-features --features "$FEATURES")
+
+if [ -n "$board" ]; then
+    profile=boards/$board.toml
+    [ -f "$profile" ] || { echo "cross/build.sh: no $profile (boards: $(ls boards | sed 's/\.toml$//' | tr '\n' ' '))" >&2; exit 2; }
+    # target, target-cpu, features, model file: the profile's, read with
+    # Python's TOML parser (istnet checks the whole file when it runs).
+    read -r t cpu board_features model < <(python3 - "$profile" <<'PY'
+import sys, tomllib
+b = tomllib.load(open(sys.argv[1], "rb"))
+print(b["build"]["target"], b["build"]["target-cpu"], ",".join(b["build"]["features"]), b["model"]["file"])
+PY
+)
+    if [ -z "$binary" ]; then
+        features=${FEATURES:-$board_features}
+        case "$t" in
+            aarch64-*) cc=aarch64-linux-gnu-gcc ;;
+            armv7-*) cc=arm-linux-gnueabihf-gcc ;;
+            *) cc=gcc ;;
+        esac
+        # The camera drivers link their SDK for the target (docs/CAMERAS.md).
+        if [[ ",$features," == *,realsense,* ]] && [ "$($cc -print-file-name=librealsense2.so)" = librealsense2.so ]; then
+            echo "cross/build.sh: $board's features name realsense, which links librealsense2 for $t: not found by $cc." >&2
+            echo "  Install it for $t (docs/CAMERAS.md), build on the board and package with --binary," >&2
+            echo "  or FEATURES=std,model for a bundle without the camera (sim and replay sources only)." >&2
+            exit 1
+        fi
+        if [[ ",$features," == *,oak,* ]] && [ "$t" != "$(rustc -vV | sed -n 's/^host: //p')" ]; then
+            echo "cross/build.sh: $board's features name oak, whose bindings build DepthAI-Core for the host only." >&2
+            echo "  Build on the board and package with --binary, or FEATURES=std,model for a bundle" >&2
+            echo "  without the camera (sim and replay sources only)." >&2
+            exit 1
+        fi
+        echo "== build $board: $t, target-cpu $cpu, features $features, profile dist"
+        start=$(date +%s)
+        # One target directory per target and CPU: boards that share them
+        # share the build; another target-cpu would rebuild everything.
+        target_dir=target/boards/$t-$cpu
+        args=(build -p istnet-edge --bin istnet --profile dist --locked --target "$t"
+            --no-default-features --features "$features")
+        if [ "$t" = x86_64-unknown-linux-gnu ]; then
+            # The host's own toolchain (the README's), as the release
+            # build it is measured against.
+            RUSTFLAGS="-C target-cpu=$cpu" cargo "${args[@]}" --target-dir "$target_dir"
+        else
+            RUSTFLAGS="-C target-cpu=$cpu" cargo_cross "${args[@]}"
+        fi
+        echo "== $board built in $(( $(date +%s) - start )) s"
+        binary=$target_dir/$t/dist/istnet
+    fi
+    out=dist/$board
+    rm -rf "$out"
+    mkdir -p "$out/bin" "$out/models"
+    cp "$binary" "$out/bin/istnet"
+    # The dist profile strips; a binary from elsewhere may not be.
+    case "$t" in
+        aarch64-*) strip_tool=aarch64-linux-gnu-strip ;;
+        armv7-*) strip_tool=arm-linux-gnueabihf-strip ;;
+        *) strip_tool=strip ;;
+    esac
+    "$strip_tool" "$out/bin/istnet"
+    # The board's model and the tabletop segmenter's classifier (cameras
+    # carry no masks).
+    cp "models/$model" models/istnet-classifier.onnx "$out/models/"
+    cp "$profile" "$out/board.toml"
+    cp docs/BOARDS.md cross/bundle/istnet.service cross/bundle/99-istnet.rules cross/bundle/install.sh "$out/"
+    echo "== $out: bin/istnet $(stat -c %s "$out/bin/istnet") bytes, stripped"
+    ls -l "$out" "$out/bin" "$out/models"
+    exit 0
+fi
 
 for t in "${targets[@]}"; do
     if [ "$run_tests" -eq 1 ]; then
@@ -73,6 +159,15 @@ for t in "${targets[@]}"; do
         cargo_cross build -p istnet-edge --release --locked --target "$t" "${features[@]}"
     fi
     file "target/cross/$t/release/istnet" 2>/dev/null || ls -l "target/cross/$t/release/istnet"
+    for model in "${check[@]}"; do
+        # The kernels crate alone (-p): its example needs no more.
+        cargo_cross build -p istnet-kernels --release --locked --target "$t" --example tract_check
+        runner=$(sed -n "/^\[target.$t\]/,/^\[/s/^runner = \"\(.*\)\"/\1/p" cross/config.toml)
+        echo "== tract check of $model on $t (under $runner)"
+        # The runner's words, split as the shell splits them.
+        # shellcheck disable=SC2086
+        $runner "target/cross/$t/release/examples/tract_check" "$model"
+    done
     if [ ${#run_args[@]} -gt 0 ]; then
         cargo_cross run -p istnet-edge --release --locked --quiet --target "$t" "${features[@]}" -- "${run_args[@]}"
     fi

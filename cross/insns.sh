@@ -4,19 +4,30 @@
 #
 #   cross/insns.sh MODEL.onnx [MODEL.onnx ...]
 #   CPU=cortex-a72 cross/insns.sh ...     another emulated core (default cortex-a76)
+#   ARCH=x86_64 cross/insns.sh ...        x86-64 instructions (qemu-x86_64 -cpu max:
+#                                         AVX2, no AVX-512; the host's build)
+#   FRAMES=1 cross/insns.sh MODEL.onnx    instructions per frame of `istnet run`
+#                                         (one thread) on frames of five objects
 #   TRACT_ALONE=1 cross/insns.sh ...      tract's plan without the crate's kernels
 #   PROFILE=1 cross/insns.sh ...          also the instructions by function
 #                                         (cross/tbprof.c, cross/profile.py)
 #
-# Builds the tract_check example for aarch64 and the plugin (once, into
-# target/qemu-plugin), runs each model with 1 and 1 + EXTRA (default 2)
-# timed runs of one object, and prints the difference divided by EXTRA:
-# instructions per inference, without loading and optimisation.
+# Builds the tract_check example (FRAMES: the istnet binary) for aarch64
+# and the plugin (once, into target/qemu-plugin), runs each model with 1
+# and 1 + EXTRA (default 2) timed runs of one object (FRAMES: frames), and
+# prints the difference divided by EXTRA: instructions per inference (per
+# frame), without loading and optimisation. ISTNET_ISA, where set, goes
+# to the guest.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 [ $# -gt 0 ] || { echo "usage: cross/insns.sh MODEL.onnx [MODEL.onnx ...]" >&2; exit 2; }
 extra=${EXTRA:-2}
-cpu=${CPU:-cortex-a76}
+arch=${ARCH:-aarch64}
+case "$arch" in
+    aarch64) cpu=${CPU:-cortex-a76} ;;
+    x86_64) cpu=${CPU:-max} ;;
+    *) echo "cross/insns.sh: ARCH=$arch: aarch64 or x86_64" >&2; exit 2 ;;
+esac
 alone=()
 [ -n "${TRACT_ALONE:-}" ] && alone=(--tract-alone)
 t=aarch64-unknown-linux-gnu
@@ -50,13 +61,40 @@ if [ -n "${PROFILE:-}" ] && [ ! -f target/qemu-plugin/libtbprof.so ]; then
         -I"$top/include/qemu" $(pkg-config --cflags --libs glib-2.0)
 fi
 
-RUSTC=/usr/bin/rustc RUSTDOC=/usr/bin/rustdoc /usr/bin/cargo build --release --locked \
-    --config cross/config.toml --target-dir target/cross --target "$t" -p istnet-kernels --example tract_check
-bin=target/cross/$t/release/examples/tract_check
+rec=target/five-objects
+[ -z "${FRAMES:-}" ] || bash cross/five_objects.sh "$rec"
+
+if [ "$arch" = x86_64 ]; then
+    # The host's own build (the README's), run on qemu's x86-64 model.
+    if [ -n "${FRAMES:-}" ]; then
+        cargo build --release --locked
+        bin=target/release/istnet
+    else
+        cargo build --release --locked --example tract_check
+        bin=target/release/examples/tract_check
+    fi
+    emulator=(qemu-x86_64 -cpu "$cpu")
+else
+    if [ -n "${FRAMES:-}" ]; then
+        RUSTC=/usr/bin/rustc RUSTDOC=/usr/bin/rustdoc /usr/bin/cargo build --release --locked \
+            --config cross/config.toml --target-dir target/cross --target "$t" -p istnet-edge --bin istnet
+        bin=target/cross/$t/release/istnet
+    else
+        RUSTC=/usr/bin/rustc RUSTDOC=/usr/bin/rustdoc /usr/bin/cargo build --release --locked \
+            --config cross/config.toml --target-dir target/cross --target "$t" -p istnet-kernels --example tract_check
+        bin=target/cross/$t/release/examples/tract_check
+    fi
+    emulator=(qemu-aarch64 -cpu "$cpu" -L /usr/aarch64-linux-gnu -E LD_LIBRARY_PATH=/usr/aarch64-linux-gnu/lib)
+fi
+[ -n "${ISTNET_ISA:-}" ] && emulator+=(-E "ISTNET_ISA=$ISTNET_ISA")
 
 guest() {  # plugin, model, runs -> the plugin's output
-    qemu-aarch64 -cpu "$cpu" -L /usr/aarch64-linux-gnu -E LD_LIBRARY_PATH=/usr/aarch64-linux-gnu/lib \
-        -plugin "$1" -d plugin "$bin" "$2" --runs "$3" "${alone[@]}" 2>&1 >/dev/null
+    if [ -n "${FRAMES:-}" ]; then
+        "${emulator[@]}" -plugin "$1" -d plugin "$bin" run --model "$2" --source "replay:$rec" \
+            --max-frames "$3" --output file:/dev/null 2>&1 >/dev/null
+    else
+        "${emulator[@]}" -plugin "$1" -d plugin "$bin" "$2" --runs "$3" "${alone[@]}" 2>&1 >/dev/null
+    fi
 }
 
 count() {  # model, runs -> total guest instructions
@@ -67,7 +105,11 @@ for model in "$@"; do
     a=$(count "$model" 1)
     b=$(count "$model" $((1 + extra)))
     [ -n "$a" ] && [ -n "$b" ] || { echo "$model: no instruction count (did tract_check fail?)" >&2; exit 1; }
-    echo "$model: $(( (b - a) / extra )) aarch64 instructions per inference (one object, $cpu)"
+    if [ -n "${FRAMES:-}" ]; then
+        echo "$model: $(( (b - a) / extra )) $arch instructions per frame of istnet run (five objects, one thread, $cpu${ISTNET_ISA:+, ISTNET_ISA=$ISTNET_ISA})"
+    else
+        echo "$model: $(( (b - a) / extra )) $arch instructions per inference (one object, $cpu${ISTNET_ISA:+, ISTNET_ISA=$ISTNET_ISA})"
+    fi
     if [ -n "${PROFILE:-}" ]; then
         blocks=$(mktemp -d)
         guest target/qemu-plugin/libtbprof.so "$model" 1 | grep '^TB ' > "$blocks/few"

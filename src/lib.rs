@@ -43,6 +43,8 @@
 //!   frame's poses for the wire.
 //! - [`spec`]: the command line's source and output specs
 //!   (`sim[:SEED]`, `replay:DIR`, `serial:PATH@BAUD`, ...), parsed.
+//! - [`board`]: the robot boards' profiles (`boards/*.toml`): what a
+//!   board builds, runs and should expect; `istnet run --board`.
 //! - [`eval`]: the REAL275 evaluation protocol (3D IoU in the published,
 //!   corrected and exact forms, pose errors, AP grids) and its reports.
 #![cfg_attr(not(feature = "std"), no_std)]
@@ -54,6 +56,8 @@ pub use istnet_protocol as protocol;
 
 #[cfg(feature = "std")]
 pub mod annotation;
+#[cfg(feature = "std")]
+pub mod board;
 #[cfg(feature = "std")]
 pub mod camera;
 #[cfg(feature = "std")]

@@ -300,9 +300,7 @@ fn run_eval(
         }
         print_stdout(&evaluation.markdown())?;
         if let Some(dir) = plots {
-            for path in eval::plot::write_plots(&evaluation, dir)? {
-                eprintln!("plot written to {}", path.display());
-            }
+            write_plots(&evaluation, dir)?;
         }
         reports.push(evaluation.to_json());
     }
@@ -602,20 +600,35 @@ fn run_sim(
 /// `istnet run`'s arguments.
 #[derive(clap::Args)]
 struct RunArgs {
+    /// A board profile (boards/*.toml, docs/BOARDS.md): its camera and
+    /// mode, model, threads and serial port, each overridden by its flag.
+    #[arg(long)]
+    board: Option<PathBuf>,
     /// `sim[:SEED]` (paced at 30 fps), `replay:DIR` (every frame, as fast
     /// as it runs; --realtime for its recorded rate), `realsense[:SERIAL]`
-    /// or `oak[:MXID]`.
-    #[arg(long, default_value = "sim")]
-    source: String,
+    /// or `oak[:MXID]` [default: sim, or the board's camera].
+    #[arg(long)]
+    source: Option<String>,
+    /// Camera image width [default: 640, or the board's].
+    #[arg(long)]
+    width: Option<u32>,
+    /// Camera image height [default: 480, or the board's].
+    #[arg(long)]
+    height: Option<u32>,
+    /// Camera (and simulator) frame rate [default: 30, or the board's].
+    #[arg(long)]
+    fps: Option<u32>,
     /// An ONNX model training/ exported, float or int8 (default: the
-    /// shipped edge model, int8 where the CPU has integer dot products).
+    /// board's, else the shipped edge model, int8 where the CPU has
+    /// integer dot products).
     #[arg(long)]
     model: Option<PathBuf>,
     /// `jsonl[:FILE]` (one JSON object per pose), `serial:PORT[@BAUD][,OPTION...]`
     /// or `file:PATH` (the serial protocol, docs/PROTOCOL.md), or `-`
-    /// (protocol bytes to stdout).
-    #[arg(long, default_value = "jsonl")]
-    output: String,
+    /// (protocol bytes to stdout) [default: jsonl, or the board's serial
+    /// port].
+    #[arg(long)]
+    output: Option<String>,
     /// Also write `istnet eval`'s results format here.
     #[arg(long)]
     results: Option<PathBuf>,
@@ -628,9 +641,10 @@ struct RunArgs {
     /// Stop after this many frames from the source.
     #[arg(long)]
     max_frames: Option<u64>,
-    /// Threads for the model: 1, or 2 (the kernels split their work).
-    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=2))]
-    threads: u8,
+    /// Threads for the model: 1, or 2 (the kernels split their work)
+    /// [default: 1, or the board's].
+    #[arg(long, value_parser = clap::value_parser!(u8).range(1..=2))]
+    threads: Option<u8>,
     /// Replay a recording at its recorded rate, newest frame winning.
     #[arg(long)]
     realtime: bool,
@@ -687,8 +701,36 @@ fn run_pipeline(args: RunArgs) -> Result<()> {
             args.smoothing
         );
     }
-    let spec: SourceSpec = args
+    let board = args
+        .board
+        .as_deref()
+        .map(istnet_edge::board::Board::load)
+        .transpose()?;
+    let from_board = board.as_ref().map(istnet_edge::board::Board::run_settings);
+    let source = args
         .source
+        .or_else(|| from_board.as_ref().map(|b| b.source.clone()))
+        .unwrap_or_else(|| "sim".into());
+    let output = args
+        .output
+        .or_else(|| from_board.as_ref().map(|b| b.output.clone()))
+        .unwrap_or_else(|| "jsonl".into());
+    let threads = args
+        .threads
+        .or(from_board.as_ref().map(|b| b.threads))
+        .unwrap_or(1);
+    let base_mode = from_board
+        .as_ref()
+        .map_or_else(CameraMode::default, |b| b.mode);
+    let mode = CameraMode {
+        width: args.width.unwrap_or(base_mode.width),
+        height: args.height.unwrap_or(base_mode.height),
+        fps: args.fps.unwrap_or(base_mode.fps),
+    };
+    if mode.fps == 0 {
+        bail!("--fps must be positive");
+    }
+    let spec: SourceSpec = source
         .parse()
         .map_err(|e| anyhow::anyhow!("--source {e}"))?;
     let delivery = Delivery::for_source(&spec, args.realtime);
@@ -697,21 +739,34 @@ fn run_pipeline(args: RunArgs) -> Result<()> {
     } else {
         ReplayRate::Unlimited
     };
-    let output_spec: OutputSpec = args
-        .output
+    let output_spec: OutputSpec = output
         .parse()
         .map_err(|e| anyhow::anyhow!("--output {e}"))?;
     let options = EstimatorOptions {
-        threads: if args.threads == 2 {
+        threads: if threads == 2 {
             Threads::Two
         } else {
             Threads::One
         },
         ..EstimatorOptions::default()
     };
-    let model = match args.model {
-        Some(model) => model,
-        None => {
+    if let Some(board) = &board {
+        let level = istnet_edge::model::Level::from_name(&board.cpu.isa)
+            .and_then(istnet_edge::model::Isa::new);
+        if level.is_none() {
+            eprintln!(
+                "istnet run: warning: board {} expects the kernels at `{}`, which this CPU \
+                 does not run (it runs at best {:?}): is it the right profile?",
+                board.name,
+                board.cpu.isa,
+                istnet_edge::model::Isa::best().level()
+            );
+        }
+    }
+    let model = match (args.model.clone(), &from_board) {
+        (Some(model), _) => model,
+        (None, Some(b)) => istnet_edge::estimator::shipped(&b.model),
+        (None, None) => {
             let (model, why) = istnet_edge::estimator::default_model(options.isa);
             eprintln!("istnet run: the shipped model, {why} (--model to choose)");
             model
@@ -719,7 +774,7 @@ fn run_pipeline(args: RunArgs) -> Result<()> {
     };
     istnet_edge::model::keep_freed_memory();
     let estimator = Estimator::load(&model, options)?;
-    let (open, _) = source_opener(&args.source, CameraMode::default(), rate)?;
+    let (open, _) = source_opener(&source, mode, rate)?;
     let carries_masks = matches!(spec, SourceSpec::Sim { .. } | SourceSpec::Replay { .. });
     let segmenter: Box<dyn istnet_edge::segment::Segmenter> = match args.segmenter {
         Some(SegmenterArg::Recorded) => Box::new(RecordedMasks),
@@ -733,7 +788,7 @@ fn run_pipeline(args: RunArgs) -> Result<()> {
 
     let keep_images_every = args.overlay.is_some().then_some(args.overlay_every.max(1));
     let outputs = Outputs::open(&output_spec, args.results, args.overlay)
-        .with_context(|| format!("--output {}", args.output))?;
+        .with_context(|| format!("--output {output}"))?;
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     {
         let stop = stop.clone();
@@ -741,6 +796,17 @@ fn run_pipeline(args: RunArgs) -> Result<()> {
             .context("installing the Ctrl-C handler")?;
     }
     let info = estimator.info();
+    if let (Some(board), Some(b), None) = (&board, &from_board, &args.model) {
+        if info.precision != b.precision.name() {
+            bail!(
+                "board {}: model.precision is {} but {} is {}",
+                board.name,
+                b.precision.name(),
+                model.display(),
+                info.precision
+            );
+        }
+    }
     if info.precision == "int8" && !options.isa.dotprod() {
         eprintln!(
             "istnet run: warning: an int8 model on a CPU without the kernels' integer dot \
@@ -753,7 +819,7 @@ fn run_pipeline(args: RunArgs) -> Result<()> {
         info.config,
         info.precision,
         info.weights,
-        args.threads,
+        threads,
         options.isa.level()
     );
     let config = PipelineConfig {
@@ -767,9 +833,25 @@ fn run_pipeline(args: RunArgs) -> Result<()> {
         ..PipelineConfig::default()
     };
     let summary = pipeline::run(open, segmenter, estimator, Box::new(outputs), config, stop)
-        .with_context(|| format!("--source {}", args.source))?;
+        .with_context(|| format!("--source {source}"))?;
     eprintln!("{}", summary.describe());
     Ok(())
+}
+
+#[cfg(feature = "plots")]
+fn write_plots(evaluation: &eval::Evaluation, dir: &Path) -> Result<()> {
+    for path in eval::plot::write_plots(evaluation, dir)? {
+        eprintln!("plot written to {}", path.display());
+    }
+    Ok(())
+}
+
+#[cfg(not(feature = "plots"))]
+fn write_plots(_: &eval::Evaluation, dir: &Path) -> Result<()> {
+    bail!(
+        "--plots {}: this istnet was built without the `plots` feature",
+        dir.display()
+    )
 }
 
 fn run_replay_poses(source: &str, output: &str, realtime: bool, looping: bool) -> Result<()> {

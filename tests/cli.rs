@@ -103,6 +103,119 @@ fn pipeline_run_warns_of_an_int8_model_where_the_kernels_lack_dot_products() {
     );
 }
 
+/// `boards/NAME.toml` with `(from, to)` replacements, written to `dir`
+/// under the same name.
+fn altered_board(dir: &std::path::Path, name: &str, changes: &[(&str, &str)]) -> String {
+    let shipped = concat!(env!("CARGO_MANIFEST_DIR"), "/boards");
+    let mut text =
+        std::fs::read_to_string(format!("{shipped}/{name}.toml")).expect("the board file");
+    for (from, to) in changes {
+        assert!(text.contains(from), "{from}");
+        text = text.replacen(from, to, 1);
+    }
+    let path = dir.join(format!("{name}.toml"));
+    std::fs::write(&path, text).expect("write");
+    path.to_str().expect("utf-8").to_string()
+}
+
+#[test]
+fn pipeline_run_takes_a_board_profile_and_its_flags_override_it() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let fixture = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/sim_test_8");
+    let stream = dir.path().join("stream.bin");
+    // The Raspberry Pi 4's profile, its camera a recording and its serial
+    // port a file: the profile's model and threads, its source and output.
+    let replay = format!("source = \"replay:{fixture}\"");
+    let board = altered_board(
+        dir.path(),
+        "raspberry-pi-4",
+        &[
+            ("source = \"realsense\"", &replay),
+            ("port = \"/dev/istnet-serial\"", "port = \"/dev/null\""),
+        ],
+    );
+    let file_output = format!("file:{}", stream.display());
+    let (ok, stdout, stderr) = common::run(&[
+        "run",
+        "--board",
+        &board,
+        "--max-frames",
+        "2",
+        "--output",
+        &file_output,
+    ]);
+    assert!(ok, "{stderr}");
+    assert!(stdout.is_empty(), "{stdout}");
+    assert!(stderr.contains("istnet-edge.onnx (edge fp32,"), "{stderr}");
+    assert!(stderr.contains("2 thread(s)"), "{stderr}");
+    // The fixture's first two frames hold 6 and 1 objects.
+    let mut decoder = istnet_edge::protocol::Decoder::new();
+    let poses = std::fs::read(&stream)
+        .expect("the stream")
+        .into_iter()
+        .filter_map(|b| decoder.push(b))
+        .filter(|m| matches!(m, Ok(istnet_edge::protocol::Message::Pose(..))))
+        .count();
+    assert_eq!(poses, 7);
+    // The flags win over the profile: one thread, JSON lines, the first
+    // frame only.
+    let (ok, stdout, stderr) = common::run(&[
+        "run",
+        "--board",
+        &board,
+        "--threads",
+        "1",
+        "--max-frames",
+        "1",
+        "--output",
+        "jsonl",
+    ]);
+    assert!(ok, "{stderr}");
+    assert!(stderr.contains("1 thread(s)"), "{stderr}");
+    assert_eq!(stdout.lines().count(), 6, "{stdout}");
+    // A profile whose model is not what it says: refused, naming both.
+    let wrong = altered_board(
+        dir.path(),
+        "raspberry-pi-4",
+        &[
+            ("source = \"realsense\"", &replay),
+            (
+                "precision = \"fp32\"",
+                "precision = \"int8\"\nrecipe = \"chain\"",
+            ),
+        ],
+    );
+    let (ok, _, stderr) = common::run(&["run", "--board", &wrong, "--output", "jsonl"]);
+    assert!(!ok);
+    assert!(
+        stderr.contains("board raspberry-pi-4: model.precision is int8")
+            && stderr.contains("istnet-edge.onnx is fp32"),
+        "{stderr}"
+    );
+}
+
+#[test]
+fn run_names_the_board_file_and_key_at_fault() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (ok, _, stderr) = common::run(&["run", "--board", "/no/such/board.toml"]);
+    assert!(!ok);
+    assert!(
+        stderr.contains("/no/such/board.toml") && stderr.contains("cannot read"),
+        "{stderr}"
+    );
+    let bad = altered_board(
+        dir.path(),
+        "raspberry-pi-5",
+        &[("threads = 2", "threads = 8")],
+    );
+    let (ok, _, stderr) = common::run(&["run", "--board", &bad]);
+    assert!(!ok);
+    assert!(
+        stderr.contains("raspberry-pi-5.toml: cpu.threads: 8: expected 1 or 2"),
+        "{stderr}"
+    );
+}
+
 #[test]
 fn pipeline_run_prints_a_json_line_per_pose_and_a_summary() {
     let fixture = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/sim_test_8");

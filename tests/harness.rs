@@ -12,8 +12,9 @@
 //! - the evaluator's eight columns (legacy IoU) at or above the model
 //!   card's simulated-test figures less [`MARGIN`] points.
 //!
-//! Named `pty_*`: qemu-user cannot set a tty's baud rate (cross/build.sh
-//! skips these under emulation).
+//! The tty test is named `pty_*`: qemu-user cannot set a tty's baud rate
+//! (cross/build.sh skips these under emulation); its twin writes the
+//! stream to a file and runs there.
 
 #[path = "support/pty.rs"]
 mod pty;
@@ -27,7 +28,8 @@ use std::time::Duration;
 use istnet_edge::estimator::Threads;
 use istnet_edge::output::{ProtocolOutput, ResultsFile};
 use istnet_edge::pipeline::Output;
-use istnet_edge::protocol::Message;
+use istnet_edge::protocol::{Decoder, Message};
+use istnet_edge::segment::RecordedMasks;
 use istnet_edge::sink::serial::{SerialConfig, SerialSink};
 use istnet_edge::sink::Wire;
 
@@ -54,43 +56,115 @@ fn pty_harness_poses_match_pytorch_reach_the_tty_and_score_above_the_floor() {
     let messages = pty::reader(pty.master);
     let mut serial = SerialConfig::new(pty.slave_path.to_str().expect("utf-8"), 921_600);
     serial.backoff_min = Duration::from_millis(10);
+    harness(Wire::Serial(SerialSink::start(serial)), Whole, || {
+        let mut stream = Vec::new();
+        let mut frames = 0;
+        while frames < 8 {
+            match messages.recv_timeout(Duration::from_secs(10)) {
+                Ok(Ok(m)) => {
+                    frames += usize::from(matches!(m, Message::EndOfFrame(..)));
+                    stream.push(m);
+                }
+                Ok(Err(e)) => panic!("a bad frame on the tty: {e:?}"),
+                Err(_) => panic!("the tty went quiet after {frames} frames"),
+            }
+        }
+        stream
+    });
+}
+
+/// The same harness with the protocol bytes in a file: what runs under
+/// qemu-user (cross/build.sh --test, and again on a Cortex-A72 in
+/// .ci/run), which has no tty to give the serial port. There every
+/// object costs seconds: the first two frames (7 objects), one thread;
+/// the tty test runs two threads and scores the whole fixture.
+#[test]
+fn harness_poses_match_pytorch_and_reach_a_file_stream() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let path = tmp.path().join("stream.bin");
+    let file = std::fs::File::create(&path).expect("stream file");
+    harness(Wire::Writer(Box::new(file)), Emulated, || {
+        let mut decoder = Decoder::new();
+        let bytes = std::fs::read(&path).expect("stream file");
+        bytes
+            .iter()
+            .filter_map(|&b| decoder.push(b))
+            .map(|m| m.expect("a bad frame in the stream"))
+            .collect()
+    });
+}
+
+/// How much of the fixture [`harness`] runs.
+#[derive(Clone, Copy, PartialEq)]
+enum Extent {
+    /// Every frame, one thread and two, and the evaluator's columns.
+    Whole,
+    /// The first [`EMULATED_FRAMES`] frames, one thread, no scoring.
+    Emulated,
+}
+use Extent::{Emulated, Whole};
+
+/// The fixture's first frames an emulated run takes (6 and 1 objects).
+const EMULATED_FRAMES: usize = 2;
+
+/// The fixture through the pipeline with the shipped float model, its
+/// protocol bytes on `wire` and its results in a file; `stream` gives the
+/// decoded messages once the run is over. Checks the poses against
+/// PyTorch's, each frame's poses and end of frame in the stream, and for
+/// the [`Whole`] fixture two threads against one and the evaluator's
+/// columns against the card.
+fn harness(wire: Wire, extent: Extent, stream: impl FnOnce() -> Vec<Message>) {
     let tmp = tempfile::tempdir().expect("tempdir");
     let results = tmp.path().join("results.jsonl");
     let outputs: Vec<Box<dyn Output>> = vec![
-        Box::new(ProtocolOutput::new(Wire::Serial(SerialSink::start(serial)))),
+        Box::new(ProtocolOutput::new(wire)),
         Box::new(ResultsFile::create(results.clone()).expect("results file")),
     ];
-    let summary = run_fixture(Path::new(FLOAT), Threads::One, outputs);
-    assert_eq!(summary.counters.frames_out, 8, "{}", summary.describe());
+    let frames = (extent == Emulated).then_some(EMULATED_FRAMES as u64);
+    let summary = run_fixture_with(
+        Path::new(FLOAT),
+        Threads::One,
+        Box::new(RecordedMasks),
+        frames,
+        outputs,
+    );
+    let expected_frames = frames.unwrap_or(8);
+    assert_eq!(
+        summary.counters.frames_out,
+        expected_frames,
+        "{}",
+        summary.describe()
+    );
     assert_eq!(summary.skips.objects(), 0, "{}", summary.describe());
     assert_eq!(summary.counters.dropped_frames(), 0);
 
     let ours = read_results(&results);
-    let torch = read_results(&in_crate("tests/fixtures/sim_test_8_pytorch.jsonl"));
+    let mut torch = read_results(&in_crate("tests/fixtures/sim_test_8_pytorch.jsonl"));
+    torch.truncate(expected_frames as usize);
     let poses = compare(&ours, &torch, 1e-4, 1e-5);
     assert_eq!(poses as u64, summary.objects);
 
-    // Two threads: the same poses, bit for bit.
-    let two = tmp.path().join("two.jsonl");
-    let outputs: Vec<Box<dyn Output>> =
-        vec![Box::new(ResultsFile::create(two.clone()).expect("results"))];
-    run_fixture(Path::new(FLOAT), Threads::Two, outputs);
-    assert_eq!(read_results(&two), ours);
+    if extent == Whole {
+        // Two threads: the same poses, bit for bit.
+        let two = tmp.path().join("two.jsonl");
+        let outputs: Vec<Box<dyn Output>> =
+            vec![Box::new(ResultsFile::create(two.clone()).expect("results"))];
+        run_fixture(Path::new(FLOAT), Threads::Two, outputs);
+        assert_eq!(read_results(&two), ours);
+    }
 
-    // The tty: each frame's poses, then its end of frame.
+    // The stream: each frame's poses, then its end of frame.
     let mut per_frame = Vec::new();
     let mut count = 0u8;
-    while per_frame.len() < 8 {
-        match messages.recv_timeout(Duration::from_secs(10)) {
-            Ok(Ok(Message::Pose(..))) => count += 1,
-            Ok(Ok(Message::EndOfFrame(_, e))) => {
+    for message in stream() {
+        match message {
+            Message::Pose(..) => count += 1,
+            Message::EndOfFrame(_, e) => {
                 assert_eq!(e.objects, count, "frame {}", e.frame_sequence);
                 per_frame.push((e.frame_sequence, count));
                 count = 0;
             }
-            Ok(Ok(_)) => {}
-            Ok(Err(e)) => panic!("a bad frame on the tty: {e:?}"),
-            Err(_) => panic!("the tty went quiet after {} frames", per_frame.len()),
+            _ => {}
         }
     }
     let expected: Vec<(u32, u8)> = torch
@@ -99,7 +173,9 @@ fn pty_harness_poses_match_pytorch_reach_the_tty_and_score_above_the_floor() {
         .collect();
     assert_eq!(per_frame, expected);
 
-    score(&results);
+    if extent == Whole {
+        score(&results);
+    }
 }
 
 /// Checks `ours` against `torch` frame by frame and object by object:
@@ -168,7 +244,13 @@ fn pipeline_tabletop_segmenter_scores_above_its_floor() {
     let outputs: Vec<Box<dyn Output>> = vec![Box::new(
         ResultsFile::create(results.clone()).expect("results"),
     )];
-    let summary = run_fixture_with(Path::new(FLOAT), Threads::One, Box::new(segmenter), outputs);
+    let summary = run_fixture_with(
+        Path::new(FLOAT),
+        Threads::One,
+        Box::new(segmenter),
+        None,
+        outputs,
+    );
     assert_eq!(summary.counters.frames_in, 8, "{}", summary.describe());
     score_against(
         &results,

@@ -19,6 +19,7 @@ pub mod clip;
 pub mod input;
 pub mod iou;
 pub mod masks;
+#[cfg(feature = "plots")]
 pub mod plot;
 pub mod report;
 

@@ -81,13 +81,15 @@ pub fn read_results(path: &Path) -> Vec<(u64, Vec<Pose>)> {
 /// The fixture through the pipeline with `model` (a path in the crate or
 /// absolute), the recorded masks, every frame.
 pub fn run_fixture(model: &Path, threads: Threads, outputs: Vec<Box<dyn Output>>) -> Summary {
-    run_fixture_with(model, threads, Box::new(RecordedMasks), outputs)
+    run_fixture_with(model, threads, Box::new(RecordedMasks), None, outputs)
 }
 
+/// The same with `segmenter`, and the first `frames` frames where given.
 pub fn run_fixture_with(
     model: &Path,
     threads: Threads,
     segmenter: Box<dyn Segmenter>,
+    frames: Option<u64>,
     outputs: Vec<Box<dyn Output>>,
 ) -> Summary {
     let options = EstimatorOptions {
@@ -104,6 +106,7 @@ pub fn run_fixture_with(
         Box::new(Outputs(outputs)),
         PipelineConfig {
             delivery: Delivery::Every,
+            max_frames: frames,
             ..PipelineConfig::default()
         },
         Arc::new(AtomicBool::new(false)),
