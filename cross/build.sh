@@ -72,13 +72,15 @@ b = tomllib.load(open(sys.argv[1], "rb"))
 print(b["build"]["target"], b["build"]["target-cpu"], ",".join(b["build"]["features"]), b["model"]["file"])
 PY
 )
+    # The GNU toolchain's prefix for the target (none for the host).
+    case "$t" in
+        aarch64-*) gnu=aarch64-linux-gnu- ;;
+        armv7-*) gnu=arm-linux-gnueabihf- ;;
+        *) gnu= ;;
+    esac
     if [ -z "$binary" ]; then
         features=${FEATURES:-$board_features}
-        case "$t" in
-            aarch64-*) cc=aarch64-linux-gnu-gcc ;;
-            armv7-*) cc=arm-linux-gnueabihf-gcc ;;
-            *) cc=gcc ;;
-        esac
+        cc=${gnu}gcc
         # The camera drivers link their SDK for the target (docs/CAMERAS.md).
         if [[ ",$features," == *,realsense,* ]] && [ "$($cc -print-file-name=librealsense2.so)" = librealsense2.so ]; then
             echo "cross/build.sh: $board's features name realsense, which links librealsense2 for $t: not found by $cc." >&2
@@ -114,12 +116,7 @@ PY
     mkdir -p "$out/bin" "$out/models"
     cp "$binary" "$out/bin/istnet"
     # The dist profile strips; a binary from elsewhere may not be.
-    case "$t" in
-        aarch64-*) strip_tool=aarch64-linux-gnu-strip ;;
-        armv7-*) strip_tool=arm-linux-gnueabihf-strip ;;
-        *) strip_tool=strip ;;
-    esac
-    "$strip_tool" "$out/bin/istnet"
+    "${gnu}strip" "$out/bin/istnet"
     # The board's model and the tabletop segmenter's classifier (cameras
     # carry no masks).
     cp "models/$model" models/istnet-classifier.onnx "$out/models/"

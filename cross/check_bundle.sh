@@ -27,13 +27,20 @@ if command -v systemd-analyze >/dev/null; then
     echo "$bundle: istnet.service verified (systemd-analyze)"
 fi
 
-runner=()
-# The ELF header's machine field: 0xb7 aarch64, 0x28 32-bit ARM.
+# cross/config.toml's qemu runner for the binary's target (the ELF
+# header's machine field: 0xb7 aarch64, 0x28 32-bit ARM), its core
+# replaced by QEMU_CPU where given.
 case "$(od -An -tx1 -j18 -N1 "$bin" | tr -d ' ')" in
-    b7) runner=(qemu-aarch64 -cpu "${cpu:-cortex-a76}" -L /usr/aarch64-linux-gnu
-        -E LD_LIBRARY_PATH=/usr/aarch64-linux-gnu/lib) ;;
-    28) runner=(qemu-arm -L /usr/arm-linux-gnueabihf -E LD_LIBRARY_PATH=/usr/arm-linux-gnueabihf/lib) ;;
+    b7) t=aarch64-unknown-linux-gnu ;;
+    28) t=armv7-unknown-linux-gnueabihf ;;
+    *) t= ;;
 esac
+runner=()
+if [ -n "$t" ]; then
+    line=$(sed -n "/^\[target.$t\]/,/^\[/s/^runner = \"\(.*\)\"/\1/p" cross/config.toml)
+    [ -z "$cpu" ] || line=$(echo "$line" | sed "s/-cpu [^ ]*/-cpu $cpu/")
+    read -r -a runner <<< "$line"
+fi
 fixture=$PWD/tests/fixtures/sim_test_8
 # From the scratch root: the models must be the bundle's, not a
 # working directory's models/.
