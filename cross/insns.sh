@@ -8,6 +8,8 @@
 #                                         AVX2, no AVX-512; the host's build)
 #   FRAMES=1 cross/insns.sh MODEL.onnx    instructions per frame of `istnet run`
 #                                         (one thread) on frames of five objects
+#   FRAMES=1 BINARY=PATH cross/insns.sh ...
+#                                         of that istnet binary (a bundle's) instead
 #   TRACT_ALONE=1 cross/insns.sh ...      tract's plan without the crate's kernels
 #   PROFILE=1 cross/insns.sh ...          also the instructions by function
 #                                         (cross/tbprof.c, cross/profile.py)
@@ -65,6 +67,13 @@ rec=target/five-objects
 [ -z "${FRAMES:-}" ] || bash cross/five_objects.sh "$rec"
 
 if [ "$arch" = x86_64 ]; then
+    emulator=(qemu-x86_64 -cpu "$cpu")
+else
+    emulator=(qemu-aarch64 -cpu "$cpu" -L /usr/aarch64-linux-gnu -E LD_LIBRARY_PATH=/usr/aarch64-linux-gnu/lib)
+fi
+if [ -n "${FRAMES:-}" ] && [ -n "${BINARY:-}" ]; then
+    bin=$BINARY
+elif [ "$arch" = x86_64 ]; then
     # The host's own build (the README's), run on qemu's x86-64 model.
     if [ -n "${FRAMES:-}" ]; then
         cargo build --release --locked
@@ -73,7 +82,6 @@ if [ "$arch" = x86_64 ]; then
         cargo build --release --locked --example tract_check
         bin=target/release/examples/tract_check
     fi
-    emulator=(qemu-x86_64 -cpu "$cpu")
 else
     if [ -n "${FRAMES:-}" ]; then
         RUSTC=/usr/bin/rustc RUSTDOC=/usr/bin/rustdoc /usr/bin/cargo build --release --locked \
@@ -84,7 +92,6 @@ else
             --config cross/config.toml --target-dir target/cross --target "$t" -p istnet-kernels --example tract_check
         bin=target/cross/$t/release/examples/tract_check
     fi
-    emulator=(qemu-aarch64 -cpu "$cpu" -L /usr/aarch64-linux-gnu -E LD_LIBRARY_PATH=/usr/aarch64-linux-gnu/lib)
 fi
 [ -n "${ISTNET_ISA:-}" ] && emulator+=(-E "ISTNET_ISA=$ISTNET_ISA")
 
