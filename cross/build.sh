@@ -136,7 +136,7 @@ for t in "${targets[@]}"; do
         start=$(date +%s)
         # tests/common runs the foreign istnet binary through the same
         # qemu runner cargo uses (cross/config.toml is its one source).
-        runner=$(sed -n "/^\[target.$t\]/,/^\[/s/^runner = \"\(.*\)\"/\1/p" cross/config.toml)
+        runner=$(bash cross/runner.sh "$t")
         # pty_* tests open pseudo-terminals through serialport, whose
         # TCSETS2 ioctl qemu-user does not emulate (ENOSYS): native only.
         # pipeline_* tests run the whole pipeline on many frames (minutes
@@ -159,7 +159,7 @@ for t in "${targets[@]}"; do
     for model in "${check[@]}"; do
         # The kernels crate alone (-p): its example needs no more.
         cargo_cross build -p istnet-kernels --release --locked --target "$t" --example tract_check
-        runner=$(sed -n "/^\[target.$t\]/,/^\[/s/^runner = \"\(.*\)\"/\1/p" cross/config.toml)
+        runner=$(bash cross/runner.sh "$t")
         echo "== tract check of $model on $t (under $runner)"
         # The runner's words, split as the shell splits them.
         # shellcheck disable=SC2086

@@ -37,9 +37,7 @@ case "$(od -An -tx1 -j18 -N1 "$bin" | tr -d ' ')" in
 esac
 runner=()
 if [ -n "$t" ]; then
-    line=$(sed -n "/^\[target.$t\]/,/^\[/s/^runner = \"\(.*\)\"/\1/p" cross/config.toml)
-    [ -z "$cpu" ] || line=$(echo "$line" | sed "s/-cpu [^ ]*/-cpu $cpu/")
-    read -r -a runner <<< "$line"
+    read -r -a runner <<< "$(bash cross/runner.sh "$t" "$cpu")"
 fi
 fixture=$PWD/tests/fixtures/sim_test_8
 # From the scratch root: the models must be the bundle's, not a

@@ -69,7 +69,7 @@ rec=target/five-objects
 if [ "$arch" = x86_64 ]; then
     emulator=(qemu-x86_64 -cpu "$cpu")
 else
-    emulator=(qemu-aarch64 -cpu "$cpu" -L /usr/aarch64-linux-gnu -E LD_LIBRARY_PATH=/usr/aarch64-linux-gnu/lib)
+    read -r -a emulator <<< "$(bash cross/runner.sh "$t" "$cpu")"
 fi
 if [ -n "${FRAMES:-}" ] && [ -n "${BINARY:-}" ]; then
     bin=$BINARY
