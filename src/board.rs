@@ -188,7 +188,14 @@ pub struct Expected {
 
 /// The kernels' instruction-set levels by `ISTNET_ISA`'s names (the
 /// `model` feature's `Level::ALL`; a test keeps the two the same).
-pub const ISA_LEVELS: [&str; 5] = ["portable", "avx2", "avx512", "neon", "dotprod"];
+pub const ISA_LEVELS: [&str; 6] = [
+    "portable",
+    "avx2",
+    "avx512",
+    "avx512vnni",
+    "neon",
+    "dotprod",
+];
 
 /// A profile that cannot be used: the file, the key and what is wrong.
 #[derive(Clone, Debug, PartialEq, Eq)]

@@ -807,7 +807,7 @@ fn run_pipeline(args: RunArgs) -> Result<()> {
             );
         }
     }
-    if info.precision == "int8" && !options.isa.dotprod() {
+    if info.precision == "int8" && !options.isa.int8_products() {
         eprintln!(
             "istnet run: warning: an int8 model on a CPU without the kernels' integer dot \
              products runs slower than the float one (docs/MODEL.md, \"int8\")"

@@ -95,10 +95,10 @@ fn pipeline_run_warns_of_an_int8_model_where_the_kernels_lack_dot_products() {
     ]);
     assert!(ok, "{stderr}");
     assert!(stderr.contains("(edge int8,"), "{stderr}");
-    let dotprod = stderr.contains("kernels at Dotprod");
+    let integer = stderr.contains("kernels at Dotprod") || stderr.contains("kernels at Avx512Vnni");
     assert_eq!(
         stderr.contains("runs slower than the float one"),
-        !dotprod,
+        !integer,
         "{stderr}"
     );
 }

@@ -57,6 +57,7 @@ fn quantize(c: &mut Criterion) {
     let ours = kernels::QuantizeU8 {
         multiplier,
         zero_point,
+        isa: kernels::Isa::best(),
     };
     let tract = QuantizeLinearU8 {
         scale: multiplier,

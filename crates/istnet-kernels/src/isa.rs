@@ -4,7 +4,7 @@
 //! An [`Isa`] exists only for a level this CPU runs ([`Isa::new`] checks
 //! the CPU), so a kernel that holds one may call the `unsafe fn`s of its
 //! level: that is every target-feature function's safety argument.
-//! `ISTNET_ISA` (`avx512`, `avx2`, `portable` on x86-64; `dotprod`,
+//! `ISTNET_ISA` (`avx512vnni`, `avx512`, `avx2`, `portable` on x86-64; `dotprod`,
 //! `neon` on aarch64) picks a lower level than the CPU's best, so that
 //! every path runs, and is tested, on one machine. tract's own kernels
 //! follow the CPU whatever the level, or tract's `TRACT_CPU_ISA`, which
@@ -29,6 +29,9 @@ pub enum Level {
     Avx2,
     /// x86-64 with AVX-512F as well as AVX2 and FMA.
     Avx512,
+    /// x86-64 at `Avx512` with AVX-512 VNNI, BW and VL: the int8 products'
+    /// `vpdpbusd` (Intel Ice Lake and later servers, AMD Zen 4 and later).
+    Avx512Vnni,
     /// aarch64 without the dot-product instructions (Cortex-A72: a
     /// Raspberry Pi 4).
     Neon,
@@ -38,10 +41,11 @@ pub enum Level {
 
 impl Level {
     /// Every level, in the order of [`Isa::supported`].
-    pub const ALL: [Level; 5] = [
+    pub const ALL: [Level; 6] = [
         Level::Portable,
         Level::Avx2,
         Level::Avx512,
+        Level::Avx512Vnni,
         Level::Neon,
         Level::Dotprod,
     ];
@@ -52,6 +56,7 @@ impl Level {
             Level::Portable => "portable",
             Level::Avx2 => "avx2",
             Level::Avx512 => "avx512",
+            Level::Avx512Vnni => "avx512vnni",
             Level::Neon => "neon",
             Level::Dotprod => "dotprod",
         }
@@ -75,7 +80,8 @@ impl Level {
             #[cfg(not(target_arch = "x86_64"))]
             Level::Portable => "",
             Level::Avx2 => ABOVE_AVX2,
-            Level::Avx512 => "",
+            Level::Avx512 => "-avx512vnni,-avxvnni,-amx-int8,-amx-bf16",
+            Level::Avx512Vnni => "",
             Level::Neon => "-dotprod,-fp16,-sve2,-sme,-sme2",
             Level::Dotprod => "-sve2,-sme,-sme2",
         }
@@ -94,6 +100,13 @@ impl Level {
             #[cfg(target_arch = "x86_64")]
             Level::Avx512 => {
                 Level::Avx2.runs_here() && std::arch::is_x86_feature_detected!("avx512f")
+            }
+            #[cfg(target_arch = "x86_64")]
+            Level::Avx512Vnni => {
+                Level::Avx512.runs_here()
+                    && std::arch::is_x86_feature_detected!("avx512vnni")
+                    && std::arch::is_x86_feature_detected!("avx512bw")
+                    && std::arch::is_x86_feature_detected!("avx512vl")
             }
             #[cfg(target_arch = "aarch64")]
             Level::Neon => true,
@@ -169,17 +182,29 @@ impl Isa {
 
     /// AVX2 and FMA (x86-64 at `avx2` or `avx512`).
     pub fn avx2(self) -> bool {
-        matches!(self.0, Level::Avx2 | Level::Avx512)
+        matches!(self.0, Level::Avx2 | Level::Avx512 | Level::Avx512Vnni)
     }
 
     /// AVX-512F, AVX2 and FMA.
     pub fn avx512(self) -> bool {
-        self.0 == Level::Avx512
+        matches!(self.0, Level::Avx512 | Level::Avx512Vnni)
+    }
+
+    /// AVX-512 VNNI, BW and VL, with AVX-512F, AVX2 and FMA.
+    pub fn avx512_vnni(self) -> bool {
+        self.0 == Level::Avx512Vnni
     }
 
     /// The aarch64 dot-product instructions.
     pub fn dotprod(self) -> bool {
         self.0 == Level::Dotprod
+    }
+
+    /// Whether the kernels run int8 products here (`ProductK4`: SDOT at
+    /// `dotprod`, `vpdpbusd` at `avx512vnni`), where an int8 model
+    /// outruns the float one.
+    pub fn int8_products(self) -> bool {
+        self.dotprod() || self.avx512_vnni()
     }
 }
 

@@ -88,11 +88,12 @@
 //!   code where no tie can occur (the `requant` module); tract rounds
 //!   ties to even, which costs three times the instructions on aarch64.
 //! - [`ProductK4`] for those products that end in uint8, on aarch64 with
-//!   the dot-product instructions: tract matches every fused operation
-//!   to every 8 x 8 tile and stores tiles a byte at a time; here the
-//!   per-channel constants are summed once per product and each tile is
-//!   the same SDOT loop followed by one epilogue in NEON registers and
-//!   8-byte stores (the `product` module).
+//!   the dot-product instructions and on x86 with AVX-512 VNNI: tract
+//!   matches every fused operation to every 8 x 8 (or 16 x 16) tile and
+//!   stores tiles a byte at a time; here the per-channel constants are
+//!   summed once per product and each tile is one SDOT or `vpdpbusd`
+//!   loop followed by one epilogue in vector registers and whole-row
+//!   stores (the `product` module).
 //! - [`MeanOverAxis`] for tract's `Reduce<Mean>` of one f32 axis (the
 //!   estimators' means over the points): tract walks an ndarray view per
 //!   output for any axis but the first; here rows are summed as vectors.
@@ -187,7 +188,7 @@ use std::cell::Cell;
 use std::ops::Range;
 
 use helper::Helper;
-
+use tract_linalg::mmm::RoundingPolicy;
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::array::{Gather, GatherElements};
 use tract_onnx::tract_core::ops::binary::TypedBinOp;
@@ -518,11 +519,11 @@ fn round_trip_source(model: &TypedModel, node: &TypedNode) -> Option<OutletId> {
 fn replacement(model: &TypedModel, node: &TypedNode, isa: Isa) -> Option<Box<dyn TypedOp>> {
     if let Some(product) = node.op_as::<OptMatMul>() {
         let tie_free = requant::tie_free(model, node, product);
-        if isa.dotprod() {
-            let op = tie_free.as_ref().unwrap_or(product);
-            if let Some(op) = ProductK4::replacing(model, node, op, isa) {
-                return Some(Box::new(op));
-            }
+        // ProductK4 rounds ties up: any rule's values where none occurs.
+        let ties_up = requant::tie_free_by(model, node, product, RoundingPolicy::PlusInf);
+        let op = ties_up.as_ref().unwrap_or(product);
+        if let Some(op) = ProductK4::replacing(model, node, op, isa) {
+            return Some(Box::new(op));
         }
         return tie_free.map(|op| Box::new(op) as Box<dyn TypedOp>);
     }
@@ -551,6 +552,7 @@ fn replacement(model: &TypedModel, node: &TypedNode, isa: Isa) -> Option<Box<dyn
         let kernel = QuantizeU8 {
             multiplier: q.scale,
             zero_point: q.zero_point,
+            isa,
         };
         (input.datum_type == f32::datum_type())
             .then(|| Box::new(ElementWiseOp(Box::new(kernel), op.1)) as Box<dyn TypedOp>)
@@ -569,18 +571,16 @@ mod tests {
     use super::*;
     use tract_onnx::tract_core::ops::quant::quantize_linear_u8;
 
-    /// Hand-derived: multiplier 1, zero point 128, each value at every
-    /// position of a vector block and in the tail after the blocks.
+    /// Hand-derived: multiplier 1, zero point 128, at every level; fifteen
+    /// values, so that over fifteen 32-value blocks each value takes every
+    /// position of a vector block, then a tail after the blocks.
     #[test]
     fn rounds_ties_to_even_and_saturates() {
-        let q = QuantizeU8 {
-            multiplier: 1.0,
-            zero_point: 128,
-        };
         let xs = [
             0.5,
             1.5,
             2.5,
+            3.5,
             -0.5,
             -1.5,
             -2.5,
@@ -594,14 +594,21 @@ mod tests {
             f32::NAN,
         ];
         let want = [
-            128, 130, 130, 128, 126, 126, 128, 254, 255, 0, 0, 255, 0, 128,
+            128, 130, 130, 132, 128, 126, 126, 128, 254, 255, 0, 0, 255, 0, 128,
         ];
-        let n = 3 * 16 + 5;
+        let n = 15 * 32 + 5;
         let xs: Vec<f32> = xs.iter().copied().cycle().take(n).collect();
         let want: Vec<u8> = want.iter().copied().cycle().take(n).collect();
-        let mut ys = vec![0u8; n];
-        q.run(&xs, &mut ys);
-        assert_eq!(ys, want);
+        for isa in Isa::supported() {
+            let q = QuantizeU8 {
+                multiplier: 1.0,
+                zero_point: 128,
+                isa,
+            };
+            let mut ys = vec![0u8; n];
+            q.run(&xs, &mut ys);
+            assert_eq!(ys, want, "{isa}");
+        }
     }
 
     /// Every value of a dense grid, ties included, against tract's own
@@ -620,15 +627,18 @@ mod tests {
                 .clone()
                 .into_runnable()?
                 .run(tvec!(input.clone().into()))?;
-            assert_eq!(substitute(&mut model, Isa::best()), 1);
-            assert_eq!(model.node(1).op.name(), "QuantizeU8");
-            let got = model.into_runnable()?.run(tvec!(input.clone().into()))?;
-            assert_eq!(got[0].datum_type(), u8::datum_type());
-            assert_eq!(
-                got[0].try_as_plain_ram()?.as_slice::<u8>()?,
-                want[0].try_as_plain_ram()?.as_slice::<u8>()?,
-                "scale {scale} zero point {zero_point}"
-            );
+            for isa in Isa::supported() {
+                let mut ours = model.clone();
+                assert_eq!(substitute(&mut ours, isa), 1);
+                assert_eq!(ours.node(1).op.name(), "QuantizeU8");
+                let got = ours.into_runnable()?.run(tvec!(input.clone().into()))?;
+                assert_eq!(got[0].datum_type(), u8::datum_type());
+                assert_eq!(
+                    got[0].try_as_plain_ram()?.as_slice::<u8>()?,
+                    want[0].try_as_plain_ram()?.as_slice::<u8>()?,
+                    "{isa}: scale {scale} zero point {zero_point}"
+                );
+            }
         }
         Ok(())
     }

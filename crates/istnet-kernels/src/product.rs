@@ -1,8 +1,9 @@
 //! tract's int8 products that end in a requantization to uint8, run in
 //! one pass per product: [`ProductK4`].
 //!
-//! tract runs every int8 product of a quantized graph as 8 x 8 tiles of
-//! its dot-product kernel, and for each tile matches every fused
+//! tract runs every int8 product of a quantized graph as 8 x 8 (or, on
+//! x86 with two AVX-512 FMA units, 16 x 16) tiles of its dot-product
+//! kernel, and for each tile matches every fused
 //! operation (per-channel constants, the scaling, the output zero point,
 //! the clamps, the store) to the tile's pointers, then dispatches them one
 //! by one inside the kernel, and stores the tile a byte at a time. On
@@ -18,6 +19,11 @@
 //! product (the grouped points' convolutions, batched over the
 //! neighbours), eight batches' tiles are transposed together and stored
 //! eight bytes at a time.
+//!
+//! On x86 with AVX-512 VNNI the tiles are `vpdpbusd` (unsigned by signed
+//! bytes: the lanes' bytes flipped to unsigned, 128 times the rows'
+//! column sums taken back out) in zmm registers for 16-column panels and
+//! ymm for 8-column ones, with the same requantization in 64-bit lanes.
 
 use tract_linalg::mmm::{
     EagerPackedInput, MMMInputFormat, MMMInputValue, OutputStoreSpec, PackedMatrixStorage,
@@ -35,12 +41,21 @@ use tract_onnx::tract_core::{as_op, op_as_typed_op, op_out_of_plan};
 use super::constant_input;
 use crate::Isa;
 
-/// Columns per panel of the `PackedI8K4` operands this product reads, and
-/// the tile's width on both axes.
-const R: usize = 8;
+/// Bytes of one block of an `r`-column panel: four k values of each of
+/// its columns.
+const fn block(r: usize) -> usize {
+    4 * r
+}
 
-/// Bytes of one block of a panel: four k values of each of its R columns.
-const BLOCK: usize = 4 * R;
+/// Whether `isa` has tiles for panels of `r` columns (the portable tile
+/// is for the tests: it runs, slowly, on every CPU).
+fn has_tiles(isa: Isa, r: usize) -> bool {
+    match r {
+        8 => isa.dotprod() || isa.avx512_vnni(),
+        16 => isa.avx512_vnni(),
+        _ => false,
+    }
+}
 
 /// One operand's panels: an input of the node (with the mapping of the
 /// output's axes to the input's batch axes) or a constant.
@@ -139,6 +154,9 @@ impl Requant {
 pub struct ProductK4 {
     /// The instructions of its tiles.
     isa: Isa,
+    /// Columns per panel of both operands, and the tile's width on both
+    /// axes: 8 or 16.
+    r: usize,
     c_shape: TVec<usize>,
     m_axis: usize,
     n_axis: usize,
@@ -187,13 +205,13 @@ impl ProductK4 {
             return None;
         };
         let (a_format, b_format) = op.mmm[0].packings().get(*packing)?;
-        let eight =
-            |f: &dyn MMMInputFormat| f.downcast_ref::<PackedI8K4>().is_some_and(|f| f.r == R);
+        let width = |f: &dyn MMMInputFormat| f.downcast_ref::<PackedI8K4>().map(|f| f.r);
+        let r = width(&**a_format)?;
         let k = geo.k.to_usize().ok()?;
-        if !eight(&**a_format) || !eight(&**b_format) || k == 0 {
+        if width(&**b_format) != Some(r) || !has_tiles(isa, r) || k == 0 {
             return None;
         }
-        let padded = |len: usize| vec![0i32; len.div_ceil(R) * R];
+        let padded = |len: usize| vec![0i32; len.div_ceil(r) * r];
         let (mut row_offsets, mut col_offsets) = (padded(m), padded(n));
         let mut spec = specs.next()?;
         loop {
@@ -270,6 +288,7 @@ impl ProductK4 {
         }
         Some(ProductK4 {
             isa,
+            r,
             m_axis,
             n_axis,
             k,
@@ -290,6 +309,15 @@ impl ProductK4 {
 
     /// The output for `inputs` (the node's inputs, in order).
     pub fn run(&self, inputs: &[TValue]) -> TractResult<Tensor> {
+        match self.r {
+            8 => self.run_tiles(inputs, tiles_8(self.isa)),
+            16 => self.run_tiles(inputs, tiles_16(self.isa)),
+            r => bail!("ProductK4: panels of {r} columns, 8 or 16 wanted"),
+        }
+    }
+
+    /// The output for `inputs`, in tiles of `R` x `R`.
+    fn run_tiles<const R: usize>(&self, inputs: &[TValue], tiles: Tiles<R>) -> TractResult<Tensor> {
         let shape = &self.c_shape;
         let stride = |axis: usize| shape[axis + 1..].iter().product::<usize>();
         let (m_stride, n_stride) = (stride(self.m_axis), stride(self.n_axis));
@@ -312,7 +340,7 @@ impl ProductK4 {
             .copied()
             .find(|&a| lane_stride != 1 && stride(a) == 1 && shape[a].is_multiple_of(R));
         let layout = Layout {
-            kernel: tile_kernel(self.isa),
+            tiles,
             blocks: self.k.div_ceil(4),
             requant: self.requant,
             lane_offsets: lane_offsets.as_chunks().0,
@@ -365,13 +393,13 @@ impl ProductK4 {
 
     /// The panels at `coords` of the operand in a tile's lanes and of the
     /// one across them, each checked against the product's shape.
-    fn operands<'t>(
+    fn operands<'t, const R: usize>(
         &'t self,
         inputs: &'t [TValue],
         coords: &[usize],
         a_lanes: bool,
         blocks: usize,
-    ) -> TractResult<(Panels<'t>, Panels<'t>)> {
+    ) -> TractResult<(Panels<'t, R>, Panels<'t, R>)> {
         let (m, n) = (self.c_shape[self.m_axis], self.c_shape[self.n_axis]);
         let a = Panels::checked(self.a.panels(inputs, coords)?, "a", m, self.k, blocks)?;
         let b = Panels::checked(self.b.panels(inputs, coords)?, "b", n, self.k, blocks)?;
@@ -379,26 +407,26 @@ impl ProductK4 {
     }
 }
 
-/// One operand's panels for one batch, checked to hold `mn` columns of
-/// `blocks` blocks.
+/// One operand's panels of `R` columns for one batch, checked to hold
+/// `mn` columns of `blocks` blocks.
 #[derive(Clone, Copy)]
-struct Panels<'t> {
+struct Panels<'t, const R: usize> {
     bytes: &'t [u8],
     panel_bytes: usize,
     mn: usize,
     len: usize,
 }
 
-impl<'t> Panels<'t> {
+impl<'t, const R: usize> Panels<'t, R> {
     fn checked(
         value: &'t EagerPackedInput,
         what: &str,
         mn: usize,
         k: usize,
         blocks: usize,
-    ) -> TractResult<Panels<'t>> {
+    ) -> TractResult<Panels<'t, R>> {
         let bytes = value.packed.as_bytes();
-        let len = blocks * BLOCK;
+        let len = blocks * block(R);
         let format = value.fact.format.downcast_ref::<PackedI8K4>();
         ensure!(
             format.is_some_and(|f| f.r == R),
@@ -440,11 +468,11 @@ impl<'t> Panels<'t> {
     }
 }
 
-/// What a product's tiles share: the kernel, the depth in blocks, the
+/// What a product's tiles share: the kernels, the depth in blocks, the
 /// requantization, the constants of the lanes' and of the rows' columns,
 /// and the strides of both in the output.
-struct Layout<'t> {
-    kernel: TileKernel,
+struct Layout<'t, const R: usize> {
+    tiles: Tiles<R>,
     blocks: usize,
     requant: Requant,
     /// One tile's constants per chunk.
@@ -454,10 +482,10 @@ struct Layout<'t> {
     across_stride: usize,
 }
 
-impl Layout<'_> {
+impl<const R: usize> Layout<'_, R> {
     /// The tile of lane panel `lp` and row panel `ap`.
     fn tile(&self, lanes: &[u8], across: &[u8], lp: usize, ap: usize) -> [[u8; R]; R] {
-        (self.kernel)(
+        (self.tiles.kernel)(
             lanes,
             across,
             self.blocks,
@@ -468,7 +496,7 @@ impl Layout<'_> {
     }
 
     /// One batch's tiles into `out` (from the batch's first output).
-    fn run(&self, lanes: Panels, across: Panels, out: &mut [u8]) {
+    fn run(&self, lanes: Panels<R>, across: Panels<R>, out: &mut [u8]) {
         for lp in 0..lanes.count() {
             let valid_lanes = lanes.valid(lp);
             for ap in 0..across.count() {
@@ -491,7 +519,7 @@ impl Layout<'_> {
     /// Eight batches' tiles, consecutive along a contiguous output axis,
     /// into `out` (from the first batch's first output): for each row and
     /// lane of a tile, the eight batches' values are one 8-byte store.
-    fn run_group(&self, lanes: [Panels; R], across: [Panels; R], out: &mut [u8]) {
+    fn run_group(&self, lanes: [Panels<R>; R], across: [Panels<R>; R], out: &mut [u8]) {
         for lp in 0..lanes[0].count() {
             let valid_lanes = lanes[0].valid(lp);
             for ap in 0..across[0].count() {
@@ -501,7 +529,7 @@ impl Layout<'_> {
                 let base = lp * R * self.lane_stride + ap * R * self.across_stride;
                 let starts = (0..R).map(|j| (j, base + j * self.across_stride));
                 for (j, at) in starts.take(across[0].valid(ap)) {
-                    let by_lane = transpose(std::array::from_fn(|d| &tiles[d][j]));
+                    let by_lane = (self.tiles.transpose)(std::array::from_fn(|d| &tiles[d][j]));
                     for (i, depth) in by_lane.iter().enumerate().take(valid_lanes) {
                         out[at + i * self.lane_stride..][..R].copy_from_slice(depth);
                     }
@@ -511,40 +539,89 @@ impl Layout<'_> {
     }
 }
 
-/// `rows` transposed: `out[i][d] = rows[d][i]`.
-fn transpose(rows: [&[u8; R]; R]) -> [[u8; R]; R] {
-    #[cfg(target_arch = "aarch64")]
-    {
-        neon::transpose(rows)
-    }
-    #[cfg(not(target_arch = "aarch64"))]
-    {
-        std::array::from_fn(|i| std::array::from_fn(|d| rows[d][i]))
-    }
+/// `rows` transposed: `out[i][d] = rows[d][i]`, value by value.
+fn transpose<const R: usize>(rows: [&[u8; R]; R]) -> [[u8; R]; R] {
+    std::array::from_fn(|i| std::array::from_fn(|d| rows[d][i]))
 }
 
 /// A tile's kernel: `tile[j][i]` from the sum over k of column i of
 /// `lanes` times column j of `across` (the first `blocks` blocks of one
 /// panel each; both slices hold them), plus `lane_offsets[i]` and
 /// `across_offsets[j]`, requantized.
-type TileKernel = fn(&[u8], &[u8], usize, &[i32; R], &[i32; R], &Requant) -> [[u8; R]; R];
+type TileKernel<const R: usize> =
+    fn(&[u8], &[u8], usize, &[i32; R], &[i32; R], &Requant) -> [[u8; R]; R];
 
-/// SDOT and NEON at `dotprod`, else [`portable_tile`].
-#[cfg_attr(not(target_arch = "aarch64"), allow(unused_variables))]
-fn tile_kernel(isa: Isa) -> TileKernel {
+/// The kernels of `R` x `R` tiles: the tile, and the transposition of
+/// `R` batches' rows.
+#[derive(Clone, Copy)]
+struct Tiles<const R: usize> {
+    kernel: TileKernel<R>,
+    transpose: fn([&[u8; R]; R]) -> [[u8; R]; R],
+}
+
+/// 8 x 8 tiles: SDOT and NEON at `dotprod`, ymm VNNI at `avx512vnni`,
+/// else [`portable_tile`].
+#[cfg_attr(
+    not(any(target_arch = "aarch64", target_arch = "x86_64")),
+    allow(unused_variables)
+)]
+fn tiles_8(isa: Isa) -> Tiles<8> {
     #[cfg(target_arch = "aarch64")]
     if isa.dotprod() {
-        // SAFETY: an `Isa` at dotprod exists only where the CPU has the
-        // dot-product instructions (`Isa::new`).
-        return |lanes, across, blocks, lane_offsets, across_offsets, requant| unsafe {
-            neon::tile(lanes, across, blocks, lane_offsets, across_offsets, requant)
+        return Tiles {
+            // SAFETY: an `Isa` at dotprod exists only where the CPU has
+            // the dot-product instructions (`Isa::new`).
+            kernel: |lanes, across, blocks, lane_offsets, across_offsets, requant| unsafe {
+                neon::tile(lanes, across, blocks, lane_offsets, across_offsets, requant)
+            },
+            transpose: neon::transpose,
         };
     }
-    portable_tile
+    #[cfg(target_arch = "x86_64")]
+    if isa.avx512_vnni() {
+        return Tiles {
+            // SAFETY: an `Isa` at avx512vnni exists only where the CPU has
+            // AVX-512 F, BW, VL and VNNI (`Isa::new`).
+            kernel: |lanes, across, blocks, lane_offsets, across_offsets, requant| unsafe {
+                x86::tile_8(lanes, across, blocks, lane_offsets, across_offsets, requant)
+            },
+            transpose,
+        };
+    }
+    Tiles {
+        kernel: portable_tile,
+        transpose,
+    }
+}
+
+/// 16 x 16 tiles: zmm VNNI at `avx512vnni`, else [`portable_tile`]; on
+/// x86 the transposition in SSE2 at every level.
+#[cfg_attr(not(target_arch = "x86_64"), allow(unused_variables))]
+fn tiles_16(isa: Isa) -> Tiles<16> {
+    #[cfg(target_arch = "x86_64")]
+    {
+        let kernel: TileKernel<16> = if isa.avx512_vnni() {
+            // SAFETY: as in `tiles_8`.
+            |lanes, across, blocks, lane_offsets, across_offsets, requant| unsafe {
+                x86::tile_16(lanes, across, blocks, lane_offsets, across_offsets, requant)
+            }
+        } else {
+            portable_tile
+        };
+        Tiles {
+            kernel,
+            transpose: x86::transpose_16,
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    Tiles {
+        kernel: portable_tile,
+        transpose,
+    }
 }
 
 /// The tile kernel value by value.
-fn portable_tile(
+fn portable_tile<const R: usize>(
     lanes: &[u8],
     across: &[u8],
     blocks: usize,
@@ -552,7 +629,7 @@ fn portable_tile(
     across_offsets: &[i32; R],
     requant: &Requant,
 ) -> [[u8; R]; R] {
-    let sums = sums(lanes, across, blocks);
+    let sums = sums::<R>(lanes, across, blocks);
     std::array::from_fn(|j| {
         std::array::from_fn(|i| {
             let v = sums[j][i].wrapping_add(lane_offsets[i]);
@@ -563,11 +640,11 @@ fn portable_tile(
 
 /// `sums[j][i]`: the sum over k of column i of `lanes` times column j of
 /// `across`, value by value.
-fn sums(lanes: &[u8], across: &[u8], blocks: usize) -> [[i32; R]; R] {
+fn sums<const R: usize>(lanes: &[u8], across: &[u8], blocks: usize) -> [[i32; R]; R] {
     let mut sums = [[0i32; R]; R];
     for (l, a) in lanes
-        .chunks_exact(BLOCK)
-        .zip(across.chunks_exact(BLOCK))
+        .chunks_exact(block(R))
+        .zip(across.chunks_exact(block(R)))
         .take(blocks)
     {
         for (j, row) in sums.iter_mut().enumerate() {
@@ -584,9 +661,13 @@ fn sums(lanes: &[u8], across: &[u8], blocks: usize) -> [[i32; R]; R] {
 
 #[cfg(target_arch = "aarch64")]
 mod neon {
-    use super::{Requant, BLOCK, R};
+    use super::Requant;
     use std::arch::aarch64::*;
     use std::arch::asm;
+
+    /// The tiles' width.
+    const R: usize = 8;
+    const BLOCK: usize = super::block(R);
 
     /// The tile kernel ([`super::TileKernel`]) in SDOT and NEON.
     ///
@@ -815,6 +896,177 @@ mod neon {
     }
 }
 
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use super::{block, Requant};
+
+    /// The intrinsics of zmm registers by the names the tiles use.
+    mod zmm {
+        use std::arch::x86_64::*;
+        pub(super) use std::arch::x86_64::{
+            __m512i as Vector, _mm512_add_epi32 as add_epi32, _mm512_add_epi64 as add_epi64,
+            _mm512_dpbusd_epi32 as dpbusd, _mm512_loadu_si512 as loadu,
+            _mm512_max_epi32 as max_epi32, _mm512_min_epi32 as min_epi32,
+            _mm512_mul_epi32 as mul_epi32, _mm512_set1_epi32 as set1_epi32,
+            _mm512_set1_epi64 as set1_epi64, _mm512_set1_epi8 as set1_epi8,
+            _mm512_setzero_si512 as setzero, _mm512_slli_epi64 as slli_epi64,
+            _mm512_sra_epi64 as sra_epi64, _mm512_srli_epi64 as srli_epi64,
+            _mm512_storeu_si512 as storeu, _mm512_xor_si512 as xor,
+        };
+
+        /// The odd 32-bit lanes of `odd`, the even ones of `even`.
+        #[target_feature(enable = "avx512f")]
+        pub(super) fn blend_odd(even: Vector, odd: Vector) -> Vector {
+            _mm512_mask_blend_epi32(0xAAAA, even, odd)
+        }
+
+        /// The low byte of each of the 16 lanes of `v`, into `row`.
+        #[target_feature(enable = "avx512f")]
+        pub(super) fn store_bytes(row: &mut [u8; 16], v: Vector) {
+            // SAFETY: `row` is the 16 bytes stored.
+            unsafe { _mm_storeu_si128(row.as_mut_ptr().cast(), _mm512_cvtepi32_epi8(v)) }
+        }
+    }
+
+    /// The intrinsics of ymm registers by the names the tiles use.
+    mod ymm {
+        use std::arch::x86_64::*;
+        pub(super) use std::arch::x86_64::{
+            __m256i as Vector, _mm256_add_epi32 as add_epi32, _mm256_add_epi64 as add_epi64,
+            _mm256_dpbusd_epi32 as dpbusd, _mm256_loadu_si256 as loadu,
+            _mm256_max_epi32 as max_epi32, _mm256_min_epi32 as min_epi32,
+            _mm256_mul_epi32 as mul_epi32, _mm256_set1_epi32 as set1_epi32,
+            _mm256_set1_epi64x as set1_epi64, _mm256_set1_epi8 as set1_epi8,
+            _mm256_setzero_si256 as setzero, _mm256_slli_epi64 as slli_epi64,
+            _mm256_sra_epi64 as sra_epi64, _mm256_srli_epi64 as srli_epi64,
+            _mm256_storeu_si256 as storeu, _mm256_xor_si256 as xor,
+        };
+
+        /// The odd 32-bit lanes of `odd`, the even ones of `even`.
+        #[target_feature(enable = "avx2")]
+        pub(super) fn blend_odd(even: Vector, odd: Vector) -> Vector {
+            _mm256_blend_epi32::<0xAA>(even, odd)
+        }
+
+        /// The low byte of each of the 8 lanes of `v`, into `row`.
+        #[target_feature(enable = "avx512f,avx512vl")]
+        pub(super) fn store_bytes(row: &mut [u8; 8], v: Vector) {
+            // SAFETY: `row` is the 8 bytes stored.
+            unsafe { _mm_storel_epi64(row.as_mut_ptr().cast(), _mm256_cvtepi32_epi8(v)) }
+        }
+    }
+
+    /// Defines the tile kernel ([`super::TileKernel`]) for panels of `$r`
+    /// columns in the registers of module `$w`. Per block: the lanes'
+    /// bytes, their sign bits flipped (each `l + 128`, unsigned), one
+    /// `vpdpbusd` per row against its column's four bytes broadcast, and
+    /// one of ones against the rows' block for each column's sum, so that
+    /// 128 times the sums can be taken back out with the constants. Then
+    /// tract's requantization, `(2·v·mult + 2^(shift − 1)) >> shift`, as
+    /// `(v·mult + 2^(shift − 2)) >> (shift − 1)` (the same floor) in
+    /// 64-bit lanes, even and odd ones apart; the zero point, the clamps,
+    /// the low bytes.
+    macro_rules! vnni_tile {
+        ($name:ident, $r:literal, $w:ident) => {
+            /// The tile kernel for panels of this many columns; the CPU
+            /// must have AVX-512 F, BW, VL and VNNI.
+            #[target_feature(enable = "avx2,avx512f,avx512bw,avx512vl,avx512vnni")]
+            pub(super) fn $name(
+                lanes: &[u8],
+                across: &[u8],
+                blocks: usize,
+                lane_offsets: &[i32; $r],
+                across_offsets: &[i32; $r],
+                requant: &Requant,
+            ) -> [[u8; $r]; $r] {
+                use std::arch::x86_64::_mm_cvtsi32_si128;
+                use $w::*;
+                const R: usize = $r;
+                let len = blocks * block(R);
+                let (lanes, across) = (&lanes[..len], &across[..len]);
+                let (flip, ones) = (set1_epi8(-128), set1_epi8(1));
+                let mut sums: [Vector; R] = [setzero(); R];
+                let mut column_sums = setzero();
+                for (l, a) in lanes
+                    .chunks_exact(block(R))
+                    .zip(across.chunks_exact(block(R)))
+                {
+                    // SAFETY: each chunk is one register's bytes.
+                    let (l, rows) = unsafe { (loadu(l.as_ptr().cast()), loadu(a.as_ptr().cast())) };
+                    let l = xor(l, flip);
+                    column_sums = dpbusd(column_sums, ones, rows);
+                    for (sum, column) in sums.iter_mut().zip(a.chunks_exact(4)) {
+                        let column =
+                            i32::from_le_bytes([column[0], column[1], column[2], column[3]]);
+                        *sum = dpbusd(*sum, l, set1_epi32(column));
+                    }
+                }
+                let mut column_totals = [0i32; R];
+                // SAFETY: R i32 are one register's bytes, for the store
+                // and for the load.
+                let lane_offsets = unsafe {
+                    storeu(column_totals.as_mut_ptr().cast(), column_sums);
+                    loadu(lane_offsets.as_ptr().cast())
+                };
+                let mult = set1_epi64(i64::from(requant.mult));
+                let round = set1_epi64(1 << (requant.shift - 2));
+                let shift = _mm_cvtsi32_si128(requant.shift as i32 - 1);
+                let zero_point = set1_epi32(requant.zero_point);
+                let (high, low) = (set1_epi32(requant.high), set1_epi32(requant.low));
+                let scale = |v| sra_epi64(add_epi64(mul_epi32(v, mult), round), shift);
+                let mut out = [[0u8; R]; R];
+                for (j, row) in out.iter_mut().enumerate() {
+                    let constant =
+                        across_offsets[j].wrapping_sub(column_totals[j].wrapping_mul(128));
+                    let v = add_epi32(add_epi32(sums[j], lane_offsets), set1_epi32(constant));
+                    let odd = slli_epi64::<32>(scale(srli_epi64::<32>(v)));
+                    let scaled = add_epi32(blend_odd(scale(v), odd), zero_point);
+                    store_bytes(row, max_epi32(min_epi32(scaled, high), low));
+                }
+                out
+            }
+        };
+    }
+
+    vnni_tile!(tile_16, 16, zmm);
+    vnni_tile!(tile_8, 8, ymm);
+
+    /// `rows` transposed, `out[i][d] = rows[d][i]`, 16 x 16 bytes: four
+    /// rounds of SSE2 unpacks of row pairs (bytes, pairs, quadruples,
+    /// halves), each putting pair p's low half at p and its high half at
+    /// p + 8, which leaves column c in register c's bits reversed.
+    pub(super) fn transpose_16(rows: [&[u8; 16]; 16]) -> [[u8; 16]; 16] {
+        use std::arch::x86_64::*;
+        // SAFETY: each row is the 16 bytes loaded.
+        let mut x = rows.map(|row| unsafe { _mm_loadu_si128(row.as_ptr().cast()) });
+        for round in 0..4 {
+            x = std::array::from_fn(|p| {
+                let (a, b) = (x[2 * (p % 8)], x[2 * (p % 8) + 1]);
+                // SAFETY: SSE2 is part of every x86-64 target.
+                unsafe {
+                    match (round, p < 8) {
+                        (0, true) => _mm_unpacklo_epi8(a, b),
+                        (0, false) => _mm_unpackhi_epi8(a, b),
+                        (1, true) => _mm_unpacklo_epi16(a, b),
+                        (1, false) => _mm_unpackhi_epi16(a, b),
+                        (2, true) => _mm_unpacklo_epi32(a, b),
+                        (2, false) => _mm_unpackhi_epi32(a, b),
+                        (_, true) => _mm_unpacklo_epi64(a, b),
+                        (_, false) => _mm_unpackhi_epi64(a, b),
+                    }
+                }
+            });
+        }
+        let mut out = [[0u8; 16]; 16];
+        for (c, row) in out.iter_mut().enumerate() {
+            let register = x[(c as u8).reverse_bits() as usize >> 4];
+            // SAFETY: `row` is the 16 bytes stored.
+            unsafe { _mm_storeu_si128(row.as_mut_ptr().cast(), register) };
+        }
+        out
+    }
+}
+
 impl Op for ProductK4 {
     fn name(&self) -> StaticName {
         "ProductK4".into()
@@ -847,6 +1099,9 @@ mod tests {
     use tract_onnx::tract_core::ops::cnn::{Conv, KernelFormat, PaddingSpec, PoolSpec};
     use tract_onnx::tract_core::ops::einsum::EinSum;
     use tract_onnx::tract_core::ops::nn::DataFormat;
+
+    /// The panels' width of the tests that build panels by hand.
+    const R: usize = 8;
 
     /// A deterministic spread of bytes.
     fn bytes(len: usize, seed: u32) -> Vec<u8> {
@@ -893,28 +1148,39 @@ mod tests {
         }
     }
 
-    /// Two `k x mn` matrices of i8 (row-major) as 8-column `PackedI8K4`
-    /// panels of `blocks` blocks (zeros past k and mn).
-    fn panel_of(matrix: &[i8], k: usize, column: usize, blocks: usize) -> Vec<u8> {
+    /// The panel of `r` columns from `column` of a `k x mn` matrix of i8
+    /// (row-major) in `PackedI8K4` form, `blocks` blocks (zeros past k and
+    /// mn).
+    fn panel_of(matrix: &[i8], k: usize, column: usize, blocks: usize, r: usize) -> Vec<u8> {
         let mn = matrix.len() / k;
-        let mut panel = vec![0u8; blocks * BLOCK];
-        for c in 0..R.min(mn.saturating_sub(column)) {
+        let mut panel = vec![0u8; blocks * block(r)];
+        for c in 0..r.min(mn.saturating_sub(column)) {
             for row in 0..k {
-                panel[(row / 4) * BLOCK + c * 4 + row % 4] = matrix[row * mn + column + c] as u8;
+                panel[(row / 4) * block(r) + c * 4 + row % 4] = matrix[row * mn + column + c] as u8;
             }
         }
         panel
     }
 
-    /// Every tile kernel of this CPU against sums of the unpacked
-    /// matrices and the requantization above: depths of 1 to 6 blocks
-    /// (odd and even, k not a multiple of 4), values at the int8 extremes,
-    /// constants on both axes, scales that saturate both ways.
+    /// Every tile kernel of this CPU, 8 and 16 wide, against sums of the
+    /// unpacked matrices and the requantization above.
     #[test]
     fn tiles_match_the_sums() {
-        let mut kernels: Vec<(&str, TileKernel)> = vec![("portable", portable_tile)];
-        if Isa::best().dotprod() {
-            kernels.push(("this CPU's", tile_kernel(Isa::best())));
+        tiles_of_width_match_the_sums(tiles_8);
+        tiles_of_width_match_the_sums(tiles_16);
+    }
+
+    /// The portable tile and those `tiles` gives at every level of this
+    /// CPU, `R` wide: depths of 1 to 6 blocks (odd and even, k not a
+    /// multiple of 4), values at the int8 extremes, constants on both
+    /// axes, scales that saturate both ways.
+    fn tiles_of_width_match_the_sums<const R: usize>(tiles: fn(Isa) -> Tiles<R>) {
+        let mut kernels: Vec<(String, TileKernel<R>)> =
+            vec![("portable".into(), portable_tile::<R>)];
+        for isa in Isa::supported() {
+            if has_tiles(isa, R) {
+                kernels.push((format!("{isa}"), tiles(isa).kernel));
+            }
         }
         for (case, k) in [1usize, 4, 7, 8, 13, 21, 24].into_iter().enumerate() {
             let blocks = k.div_ceil(4);
@@ -960,57 +1226,73 @@ mod tests {
                     })
                 });
                 let (l, a) = (
-                    panel_of(&lanes, k, 0, blocks),
-                    panel_of(&across, k, 0, blocks),
+                    panel_of(&lanes, k, 0, blocks, R),
+                    panel_of(&across, k, 0, blocks, R),
                 );
                 for (name, kernel) in &kernels {
                     let got = kernel(&l, &a, blocks, &lane_offsets, &across_offsets, &requant);
-                    assert_eq!(got, want, "{name} kernel, k {k}, {requant:?}");
+                    assert_eq!(got, want, "{name} kernel, {R} wide, k {k}, {requant:?}");
                 }
             }
         }
     }
 
+    /// The transposition of every level's 8 x 8 tiles and of the 16 x 16
+    /// ones.
     #[test]
     fn transposes() {
-        let rows: [[u8; R]; R] =
-            std::array::from_fn(|d| std::array::from_fn(|i| (10 * d + i) as u8));
-        let got = transpose(std::array::from_fn(|d| &rows[d]));
-        for (i, row) in got.iter().enumerate() {
-            for (d, &v) in row.iter().enumerate() {
-                assert_eq!(v, (10 * d + i) as u8);
+        fn check<const R: usize>(transpose: fn([&[u8; R]; R]) -> [[u8; R]; R], name: &str) {
+            let rows: [[u8; R]; R] =
+                std::array::from_fn(|d| std::array::from_fn(|i| (10 * d + i) as u8));
+            let got = transpose(std::array::from_fn(|d| &rows[d]));
+            for (i, row) in got.iter().enumerate() {
+                for (d, &v) in row.iter().enumerate() {
+                    assert_eq!(v, (10 * d + i) as u8, "{name}, {R} wide");
+                }
             }
+        }
+        for isa in Isa::supported() {
+            check(tiles_8(isa).transpose, &format!("{isa}"));
+            check(tiles_16(isa).transpose, &format!("{isa}"));
         }
     }
 
     /// `matrix` (k x mn, row-major) as one `EagerPackedInput` of
-    /// 8-column `PackedI8K4` panels.
-    fn packed(matrix: &[i8], k: usize) -> TractResult<EagerPackedInput> {
+    /// `r`-column `PackedI8K4` panels.
+    fn packed(matrix: &[i8], k: usize, r: usize) -> TractResult<EagerPackedInput> {
         let (mn, blocks) = (matrix.len() / k, k.div_ceil(4));
-        let bytes: Vec<u8> = (0..mn.div_ceil(R))
-            .flat_map(|p| panel_of(matrix, k, p * R, blocks))
+        let bytes: Vec<u8> = (0..mn.div_ceil(r))
+            .flat_map(|p| panel_of(matrix, k, p * r, blocks, r))
             .collect();
         Ok(EagerPackedInput {
             fact: PackedExoticFact {
-                format: Box::new(PackedI8K4::new(R)),
+                format: Box::new(PackedI8K4::new(r)),
                 k,
                 mn: mn.to_dim(),
             },
             packed: Arc::new(tensor1(&bytes).into_blob()?),
-            panel_bytes: blocks * BLOCK,
+            panel_bytes: blocks * block(r),
             mn,
         })
     }
 
-    /// Products built by hand (constant a, a batched input b) in every
-    /// output layout `run` tells apart, against sums of the unpacked
-    /// matrices: m contiguous (a in the lanes), n contiguous (b in the
-    /// lanes), a contiguous batch axis of 16 (eight batches transposed
-    /// together) and of 5 (a byte at a time); m 10 and n 9, partial tiles
-    /// on both axes; constants per row and per column.
+    /// Products built by hand (constant a, a batched input b) of 8- and
+    /// 16-column panels in every output layout `run` tells apart, against
+    /// sums of the unpacked matrices: m contiguous (a in the lanes), n
+    /// contiguous (b in the lanes), a contiguous batch axis of 16 (a tile's
+    /// width of batches transposed together) and of 5 (a byte at a time);
+    /// m 20 and n 17, partial tiles on both axes; constants per row and
+    /// per column.
     #[test]
     fn runs_every_layout() -> TractResult<()> {
-        let (m, n, k) = (10, 9, 13);
+        for r in [8, 16] {
+            runs_every_layout_of_width(r)?;
+        }
+        Ok(())
+    }
+
+    fn runs_every_layout_of_width(r: usize) -> TractResult<()> {
+        let (m, n, k) = (20, 17, 13);
         let a: Vec<i8> = bytes(k * m, 21).into_iter().map(|b| b as i8).collect();
         let requant = Requant {
             mult: 1_452_839_936,
@@ -1020,7 +1302,7 @@ mod tests {
             low: 20,
         };
         let padded = |len: usize, f: &dyn Fn(usize) -> i32| -> Vec<i32> {
-            (0..len.div_ceil(R) * R)
+            (0..len.div_ceil(r) * r)
                 .map(|i| if i < len { f(i) } else { 0 })
                 .collect()
         };
@@ -1038,7 +1320,7 @@ mod tests {
                 .collect();
             let values = bs
                 .iter()
-                .map(|b| Ok(Box::new(packed(b, k)?) as Box<dyn MMMInputValue>))
+                .map(|b| Ok(Box::new(packed(b, k, r)?) as Box<dyn MMMInputValue>))
                 .collect::<TractResult<TVec<_>>>()?;
             let input =
                 PackedMatrixStorage::new_batched(&[batches], values).into_tensor(i8::datum_type());
@@ -1046,11 +1328,12 @@ mod tests {
             (c_shape[m_axis], c_shape[n_axis], c_shape[batch_axis]) = (m, n, batches);
             let product = ProductK4 {
                 isa: Isa::best(),
+                r,
                 c_shape: c_shape.clone(),
                 m_axis,
                 n_axis,
                 k,
-                a: Operand::Const(packed(&a, k)?),
+                a: Operand::Const(packed(&a, k, r)?),
                 b: Operand::Input {
                     slot: 0,
                     mapping: tvec![(batch_axis, 0)],
@@ -1074,7 +1357,7 @@ mod tests {
                             i * strides[m_axis] + j * strides[n_axis] + batch * strides[batch_axis];
                         assert_eq!(
                             got[at], want,
-                            "{c_shape:?}: batch {batch}, row {i}, column {j}"
+                            "{r} wide, {c_shape:?}: batch {batch}, row {i}, column {j}"
                         );
                     }
                 }
@@ -1088,9 +1371,10 @@ mod tests {
     #[test]
     fn refuses_other_inputs() -> TractResult<()> {
         let k = 4;
-        let a = packed(&[1i8; 4 * 8], k)?;
+        let a = packed(&[1i8; 4 * 8], k, R)?;
         let product = |b: Operand| ProductK4 {
             isa: Isa::best(),
+            r: R,
             c_shape: tvec![8, 8],
             m_axis: 0,
             n_axis: 1,
@@ -1118,7 +1402,7 @@ mod tests {
                 "ProductK4: input 0 is not packed panels",
             ),
             (
-                product(Operand::Const(packed(&[1i8; 8 * 8], 8)?)).run(&[]),
+                product(Operand::Const(packed(&[1i8; 8 * 8], 8, R)?)).run(&[]),
                 "ProductK4: operand b holds 8 x 8",
             ),
         ];
@@ -1226,7 +1510,8 @@ mod tests {
     /// multiples of 8, depths of odd and even block counts.
     #[test]
     fn substitute_matches_tract_products() -> TractResult<()> {
-        if !Isa::best().dotprod() {
+        let isa = Isa::best();
+        if !has_tiles(isa, 8) {
             eprintln!("ProductK4 does not replace tract's products on this CPU: nothing compared");
             return Ok(());
         }
@@ -1267,9 +1552,9 @@ mod tests {
                 .any(|op| {
                     let formats = op.mmm.first().and_then(|k| k.packings().get(1).cloned());
                     formats.is_some_and(|(a, b)| {
-                        [a, b]
-                            .iter()
-                            .all(|f| f.downcast_ref::<PackedI8K4>().is_some_and(|f| f.r == R))
+                        let r =
+                            |f: &dyn MMMInputFormat| f.downcast_ref::<PackedI8K4>().map(|f| f.r);
+                        r(&*a).is_some_and(|r| has_tiles(isa, r)) && r(&*a) == r(&*b)
                     })
                 });
             if !dot {
@@ -1282,7 +1567,7 @@ mod tests {
                 .into_runnable()?
                 .run(tvec!(x.clone().into()))?;
             let mut changed = model;
-            substitute(&mut changed, Isa::best());
+            substitute(&mut changed, isa);
             let products = changed
                 .nodes()
                 .iter()
@@ -1294,7 +1579,7 @@ mod tests {
             compared += 1;
         }
         if compared == 0 {
-            eprintln!("tract's int8 products read no 8-column PackedI8K4 panels on this CPU: nothing compared");
+            eprintln!("tract's int8 products read no PackedI8K4 panels ProductK4 runs on this CPU: nothing compared");
         }
         Ok(())
     }

@@ -32,6 +32,16 @@ const CHEAPEST: RoundingPolicy = RoundingPolicy::Away;
 /// rounding ties by [`CHEAPEST`], if it rounds ties to even and no value
 /// it scales can be a tie; `None` where that is not proven.
 pub(super) fn tie_free(model: &TypedModel, node: &TypedNode, op: &OptMatMul) -> Option<OptMatMul> {
+    tie_free_by(model, node, op, CHEAPEST)
+}
+
+/// [`tie_free`] with ties rounded by `policy`.
+pub(super) fn tie_free_by(
+    model: &TypedModel,
+    node: &TypedNode,
+    op: &OptMatMul,
+    policy: RoundingPolicy,
+) -> Option<OptMatMul> {
     let mut scalers = op
         .micro_ops
         .iter()
@@ -45,7 +55,7 @@ pub(super) fn tie_free(model: &TypedModel, node: &TypedNode, op: &OptMatMul) -> 
         return None;
     }
     let bound = bound_before(model, node, op, &op.micro_ops[..at])?;
-    cannot_tie(scaler, bound).then(|| with_rounding(op, at, CHEAPEST))
+    cannot_tie(scaler, bound).then(|| with_rounding(op, at, policy))
 }
 
 /// `op` with the scaler at `micro_ops[at]` rounding ties by `policy`.

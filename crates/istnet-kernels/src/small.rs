@@ -10,7 +10,7 @@ use tract_onnx::tract_core::ops::element_wise::ElementWiseMiniOp;
 use tract_onnx::tract_core::ops::math::{Max, Sub};
 use tract_onnx::tract_core::ops::nn::DataFormat;
 
-use crate::{constant_input, in_halves, Replacement};
+use crate::{constant_input, in_halves, Isa, Replacement};
 
 /// `round(x · multiplier) + zero_point`, saturated to `0..=255`, of f32
 /// values: ONNX QuantizeLinear to uint8, `multiplier` being 1/scale.
@@ -18,6 +18,8 @@ use crate::{constant_input, in_halves, Replacement};
 pub struct QuantizeU8 {
     pub multiplier: f32,
     pub zero_point: u8,
+    /// The instructions: AVX2 blocks at `avx2` and above, NEON on aarch64.
+    pub isa: Isa,
 }
 
 impl Eq for QuantizeU8 {}
@@ -43,7 +45,52 @@ impl QuantizeU8 {
             self.run_neon(xs, ys);
             (tail_xs, tail_ys)
         };
+        #[cfg(target_arch = "x86_64")]
+        let (xs, ys) = if self.isa.avx2() {
+            let whole = xs.len().min(ys.len()) / 32 * 32;
+            let (xs, tail_xs) = xs.split_at(whole);
+            let (ys, tail_ys) = ys.split_at_mut(whole);
+            // SAFETY: an `Isa` at avx2 or above exists only where the CPU
+            // has AVX2 (`Isa::new`).
+            unsafe { self.run_avx2(xs, ys) };
+            (tail_xs, tail_ys)
+        } else {
+            (xs, ys)
+        };
         self.run_scalar(xs, ys);
+    }
+
+    /// Thirty-two values at a time in AVX2 registers: NaN masked to 0,
+    /// clamped to ±`LIMIT`, `vcvtps2dq` rounding to nearest, ties to even
+    /// (the default rounding mode), saturating packs to i16 and u8 around
+    /// the zero point's saturating addition, and a permutation that undoes
+    /// the packs' interleaving of 128-bit lanes: the scalar path's values.
+    ///
+    /// # Safety
+    /// The CPU has AVX2.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn run_avx2(&self, xs: &[f32], ys: &mut [u8]) {
+        use std::arch::x86_64::*;
+        let multiplier = _mm256_set1_ps(self.multiplier);
+        let (low, high) = (_mm256_set1_ps(-LIMIT), _mm256_set1_ps(LIMIT));
+        let zero_point = _mm256_set1_epi16(i16::from(self.zero_point));
+        let order = _mm256_setr_epi32(0, 4, 1, 5, 2, 6, 3, 7);
+        let round = |x: &[f32]| {
+            // SAFETY: `x` holds 8 f32 (chunks of 32, split in four below).
+            let v = _mm256_mul_ps(unsafe { _mm256_loadu_ps(x.as_ptr()) }, multiplier);
+            let v = _mm256_and_ps(v, _mm256_cmp_ps::<_CMP_ORD_Q>(v, v));
+            _mm256_cvtps_epi32(_mm256_max_ps(_mm256_min_ps(v, high), low))
+        };
+        for (x, y) in xs.chunks_exact(32).zip(ys.chunks_exact_mut(32)) {
+            let first = _mm256_packs_epi32(round(&x[..8]), round(&x[8..16]));
+            let second = _mm256_packs_epi32(round(&x[16..24]), round(&x[24..]));
+            let first = _mm256_adds_epi16(first, zero_point);
+            let second = _mm256_adds_epi16(second, zero_point);
+            let bytes = _mm256_permutevar8x32_epi32(_mm256_packus_epi16(first, second), order);
+            // SAFETY: `y` holds 32 bytes.
+            unsafe { _mm256_storeu_si256(y.as_mut_ptr().cast(), bytes) };
+        }
     }
 
     /// Sixteen values at a time in NEON registers: `fcvtns` rounds to
@@ -106,8 +153,8 @@ impl ElementWiseMiniOp for QuantizeU8 {
 
     fn info(&self) -> TractResult<Vec<String>> {
         Ok(vec![format!(
-            "multiplier: {} zero_point: {}",
-            self.multiplier, self.zero_point
+            "multiplier: {} zero_point: {} at {}",
+            self.multiplier, self.zero_point, self.isa
         )])
     }
 }
