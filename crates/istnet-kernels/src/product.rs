@@ -38,7 +38,10 @@ use tract_onnx::tract_core::ops::matmul::optimized::{
 use tract_onnx::tract_core::ops::matmul::ModePicker;
 use tract_onnx::tract_core::{as_op, op_as_typed_op, op_out_of_plan};
 
-use super::constant_input;
+use std::marker::PhantomData;
+use std::ops::Range;
+
+use super::{at_once, constant_input, on_two};
 use crate::Isa;
 
 /// Bytes of one block of an `r`-column panel: four k values of each of
@@ -372,12 +375,12 @@ impl ProductK4 {
                                 self.operands(inputs, &coords, a_lanes, layout.blocks)?;
                         }
                         coords[axis] = 0;
-                        layout.run_group(lanes, across, &mut out[base + first..]);
+                        layout.run_group(lanes, across, &mut out[base + first..])?;
                     }
                 }
                 None => {
                     let (lanes, across) = self.operands(inputs, &coords, a_lanes, layout.blocks)?;
-                    layout.run(lanes, across, &mut out[base..]);
+                    layout.run(lanes, across, &mut out[base..])?;
                 }
             }
             for &axis in outer.iter().rev() {
@@ -483,8 +486,8 @@ struct Layout<'t, const R: usize> {
 }
 
 impl<const R: usize> Layout<'_, R> {
-    /// The tile of lane panel `lp` and row panel `ap`.
-    fn tile(&self, lanes: &[u8], across: &[u8], lp: usize, ap: usize) -> [[u8; R]; R] {
+    /// The tile of lane panel `lp` and row panel `ap`, into `tile`.
+    fn tile(&self, lanes: &[u8], across: &[u8], lp: usize, ap: usize, tile: &mut [[u8; R]; R]) {
         (self.tiles.kernel)(
             lanes,
             across,
@@ -492,71 +495,186 @@ impl<const R: usize> Layout<'_, R> {
             &self.lane_offsets[lp],
             &self.across_offsets[ap],
             &self.requant,
+            tile,
         )
     }
 
     /// One batch's tiles into `out` (from the batch's first output).
-    fn run(&self, lanes: Panels<R>, across: Panels<R>, out: &mut [u8]) {
-        for lp in 0..lanes.count() {
-            let valid_lanes = lanes.valid(lp);
-            for ap in 0..across.count() {
-                let tile = self.tile(lanes.panel(lp), across.panel(ap), lp, ap);
-                let base = lp * R * self.lane_stride + ap * R * self.across_stride;
-                for (j, row) in tile.iter().enumerate().take(across.valid(ap)) {
-                    let at = base + j * self.across_stride;
-                    if self.lane_stride == 1 && valid_lanes == R {
-                        out[at..at + R].copy_from_slice(row);
-                    } else {
-                        for (i, &v) in row.iter().enumerate().take(valid_lanes) {
-                            out[at + i * self.lane_stride] = v;
+    fn run(&self, lanes: Panels<R>, across: Panels<R>, out: &mut [u8]) -> TractResult<()> {
+        let out = Output::of(out);
+        self.in_two(lanes.count(), across.count(), 1, |lps, aps| {
+            let mut tile = [[0u8; R]; R];
+            for lp in lps {
+                let valid_lanes = lanes.valid(lp);
+                for ap in aps.clone() {
+                    self.tile(lanes.panel(lp), across.panel(ap), lp, ap, &mut tile);
+                    let base = lp * R * self.lane_stride + ap * R * self.across_stride;
+                    for (j, row) in tile.iter().enumerate().take(across.valid(ap)) {
+                        let at = base + j * self.across_stride;
+                        // SAFETY: the outputs of lane panel lp and row
+                        // panel ap, which no other part writes (`in_two`).
+                        if self.lane_stride == 1 && valid_lanes == R {
+                            unsafe { out.write(at, row) };
+                        } else {
+                            for (i, v) in row.iter().enumerate().take(valid_lanes) {
+                                unsafe {
+                                    out.write(at + i * self.lane_stride, std::slice::from_ref(v))
+                                };
+                            }
                         }
                     }
                 }
             }
-        }
+        })
     }
 
     /// Eight batches' tiles, consecutive along a contiguous output axis,
     /// into `out` (from the first batch's first output): for each row and
     /// lane of a tile, the eight batches' values are one 8-byte store.
-    fn run_group(&self, lanes: [Panels<R>; R], across: [Panels<R>; R], out: &mut [u8]) {
-        for lp in 0..lanes[0].count() {
-            let valid_lanes = lanes[0].valid(lp);
-            for ap in 0..across[0].count() {
-                let tiles: [[[u8; R]; R]; R] = std::array::from_fn(|d| {
-                    self.tile(lanes[d].panel(lp), across[d].panel(ap), lp, ap)
-                });
-                let base = lp * R * self.lane_stride + ap * R * self.across_stride;
-                let starts = (0..R).map(|j| (j, base + j * self.across_stride));
-                for (j, at) in starts.take(across[0].valid(ap)) {
-                    let by_lane = (self.tiles.transpose)(std::array::from_fn(|d| &tiles[d][j]));
-                    for (i, depth) in by_lane.iter().enumerate().take(valid_lanes) {
-                        out[at + i * self.lane_stride..][..R].copy_from_slice(depth);
+    fn run_group(
+        &self,
+        lanes: [Panels<R>; R],
+        across: [Panels<R>; R],
+        out: &mut [u8],
+    ) -> TractResult<()> {
+        let out = Output::of(out);
+        self.in_two(lanes[0].count(), across[0].count(), R, |lps, aps| {
+            let mut tiles = [[[0u8; R]; R]; R];
+            let mut by_lane = [[0u8; R]; R];
+            for lp in lps {
+                let valid_lanes = lanes[0].valid(lp);
+                for ap in aps.clone() {
+                    for (d, tile) in tiles.iter_mut().enumerate() {
+                        self.tile(lanes[d].panel(lp), across[d].panel(ap), lp, ap, tile);
+                    }
+                    let base = lp * R * self.lane_stride + ap * R * self.across_stride;
+                    let starts = (0..R).map(|j| (j, base + j * self.across_stride));
+                    for (j, at) in starts.take(across[0].valid(ap)) {
+                        (self.tiles.transpose)(std::array::from_fn(|d| &tiles[d][j]), &mut by_lane);
+                        for (i, depth) in by_lane.iter().enumerate().take(valid_lanes) {
+                            // SAFETY: as in `run`.
+                            unsafe { out.write(at + i * self.lane_stride, depth) };
+                        }
                     }
                 }
             }
+        })
+    }
+
+    /// `part(lane panels, row panels)` over all `lanes` x `across` panel
+    /// pairs (`per_pair` tiles each): in two parts at once, halves of the
+    /// longer of the two ranges, inside [`crate::on_two_threads`] where
+    /// the tiles hold at least [`SPLIT_BLOCKS`] blocks, else in one.
+    /// Different panels' tiles write different outputs, so the parts
+    /// share no output byte.
+    fn in_two(
+        &self,
+        lanes: usize,
+        across: usize,
+        per_pair: usize,
+        part: impl Fn(Range<usize>, Range<usize>) + Sync,
+    ) -> TractResult<()> {
+        let longer = lanes.max(across);
+        if !on_two() || longer < 2 || lanes * across * per_pair * self.blocks < SPLIT_BLOCKS {
+            part(0..lanes, 0..across);
+            return Ok(());
+        }
+        let half = longer / 2;
+        let (first, second) = if lanes >= across {
+            ((0..half, 0..across), (half..lanes, 0..across))
+        } else {
+            ((0..lanes, 0..half), (0..lanes, half..across))
+        };
+        let part = &part;
+        at_once(
+            || {
+                part(first.0, first.1);
+                Ok(())
+            },
+            || {
+                part(second.0, second.1);
+                Ok(())
+            },
+        )
+    }
+}
+
+/// Tile blocks (one block: four k values of a tile) below which a
+/// product's batch is one part ([`Layout::in_two`]): a hand-over to the
+/// helper thread costs about as much as a few hundred.
+const SPLIT_BLOCKS: usize = 4096;
+
+/// The output bytes of a batch, written by the tiles of one or two parts
+/// at once ([`Layout::in_two`]) through a pointer: each part writes bytes
+/// no other part reads or writes.
+struct Output<'a> {
+    ptr: *mut u8,
+    len: usize,
+    bytes: PhantomData<&'a mut [u8]>,
+}
+
+// SAFETY: an `Output` is the exclusive borrow of its bytes, shared only by
+// the parts of one `in_two`, whose writes are disjoint (`write`'s
+// contract).
+unsafe impl Send for Output<'_> {}
+unsafe impl Sync for Output<'_> {}
+
+impl<'a> Output<'a> {
+    fn of(bytes: &'a mut [u8]) -> Output<'a> {
+        Output {
+            ptr: bytes.as_mut_ptr(),
+            len: bytes.len(),
+            bytes: PhantomData,
+        }
+    }
+
+    /// `values` at `at`, checked to lie within the bytes.
+    ///
+    /// # Safety
+    /// No other thread reads or writes these bytes meanwhile.
+    unsafe fn write(&self, at: usize, values: &[u8]) {
+        assert!(
+            at <= self.len && values.len() <= self.len - at,
+            "ProductK4: output {at}..{} of {}",
+            at + values.len(),
+            self.len
+        );
+        // SAFETY: within the borrowed bytes (checked), not shared (the
+        // caller's guarantee).
+        unsafe {
+            self.ptr
+                .add(at)
+                .copy_from_nonoverlapping(values.as_ptr(), values.len())
+        };
+    }
+}
+
+/// `rows` transposed into `out`: `out[i][d] = rows[d][i]`, value by
+/// value.
+fn transpose<const R: usize>(rows: [&[u8; R]; R], out: &mut [[u8; R]; R]) {
+    for (i, row) in out.iter_mut().enumerate() {
+        for (d, v) in row.iter_mut().enumerate() {
+            *v = rows[d][i];
         }
     }
 }
 
-/// `rows` transposed: `out[i][d] = rows[d][i]`, value by value.
-fn transpose<const R: usize>(rows: [&[u8; R]; R]) -> [[u8; R]; R] {
-    std::array::from_fn(|i| std::array::from_fn(|d| rows[d][i]))
-}
-
-/// A tile's kernel: `tile[j][i]` from the sum over k of column i of
-/// `lanes` times column j of `across` (the first `blocks` blocks of one
-/// panel each; both slices hold them), plus `lane_offsets[i]` and
-/// `across_offsets[j]`, requantized.
+/// A tile's kernel: into the last argument, `tile[j][i]` from the sum
+/// over k of column i of `lanes` times column j of `across` (the first
+/// `blocks` blocks of one panel each; both slices hold them), plus
+/// `lane_offsets[i]` and `across_offsets[j]`, requantized.
 type TileKernel<const R: usize> =
-    fn(&[u8], &[u8], usize, &[i32; R], &[i32; R], &Requant) -> [[u8; R]; R];
+    fn(&[u8], &[u8], usize, &[i32; R], &[i32; R], &Requant, &mut [[u8; R]; R]);
+
+/// A transposition of `R` batches' rows, into the second argument.
+type Transpose<const R: usize> = fn([&[u8; R]; R], &mut [[u8; R]; R]);
 
 /// The kernels of `R` x `R` tiles: the tile, and the transposition of
 /// `R` batches' rows.
 #[derive(Clone, Copy)]
 struct Tiles<const R: usize> {
     kernel: TileKernel<R>,
-    transpose: fn([&[u8; R]; R]) -> [[u8; R]; R],
+    transpose: Transpose<R>,
 }
 
 /// 8 x 8 tiles: SDOT and NEON at `dotprod`, ymm VNNI at `avx512vnni`,
@@ -571,10 +689,12 @@ fn tiles_8(isa: Isa) -> Tiles<8> {
         return Tiles {
             // SAFETY: an `Isa` at dotprod exists only where the CPU has
             // the dot-product instructions (`Isa::new`).
-            kernel: |lanes, across, blocks, lane_offsets, across_offsets, requant| unsafe {
-                neon::tile(lanes, across, blocks, lane_offsets, across_offsets, requant)
+            kernel: |lanes, across, blocks, lane_offsets, across_offsets, requant, tile| {
+                *tile = unsafe {
+                    neon::tile(lanes, across, blocks, lane_offsets, across_offsets, requant)
+                }
             },
-            transpose: neon::transpose,
+            transpose: |rows, out| *out = neon::transpose(rows),
         };
     }
     #[cfg(target_arch = "x86_64")]
@@ -582,8 +702,8 @@ fn tiles_8(isa: Isa) -> Tiles<8> {
         return Tiles {
             // SAFETY: an `Isa` at avx512vnni exists only where the CPU has
             // AVX-512 F, BW, VL and VNNI (`Isa::new`).
-            kernel: |lanes, across, blocks, lane_offsets, across_offsets, requant| unsafe {
-                x86::tile_8(lanes, across, blocks, lane_offsets, across_offsets, requant)
+            kernel: |lanes, across, blocks, per_lane, per_row, requant, tile| unsafe {
+                x86::tile_8(lanes, across, blocks, per_lane, per_row, requant, tile)
             },
             transpose,
         };
@@ -602,8 +722,8 @@ fn tiles_16(isa: Isa) -> Tiles<16> {
     {
         let kernel: TileKernel<16> = if isa.avx512_vnni() {
             // SAFETY: as in `tiles_8`.
-            |lanes, across, blocks, lane_offsets, across_offsets, requant| unsafe {
-                x86::tile_16(lanes, across, blocks, lane_offsets, across_offsets, requant)
+            |lanes, across, blocks, per_lane, per_row, requant, tile| unsafe {
+                x86::tile_16(lanes, across, blocks, per_lane, per_row, requant, tile)
             }
         } else {
             portable_tile
@@ -628,14 +748,15 @@ fn portable_tile<const R: usize>(
     lane_offsets: &[i32; R],
     across_offsets: &[i32; R],
     requant: &Requant,
-) -> [[u8; R]; R] {
+    tile: &mut [[u8; R]; R],
+) {
     let sums = sums::<R>(lanes, across, blocks);
-    std::array::from_fn(|j| {
-        std::array::from_fn(|i| {
-            let v = sums[j][i].wrapping_add(lane_offsets[i]);
-            requant.apply(v.wrapping_add(across_offsets[j]))
-        })
-    })
+    for (j, row) in tile.iter_mut().enumerate() {
+        for (i, v) in row.iter_mut().enumerate() {
+            let sum = sums[j][i].wrapping_add(lane_offsets[i]);
+            *v = requant.apply(sum.wrapping_add(across_offsets[j]));
+        }
+    }
 }
 
 /// `sums[j][i]`: the sum over k of column i of `lanes` times column j of
@@ -978,7 +1099,8 @@ mod x86 {
                 lane_offsets: &[i32; $r],
                 across_offsets: &[i32; $r],
                 requant: &Requant,
-            ) -> [[u8; $r]; $r] {
+                out: &mut [[u8; $r]; $r],
+            ) {
                 use std::arch::x86_64::_mm_cvtsi32_si128;
                 use $w::*;
                 const R: usize = $r;
@@ -1014,7 +1136,6 @@ mod x86 {
                 let zero_point = set1_epi32(requant.zero_point);
                 let (high, low) = (set1_epi32(requant.high), set1_epi32(requant.low));
                 let scale = |v| sra_epi64(add_epi64(mul_epi32(v, mult), round), shift);
-                let mut out = [[0u8; R]; R];
                 for (j, row) in out.iter_mut().enumerate() {
                     let constant =
                         across_offsets[j].wrapping_sub(column_totals[j].wrapping_mul(128));
@@ -1023,7 +1144,6 @@ mod x86 {
                     let scaled = add_epi32(blend_odd(scale(v), odd), zero_point);
                     store_bytes(row, max_epi32(min_epi32(scaled, high), low));
                 }
-                out
             }
         };
     }
@@ -1035,7 +1155,7 @@ mod x86 {
     /// rounds of SSE2 unpacks of row pairs (bytes, pairs, quadruples,
     /// halves), each putting pair p's low half at p and its high half at
     /// p + 8, which leaves column c in register c's bits reversed.
-    pub(super) fn transpose_16(rows: [&[u8; 16]; 16]) -> [[u8; 16]; 16] {
+    pub(super) fn transpose_16(rows: [&[u8; 16]; 16], out: &mut [[u8; 16]; 16]) {
         use std::arch::x86_64::*;
         // SAFETY: each row is the 16 bytes loaded.
         let mut x = rows.map(|row| unsafe { _mm_loadu_si128(row.as_ptr().cast()) });
@@ -1057,13 +1177,11 @@ mod x86 {
                 }
             });
         }
-        let mut out = [[0u8; 16]; 16];
         for (c, row) in out.iter_mut().enumerate() {
             let register = x[(c as u8).reverse_bits() as usize >> 4];
             // SAFETY: `row` is the 16 bytes stored.
             unsafe { _mm_storeu_si128(row.as_mut_ptr().cast(), register) };
         }
-        out
     }
 }
 
@@ -1230,7 +1348,16 @@ mod tests {
                     panel_of(&across, k, 0, blocks, R),
                 );
                 for (name, kernel) in &kernels {
-                    let got = kernel(&l, &a, blocks, &lane_offsets, &across_offsets, &requant);
+                    let mut got = [[0u8; R]; R];
+                    kernel(
+                        &l,
+                        &a,
+                        blocks,
+                        &lane_offsets,
+                        &across_offsets,
+                        &requant,
+                        &mut got,
+                    );
                     assert_eq!(got, want, "{name} kernel, {R} wide, k {k}, {requant:?}");
                 }
             }
@@ -1241,10 +1368,11 @@ mod tests {
     /// ones.
     #[test]
     fn transposes() {
-        fn check<const R: usize>(transpose: fn([&[u8; R]; R]) -> [[u8; R]; R], name: &str) {
+        fn check<const R: usize>(transpose: Transpose<R>, name: &str) {
             let rows: [[u8; R]; R] =
                 std::array::from_fn(|d| std::array::from_fn(|i| (10 * d + i) as u8));
-            let got = transpose(std::array::from_fn(|d| &rows[d]));
+            let mut got = [[0u8; R]; R];
+            transpose(std::array::from_fn(|d| &rows[d]), &mut got);
             for (i, row) in got.iter().enumerate() {
                 for (d, &v) in row.iter().enumerate() {
                     assert_eq!(v, (10 * d + i) as u8, "{name}, {R} wide");
@@ -1286,13 +1414,27 @@ mod tests {
     #[test]
     fn runs_every_layout() -> TractResult<()> {
         for r in [8, 16] {
-            runs_every_layout_of_width(r)?;
+            runs_every_layout_of_width(r, (20, 17, 13), false)?;
         }
         Ok(())
     }
 
-    fn runs_every_layout_of_width(r: usize) -> TractResult<()> {
-        let (m, n, k) = (20, 17, 13);
+    /// The same with two threads, on products large enough to be split
+    /// (`SPLIT_BLOCKS`): along the lanes' panels or the rows'.
+    #[test]
+    fn runs_every_layout_on_two_threads() -> TractResult<()> {
+        for r in [8, 16] {
+            runs_every_layout_of_width(r, (300, 250, 64), true)?;
+            runs_every_layout_of_width(r, (40, 600, 64), true)?;
+        }
+        Ok(())
+    }
+
+    fn runs_every_layout_of_width(
+        r: usize,
+        (m, n, k): (usize, usize, usize),
+        two_threads: bool,
+    ) -> TractResult<()> {
         let a: Vec<i8> = bytes(k * m, 21).into_iter().map(|b| b as i8).collect();
         let requant = Requant {
             mult: 1_452_839_936,
@@ -1342,7 +1484,12 @@ mod tests {
                 col_offsets: col_offsets.clone(),
                 requant,
             };
-            let got = product.run(&[input.into_tvalue()])?;
+            let inputs = [input.into_tvalue()];
+            let got = if two_threads {
+                crate::on_two_threads(|| product.run(&inputs))?
+            } else {
+                product.run(&inputs)?
+            };
             let got = got.try_as_plain_ram()?;
             let got = got.as_slice::<u8>()?;
             let strides = [c_shape[1] * c_shape[2], c_shape[2], 1];
