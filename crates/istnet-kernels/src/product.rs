@@ -17,13 +17,16 @@
 //! tile's lanes run along the output's contiguous axis, so each of its
 //! rows is one 8-byte store; where that axis is a batch axis of the
 //! product (the grouped points' convolutions, batched over the
-//! neighbours), eight batches' tiles are transposed together and stored
-//! eight bytes at a time.
+//! neighbours), a tile's width of batches' tiles are transposed together
+//! and stored as many bytes at a time.
 //!
 //! On x86 with AVX-512 VNNI the tiles are `vpdpbusd` (unsigned by signed
 //! bytes: the lanes' bytes flipped to unsigned, 128 times the rows'
 //! column sums taken back out) in zmm registers for 16-column panels and
 //! ymm for 8-column ones, with the same requantization in 64-bit lanes.
+
+use std::marker::PhantomData;
+use std::ops::Range;
 
 use tract_linalg::mmm::{
     EagerPackedInput, MMMInputFormat, MMMInputValue, OutputStoreSpec, PackedMatrixStorage,
@@ -37,9 +40,6 @@ use tract_onnx::tract_core::ops::matmul::optimized::{
 };
 use tract_onnx::tract_core::ops::matmul::ModePicker;
 use tract_onnx::tract_core::{as_op, op_as_typed_op, op_out_of_plan};
-
-use std::marker::PhantomData;
-use std::ops::Range;
 
 use super::{at_once, constant_input, on_two};
 use crate::Isa;
@@ -335,9 +335,9 @@ impl ProductK4 {
         let batch_axes: TVec<usize> = (0..shape.len())
             .filter(|&a| a != self.m_axis && a != self.n_axis)
             .collect();
-        // Where neither is but a batch axis is, eight batches' tiles are
-        // computed together and stored transposed: eight bytes along that
-        // axis at a time.
+        // Where neither is but a batch axis is, R batches' tiles are
+        // computed together and stored transposed: R bytes along that axis
+        // at a time.
         let depth = batch_axes
             .iter()
             .copied()
@@ -528,9 +528,9 @@ impl<const R: usize> Layout<'_, R> {
         })
     }
 
-    /// Eight batches' tiles, consecutive along a contiguous output axis,
+    /// `R` batches' tiles, consecutive along a contiguous output axis,
     /// into `out` (from the first batch's first output): for each row and
-    /// lane of a tile, the eight batches' values are one 8-byte store.
+    /// lane of a tile, the `R` batches' values are one store.
     fn run_group(
         &self,
         lanes: [Panels<R>; R],
@@ -1650,8 +1650,9 @@ mod tests {
     /// tract's plans of quantized convolutions and matrix products with
     /// and without [`ProductK4`], byte for byte: 3x3 patches (the output
     /// pixels in the lanes), 1x1 convolutions whose products tract batches
-    /// over the last axis (stored eight batches at a time where that axis
-    /// is a multiple of 8, a byte at a time where not), products whose
+    /// over the last axis (stored a tile's width of batches at a time
+    /// where that axis is a multiple of it, a byte at a time where not),
+    /// products whose
     /// output has the weights' rows contiguous (constant panels in the
     /// lanes), strides, padding, input and output zero points, m and n not
     /// multiples of 8, depths of odd and even block counts.

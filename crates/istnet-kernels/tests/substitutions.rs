@@ -114,7 +114,7 @@ fn wanted(onnx: &Path, isa: Isa) -> TractResult<BTreeMap<&'static str, usize>> {
     if int8_convolutions > 0 && tract_reads_k4_panels() {
         wanted.insert("PackK4", int8_convolutions);
     }
-    if isa.int8_products() && int8_convolutions > 0 {
+    if isa.int8_products() && int8_convolutions > 0 && tract_reads_k4_panels() {
         wanted.insert("ProductK4", int8_convolutions);
     }
     Ok(wanted)
@@ -190,10 +190,11 @@ fn exported_graphs() {
 
 /// The shipped int8 graph (every convolution int8): at every level each
 /// of its int8 products is either the crate's `ProductK4` or tract's own,
-/// at `dotprod` and `avx512vnni` at most the matrix-vector ones (one
-/// output column, which tract's matrix-vector kernels may take) are
-/// tract's, and at the other levels all are; every float-to-uint8 border
-/// is `QuantizeU8`.
+/// at `dotprod` and `avx512vnni` (where tract's kernels, which follow the
+/// CPU or `TRACT_CPU_ISA`, pack the panels `ProductK4` reads) at most the
+/// matrix-vector ones (one output column, which tract's matrix-vector
+/// kernels may take) are tract's, and elsewhere all are; every
+/// float-to-uint8 border is `QuantizeU8`.
 #[test]
 fn shipped_int8_graph_runs_its_products_on_integer_kernels() {
     use tract_onnx::tract_core::internal::DimLike;
@@ -235,7 +236,7 @@ fn shipped_int8_graph_runs_its_products_on_integer_kernels() {
         );
         assert_eq!(ours + matrices_by_tract + matvec_by_tract, products, "{at}");
         assert_eq!(quantize, borders, "{at}: QuantizeU8");
-        if isa.dotprod() || isa.avx512_vnni() {
+        if isa.int8_products() && tract_reads_k4_panels() {
             assert_eq!(matrices_by_tract, 0, "{at}");
             assert!(matvec_by_tract <= 3, "{at}");
         } else {
