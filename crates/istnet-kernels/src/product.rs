@@ -689,12 +689,10 @@ fn tiles_8(isa: Isa) -> Tiles<8> {
         return Tiles {
             // SAFETY: an `Isa` at dotprod exists only where the CPU has
             // the dot-product instructions (`Isa::new`).
-            kernel: |lanes, across, blocks, lane_offsets, across_offsets, requant, tile| {
-                *tile = unsafe {
-                    neon::tile(lanes, across, blocks, lane_offsets, across_offsets, requant)
-                }
+            kernel: |lanes, across, blocks, per_lane, per_row, requant, tile| unsafe {
+                neon::tile(lanes, across, blocks, per_lane, per_row, requant, tile)
             },
-            transpose: |rows, out| *out = neon::transpose(rows),
+            transpose: neon::transpose,
         };
     }
     #[cfg(target_arch = "x86_64")]
@@ -802,7 +800,8 @@ mod neon {
         lane_offsets: &[i32; R],
         across_offsets: &[i32; R],
         requant: &Requant,
-    ) -> [[u8; R]; R] {
+        out: &mut [[u8; R]; R],
+    ) {
         let len = blocks * BLOCK;
         let (lanes, across) = (&lanes[..len], &across[..len]);
         // SAFETY: `lane_offsets` holds eight i32: two loads of four.
@@ -835,18 +834,16 @@ mod neon {
             let (v0, v1) = (scale(s[2 * j]), scale(s[2 * j + 1]));
             vqaddq_s16(vqmovn_high_s32(vqmovn_s32(v0), v1), zero_point)
         };
-        let mut out = [[0u8; R]; R];
         for (pair, bytes) in out.as_flattened_mut().chunks_exact_mut(2 * R).enumerate() {
             let both = vqmovun_high_s16(vqmovun_s16(row(2 * pair)), row(2 * pair + 1));
             // SAFETY: `bytes` is 16 bytes, two output rows.
             unsafe { vst1q_u8(bytes.as_mut_ptr(), vmaxq_u8(vminq_u8(both, high), low)) };
         }
-        out
     }
 
-    /// `rows` transposed: `out[i][d] = rows[d][i]`, by three levels of
-    /// `trn1`/`trn2` (bytes, pairs, quadruples).
-    pub(super) fn transpose(rows: [&[u8; R]; R]) -> [[u8; R]; R] {
+    /// `rows` transposed into `out`: `out[i][d] = rows[d][i]`, by three
+    /// levels of `trn1`/`trn2` (bytes, pairs, quadruples).
+    pub(super) fn transpose(rows: [&[u8; R]; R], out: &mut [[u8; R]; R]) {
         // SAFETY: NEON is part of every aarch64 target; each row and each
         // output row is 8 bytes.
         unsafe {
@@ -870,11 +867,9 @@ mod neon {
             let c26 = quads(even_top.1, even_bottom.1);
             let c37 = quads(odd_top.1, odd_bottom.1);
             let columns = [c04.0, c15.0, c26.0, c37.0, c04.1, c15.1, c26.1, c37.1];
-            let mut out = [[0u8; R]; R];
             for (column, row) in columns.iter().zip(out.iter_mut()) {
                 vst1_u8(row.as_mut_ptr(), vreinterpret_u8_u32(*column));
             }
-            out
         }
     }
 
