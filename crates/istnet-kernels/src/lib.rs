@@ -518,14 +518,13 @@ fn round_trip_source(model: &TypedModel, node: &TypedNode) -> Option<OutletId> {
 /// The crate's operator for `node` of `model`, if it has one.
 fn replacement(model: &TypedModel, node: &TypedNode, isa: Isa) -> Option<Box<dyn TypedOp>> {
     if let Some(product) = node.op_as::<OptMatMul>() {
-        let tie_free = requant::tie_free(model, node, product);
         // ProductK4 rounds ties up: any rule's values where none occurs.
         let ties_up = requant::tie_free_by(model, node, product, RoundingPolicy::PlusInf);
         let op = ties_up.as_ref().unwrap_or(product);
         if let Some(op) = ProductK4::replacing(model, node, op, isa) {
             return Some(Box::new(op));
         }
-        return tie_free.map(|op| Box::new(op) as Box<dyn TypedOp>);
+        return requant::tie_free(model, node, product).map(|op| Box::new(op) as Box<dyn TypedOp>);
     }
     let input = model.outlet_fact(*node.inputs.first()?).ok()?;
     if let Some(reduce) = node.op_as::<Reduce>() {
