@@ -370,9 +370,9 @@ thread_local! {
 /// enough work hands half of it (the `helper` module). The values are one
 /// thread's, bit for bit. tract's own operators stay on the calling
 /// thread: tract's pool gains nothing on this graph's small products,
-/// and its threads, woken for each, take the helper's core; a caller that wants them on a pool too (an int8 graph
-/// on aarch64, whose products are tract's) sets tract's executor around
-/// this (`multithread_tract_scope`). The helper spins for 2 ms after
+/// and its threads, woken for each, take the helper's core, so the crate
+/// builds tract without it (its `multithread-mm` feature is the
+/// `tract_check` example's alone, for comparison). The helper spins for 2 ms after
 /// each half, so a run keeps the second core busy that long after its
 /// last split node, then sleeps until the next run.
 pub fn on_two_threads<R>(run: impl FnOnce() -> R) -> R {
