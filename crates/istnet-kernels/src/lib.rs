@@ -212,9 +212,11 @@ use tract_onnx::tract_core::ops::quant::QuantizeLinearU8;
 /// [`PatchesK4`] and [`PackK4`], one repeated axis for [`SubRepeated`],
 /// no possible tie for the requantization rule, and then SDOT on this CPU
 /// and a uint8 output for [`ProductK4`]), and skips integer round
-/// trips through `TDim`. Returns how many nodes changed (a skipped round
-/// trip counts its second cast; a consumer that cannot be rewired keeps
-/// reading the cast, with the same values).
+/// trips through `TDim`; then makes each [`ProductK4`] and the
+/// [`MaxOverLastAxis`] after it one product ([`pool_products`]). Returns
+/// how many nodes changed (a skipped round trip counts its second cast; a
+/// consumer that cannot be rewired keeps reading the cast, with the same
+/// values; a pooled product counts once more).
 pub fn substitute(model: &mut TypedModel, isa: Isa) -> usize {
     let mut changed = 0;
     for id in 0..model.nodes().len() {
@@ -232,7 +234,49 @@ pub fn substitute(model: &mut TypedModel, isa: Isa) -> usize {
             }
         }
     }
-    changed
+    changed + pool_products(model)
+}
+
+/// Makes each [`ProductK4`] whose one consumer is a [`MaxOverLastAxis`]
+/// (neither of them an output of `model`) the product pooled over that
+/// axis ([`ProductK4::with_max_over_last_axis`]), and rewires the
+/// maximum's consumers to it; the maximum is left without any. Returns
+/// how many products changed. (A consumer that cannot be rewired keeps
+/// reading the maximum, now over an axis of one value: the same values.)
+fn pool_products(model: &mut TypedModel) -> usize {
+    let mut pooled = 0;
+    for id in 0..model.nodes().len() {
+        let node = model.node(id);
+        let Some(&input) = node.inputs.first() else {
+            continue;
+        };
+        let product = model.node(input.node);
+        let max = OutletId::new(id, 0);
+        let alone = product.outputs.len() == 1
+            && product.outputs[0].successors.len() == 1
+            && !model.outputs.contains(&input)
+            && !model.outputs.contains(&max);
+        let Some(op) = product
+            .op_as::<ProductK4>()
+            .filter(|_| alone && node.op_is::<MaxOverLastAxis>())
+            .and_then(ProductK4::with_max_over_last_axis)
+        else {
+            continue;
+        };
+        let Ok(facts) = op.output_facts(&[]) else {
+            continue;
+        };
+        let successors = node.outputs[0].successors.clone();
+        let product = model.node_mut(input.node);
+        product.outputs[0].fact = facts[0].clone();
+        product.op = Box::new(op);
+        for successor in successors {
+            // On failure the consumer keeps reading the maximum.
+            let _ = model.add_edge(input, successor);
+        }
+        pooled += 1;
+    }
+    pooled
 }
 
 /// Puts [`DirectConv`] in place of tract's `Conv` (f32, 3x3, stride 1,

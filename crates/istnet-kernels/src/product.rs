@@ -24,6 +24,14 @@
 //! bytes: the lanes' bytes flipped to unsigned, 128 times the rows'
 //! column sums taken back out) in zmm registers for 16-column panels and
 //! ymm for 8-column ones, with the same requantization in 64-bit lanes.
+//!
+//! Where the product's one consumer is the maximum over its last axis, a
+//! batch axis (the grouped points' max pool over their neighbours:
+//! [`crate::MaxOverLastAxis`]), the two are one [`ProductK4`]: the
+//! requantization never decreases, so the maximum of the requantized
+//! values is the requantized maximum of the sums, and each tile takes the
+//! maximum of its batches' sums in registers, then requantizes and stores
+//! once.
 
 use std::marker::PhantomData;
 use std::ops::Range;
@@ -172,6 +180,9 @@ pub struct ProductK4 {
     /// The same per column.
     col_offsets: Vec<i32>,
     requant: Requant,
+    /// The last axis, a batch axis, where the output is the maximum over
+    /// it (that axis of length 1): [`ProductK4::with_max_over_last_axis`].
+    max_over: Option<usize>,
 }
 
 impl ProductK4 {
@@ -307,7 +318,40 @@ impl ProductK4 {
                 low,
             },
             c_shape,
+            max_over: None,
         })
+    }
+
+    /// This product followed by the maximum over the output's last axis
+    /// (kept with length 1), as one product, where that axis is a batch
+    /// axis of at most [`MAX_POOLED`] batches and no sum plus constants
+    /// can leave i32 (so the maximum of the sums orders them as the
+    /// requantized values: the same bytes).
+    pub fn with_max_over_last_axis(&self) -> Option<ProductK4> {
+        let axis = self.c_shape.len().checked_sub(1)?;
+        let batches = self.c_shape[axis];
+        let largest = |offsets: &[i32]| offsets.iter().map(|o| i64::from(*o).abs()).max();
+        let bound = self.k as i64 * 128 * 128
+            + largest(&self.row_offsets).unwrap_or(0)
+            + largest(&self.col_offsets).unwrap_or(0);
+        let fits = (1..=MAX_POOLED).contains(&batches) && bound <= i64::from(i32::MAX);
+        if axis == self.m_axis || axis == self.n_axis || self.max_over.is_some() || !fits {
+            return None;
+        }
+        Some(ProductK4 {
+            max_over: Some(axis),
+            ..self.clone()
+        })
+    }
+
+    /// The output's shape: the product's, with the axis of the maximum
+    /// of length 1.
+    fn output_shape(&self) -> TVec<usize> {
+        let mut shape = self.c_shape.clone();
+        if let Some(axis) = self.max_over {
+            shape[axis] = 1;
+        }
+        shape
     }
 
     /// The output for `inputs` (the node's inputs, in order).
@@ -321,7 +365,7 @@ impl ProductK4 {
 
     /// The output for `inputs`, in tiles of `R` x `R`.
     fn run_tiles<const R: usize>(&self, inputs: &[TValue], tiles: Tiles<R>) -> TractResult<Tensor> {
-        let shape = &self.c_shape;
+        let shape = &self.output_shape();
         let stride = |axis: usize| shape[axis + 1..].iter().product::<usize>();
         let (m_stride, n_stride) = (stride(self.m_axis), stride(self.n_axis));
         // The tile's lanes run along the output's contiguous axis where
@@ -337,11 +381,13 @@ impl ProductK4 {
             .collect();
         // Where neither is but a batch axis is, R batches' tiles are
         // computed together and stored transposed: R bytes along that axis
-        // at a time.
-        let depth = batch_axes
-            .iter()
-            .copied()
-            .find(|&a| lane_stride != 1 && stride(a) == 1 && shape[a].is_multiple_of(R));
+        // at a time (unless the batches are pooled).
+        let depth = batch_axes.iter().copied().find(|&a| {
+            self.max_over.is_none()
+                && lane_stride != 1
+                && stride(a) == 1
+                && shape[a].is_multiple_of(R)
+        });
         let layout = Layout {
             tiles,
             blocks: self.k.div_ceil(4),
@@ -359,12 +405,12 @@ impl ProductK4 {
         let outer: TVec<usize> = batch_axes
             .iter()
             .copied()
-            .filter(|&a| Some(a) != depth)
+            .filter(|&a| Some(a) != depth && Some(a) != self.max_over)
             .collect();
         for _ in 0..outer.iter().map(|&a| shape[a]).product::<usize>() {
             let base: usize = outer.iter().map(|&a| coords[a] * stride(a)).sum();
-            match depth {
-                Some(axis) => {
+            match (depth, self.max_over) {
+                (Some(axis), _) => {
                     for first in (0..shape[axis]).step_by(R) {
                         coords[axis] = first;
                         let (l, a) = self.operands(inputs, &coords, a_lanes, layout.blocks)?;
@@ -378,7 +424,23 @@ impl ProductK4 {
                         layout.run_group(lanes, across, &mut out[base + first..])?;
                     }
                 }
-                None => {
+                (None, Some(axis)) => {
+                    let batches = self.c_shape[axis];
+                    ensure!(
+                        batches <= MAX_POOLED,
+                        "ProductK4: the maximum over {batches} batches, at most {MAX_POOLED}"
+                    );
+                    let (mut lanes, mut across) =
+                        ([Panels::EMPTY; MAX_POOLED], [Panels::EMPTY; MAX_POOLED]);
+                    for d in 0..batches {
+                        coords[axis] = d;
+                        (lanes[d], across[d]) =
+                            self.operands(inputs, &coords, a_lanes, layout.blocks)?;
+                    }
+                    coords[axis] = 0;
+                    layout.run_max(&lanes[..batches], &across[..batches], &mut out[base..])?;
+                }
+                (None, None) => {
                     let (lanes, across) = self.operands(inputs, &coords, a_lanes, layout.blocks)?;
                     layout.run(lanes, across, &mut out[base..])?;
                 }
@@ -421,6 +483,14 @@ struct Panels<'t, const R: usize> {
 }
 
 impl<'t, const R: usize> Panels<'t, R> {
+    /// No panel: a placeholder in arrays of panels.
+    const EMPTY: Panels<'t, R> = Panels {
+        bytes: &[],
+        panel_bytes: 0,
+        mn: 0,
+        len: 0,
+    };
+
     fn checked(
         value: &'t EagerPackedInput,
         what: &str,
@@ -501,15 +571,67 @@ impl<const R: usize> Layout<'_, R> {
 
     /// One batch's tiles into `out` (from the batch's first output).
     fn run(&self, lanes: Panels<R>, across: Panels<R>, out: &mut [u8]) -> TractResult<()> {
+        self.store(&lanes, &across, 1, out, |lp, ap, tile| {
+            self.tile(lanes.panel(lp), across.panel(ap), lp, ap, tile)
+        })
+    }
+
+    /// The maximum over batches of their tiles (`lanes[d]` and
+    /// `across[d]` batch d's panels) into `out` (from the output's
+    /// first value).
+    fn run_max(
+        &self,
+        lanes: &[Panels<R>],
+        across: &[Panels<R>],
+        out: &mut [u8],
+    ) -> TractResult<()> {
+        let (Some(first_lanes), Some(first_across)) = (lanes.first(), across.first()) else {
+            bail!("ProductK4: the maximum over no batch");
+        };
+        self.store(
+            first_lanes,
+            first_across,
+            lanes.len(),
+            out,
+            |lp, ap, tile| {
+                let mut pairs = lanes
+                    .iter()
+                    .zip(across)
+                    .map(|(l, a)| (l.panel(lp), a.panel(ap)));
+                (self.tiles.max_kernel)(
+                    &mut pairs,
+                    self.blocks,
+                    &self.lane_offsets[lp],
+                    &self.across_offsets[ap],
+                    &self.requant,
+                    tile,
+                )
+            },
+        )
+    }
+
+    /// The tiles `tile(lane panel, row panel, into)` makes for every pair
+    /// of the panels of `lanes` and `across` (`per_pair` tiles' work
+    /// each), into `out` (from the output's first value): each row of a
+    /// tile one store where the lanes are contiguous, else a byte at a
+    /// time.
+    fn store(
+        &self,
+        lanes: &Panels<R>,
+        across: &Panels<R>,
+        per_pair: usize,
+        out: &mut [u8],
+        tile: impl Fn(usize, usize, &mut [[u8; R]; R]) + Sync,
+    ) -> TractResult<()> {
         let out = Output::of(out);
-        self.in_two(lanes.count(), across.count(), 1, |lps, aps| {
-            let mut tile = [[0u8; R]; R];
+        self.in_two(lanes.count(), across.count(), per_pair, |lps, aps| {
+            let mut values = [[0u8; R]; R];
             for lp in lps {
                 let valid_lanes = lanes.valid(lp);
                 for ap in aps.clone() {
-                    self.tile(lanes.panel(lp), across.panel(ap), lp, ap, &mut tile);
+                    tile(lp, ap, &mut values);
                     let base = lp * R * self.lane_stride + ap * R * self.across_stride;
-                    for (j, row) in tile.iter().enumerate().take(across.valid(ap)) {
+                    for (j, row) in values.iter().enumerate().take(across.valid(ap)) {
                         let at = base + j * self.across_stride;
                         // SAFETY: the outputs of lane panel lp and row
                         // panel ap, which no other part writes (`in_two`).
@@ -599,6 +721,10 @@ impl<const R: usize> Layout<'_, R> {
     }
 }
 
+/// Batches a product pools at most ([`ProductK4::with_max_over_last_axis`]):
+/// the export's neighbour counts are 8 to 64.
+const MAX_POOLED: usize = 64;
+
 /// Tile blocks (one block: four k values of a tile) below which a
 /// product's batch is one part ([`Layout::in_two`]): a hand-over to the
 /// helper thread costs about as much as a few hundred.
@@ -666,14 +792,29 @@ fn transpose<const R: usize>(rows: [&[u8; R]; R], out: &mut [[u8; R]; R]) {
 type TileKernel<const R: usize> =
     fn(&[u8], &[u8], usize, &[i32; R], &[i32; R], &Requant, &mut [[u8; R]; R]);
 
+/// A tile's kernel pooled over batches: into the last argument,
+/// `tile[j][i]` from the largest over the pairs of panels (each batch's
+/// lanes' and rows', at least one pair) of the sum over k of column i of
+/// the lanes' times column j of the rows', plus `lane_offsets[i]` and
+/// `across_offsets[j]`, requantized.
+type MaxTileKernel<const R: usize> = fn(
+    &mut dyn Iterator<Item = (&[u8], &[u8])>,
+    usize,
+    &[i32; R],
+    &[i32; R],
+    &Requant,
+    &mut [[u8; R]; R],
+);
+
 /// A transposition of `R` batches' rows, into the second argument.
 type Transpose<const R: usize> = fn([&[u8; R]; R], &mut [[u8; R]; R]);
 
-/// The kernels of `R` x `R` tiles: the tile, and the transposition of
-/// `R` batches' rows.
+/// The kernels of `R` x `R` tiles: the tile, the tile pooled over
+/// batches, and the transposition of `R` batches' rows.
 #[derive(Clone, Copy)]
 struct Tiles<const R: usize> {
     kernel: TileKernel<R>,
+    max_kernel: MaxTileKernel<R>,
     transpose: Transpose<R>,
 }
 
@@ -692,6 +833,10 @@ fn tiles_8(isa: Isa) -> Tiles<8> {
             kernel: |lanes, across, blocks, per_lane, per_row, requant, tile| unsafe {
                 neon::tile(lanes, across, blocks, per_lane, per_row, requant, tile)
             },
+            // SAFETY: as for the tile.
+            max_kernel: |pairs, blocks, per_lane, per_row, requant, tile| unsafe {
+                neon::max_tile(pairs, blocks, per_lane, per_row, requant, tile)
+            },
             transpose: neon::transpose,
         };
     }
@@ -701,13 +846,18 @@ fn tiles_8(isa: Isa) -> Tiles<8> {
             // SAFETY: an `Isa` at avx512vnni exists only where the CPU has
             // AVX-512 F, BW, VL and VNNI (`Isa::new`).
             kernel: |lanes, across, blocks, per_lane, per_row, requant, tile| unsafe {
-                x86::tile_8(lanes, across, blocks, per_lane, per_row, requant, tile)
+                x86::w8::tile(lanes, across, blocks, per_lane, per_row, requant, tile)
+            },
+            // SAFETY: as for the tile.
+            max_kernel: |pairs, blocks, per_lane, per_row, requant, tile| unsafe {
+                x86::w8::max_tile(pairs, blocks, per_lane, per_row, requant, tile)
             },
             transpose,
         };
     }
     Tiles {
         kernel: portable_tile,
+        max_kernel: portable_max_tile,
         transpose,
     }
 }
@@ -718,22 +868,30 @@ fn tiles_8(isa: Isa) -> Tiles<8> {
 fn tiles_16(isa: Isa) -> Tiles<16> {
     #[cfg(target_arch = "x86_64")]
     {
-        let kernel: TileKernel<16> = if isa.avx512_vnni() {
-            // SAFETY: as in `tiles_8`.
-            |lanes, across, blocks, per_lane, per_row, requant, tile| unsafe {
-                x86::tile_16(lanes, across, blocks, per_lane, per_row, requant, tile)
-            }
+        let (kernel, max_kernel): (TileKernel<16>, MaxTileKernel<16>) = if isa.avx512_vnni() {
+            (
+                // SAFETY: as in `tiles_8`.
+                |lanes, across, blocks, per_lane, per_row, requant, tile| unsafe {
+                    x86::w16::tile(lanes, across, blocks, per_lane, per_row, requant, tile)
+                },
+                // SAFETY: as in `tiles_8`.
+                |pairs, blocks, per_lane, per_row, requant, tile| unsafe {
+                    x86::w16::max_tile(pairs, blocks, per_lane, per_row, requant, tile)
+                },
+            )
         } else {
-            portable_tile
+            (portable_tile, portable_max_tile)
         };
         Tiles {
             kernel,
+            max_kernel,
             transpose: x86::transpose_16,
         }
     }
     #[cfg(not(target_arch = "x86_64"))]
     Tiles {
         kernel: portable_tile,
+        max_kernel: portable_max_tile,
         transpose,
     }
 }
@@ -752,6 +910,31 @@ fn portable_tile<const R: usize>(
     for (j, row) in tile.iter_mut().enumerate() {
         for (i, v) in row.iter_mut().enumerate() {
             let sum = sums[j][i].wrapping_add(lane_offsets[i]);
+            *v = requant.apply(sum.wrapping_add(across_offsets[j]));
+        }
+    }
+}
+
+/// The pooled tile kernel value by value.
+fn portable_max_tile<const R: usize>(
+    pairs: &mut dyn Iterator<Item = (&[u8], &[u8])>,
+    blocks: usize,
+    lane_offsets: &[i32; R],
+    across_offsets: &[i32; R],
+    requant: &Requant,
+    tile: &mut [[u8; R]; R],
+) {
+    let mut most = [[i32::MIN; R]; R];
+    for (lanes, across) in pairs {
+        for (most, sums) in most.iter_mut().zip(sums::<R>(lanes, across, blocks)) {
+            for (m, s) in most.iter_mut().zip(sums) {
+                *m = (*m).max(s);
+            }
+        }
+    }
+    for (j, row) in tile.iter_mut().enumerate() {
+        for (i, v) in row.iter_mut().enumerate() {
+            let sum = most[j][i].wrapping_add(lane_offsets[i]);
             *v = requant.apply(sum.wrapping_add(across_offsets[j]));
         }
     }
@@ -804,6 +987,56 @@ mod neon {
     ) {
         let len = blocks * BLOCK;
         let (lanes, across) = (&lanes[..len], &across[..len]);
+        // The sums start from the constants.
+        let s = constants([vdupq_n_s32(0); 16], lane_offsets, across_offsets);
+        // SAFETY: both slices hold `blocks` blocks; the CPU has SDOT (the
+        // caller's guarantee).
+        let s = unsafe { sums(s, lanes.as_ptr(), across.as_ptr(), blocks) };
+        requantize(s, requant, out)
+    }
+
+    /// The pooled tile kernel ([`super::MaxTileKernel`]) in SDOT and NEON.
+    ///
+    /// # Safety
+    /// The CPU has the dot-product instructions.
+    #[target_feature(enable = "dotprod")]
+    pub(super) unsafe fn max_tile(
+        pairs: &mut dyn Iterator<Item = (&[u8], &[u8])>,
+        blocks: usize,
+        lane_offsets: &[i32; R],
+        across_offsets: &[i32; R],
+        requant: &Requant,
+        out: &mut [[u8; R]; R],
+    ) {
+        let len = blocks * BLOCK;
+        let mut most = [vdupq_n_s32(i32::MIN); 16];
+        for (lanes, across) in pairs {
+            let (lanes, across) = (&lanes[..len], &across[..len]);
+            // SAFETY: as in `tile`.
+            let s = unsafe {
+                sums(
+                    [vdupq_n_s32(0); 16],
+                    lanes.as_ptr(),
+                    across.as_ptr(),
+                    blocks,
+                )
+            };
+            for (m, s) in most.iter_mut().zip(s) {
+                *m = vmaxq_s32(*m, s);
+            }
+        }
+        requantize(constants(most, lane_offsets, across_offsets), requant, out)
+    }
+
+    /// `s` (row j's lanes 0 to 3 in `s[2j]`, 4 to 7 in `s[2j + 1]`) plus
+    /// the lanes' and the rows' constants.
+    #[inline]
+    #[target_feature(enable = "dotprod")]
+    fn constants(
+        mut s: [int32x4_t; 16],
+        lane_offsets: &[i32; R],
+        across_offsets: &[i32; R],
+    ) -> [int32x4_t; 16] {
         // SAFETY: `lane_offsets` holds eight i32: two loads of four.
         let (first, second) = unsafe {
             (
@@ -811,14 +1044,18 @@ mod neon {
                 vld1q_s32(lane_offsets[4..].as_ptr()),
             )
         };
-        // The sums start from the constants.
-        let mut s = [first; 16];
         for (j, pair) in s.chunks_exact_mut(2).enumerate() {
             let across = vdupq_n_s32(across_offsets[j]);
-            (pair[0], pair[1]) = (vaddq_s32(first, across), vaddq_s32(second, across));
+            pair[0] = vaddq_s32(pair[0], vaddq_s32(first, across));
+            pair[1] = vaddq_s32(pair[1], vaddq_s32(second, across));
         }
-        // SAFETY: both slices hold `blocks` blocks.
-        let s = unsafe { sums(s, lanes.as_ptr(), across.as_ptr(), blocks) };
+        s
+    }
+
+    /// The sums `s` (as in [`constants`]) requantized into `out`.
+    #[inline]
+    #[target_feature(enable = "dotprod")]
+    fn requantize(s: [int32x4_t; 16], requant: &Requant, out: &mut [[u8; R]; R]) {
         let mult = vdupq_n_s32(requant.mult);
         // sqdmulh is floor(2·v·mult / 2³²), and the rounding shift right
         // by the rest, floor(x / 2^rest + 1/2), of that floor is that of
@@ -1014,8 +1251,6 @@ mod neon {
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use super::{block, Requant};
-
     /// The intrinsics of zmm registers by the names the tiles use.
     mod zmm {
         use std::arch::x86_64::*;
@@ -1027,7 +1262,7 @@ mod x86 {
             _mm512_set1_epi64 as set1_epi64, _mm512_set1_epi8 as set1_epi8,
             _mm512_setzero_si512 as setzero, _mm512_slli_epi64 as slli_epi64,
             _mm512_sra_epi64 as sra_epi64, _mm512_srli_epi64 as srli_epi64,
-            _mm512_storeu_si512 as storeu, _mm512_xor_si512 as xor,
+            _mm512_storeu_si512 as storeu, _mm512_sub_epi32 as sub_epi32, _mm512_xor_si512 as xor,
         };
 
         /// The odd 32-bit lanes of `odd`, the even ones of `even`.
@@ -1055,7 +1290,7 @@ mod x86 {
             _mm256_set1_epi64x as set1_epi64, _mm256_set1_epi8 as set1_epi8,
             _mm256_setzero_si256 as setzero, _mm256_slli_epi64 as slli_epi64,
             _mm256_sra_epi64 as sra_epi64, _mm256_srli_epi64 as srli_epi64,
-            _mm256_storeu_si256 as storeu, _mm256_xor_si256 as xor,
+            _mm256_storeu_si256 as storeu, _mm256_sub_epi32 as sub_epi32, _mm256_xor_si256 as xor,
         };
 
         /// The odd 32-bit lanes of `odd`, the even ones of `even`.
@@ -1072,8 +1307,9 @@ mod x86 {
         }
     }
 
-    /// Defines the tile kernel ([`super::TileKernel`]) for panels of `$r`
-    /// columns in the registers of module `$w`. Per block: the lanes'
+    /// Defines, in a module of its own, the tile kernels
+    /// ([`super::TileKernel`], [`super::MaxTileKernel`]) for panels of
+    /// `$r` columns in the registers of module `$w`. Per block: the lanes'
     /// bytes, their sign bits flipped (each `l + 128`, unsigned), one
     /// `vpdpbusd` per row against its column's four bytes broadcast, and
     /// one of ones against the rows' block for each column's sum, so that
@@ -1082,69 +1318,122 @@ mod x86 {
     /// `(v·mult + 2^(shift − 2)) >> (shift − 1)` (the same floor) in
     /// 64-bit lanes, even and odd ones apart; the zero point, the clamps,
     /// the low bytes.
-    macro_rules! vnni_tile {
-        ($name:ident, $r:literal, $w:ident) => {
-            /// The tile kernel for panels of this many columns; the CPU
-            /// must have AVX-512 F, BW, VL and VNNI.
-            #[target_feature(enable = "avx2,avx512f,avx512bw,avx512vl,avx512vnni")]
-            pub(super) fn $name(
-                lanes: &[u8],
-                across: &[u8],
-                blocks: usize,
-                lane_offsets: &[i32; $r],
-                across_offsets: &[i32; $r],
-                requant: &Requant,
-                out: &mut [[u8; $r]; $r],
-            ) {
+    macro_rules! vnni_tiles {
+        ($module:ident, $r:literal, $w:ident) => {
+            pub(super) mod $module {
+                use super::super::{block, Requant};
+                use super::$w::*;
                 use std::arch::x86_64::_mm_cvtsi32_si128;
-                use $w::*;
+
                 const R: usize = $r;
-                let len = blocks * block(R);
-                let (lanes, across) = (&lanes[..len], &across[..len]);
-                let (flip, ones) = (set1_epi8(-128), set1_epi8(1));
-                let mut sums: [Vector; R] = [setzero(); R];
-                let mut column_sums = setzero();
-                for (l, a) in lanes
-                    .chunks_exact(block(R))
-                    .zip(across.chunks_exact(block(R)))
-                {
-                    // SAFETY: each chunk is one register's bytes.
-                    let (l, rows) = unsafe { (loadu(l.as_ptr().cast()), loadu(a.as_ptr().cast())) };
-                    let l = xor(l, flip);
-                    column_sums = dpbusd(column_sums, ones, rows);
-                    for (sum, column) in sums.iter_mut().zip(a.chunks_exact(4)) {
-                        let column =
-                            i32::from_le_bytes([column[0], column[1], column[2], column[3]]);
-                        *sum = dpbusd(*sum, l, set1_epi32(column));
+
+                /// The tile's sums of the flipped lanes (row j's in
+                /// `sums[j]`: 128 times its column's sum too much) and
+                /// the rows' column sums.
+                #[inline]
+                #[target_feature(enable = "avx2,avx512f,avx512bw,avx512vl,avx512vnni")]
+                fn dot(lanes: &[u8], across: &[u8], blocks: usize) -> ([Vector; R], [i32; R]) {
+                    let len = blocks * block(R);
+                    let (lanes, across) = (&lanes[..len], &across[..len]);
+                    let (flip, ones) = (set1_epi8(-128), set1_epi8(1));
+                    let mut sums: [Vector; R] = [setzero(); R];
+                    let mut column_sums = setzero();
+                    for (l, a) in lanes
+                        .chunks_exact(block(R))
+                        .zip(across.chunks_exact(block(R)))
+                    {
+                        // SAFETY: each chunk is one register's bytes.
+                        let (l, rows) =
+                            unsafe { (loadu(l.as_ptr().cast()), loadu(a.as_ptr().cast())) };
+                        let l = xor(l, flip);
+                        column_sums = dpbusd(column_sums, ones, rows);
+                        for (sum, column) in sums.iter_mut().zip(a.chunks_exact(4)) {
+                            let column =
+                                i32::from_le_bytes([column[0], column[1], column[2], column[3]]);
+                            *sum = dpbusd(*sum, l, set1_epi32(column));
+                        }
+                    }
+                    let mut column_totals = [0i32; R];
+                    // SAFETY: R i32 are one register's bytes.
+                    unsafe { storeu(column_totals.as_mut_ptr().cast(), column_sums) };
+                    (sums, column_totals)
+                }
+
+                /// Row j of `out`: `v[j]` plus the lanes' constants and
+                /// `constants[j]`, requantized.
+                #[inline]
+                #[target_feature(enable = "avx2,avx512f,avx512bw,avx512vl,avx512vnni")]
+                fn requantize(
+                    v: &[Vector; R],
+                    constants: &[i32; R],
+                    lane_offsets: &[i32; R],
+                    requant: &Requant,
+                    out: &mut [[u8; R]; R],
+                ) {
+                    // SAFETY: R i32 are one register's bytes.
+                    let lane_offsets = unsafe { loadu(lane_offsets.as_ptr().cast()) };
+                    let mult = set1_epi64(i64::from(requant.mult));
+                    let round = set1_epi64(1 << (requant.shift - 2));
+                    let shift = _mm_cvtsi32_si128(requant.shift as i32 - 1);
+                    let zero_point = set1_epi32(requant.zero_point);
+                    let (high, low) = (set1_epi32(requant.high), set1_epi32(requant.low));
+                    let scale = |v| sra_epi64(add_epi64(mul_epi32(v, mult), round), shift);
+                    for ((row, v), constant) in out.iter_mut().zip(v).zip(constants) {
+                        let v = add_epi32(add_epi32(*v, lane_offsets), set1_epi32(*constant));
+                        let odd = slli_epi64::<32>(scale(srli_epi64::<32>(v)));
+                        let scaled = add_epi32(blend_odd(scale(v), odd), zero_point);
+                        store_bytes(row, max_epi32(min_epi32(scaled, high), low));
                     }
                 }
-                let mut column_totals = [0i32; R];
-                // SAFETY: R i32 are one register's bytes, for the store
-                // and for the load.
-                let lane_offsets = unsafe {
-                    storeu(column_totals.as_mut_ptr().cast(), column_sums);
-                    loadu(lane_offsets.as_ptr().cast())
-                };
-                let mult = set1_epi64(i64::from(requant.mult));
-                let round = set1_epi64(1 << (requant.shift - 2));
-                let shift = _mm_cvtsi32_si128(requant.shift as i32 - 1);
-                let zero_point = set1_epi32(requant.zero_point);
-                let (high, low) = (set1_epi32(requant.high), set1_epi32(requant.low));
-                let scale = |v| sra_epi64(add_epi64(mul_epi32(v, mult), round), shift);
-                for (j, row) in out.iter_mut().enumerate() {
-                    let constant =
-                        across_offsets[j].wrapping_sub(column_totals[j].wrapping_mul(128));
-                    let v = add_epi32(add_epi32(sums[j], lane_offsets), set1_epi32(constant));
-                    let odd = slli_epi64::<32>(scale(srli_epi64::<32>(v)));
-                    let scaled = add_epi32(blend_odd(scale(v), odd), zero_point);
-                    store_bytes(row, max_epi32(min_epi32(scaled, high), low));
+
+                /// The tile kernel for panels of this many columns; the
+                /// CPU must have AVX-512 F, BW, VL and VNNI.
+                #[target_feature(enable = "avx2,avx512f,avx512bw,avx512vl,avx512vnni")]
+                pub(in super::super) fn tile(
+                    lanes: &[u8],
+                    across: &[u8],
+                    blocks: usize,
+                    lane_offsets: &[i32; R],
+                    across_offsets: &[i32; R],
+                    requant: &Requant,
+                    out: &mut [[u8; R]; R],
+                ) {
+                    let (sums, column_totals) = dot(lanes, across, blocks);
+                    let constants: [i32; R] = std::array::from_fn(|j| {
+                        across_offsets[j].wrapping_sub(column_totals[j].wrapping_mul(128))
+                    });
+                    requantize(&sums, &constants, lane_offsets, requant, out)
+                }
+
+                /// The pooled tile kernel for panels of this many
+                /// columns: each batch's sums, 128 times the column sums
+                /// taken out, their maximum, requantized once; the CPU
+                /// must have AVX-512 F, BW, VL and VNNI.
+                #[target_feature(enable = "avx2,avx512f,avx512bw,avx512vl,avx512vnni")]
+                pub(in super::super) fn max_tile(
+                    pairs: &mut dyn Iterator<Item = (&[u8], &[u8])>,
+                    blocks: usize,
+                    lane_offsets: &[i32; R],
+                    across_offsets: &[i32; R],
+                    requant: &Requant,
+                    out: &mut [[u8; R]; R],
+                ) {
+                    let mut most = [set1_epi32(i32::MIN); R];
+                    for (lanes, across) in pairs {
+                        let (sums, column_totals) = dot(lanes, across, blocks);
+                        for ((m, sum), total) in most.iter_mut().zip(sums).zip(column_totals) {
+                            let exact = sub_epi32(sum, set1_epi32(total.wrapping_mul(128)));
+                            *m = max_epi32(*m, exact);
+                        }
+                    }
+                    requantize(&most, across_offsets, lane_offsets, requant, out)
                 }
             }
         };
     }
 
-    vnni_tile!(tile_16, 16, zmm);
-    vnni_tile!(tile_8, 8, ymm);
+    vnni_tiles!(w16, 16, zmm);
+    vnni_tiles!(w8, 8, ymm);
 
     /// `rows` transposed, `out[i][d] = rows[d][i]`, 16 x 16 bytes: four
     /// rounds of SSE2 unpacks of row pairs (bytes, pairs, quadruples,
@@ -1198,7 +1487,7 @@ impl EvalOp for ProductK4 {
 
 impl TypedOp for ProductK4 {
     fn output_facts(&self, _inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
-        Ok(tvec!(u8::fact(&*self.c_shape)))
+        Ok(tvec!(u8::fact(&*self.output_shape())))
     }
 
     as_op!();
@@ -1208,7 +1497,9 @@ impl TypedOp for ProductK4 {
 mod tests {
     use super::*;
     use crate::substitute;
+    use crate::MaxOverLastAxis;
     use tract_linalg::mmm::PackedExoticFact;
+    use tract_onnx::tract_core::ops::cast::cast;
     use tract_onnx::tract_core::ops::cnn::{Conv, KernelFormat, PaddingSpec, PoolSpec};
     use tract_onnx::tract_core::ops::einsum::EinSum;
     use tract_onnx::tract_core::ops::nn::DataFormat;
@@ -1275,6 +1566,18 @@ mod tests {
         panel
     }
 
+    /// The `portable` kernel and `pick`'s at every level of this CPU with
+    /// tiles `r` wide, by name.
+    fn every_kernel<K>(r: usize, portable: K, pick: impl Fn(Isa) -> K) -> Vec<(String, K)> {
+        let mut kernels = vec![("portable".to_string(), portable)];
+        for isa in Isa::supported() {
+            if has_tiles(isa, r) {
+                kernels.push((format!("{isa}"), pick(isa)));
+            }
+        }
+        kernels
+    }
+
     /// Every tile kernel of this CPU, 8 and 16 wide, against sums of the
     /// unpacked matrices and the requantization above.
     #[test]
@@ -1288,13 +1591,8 @@ mod tests {
     /// multiple of 4), values at the int8 extremes, constants on both
     /// axes, scales that saturate both ways.
     fn tiles_of_width_match_the_sums<const R: usize>(tiles: fn(Isa) -> Tiles<R>) {
-        let mut kernels: Vec<(String, TileKernel<R>)> =
-            vec![("portable".into(), portable_tile::<R>)];
-        for isa in Isa::supported() {
-            if has_tiles(isa, R) {
-                kernels.push((format!("{isa}"), tiles(isa).kernel));
-            }
-        }
+        let portable: TileKernel<R> = portable_tile::<R>;
+        let kernels = every_kernel(R, portable, |isa| tiles(isa).kernel);
         for (case, k) in [1usize, 4, 7, 8, 13, 21, 24].into_iter().enumerate() {
             let blocks = k.div_ceil(4);
             let seed = case as u32;
@@ -1359,6 +1657,80 @@ mod tests {
         }
     }
 
+    /// Every pooled tile kernel of this CPU, 8 and 16 wide, against the
+    /// largest over the batches of the requantized sums of the unpacked
+    /// matrices.
+    #[test]
+    fn max_tiles_match_the_sums() {
+        max_tiles_of_width_match_the_sums(tiles_8);
+        max_tiles_of_width_match_the_sums(tiles_16);
+    }
+
+    /// The portable pooled tile and those `tiles` gives at every level of
+    /// this CPU, `R` wide: 1, 3 and 16 batches, depths of 1 to 6 blocks,
+    /// constants on both axes, a scale with a zero point and clamps.
+    fn max_tiles_of_width_match_the_sums<const R: usize>(tiles: fn(Isa) -> Tiles<R>) {
+        let portable: MaxTileKernel<R> = portable_max_tile::<R>;
+        let kernels = every_kernel(R, portable, |isa| tiles(isa).max_kernel);
+        let requant = Requant {
+            mult: 1_563_300_864,
+            shift: 40,
+            zero_point: 117,
+            high: 250,
+            low: 5,
+        };
+        let lane_offsets: [i32; R] = std::array::from_fn(|i| i as i32 * 911 - 3000);
+        let across_offsets: [i32; R] = std::array::from_fn(|j| 2000 - j as i32 * 613);
+        for (case, (k, batches)) in [(1usize, 3u32), (7, 1), (13, 16), (24, 3), (21, 16)]
+            .into_iter()
+            .enumerate()
+        {
+            let blocks = k.div_ceil(4);
+            let matrix = |seed: u32| -> Vec<i8> {
+                bytes(k * R, seed).into_iter().map(|b| b as i8).collect()
+            };
+            let pairs: Vec<(Vec<i8>, Vec<i8>)> = (0..batches)
+                .map(|d| {
+                    (
+                        matrix(case as u32 * 50 + d),
+                        matrix(case as u32 * 50 + d + 1000),
+                    )
+                })
+                .collect();
+            let want: [[u8; R]; R] = std::array::from_fn(|j| {
+                std::array::from_fn(|i| {
+                    let requantized = pairs.iter().map(|(lanes, across)| {
+                        let dot: i32 = (0..k)
+                            .map(|t| i32::from(lanes[t * R + i]) * i32::from(across[t * R + j]))
+                            .sum();
+                        requant.apply(dot + lane_offsets[i] + across_offsets[j])
+                    });
+                    requantized.max().unwrap_or(0)
+                })
+            });
+            let panels: Vec<(Vec<u8>, Vec<u8>)> = pairs
+                .iter()
+                .map(|(l, a)| (panel_of(l, k, 0, blocks, R), panel_of(a, k, 0, blocks, R)))
+                .collect();
+            for (name, kernel) in &kernels {
+                let mut got = [[0u8; R]; R];
+                let mut pairs = panels.iter().map(|(l, a)| (&l[..], &a[..]));
+                kernel(
+                    &mut pairs,
+                    blocks,
+                    &lane_offsets,
+                    &across_offsets,
+                    &requant,
+                    &mut got,
+                );
+                assert_eq!(
+                    got, want,
+                    "{name} kernel, {R} wide, k {k}, {batches} batches"
+                );
+            }
+        }
+    }
+
     /// The transposition of every level's 8 x 8 tiles and of the 16 x 16
     /// ones.
     #[test]
@@ -1403,9 +1775,10 @@ mod tests {
     /// 16-column panels in every output layout `run` tells apart, against
     /// sums of the unpacked matrices: m contiguous (a in the lanes), n
     /// contiguous (b in the lanes), a contiguous batch axis of 16 (a tile's
-    /// width of batches transposed together) and of 5 (a byte at a time);
-    /// m 20 and n 17, partial tiles on both axes; constants per row and
-    /// per column.
+    /// width of batches transposed together) and of 5 (a byte at a time),
+    /// and the maximum over a last batch axis of 16, 5 and 1 (with m or
+    /// n contiguous in the output); m 20 and n 17, partial tiles on both
+    /// axes; constants per row and per column.
     #[test]
     fn runs_every_layout() -> TractResult<()> {
         for r in [8, 16] {
@@ -1445,10 +1818,16 @@ mod tests {
         };
         let row_offsets = padded(m, &|i| i as i32 * 1000 - 4000);
         let col_offsets = padded(n, &|j| 3000 - j as i32 * 700);
-        // (m axis, n axis, batch axis, batches)
-        for (m_axis, n_axis, batch_axis, batches) in
-            [(1, 2, 0, 3), (2, 0, 1, 3), (0, 1, 2, 16), (0, 1, 2, 5)]
-        {
+        // (m axis, n axis, batch axis, batches, the maximum over them)
+        for (m_axis, n_axis, batch_axis, batches, pooled) in [
+            (1, 2, 0, 3, false),
+            (2, 0, 1, 3, false),
+            (0, 1, 2, 16, false),
+            (0, 1, 2, 5, false),
+            (0, 1, 2, 16, true),
+            (1, 0, 2, 5, true),
+            (0, 1, 2, 1, true),
+        ] {
             let bs: Vec<Vec<i8>> = (0..batches)
                 .map(|b| {
                     let values = bytes(k * n, 50 + b as u32);
@@ -1478,6 +1857,13 @@ mod tests {
                 row_offsets: row_offsets.clone(),
                 col_offsets: col_offsets.clone(),
                 requant,
+                max_over: None,
+            };
+            let product = match pooled {
+                true => product
+                    .with_max_over_last_axis()
+                    .context("the maximum over the last axis")?,
+                false => product,
             };
             let inputs = [input.into_tvalue()];
             let got = if two_threads {
@@ -1485,20 +1871,32 @@ mod tests {
             } else {
                 product.run(&inputs)?
             };
+            let out_shape = got.shape().to_vec();
             let got = got.try_as_plain_ram()?;
             let got = got.as_slice::<u8>()?;
-            let strides = [c_shape[1] * c_shape[2], c_shape[2], 1];
-            for (batch, b) in bs.iter().enumerate() {
-                for i in 0..m {
-                    for j in 0..n {
-                        let dot: i32 = (0..k)
-                            .map(|t| i32::from(a[t * m + i]) * i32::from(b[t * n + j]))
-                            .sum();
-                        let want = requant.apply(dot + row_offsets[i] + col_offsets[j]);
-                        let at =
-                            i * strides[m_axis] + j * strides[n_axis] + batch * strides[batch_axis];
+            let strides = [out_shape[1] * out_shape[2], out_shape[2], 1];
+            let value = |b: &[i8], i: usize, j: usize| {
+                let dot: i32 = (0..k)
+                    .map(|t| i32::from(a[t * m + i]) * i32::from(b[t * n + j]))
+                    .sum();
+                requant.apply(dot + row_offsets[i] + col_offsets[j])
+            };
+            for i in 0..m {
+                for j in 0..n {
+                    let at = i * strides[m_axis] + j * strides[n_axis];
+                    if pooled {
+                        let want = bs.iter().map(|b| value(b, i, j)).max();
                         assert_eq!(
-                            got[at], want,
+                            Some(got[at]),
+                            want,
+                            "{r} wide, {c_shape:?}, pooled: row {i}, column {j}"
+                        );
+                        continue;
+                    }
+                    for (batch, b) in bs.iter().enumerate() {
+                        assert_eq!(
+                            got[at + batch * strides[batch_axis]],
+                            value(b, i, j),
                             "{r} wide, {c_shape:?}: batch {batch}, row {i}, column {j}"
                         );
                     }
@@ -1532,6 +1930,7 @@ mod tests {
                 high: 255,
                 low: 0,
             },
+            max_over: None,
         };
         let input = || Operand::Input {
             slot: 0,
@@ -1555,6 +1954,48 @@ mod tests {
         Ok(())
     }
 
+    /// The maximum joins a product only over a last batch axis of at most
+    /// [`MAX_POOLED`] batches whose sums and constants fit i32.
+    #[test]
+    fn pools_only_a_last_batch_axis() -> TractResult<()> {
+        let k = 4;
+        let product = |c_shape: TVec<usize>, row_offset: i32| ProductK4 {
+            isa: Isa::best(),
+            r: R,
+            c_shape,
+            m_axis: 0,
+            n_axis: 1,
+            k,
+            a: Operand::Const(packed(&[1i8; 4 * 8], k, R).expect("packed")),
+            b: Operand::Input {
+                slot: 0,
+                mapping: tvec![(2, 0)],
+            },
+            row_offsets: vec![row_offset; 8],
+            col_offsets: vec![0; 8],
+            requant: Requant {
+                mult: 1 << 30,
+                shift: 33,
+                zero_point: 0,
+                high: 255,
+                low: 0,
+            },
+            max_over: None,
+        };
+        let pooled = |c_shape: TVec<usize>, row_offset| {
+            product(c_shape, row_offset)
+                .with_max_over_last_axis()
+                .and_then(|p| p.max_over)
+        };
+        assert_eq!(pooled(tvec![8, 8, MAX_POOLED], 0), Some(2));
+        assert_eq!(pooled(tvec![8, 8, MAX_POOLED + 1], 0), None, "too many");
+        assert_eq!(pooled(tvec![8, 8, 16], i32::MAX - 1000), None, "past i32");
+        assert_eq!(pooled(tvec![8, 8], 0), None, "the n axis");
+        let twice = product(tvec![8, 8, 16], 0).with_max_over_last_axis();
+        assert!(twice.and_then(|p| p.with_max_over_last_axis()).is_none());
+        Ok(())
+    }
+
     /// A quantized 2-D convolution as the ONNX importer writes one
     /// (QLinearConv: uint8 input and output, int8 weights, per-tensor
     /// scales), optimised by tract.
@@ -1565,6 +2006,20 @@ mod tests {
         strides: [usize; 2],
         padding: PaddingSpec,
         zero_points: (i32, i32),
+    ) -> TractResult<TypedModel> {
+        quantized_conv_then(input, outputs, kernel, strides, padding, zero_points, false)
+    }
+
+    /// The same, then (where `pooled`) the maximum over the last axis as
+    /// the export writes it and a cast to i32 after it.
+    fn quantized_conv_then(
+        input: [usize; 4],
+        outputs: usize,
+        kernel: [usize; 2],
+        strides: [usize; 2],
+        padding: PaddingSpec,
+        zero_points: (i32, i32),
+        pooled: bool,
     ) -> TractResult<TypedModel> {
         let channels = input[1];
         let mut model = TypedModel::default();
@@ -1599,7 +2054,16 @@ mod tests {
             output_channels: outputs,
         };
         let conv = Conv::new(pool_spec, KernelFormat::OIHW, 1, Some(u8::datum_type()));
-        let y = model.wire_node("conv", conv, &wires)?;
+        let mut y = model.wire_node("conv", conv, &wires)?;
+        if pooled {
+            let width = model
+                .outlet_fact(y[0])?
+                .shape
+                .as_concrete()
+                .context("shape")?[3];
+            y = model.wire_node("max", MaxOverLastAxis::tract_pool(outputs, width), &y)?;
+            y = model.wire_node("cast", cast(i32::datum_type()), &y)?;
+        }
         model.select_output_outlets(&y)?;
         model.into_optimized()
     }
@@ -1650,7 +2114,11 @@ mod tests {
     /// products whose
     /// output has the weights' rows contiguous (constant panels in the
     /// lanes), strides, padding, input and output zero points, m and n not
-    /// multiples of 8, depths of odd and even block counts.
+    /// multiples of 8, depths of odd and even block counts; and 1x1
+    /// convolutions with the maximum over the last axis after them: one
+    /// pooled product in place of both where tract batches the product
+    /// over that axis, the two apart where it makes that axis the
+    /// product's n (the longer of the two).
     #[test]
     fn substitute_matches_tract_products() -> TractResult<()> {
         let isa = Isa::best();
@@ -1674,6 +2142,21 @@ mod tests {
                 format!("{input:?} x {outputs} {kernel:?}"),
                 model,
                 input.to_vec(),
+                false,
+            ));
+        }
+        for (input, outputs, zero_points, pooled) in [
+            ([1, 16, 24, 16], 12, (0, 90), true),
+            ([1, 16, 20, 12], 17, (200, 0), true),
+            ([1, 8, 9, 32], 20, (3, 7), false),
+        ] {
+            let (one, valid) = ([1, 1], PaddingSpec::Valid);
+            let model = quantized_conv_then(input, outputs, one, one, valid, zero_points, true)?;
+            cases.push((
+                format!("{input:?} x {outputs}, the maximum over the last axis"),
+                model,
+                input.to_vec(),
+                pooled,
             ));
         }
         for (expr, m, k, b) in [
@@ -1684,10 +2167,11 @@ mod tests {
                 expr.to_string(),
                 quantized_product(expr, m, k, b)?,
                 b.to_vec(),
+                false,
             ));
         }
         let mut compared = 0;
-        for (name, model, input) in cases {
+        for (name, model, input, pooled) in cases {
             let dot = model
                 .nodes()
                 .iter()
@@ -1711,12 +2195,13 @@ mod tests {
                 .run(tvec!(x.clone().into()))?;
             let mut changed = model;
             substitute(&mut changed, isa);
-            let products = changed
+            let products: Vec<&ProductK4> = changed
                 .nodes()
                 .iter()
-                .filter(|n| n.op_is::<ProductK4>())
-                .count();
-            assert_eq!(products, 1, "{name}: one ProductK4");
+                .filter_map(|n| n.op_as::<ProductK4>())
+                .collect();
+            assert_eq!(products.len(), 1, "{name}: one ProductK4");
+            assert_eq!(products[0].max_over.is_some(), pooled, "{name}: pooled");
             let got = changed.into_runnable()?.run(tvec!(x.into()))?;
             assert_eq!(got[0], want[0], "{name}");
             compared += 1;

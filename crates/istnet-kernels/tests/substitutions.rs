@@ -193,8 +193,10 @@ fn exported_graphs() {
 /// at `dotprod` and `avx512vnni` (where tract's kernels, which follow the
 /// CPU or `TRACT_CPU_ISA`, pack the panels `ProductK4` reads) at most the
 /// matrix-vector ones (one output column, which tract's matrix-vector
-/// kernels may take) are tract's, and elsewhere all are; every
-/// float-to-uint8 border is `QuantizeU8`.
+/// kernels may take) are tract's, and elsewhere all are, and there some
+/// of PointNet++'s maxima over the neighbours are left out of the plan
+/// (pooled into the product before them); every float-to-uint8 border is
+/// `QuantizeU8`.
 #[test]
 fn shipped_int8_graph_runs_its_products_on_integer_kernels() {
     use tract_onnx::tract_core::internal::DimLike;
@@ -230,17 +232,26 @@ fn shipped_int8_graph_runs_its_products_on_integer_kernels() {
                 matrices_by_tract += 1;
             }
         }
+        let plan = model.eval_order().expect("the plan's order");
+        let maxima = |nodes: &mut dyn Iterator<Item = usize>| {
+            nodes
+                .filter(|&id| model.node(id).op().name() == "MaxOverLastAxis")
+                .count()
+        };
+        let all_maxima = maxima(&mut (0..model.nodes().len()));
+        let pooled = all_maxima - maxima(&mut plan.iter().copied());
         let at = format!(
-            "at {isa}: {ours} ProductK4, tract {matrices_by_tract} products \
-             and {matvec_by_tract} matrix-vector ones"
+            "at {isa}: {ours} ProductK4 ({pooled} of {all_maxima} maxima pooled), \
+             tract {matrices_by_tract} products and {matvec_by_tract} matrix-vector ones"
         );
         assert_eq!(ours + matrices_by_tract + matvec_by_tract, products, "{at}");
         assert_eq!(quantize, borders, "{at}: QuantizeU8");
         if isa.int8_products() && tract_reads_k4_panels() {
             assert_eq!(matrices_by_tract, 0, "{at}");
             assert!(matvec_by_tract <= 3, "{at}");
+            assert!(pooled > 0, "{at}");
         } else {
-            assert_eq!(ours, 0, "{at}");
+            assert_eq!((ours, pooled), (0, 0), "{at}");
         }
         println!("{at}");
     }
