@@ -101,12 +101,16 @@ PY
         target_dir=target/boards/$t-$cpu
         args=(build -p istnet-edge --bin istnet --profile dist --locked --target "$t"
             --no-default-features --features "$features")
+        # The board's CPU; a position-dependent executable (no dynamic
+        # relocations of its own) without unwind tables (the dist profile
+        # aborts on panic): docs/BOARDS.md, "The binary".
+        flags="-C target-cpu=$cpu -C relocation-model=static -C force-unwind-tables=no"
         if [ "$t" = x86_64-unknown-linux-gnu ]; then
             # The host's own toolchain (the README's), as the release
             # build it is measured against.
-            RUSTFLAGS="-C target-cpu=$cpu" cargo "${args[@]}" --target-dir "$target_dir"
+            RUSTFLAGS="$flags" cargo "${args[@]}" --target-dir "$target_dir"
         else
-            RUSTFLAGS="-C target-cpu=$cpu" cargo_cross "${args[@]}"
+            RUSTFLAGS="$flags" cargo_cross "${args[@]}"
         fi
         echo "== $board built in $(( $(date +%s) - start )) s"
         binary=$target_dir/$t/dist/istnet

@@ -13,7 +13,9 @@
 //! its halves itself, one after the other, as does every caller where the
 //! thread could not be started. The halves borrow the caller's stack, so
 //! the caller returns, or unwinds, only after the helper's half has
-//! ended; a panic in either half resumes in the caller.
+//! ended; a panic in either half resumes in the caller (where panics
+//! abort, as in the boards' builds, it ends the process where it
+//! happens).
 
 use std::cell::UnsafeCell;
 use std::hint;
