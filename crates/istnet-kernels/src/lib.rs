@@ -52,8 +52,8 @@
 //!   through its generic patch loop; here float rows are read in eight
 //!   lanes at once, integer rows of the export's lengths with vector
 //!   maxima.
-//! - [`WindowMax`] for tract's other f32 `OptMaxPool`s of NCHW images
-//!   (the ResNet stem's 3x3, stride 2): tract walks each window one value
+//! - [`WindowMax`] for tract's other f32 and u8 `OptMaxPool`s of NCHW
+//!   images (the ResNet stem's 3x3, stride 2): tract walks each window one value
 //!   at a time; here output rows are maxima of whole input rows, then of
 //!   each window's columns (the `pool` module).
 //! - [`ElementGather`] for tract's `GatherElements` of f32 data (the

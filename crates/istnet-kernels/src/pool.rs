@@ -1,5 +1,6 @@
-//! f32 max pools of NCHW images over a window of rows and columns, any
-//! stride and padding (the ResNet stem's 3x3, stride 2, padding 1):
+//! Max pools of f32 or u8 NCHW images over a window of rows and columns,
+//! any stride and padding (the ResNet stem's 3x3, stride 2, padding 1, in
+//! the float graphs and on the int8 graph's uint8 activations):
 //! [`WindowMax`].
 //!
 //! tract 0.23 runs such a pool (`OptMaxPool`) through its generic patch
@@ -11,11 +12,12 @@
 //! loads the compiler vectorises; `cargo bench --bench kernels --
 //! window_max` compares the two).
 //!
-//! The maxima are tract's: from `f32::MIN`, a value replaces the running
-//! maximum only when greater (so NaN never does), over the window's
-//! values inside the image only (the padding is no value). Of equal
-//! values tract keeps the first by rows of the window, this kernel the
-//! first by columns: only a zero's sign can tell them apart.
+//! The maxima are tract's: from the type's lowest value (`f32::MIN`, 0), a
+//! value replaces the running maximum only when greater (so NaN never
+//! does), over the window's values inside the image only (the padding is
+//! no value). Of equal values tract keeps the first by rows of the window,
+//! this kernel the first by columns: only a zero's sign can tell them
+//! apart.
 
 use std::cell::RefCell;
 use std::ops::Range;
@@ -26,9 +28,9 @@ use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::cnn::{OptMaxPool, PoolSpec};
 use tract_onnx::tract_core::ops::nn::DataFormat;
 
-/// A max pool of f32 NCHW images of one size: `window` rows by columns,
-/// moved by `stride`, the window of output (0, 0) starting `before` rows
-/// above and columns left of the image.
+/// A max pool of NCHW images of one size and type (f32 or u8): `window`
+/// rows by columns, moved by `stride`, the window of output (0, 0)
+/// starting `before` rows above and columns left of the image.
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
 pub struct WindowMax {
     window: [usize; 2],
@@ -38,18 +40,21 @@ pub struct WindowMax {
     input: [usize; 2],
     /// Output height and width.
     output: [usize; 2],
+    datum_type: DatumType,
 }
 
 thread_local! {
-    /// One row of maxima over a window's input rows, reused.
+    /// One row of maxima over a window's input rows, reused (f32 images).
     static ROW: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+    /// The same for u8 images.
+    static BYTE_ROW: RefCell<Vec<u8>> = const { RefCell::new(Vec::new()) };
 }
 
 impl WindowMax {
     /// The pool of tract's `spec` on NCHW images of `input` (height,
-    /// width), if it is f32's with no dilation; `None` for what it does not
-    /// compute.
-    pub fn new(spec: &PoolSpec, input: [usize; 2]) -> Option<WindowMax> {
+    /// width) of `datum_type`, if it is f32 or u8 with no dilation; `None`
+    /// for what it does not compute.
+    pub fn new(spec: &PoolSpec, input: [usize; 2], datum_type: DatumType) -> Option<WindowMax> {
         let ones = |v: &Option<TVec<usize>>| v.as_ref().is_none_or(|v| v.iter().all(|&d| d == 1));
         let &[rows, columns] = spec.kernel_shape.as_slice() else {
             return None;
@@ -61,7 +66,12 @@ impl WindowMax {
                 _ => return None,
             },
         };
-        if spec.data_format != DataFormat::NCHW || !ones(&spec.dilations) || stride.contains(&0) {
+        let typed = [DatumType::F32, DatumType::U8].contains(&datum_type);
+        if spec.data_format != DataFormat::NCHW
+            || !ones(&spec.dilations)
+            || stride.contains(&0)
+            || !typed
+        {
             return None;
         }
         let padded = spec
@@ -76,19 +86,19 @@ impl WindowMax {
             before: [y.pad_before, x.pad_before],
             input,
             output: [y.convoluted, x.convoluted],
+            datum_type,
         })
     }
 
     /// The substitute for tract's `pool` on `input`, if it is a max pool
-    /// of f32 NCHW images with no index output.
+    /// of f32 or u8 NCHW images with no index output.
     pub(super) fn replacing(pool: &OptMaxPool, input: &TypedFact) -> Option<WindowMax> {
         let shape = input.shape.as_concrete()?;
         let &[_, _, height, width] = shape else {
             return None;
         };
-        (pool.with_index_outputs.is_none() && input.datum_type == f32::datum_type())
-            .then_some(())?;
-        WindowMax::new(&pool.pool_spec, [height, width])
+        pool.with_index_outputs.is_none().then_some(())?;
+        WindowMax::new(&pool.pool_spec, [height, width], input.datum_type)
     }
 
     /// The input rows of output row `y`'s window inside the image.
@@ -99,58 +109,79 @@ impl WindowMax {
         first.min(self.input[0])..end.min(self.input[0])
     }
 
-    /// The pool of `input`, `[N, C, H, W]` f32 of the size it was made for.
+    /// The pool of `input`, `[N, C, H, W]` of the size and type it was
+    /// made for.
     pub fn run(&self, input: &Tensor) -> TractResult<Tensor> {
         let shape = input.shape();
         let &[n, c, height, width] = shape else {
             bail!("WindowMax: input of shape {shape:?}, wanted NCHW");
         };
         ensure!(
-            [height, width] == self.input && input.datum_type() == f32::datum_type(),
-            "WindowMax: input {:?} of {shape:?}, wanted f32 of {:?} by {:?}",
+            [height, width] == self.input && input.datum_type() == self.datum_type,
+            "WindowMax: input {:?} of {shape:?}, wanted {:?} of {:?} by {:?}",
             input.datum_type(),
+            self.datum_type,
             self.input[0],
             self.input[1]
         );
         let [rows, columns] = self.output;
-        let mut output = Tensor::zero::<f32>(&[n, c, rows, columns])?;
+        let mut output = Tensor::zero_dt(self.datum_type, &[n, c, rows, columns])?;
         let xs = input.try_as_plain_ram()?;
-        let xs = xs.as_slice::<f32>()?;
         let mut ys = output.try_as_plain_ram_mut()?;
-        let ys = ys.as_slice_mut::<f32>()?;
-        if xs.is_empty() || ys.is_empty() {
-            return Ok(output);
+        if self.datum_type == DatumType::U8 {
+            let (xs, ys) = (xs.as_slice::<u8>()?, ys.as_slice_mut::<u8>()?);
+            BYTE_ROW.with_borrow_mut(|row| self.pool(xs, ys, 0, u8::max, row));
+        } else {
+            let (xs, ys) = (xs.as_slice::<f32>()?, ys.as_slice_mut::<f32>()?);
+            let max = |m: f32, v: f32| if v > m { v } else { m };
+            ROW.with_borrow_mut(|row| self.pool(xs, ys, f32::MIN, max, row));
         }
-        ROW.with_borrow_mut(|row| {
-            row.resize(width, f32::MIN);
-            for (image, pooled) in xs
-                .chunks_exact(height * width)
-                .zip(ys.chunks_exact_mut(rows * columns))
-            {
-                for (y, pooled) in pooled.chunks_exact_mut(columns).enumerate() {
-                    row.fill(f32::MIN);
-                    let lines = self.rows(y);
-                    for line in image[lines.start * width..lines.end * width].chunks_exact(width) {
-                        for (max, &v) in row.iter_mut().zip(line) {
-                            *max = if v > *max { v } else { *max };
-                        }
-                    }
-                    pooled.fill(f32::MIN);
-                    for k in 0..self.window[1] {
-                        let (stride, before) = (self.stride[1], self.before[1]);
-                        let outputs = strided::inside(stride, before, width, k, columns);
-                        if outputs.is_empty() {
-                            continue;
-                        }
-                        let first = outputs.start * stride + k - before;
-                        strided::each(&mut pooled[outputs], &row[first..], stride, |max, v| {
-                            *max = if v > *max { v } else { *max };
-                        });
+        Ok(output)
+    }
+
+    /// The pooled images `ys` of the images `xs`: every output the
+    /// `max(running, value)` over its window's values from `lowest`; `row`
+    /// the reused row of maxima over a window's input rows.
+    fn pool<T: Copy>(
+        &self,
+        xs: &[T],
+        ys: &mut [T],
+        lowest: T,
+        max: impl Fn(T, T) -> T,
+        row: &mut Vec<T>,
+    ) {
+        let [height, width] = self.input;
+        let [rows, columns] = self.output;
+        if xs.is_empty() || ys.is_empty() {
+            return;
+        }
+        row.resize(width, lowest);
+        for (image, pooled) in xs
+            .chunks_exact(height * width)
+            .zip(ys.chunks_exact_mut(rows * columns))
+        {
+            for (y, pooled) in pooled.chunks_exact_mut(columns).enumerate() {
+                row.fill(lowest);
+                let lines = self.rows(y);
+                for line in image[lines.start * width..lines.end * width].chunks_exact(width) {
+                    for (m, &v) in row.iter_mut().zip(line) {
+                        *m = max(*m, v);
                     }
                 }
+                pooled.fill(lowest);
+                for k in 0..self.window[1] {
+                    let (stride, before) = (self.stride[1], self.before[1]);
+                    let outputs = strided::inside(stride, before, width, k, columns);
+                    if outputs.is_empty() {
+                        continue;
+                    }
+                    let first = outputs.start * stride + k - before;
+                    strided::each(&mut pooled[outputs], &row[first..], stride, |m, v| {
+                        *m = max(*m, v);
+                    });
+                }
             }
-        });
-        Ok(output)
+        }
     }
 }
 
@@ -182,7 +213,7 @@ impl TypedOp for WindowMax {
         );
         shape.set(2, self.output[0].to_dim());
         shape.set(3, self.output[1].to_dim());
-        Ok(tvec!(f32::fact(shape)))
+        Ok(tvec!(self.datum_type.fact(shape)))
     }
 
     as_op!();
@@ -197,9 +228,10 @@ mod tests {
 
     /// tract's max pool, optimised, against the substitute: windows with
     /// and without padding, strides 1 and 2, an output row whose window
-    /// reaches past the image (ONNX's ceil mode); values of both signs
+    /// reaches past the image (ONNX's ceil mode); f32 values of both signs
     /// (a padding read as 0 would show), NaN, infinities, and a window of
-    /// negative infinity and NaN only (`f32::MIN`, as tract gives).
+    /// negative infinity and NaN only (`f32::MIN`, as tract gives); the
+    /// same windows on u8 images, with 0 and 255.
     #[test]
     fn matches_tract_max_pool() -> TractResult<()> {
         let cases = [
@@ -240,35 +272,62 @@ mod tests {
             xs[2 * width * height + 1] = f32::NEG_INFINITY;
             xs[..2].fill(f32::NEG_INFINITY);
             xs[width..width + 2].fill(f32::NAN);
-            let input = Tensor::from_shape(&shape, &xs)?;
-            let pool = MaxPool {
-                pool_spec: PoolSpec {
-                    data_format: DataFormat::NCHW,
-                    kernel_shape: window[..].into(),
-                    padding,
-                    dilations: None,
-                    strides: Some(stride[..].into()),
-                    input_channels: 3,
-                    output_channels: 3,
-                },
-                with_index_outputs: None,
-            };
-            let mut model = TypedModel::default();
-            let source = model.add_source("x", f32::fact(shape))?;
-            let out = model.wire_node("pool", pool, &[source])?;
-            model.select_output_outlets(&out)?;
-            let mut model = model.into_optimized()?;
-            let want = model
-                .clone()
-                .into_runnable()?
-                .run(tvec!(input.clone().into()))?;
-            assert_eq!(substitute(&mut model, Isa::best()), 1, "{case}");
-            let got = model.into_runnable()?.run(tvec!(input.into()))?;
-            assert_eq!(got[0].shape(), want[0].shape(), "{case}");
-            let got = got[0].try_as_plain_ram()?;
-            let want = want[0].try_as_plain_ram()?;
-            assert_eq!(got.as_slice::<f32>()?, want.as_slice::<f32>()?, "{case}");
+            let bytes: Vec<u8> = (0..xs.len())
+                .map(|i| match i % 17 {
+                    3 => 0,
+                    5 => 255,
+                    _ => ((i * 7919 + 13) % 251) as u8,
+                })
+                .collect();
+            for input in [
+                Tensor::from_shape(&shape, &xs)?,
+                Tensor::from_shape(&shape, &bytes)?,
+            ] {
+                same_as_tract(&case, window, stride, &padding, input)?;
+            }
         }
+        Ok(())
+    }
+
+    /// tract's optimised max pool of `input` and the substitute's, the
+    /// same bytes.
+    fn same_as_tract(
+        case: &str,
+        window: [usize; 2],
+        stride: [usize; 2],
+        padding: &PaddingSpec,
+        input: Tensor,
+    ) -> TractResult<()> {
+        let shape: [usize; 4] = input.shape().try_into()?;
+        let case = format!("{case}, {:?}", input.datum_type());
+        let pool = MaxPool {
+            pool_spec: PoolSpec {
+                data_format: DataFormat::NCHW,
+                kernel_shape: window[..].into(),
+                padding: padding.clone(),
+                dilations: None,
+                strides: Some(stride[..].into()),
+                input_channels: 3,
+                output_channels: 3,
+            },
+            with_index_outputs: None,
+        };
+        let mut model = TypedModel::default();
+        let source = model.add_source("x", input.datum_type().fact(shape))?;
+        let out = model.wire_node("pool", pool, &[source])?;
+        model.select_output_outlets(&out)?;
+        let mut model = model.into_optimized()?;
+        let want = model
+            .clone()
+            .into_runnable()?
+            .run(tvec!(input.clone().into()))?;
+        assert_eq!(substitute(&mut model, Isa::best()), 1, "{case}");
+        let got = model.into_runnable()?.run(tvec!(input.into()))?;
+        assert_eq!(got[0].shape(), want[0].shape(), "{case}");
+        assert_eq!(got[0].datum_type(), want[0].datum_type(), "{case}");
+        let got = got[0].try_as_plain_ram()?;
+        let want = want[0].try_as_plain_ram()?;
+        assert_eq!(got.as_bytes(), want.as_bytes(), "{case}");
         Ok(())
     }
 
@@ -287,7 +346,7 @@ mod tests {
             input_channels: 1,
             output_channels: 1,
         };
-        let pool = WindowMax::new(&spec, [3, 4]).context("a pool")?;
+        let pool = WindowMax::new(&spec, [3, 4], DatumType::F32).context("a pool")?;
         let xs = [
             -1.0f32, -2.0, -3.0, -4.0, -5.0, -6.0, -7.0, -8.0, -9.0, -10.0, -11.0, -12.0,
         ];

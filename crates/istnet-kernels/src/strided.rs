@@ -28,10 +28,10 @@ pub(super) fn inside(
 /// `update(out, value)` for each of `out` and every `stride`-th value of
 /// `line` from its first.
 #[inline(always)]
-pub(super) fn each(out: &mut [f32], line: &[f32], stride: usize, update: impl Fn(&mut f32, f32)) {
+pub(super) fn each<T: Copy>(out: &mut [T], line: &[T], stride: usize, update: impl Fn(&mut T, T)) {
     match stride {
-        1 => each_of::<1>(out, line, update),
-        2 => each_of::<2>(out, line, update),
+        1 => each_of::<T, 1>(out, line, update),
+        2 => each_of::<T, 2>(out, line, update),
         _ => {
             for (out, &value) in out.iter_mut().zip(line.iter().step_by(stride)) {
                 update(out, value);
@@ -42,7 +42,7 @@ pub(super) fn each(out: &mut [f32], line: &[f32], stride: usize, update: impl Fn
 
 /// [`each`] with the stride a constant.
 #[inline(always)]
-fn each_of<const STRIDE: usize>(out: &mut [f32], line: &[f32], update: impl Fn(&mut f32, f32)) {
+fn each_of<T: Copy, const STRIDE: usize>(out: &mut [T], line: &[T], update: impl Fn(&mut T, T)) {
     let (chunks, rest) = line.as_chunks::<STRIDE>();
     let whole = chunks.len().min(out.len());
     let (inside, last) = out.split_at_mut(whole);
