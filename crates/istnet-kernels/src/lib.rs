@@ -416,9 +416,10 @@ thread_local! {
 /// thread: tract's pool gains nothing on this graph's small products,
 /// and its threads, woken for each, take the helper's core, so the crate
 /// builds tract without it (its `multithread-mm` feature is the
-/// `tract_check` example's alone, for comparison). The helper spins for 2 ms after
-/// each half, so a run keeps the second core busy that long after its
-/// last split node, then sleeps until the next run.
+/// `tract_check` example's alone, for comparison). The helper spins a
+/// while after each half (the `helper` module's `SPIN`), so a run keeps
+/// the second core busy that long after its last split node, then sleeps
+/// until the next run.
 pub fn on_two_threads<R>(run: impl FnOnce() -> R) -> R {
     /// Puts back the setting it replaced, however `run` ends.
     struct Restore(bool);
