@@ -631,18 +631,20 @@ impl<const R: usize> Layout<'_, R> {
                 for ap in aps.clone() {
                     tile(lp, ap, &mut values);
                     let base = lp * R * self.lane_stride + ap * R * self.across_stride;
-                    for (j, row) in values.iter().enumerate().take(across.valid(ap)) {
+                    let valid_rows = across.valid(ap);
+                    // SAFETY (both writes): the outputs of lane panel lp
+                    // and row panel ap, which no other part writes
+                    // (`in_two`).
+                    if self.lane_stride == 1 && valid_lanes == R && valid_rows == R {
+                        unsafe { out.write_rows(base, self.across_stride, &values) };
+                        continue;
+                    }
+                    for (j, row) in values.iter().enumerate().take(valid_rows) {
                         let at = base + j * self.across_stride;
-                        // SAFETY: the outputs of lane panel lp and row
-                        // panel ap, which no other part writes (`in_two`).
-                        if self.lane_stride == 1 && valid_lanes == R {
-                            unsafe { out.write(at, row) };
-                        } else {
-                            for (i, v) in row.iter().enumerate().take(valid_lanes) {
-                                unsafe {
-                                    out.write(at + i * self.lane_stride, std::slice::from_ref(v))
-                                };
-                            }
+                        for (i, v) in row.iter().enumerate().take(valid_lanes) {
+                            unsafe {
+                                out.write(at + i * self.lane_stride, std::slice::from_ref(v))
+                            };
                         }
                     }
                 }
@@ -673,8 +675,12 @@ impl<const R: usize> Layout<'_, R> {
                     let starts = (0..R).map(|j| (j, base + j * self.across_stride));
                     for (j, at) in starts.take(across[0].valid(ap)) {
                         (self.tiles.transpose)(std::array::from_fn(|d| &tiles[d][j]), &mut by_lane);
+                        // SAFETY (both writes): as in `store`.
+                        if valid_lanes == R {
+                            unsafe { out.write_rows(at, self.lane_stride, &by_lane) };
+                            continue;
+                        }
                         for (i, depth) in by_lane.iter().enumerate().take(valid_lanes) {
-                            // SAFETY: as in `run`.
                             unsafe { out.write(at + i * self.lane_stride, depth) };
                         }
                     }
@@ -772,6 +778,33 @@ impl<'a> Output<'a> {
                 .add(at)
                 .copy_from_nonoverlapping(values.as_ptr(), values.len())
         };
+    }
+
+    /// Row j of `rows` at `at + j * stride`, all checked at once to lie
+    /// within the bytes.
+    ///
+    /// # Safety
+    /// As [`write`](Self::write).
+    unsafe fn write_rows<const R: usize>(&self, at: usize, stride: usize, rows: &[[u8; R]; R]) {
+        let end = (R - 1)
+            .checked_mul(stride)
+            .and_then(|last| last.checked_add(at)?.checked_add(R));
+        assert!(
+            end.is_some_and(|end| end <= self.len),
+            "ProductK4: output rows of {R} from {at}, {stride} apart, of {}",
+            self.len
+        );
+        for (j, row) in rows.iter().enumerate() {
+            // SAFETY: row j's bytes end at or before `end`, within the
+            // borrowed bytes (checked); not shared (the caller's
+            // guarantee).
+            unsafe {
+                self.ptr
+                    .add(at + j * stride)
+                    .cast::<[u8; R]>()
+                    .write_unaligned(*row)
+            };
+        }
     }
 }
 
