@@ -220,6 +220,26 @@ fn write_block<const R: usize>(columns: [&[u8; R]; 4], block: &mut [u8]) {
     }
 }
 
+/// Four rows of as many values as there are `matrices`, value d of each
+/// into matrix d's word at `at`: eight matrices' words from one
+/// interleaving ([`interleave_eight`]), the rest value by value.
+fn spread_words(rows: [&[u8]; 4], at: usize, matrices: &mut [&mut [u8]]) {
+    let (groups, rest) = matrices.as_chunks_mut::<8>();
+    let chunks = rows.map(|row| row.as_chunks::<8>().0);
+    let mut words = [0u8; 32];
+    for (g, matrices) in groups.iter_mut().enumerate() {
+        interleave_eight(chunks.map(|chunk| &chunk[g]), &mut words);
+        for (matrix, word) in matrices.iter_mut().zip(words.as_chunks::<4>().0) {
+            matrix[at..at + 4].copy_from_slice(word);
+        }
+    }
+    let done = 8 * groups.len();
+    for (d, matrix) in rest.iter_mut().enumerate() {
+        let word = rows.map(|row| row[done + d]);
+        matrix[at..at + 4].copy_from_slice(&word);
+    }
+}
+
 /// Eight columns of four rows, the four values of each side by side: one
 /// interleaving store (`st4`) on aarch64.
 #[cfg(target_arch = "aarch64")]
@@ -443,10 +463,12 @@ impl TypedOp for PatchesK4 {
 
 /// tract's `OptMatMulPack` of an 8-bit operand into `PackedI8K4` panels
 /// (the activations of a quantized 1x1 convolution or matrix product),
-/// where the mn or the k axis is contiguous, for one input shape; the same
-/// bytes. tract copies one byte at a time (`PackedI8K4::pack_view`); here
-/// contiguous rows are interleaved four at a time, contiguous columns
-/// copied four values at a time.
+/// where the mn or the k axis is contiguous or the last axis is another
+/// one, for one input shape; the same bytes. tract copies one byte at a
+/// time (`PackedI8K4::pack_view`); here contiguous rows are interleaved
+/// four at a time, contiguous columns copied four values at a time, and
+/// matrices interleaved along the last axis spread eight at a time
+/// ([`spread_words`]).
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
 pub struct PackK4 {
     format: PackedI8K4,
@@ -494,8 +516,22 @@ impl PackK4 {
             && fits
             && k > 0
             && mn > 0
-            && (contiguous(mn_axis) || contiguous(k_axis)))
+            && (contiguous(mn_axis) || contiguous(k_axis) || kernel.depth().is_some()))
         .then_some(kernel)
+    }
+
+    /// The length of the last axis where it is neither k nor mn (and
+    /// neither of those is contiguous): the matrices along it are
+    /// interleaved, each column's k values that many bytes apart (tract
+    /// batches PointNet++'s convolutions over the neighbours so).
+    fn depth(&self) -> Option<usize> {
+        let last = self.shape.len().checked_sub(1)?;
+        let contiguous = |axis: usize| self.shape[axis + 1..].iter().all(|&d| d == 1);
+        (last != self.k_axis
+            && last != self.mn_axis
+            && !contiguous(self.k_axis)
+            && !contiguous(self.mn_axis))
+        .then_some(self.shape[last])
     }
 
     /// The panels of every k x mn matrix of `input` (bytes of a contiguous
@@ -512,10 +548,13 @@ impl PackK4 {
         let stride = |a: usize| self.shape[a + 1..].iter().product::<usize>();
         let (k, mn) = (self.shape[self.k_axis], self.shape[self.mn_axis]);
         let (k_stride, mn_stride) = (stride(self.k_axis), stride(self.mn_axis));
-        // The offset of every coordinate of the other axes, row-major: one
-        // matrix each, in the order of the output.
+        let depth = self.depth();
+        // The offset of every coordinate of the other axes (but an
+        // interleaved last one), row-major: one matrix each (`depth`
+        // matrices each), in the order of the output.
         let mut offsets = vec![0usize];
-        for a in self.other_axes() {
+        let last = self.shape.len() - 1;
+        for a in self.other_axes().filter(|&a| depth.is_none() || a != last) {
             offsets = offsets
                 .iter()
                 .flat_map(|&o| (0..self.shape[a]).map(move |i| o + i * stride(a)))
@@ -523,6 +562,34 @@ impl PackK4 {
         }
         let writer = PanelWriter::new(&self.format, k, mn);
         let mut values: TVec<Box<dyn MMMInputValue>> = tvec!();
+        if let Some(depth) = depth {
+            let zeros = vec![0u8; depth];
+            for base in offsets {
+                let mut packed = (0..depth)
+                    .map(|_| writer.buffer(false))
+                    .collect::<TractResult<Vec<Tensor>>>()?;
+                let mut bytes: Vec<&mut [u8]> =
+                    packed.iter_mut().map(|p| p.as_bytes_mut()).collect();
+                for m in 0..mn {
+                    let column = base + m * mn_stride;
+                    for block in 0..k.div_ceil(4) {
+                        let rows = std::array::from_fn(|i| {
+                            let row = 4 * block + i;
+                            if row < k {
+                                &input[column + row * k_stride..][..depth]
+                            } else {
+                                &zeros[..]
+                            }
+                        });
+                        spread_words(rows, writer.word(m, block), &mut bytes);
+                    }
+                }
+                for packed in packed {
+                    values.push(writer.value(packed)?);
+                }
+            }
+            return Ok(values);
+        }
         for base in offsets {
             let mut packed = writer.buffer(mn_stride == 1)?;
             if mn_stride == 1 {
@@ -536,16 +603,32 @@ impl PackK4 {
                 }
             } else {
                 // Each column's k values are contiguous: four at a time
-                // straight into their place in the panels.
-                let bytes = packed.as_bytes_mut();
+                // straight into their place in the panels, one block
+                // (4·r bytes) apart.
+                let (bytes, step) = (packed.as_bytes_mut(), 4 * self.format.r);
                 for m in 0..mn {
                     let (words, tail) = input[base + m * mn_stride..][..k].as_chunks::<4>();
+                    let start = writer.word(m, 0);
+                    let end = start + words.len() * step;
+                    assert!(
+                        end <= bytes.len() + step - 4,
+                        "PackK4: column {m}'s words past the {} bytes of its panels",
+                        bytes.len()
+                    );
+                    let first = bytes[start..].as_mut_ptr();
                     for (block, word) in words.iter().enumerate() {
-                        let at = writer.word(m, block);
-                        bytes[at..at + 4].copy_from_slice(word);
+                        // SAFETY: word `block` is the 4 bytes from
+                        // `start + block · step`, which end at or before
+                        // `end - step + 4`, within `bytes` (checked).
+                        unsafe {
+                            first
+                                .add(block * step)
+                                .cast::<[u8; 4]>()
+                                .write_unaligned(*word)
+                        };
                     }
-                    for (i, &v) in tail.iter().enumerate() {
-                        bytes[writer.word(m, words.len()) + i] = v;
+                    if !tail.is_empty() {
+                        bytes[end..end + tail.len()].copy_from_slice(tail);
                     }
                 }
             }
@@ -801,6 +884,81 @@ mod tests {
         want[..8].copy_from_slice(&[1, 2, 0, 0, 3, 4, 0, 0]);
         assert_eq!(packed.packed.as_bytes(), &want);
         assert_eq!((packed.mn, packed.panel_bytes), (2, 32));
+        Ok(())
+    }
+
+    /// Matrices interleaved along the last axis (tract's batches of
+    /// PointNet++'s convolutions over the neighbours), each against
+    /// tract's packing of that matrix alone: k before mn and after it, k
+    /// and mn no multiples of 4 or of the panel width, depths of whole
+    /// groups of eight, of none and of both; and the layouts this path
+    /// leaves to the others.
+    #[test]
+    fn packs_interleaved_matrices() -> TractResult<()> {
+        let cases = [
+            ([2, 13, 21, 16], 1, 2),
+            ([1, 21, 13, 19], 2, 1),
+            ([3, 6, 9, 5], 1, 2),
+            ([1, 32, 17, 32], 1, 2),
+        ];
+        for r in [8, 16] {
+            for &(shape, k_axis, mn_axis) in &cases {
+                let case = format!("{shape:?}, k axis {k_axis}, mn axis {mn_axis}, r {r}");
+                let pack = PackK4 {
+                    format: PackedI8K4::new(r),
+                    shape: shape.into(),
+                    k_axis,
+                    mn_axis,
+                };
+                let depth = pack.depth().context(case.clone())?;
+                let n: usize = shape.iter().product();
+                let input: Vec<u8> = (0..n).map(|i| ((i * 37 + 5) % 251) as u8).collect();
+                let got = pack.run(&input)?;
+                assert_eq!(got.len(), shape[0] * depth, "{case}");
+                let (k, mn) = (shape[k_axis], shape[mn_axis]);
+                for (value, (b, d)) in got
+                    .iter()
+                    .zip((0..shape[0]).flat_map(|b| (0..depth).map(move |d| (b, d))))
+                {
+                    let at = |row: usize, m: usize| {
+                        let mut coords = [b, 0, 0, d];
+                        (coords[k_axis], coords[mn_axis]) = (row, m);
+                        coords
+                            .iter()
+                            .zip(&shape)
+                            .fold(0, |o, (&c, &len)| o * len + c)
+                    };
+                    let matrix: Vec<i8> = (0..k * mn)
+                        .map(|i| input[at(i / mn, i % mn)] as i8)
+                        .collect();
+                    let matrix = tensor1(&matrix).into_shape(&[k, mn])?;
+                    let want = pack.format.pack_view(&matrix.view(), 0, 1)?;
+                    let bytes = |v: &dyn MMMInputValue| {
+                        v.downcast_ref::<EagerPackedInput>()
+                            .map(|p| p.packed.as_bytes().to_vec())
+                    };
+                    assert_eq!(bytes(&**value), bytes(&*want), "{case}: matrix ({b}, {d})");
+                }
+            }
+        }
+        let leaves: [(&[usize], usize, usize); 3] = [
+            (&[2, 13, 21, 1], 1, 2),
+            (&[4, 9, 5], 1, 2),
+            (&[4, 9, 5], 2, 1),
+        ];
+        for (shape, k_axis, mn_axis) in leaves {
+            let pack = PackK4 {
+                format: PackedI8K4::new(8),
+                shape: shape.into(),
+                k_axis,
+                mn_axis,
+            };
+            assert_eq!(
+                pack.depth(),
+                None,
+                "{shape:?}, k axis {k_axis}, mn axis {mn_axis}"
+            );
+        }
         Ok(())
     }
 
