@@ -17,6 +17,8 @@
 //! whose entries read it, where the dense product spreads NaN over its
 //! whole row or column.
 
+use std::ops::Range;
+
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::einsum::EinSum;
 use tract_onnx::tract_core::{as_op, op_as_typed_op};
@@ -27,6 +29,10 @@ use crate::Isa;
 /// The most nonzero entries per output a product here takes (bilinear
 /// interpolation has two, one where a source coordinate is a sample's).
 const MAX_ENTRIES: usize = 4;
+
+/// The values of an output row [`SparseProduct::rows`] sums at once: four
+/// NEON registers, two of AVX2.
+const LANES: usize = 16;
 
 /// Which axis of the input the constant matrix contracts.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -59,12 +65,15 @@ pub struct SparseProduct {
     /// then output: eight outputs' e-th entries are one vector.
     indices: Vec<i32>,
     values: Vec<f32>,
-    /// For [`Contracted::Columns`] in AVX-512, per whole run of 16
-    /// outputs, the first of the 16 inputs all its entries read (every
+    /// For [`Contracted::Columns`] in AVX-512 and NEON, per whole run of
+    /// 16 outputs, the first of the 16 inputs all its entries read (every
     /// bilinear resizing's runs read at most 16): one load of those and a
-    /// permutation per entry, not a gather. None where a run reads more
-    /// (or there is no whole run).
+    /// permutation (NEON: table lookups) per entry, not a gather. None
+    /// where a run reads more (or there is no whole run).
     firsts: Option<Vec<usize>>,
+    /// The same for the outputs after the whole runs (NEON's quads of
+    /// them): none where there are none or their reads do not fit in 16.
+    tail_first: Option<usize>,
     /// The output's shape where it is not x's with O on the contracted
     /// axis but has axes of length 1 added or dropped (tract's `bmk,kn->abmn`).
     shape: Option<TVec<usize>>,
@@ -108,8 +117,12 @@ impl SparseProduct {
                 values[e * outputs + o] = value;
             }
         }
-        let firsts = (contracted == Contracted::Columns)
+        let columns = contracted == Contracted::Columns;
+        let firsts = columns
             .then(|| windows(&indices, outputs, width, length))
+            .flatten();
+        let tail_first = columns
+            .then(|| window(&indices, outputs, width, length, outputs / 16 * 16..outputs))
             .flatten();
         Some(SparseProduct {
             contracted,
@@ -119,6 +132,7 @@ impl SparseProduct {
             indices,
             values,
             firsts,
+            tail_first,
             shape: None,
             isa,
         })
@@ -326,19 +340,31 @@ impl SparseProduct {
                 unsafe { self.rows_avx512(xs, ys, row) };
                 continue;
             }
-            for (o, ys) in ys.chunks_exact_mut(row).enumerate() {
-                ys.fill(0.0);
-                for e in 0..self.width {
-                    let (k, value) = (self.indices[e * outputs + o], self.values[e * outputs + o]);
-                    if value == 0.0 {
-                        continue;
-                    }
-                    let k = k as usize;
-                    for (y, x) in ys.iter_mut().zip(&xs[k * row..(k + 1) * row]) {
-                        *y = x.mul_add(value, *y);
-                    }
-                }
-            }
+            self.rows(xs, ys, row);
+        }
+    }
+
+    /// The output rows `ys` of a [`Contracted::Rows`] product of the
+    /// rows `xs` (`row` values each): each output row [`LANES`] values at
+    /// a time, then four, then one ([`row_chunks`]), its entries' input
+    /// rows multiplied and added from zero in an array the compiler keeps
+    /// in vector registers (NEON's `fmla` where this is not inlined in
+    /// [`sum_avx2`](Self::sum_avx2)), one store.
+    #[inline(always)]
+    fn rows(&self, xs: &[f32], ys: &mut [f32], row: usize) {
+        let outputs = self.outputs;
+        for (o, ys) in ys.chunks_exact_mut(row).enumerate() {
+            let entries = (0..self.width)
+                .map(|e| {
+                    (
+                        self.indices[e * outputs + o] as usize,
+                        self.values[e * outputs + o],
+                    )
+                })
+                .filter(|&(_, value)| value != 0.0);
+            let done = row_chunks::<LANES>(xs, row, 0, ys, entries.clone());
+            let done = row_chunks::<4>(xs, row, done, &mut ys[done..], entries.clone());
+            row_chunks::<1>(xs, row, done, &mut ys[done..], entries);
         }
     }
 
@@ -442,7 +468,13 @@ impl SparseProduct {
             }
             whole
         };
-        #[cfg(not(target_arch = "x86_64"))]
+        #[cfg(target_arch = "aarch64")]
+        let first = if self.isa.neon() {
+            self.windows_neon(xs, ys)
+        } else {
+            0
+        };
+        #[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
         let first = 0;
         for (o, y) in ys.iter_mut().enumerate().skip(first) {
             let mut sum = 0.0;
@@ -453,6 +485,114 @@ impl SparseProduct {
             *y = sum;
         }
     }
+
+    /// Whether some output has fewer nonzero entries than the contracted
+    /// length: whether the sums skip terms a dense product computes.
+    pub fn skips_terms(&self) -> bool {
+        self.width < self.length
+    }
+
+    /// The outputs of one row `ys` of a [`Contracted::Columns`] product
+    /// of the row `xs` that [`SparseProduct::firsts`] and
+    /// [`SparseProduct::tail_first`] have windows for, in NEON: whole runs
+    /// of 16, then the tail's whole quads; the number of outputs written.
+    #[cfg(target_arch = "aarch64")]
+    fn windows_neon(&self, xs: &[f32], ys: &mut [f32]) -> usize {
+        let whole = self.firsts.as_ref().map_or(0, |firsts| {
+            for (run, (&first, ys)) in firsts.iter().zip(ys.chunks_exact_mut(16)).enumerate() {
+                self.window_neon(xs, first, run * 16, ys);
+            }
+            firsts.len() * 16
+        });
+        let Some(first) = self.tail_first.filter(|_| whole == self.outputs / 16 * 16) else {
+            return whole;
+        };
+        let quads = (self.outputs - whole) / 4 * 4;
+        self.window_neon(xs, first, whole, &mut ys[whole..whole + quads]);
+        whole + quads
+    }
+
+    /// The outputs `ys` (whole quads) from output `start` on, whose
+    /// entries read inputs `first` to `first + 15` alone: those 16 inputs
+    /// in four registers, each entry of four outputs one table lookup
+    /// (`tbl`) of their four inputs, multiplied and added from zero.
+    #[cfg(target_arch = "aarch64")]
+    fn window_neon(&self, xs: &[f32], first: usize, start: usize, ys: &mut [f32]) {
+        use std::arch::aarch64::*;
+        let outputs = self.outputs;
+        assert!(
+            start + ys.len() <= outputs && ys.len().is_multiple_of(4),
+            "SparseProduct: outputs {start}.. ({}) of {outputs}",
+            ys.len()
+        );
+        // The inputs from `first`, zeros past the row's end (which no
+        // entry reads).
+        let mut padded = [0.0f32; 16];
+        let window = match xs.get(first..first + 16) {
+            Some(window) => window,
+            None => {
+                let inside = &xs[first.min(xs.len())..];
+                padded[..inside.len()].copy_from_slice(inside);
+                &padded[..]
+            }
+        };
+        // SAFETY: NEON is part of every aarch64 target; `window` holds 16
+        // values; `start + ys.len() <= outputs` (checked), so each entry's
+        // four indices and values at `at` are inside their vectors; each
+        // quad of `ys` holds 4 values.
+        unsafe {
+            let w = window.as_ptr().cast::<u8>();
+            let table = uint8x16x4_t(
+                vld1q_u8(w),
+                vld1q_u8(w.add(16)),
+                vld1q_u8(w.add(32)),
+                vld1q_u8(w.add(48)),
+            );
+            let base = vdupq_n_s32(first as i32);
+            // Input i of the window is bytes 4i to 4i + 3 of the table:
+            // i · 0x04040404 + 0x03020100 in each 32-bit lane.
+            let (spread, bytes) = (vdupq_n_u32(0x0404_0404), vdupq_n_u32(0x0302_0100));
+            for (quad, ys) in ys.chunks_exact_mut(4).enumerate() {
+                let mut sum = vdupq_n_f32(0.0);
+                for e in 0..self.width {
+                    let at = e * outputs + start + quad * 4;
+                    let k = vsubq_s32(vld1q_s32(self.indices.as_ptr().add(at)), base);
+                    let lanes = vmlaq_u32(bytes, vreinterpretq_u32_s32(k), spread);
+                    let x = vqtbl4q_u8(table, vreinterpretq_u8_u32(lanes));
+                    let value = vld1q_f32(self.values.as_ptr().add(at));
+                    sum = vfmaq_f32(sum, vreinterpretq_f32_u8(x), value);
+                }
+                vst1q_f32(ys.as_mut_ptr(), sum);
+            }
+        }
+    }
+}
+
+/// The whole chunks of `N` values of `ys`, an output row from value
+/// `start` on, of the entries' input rows (`(k, value)`: the row at
+/// `k · row` of `xs`, `row` values long): each chunk summed in an array
+/// the compiler keeps in registers, then stored; the end of the chunks,
+/// from the row's first value.
+#[inline(always)]
+fn row_chunks<const N: usize>(
+    xs: &[f32],
+    row: usize,
+    start: usize,
+    ys: &mut [f32],
+    entries: impl Iterator<Item = (usize, f32)> + Clone,
+) -> usize {
+    let (whole, _) = ys.as_chunks_mut::<N>();
+    for (c, ys) in whole.iter_mut().enumerate() {
+        let mut sum = [0.0f32; N];
+        for (k, value) in entries.clone() {
+            let x = &xs[k * row + start + c * N..][..N];
+            for (s, x) in sum.iter_mut().zip(x) {
+                *s = x.mul_add(value, *s);
+            }
+        }
+        *ys = sum;
+    }
+    start + whole.len() * N
 }
 
 /// [`SparseProduct::firsts`] of a product's `indices` (`width` entries
@@ -465,13 +605,24 @@ fn windows(indices: &[i32], outputs: usize, width: usize, length: usize) -> Opti
         return None;
     }
     (0..outputs / 16)
-        .map(|run| {
-            let read = (0..width).flat_map(|e| &indices[e * outputs + run * 16..][..16]);
-            let (low, high) = read.fold((i32::MAX, 0), |(low, high), &k| (low.min(k), high.max(k)));
-            let first = usize::try_from(low).ok()?.min(length.saturating_sub(16));
-            (usize::try_from(high).ok()? < first + 16).then_some(first)
-        })
+        .map(|run| window(indices, outputs, width, length, run * 16..run * 16 + 16))
         .collect()
+}
+
+/// The first of 16 inputs (or of all, where fewer) that hold every index
+/// the entries of the outputs `run` read (of a product's `indices`, as
+/// in [`windows`]); none where they do not fit in 16 or `run` is empty.
+fn window(
+    indices: &[i32],
+    outputs: usize,
+    width: usize,
+    length: usize,
+    run: Range<usize>,
+) -> Option<usize> {
+    let read = (0..width).flat_map(|e| &indices[e * outputs..][run.clone()]);
+    let (low, high) = read.fold((i32::MAX, -1), |(low, high), &k| (low.min(k), high.max(k)));
+    let first = usize::try_from(low).ok()?.min(length.saturating_sub(16));
+    (usize::try_from(high).ok()? < first + 16).then_some(first)
 }
 
 impl Op for SparseProduct {
@@ -657,6 +808,13 @@ mod tests {
                     && name.starts_with("x2")
                     && outputs >= 16;
                 assert_eq!(ours.firsts.is_some(), windows, "{case}");
+                // And the outputs after the whole runs, where there are.
+                let tail = ours.contracted == Contracted::Columns
+                    && !outputs.is_multiple_of(16)
+                    && name.starts_with("x2");
+                if tail {
+                    assert!(ours.tail_first.is_some(), "{case}");
+                }
                 let tract = model.into_optimized()?.into_runnable()?;
                 let expected = tract.run(tvec![x.clone().into_tvalue()])?;
                 for got in paths(&ours, &x)? {
@@ -747,8 +905,8 @@ mod tests {
     }
 
     /// The export's bilinear upsampling, both products, substituted in a
-    /// decluttered model where this CPU runs it (x86 with AVX2 and FMA), with
-    /// tract's values.
+    /// decluttered model where this CPU runs it (x86 with AVX2 and FMA,
+    /// aarch64), with tract's values.
     #[test]
     fn substitutes_both_products() -> TractResult<()> {
         let (height, width) = (7, 10);
@@ -773,7 +931,8 @@ mod tests {
         let input = Tensor::from_shape(&[3, height, width], &values(3 * height * width, 4))?;
         let mut ours = model.clone().into_decluttered()?;
         let changed = substitute_decluttered(&mut ours, Isa::best())?;
-        assert_eq!(changed, if Isa::best().avx2() { 2 } else { 0 });
+        let runs_here = Isa::best().avx2() || Isa::best().neon();
+        assert_eq!(changed, if runs_here { 2 } else { 0 });
         let tract = model.into_optimized()?.into_runnable()?;
         let expected = tract.run(tvec![input.clone().into_tvalue()])?;
         let got = ours

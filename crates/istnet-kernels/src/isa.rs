@@ -195,6 +195,11 @@ impl Isa {
         self.0 == Level::Avx512Vnni
     }
 
+    /// aarch64's NEON (at `neon` or `dotprod`).
+    pub fn neon(self) -> bool {
+        matches!(self.0, Level::Neon | Level::Dotprod)
+    }
+
     /// The aarch64 dot-product instructions.
     pub fn dotprod(self) -> bool {
         self.0 == Level::Dotprod

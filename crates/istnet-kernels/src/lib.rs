@@ -35,9 +35,10 @@
 //!   activation.
 //! - [`SparseProduct`] for tract's f32 products with a constant matrix of
 //!   at most four nonzero entries per output (the export's bilinear
-//!   resizing, `A_h · x · A_w^T`), on x86 with AVX2 and FMA: tract runs them as dense products (48 terms per value where two are
-//!   nonzero); here each output sums its nonzero entries only (the
-//!   `interpolation` module).
+//!   resizing, `A_h · x · A_w^T`), on x86 with AVX2 and FMA and on
+//!   aarch64 (there where some output skips a term): tract runs them as
+//!   dense products (48 terms per value where two are nonzero); here each
+//!   output sums its nonzero entries only (the `interpolation` module).
 //! - [`QuantizeU8`] for tract's `QuantizeLinearU8` (every float-to-uint8
 //!   border of an int8 graph): tract rounds each value through a branchy
 //!   bit-level function the compiler cannot vectorise; here the rounding
@@ -46,6 +47,9 @@
 //!   bits: multiply, clamp, add, integer subtract and saturate, all in
 //!   vector registers. On aarch64, NEON's rounding conversion and
 //!   saturating narrowings do the same in fewer instructions.
+//!   [`DequantizeU8`] for tract's `DequantizeLinearF32` of uint8 (the
+//!   borders back to float), which converts one value at a time: widened,
+//!   offset, converted and scaled 16 (NEON) or 32 (AVX2) at a time.
 //! - [`MaxOverLastAxis`] for tract's `OptMaxPool` where the window is the
 //!   whole last axis (PointNet++'s max over the K neighbours, a (1, K)
 //!   max pool in the export): tract walks the window one tap at a time
@@ -180,7 +184,7 @@ pub use panels::{PackK4, PatchesK4};
 pub use plan::{keep_freed_memory, optimise, optimise_with_kernels, plan, plan_for};
 pub use pool::WindowMax;
 pub use product::ProductK4;
-pub use small::{MaxOverLastAxis, MeanOverAxis, QuantizeU8, SubRepeated};
+pub use small::{DequantizeU8, MaxOverLastAxis, MeanOverAxis, QuantizeU8, SubRepeated};
 /// The tract these kernels patch, for callers that run their plans.
 pub use tract_onnx;
 
@@ -201,10 +205,11 @@ use tract_onnx::tract_core::ops::math::{add, Add};
 use tract_onnx::tract_core::ops::matmul::optimized::OptMatMul;
 use tract_onnx::tract_core::ops::matmul::pack::OptMatMulPack;
 use tract_onnx::tract_core::ops::nn::{Reduce, Reducer};
-use tract_onnx::tract_core::ops::quant::QuantizeLinearU8;
+use tract_onnx::tract_core::ops::quant::{DequantizeLinearF32, QuantizeLinearU8};
 
 /// Puts the crate's kernels in place of the tract operators they replace,
 /// where they apply (f32 input for [`QuantizeU8`] and [`MeanOverAxis`],
+/// uint8 input for [`DequantizeU8`],
 /// f32 data for [`ElementGather`] and [`RowGather`] (rows of two values
 /// or more), a
 /// window over the whole last axis for [`MaxOverLastAxis`], dot-product
@@ -290,7 +295,9 @@ fn pool_products(model: &mut TypedModel) -> usize {
 /// where this CPU has its vector tiles (x86-64 with AVX2 and FMA); and
 /// [`SparseProduct`] in place of tract's f32 products with a constant
 /// matrix of at most four nonzero entries per output (the export's
-/// bilinear resizing), on x86-64 with AVX2 and FMA; and, on every CPU,
+/// bilinear resizing), on x86-64 with AVX2 and FMA and on aarch64 where
+/// some output has fewer entries than the contracted length; and, on
+/// every CPU,
 /// [`WeightedGather`] in place of a `Gather` of rows, their products
 /// with weights and the sum over the neighbours, and [`SubRepeated`] with
 /// its ReLU in place of such a `Sub` and tract's `Max` with zero after
@@ -521,8 +528,15 @@ fn decluttered_replacement(
             return Some(found.boxed());
         }
     }
-    let product = node.op_as::<EinSum>().filter(|_| isa.avx2())?;
+    let product = node
+        .op_as::<EinSum>()
+        .filter(|_| isa.avx2() || isa.neon())?;
     let (op, input) = SparseProduct::replacing(model, node, product, isa)?;
+    // tract's NEON products outrun these sums where no term is zero (the
+    // three-coordinate products).
+    if isa.neon() && !op.skips_terms() {
+        return None;
+    }
     Some(Replacement {
         op: Box::new(op),
         inputs: tvec![input],
@@ -591,6 +605,14 @@ fn replacement(model: &TypedModel, node: &TypedNode, isa: Isa) -> Option<Box<dyn
     } else if let Some(pack) = node.op_as::<OptMatMulPack>() {
         let output = &node.outputs.first()?.fact;
         PackK4::replacing(pack, input, output).map(|op| Box::new(op) as Box<dyn TypedOp>)
+    } else if let Some(op) = node.op_as::<DequantizeLinearF32>() {
+        let kernel = DequantizeU8 {
+            scale: op.scale,
+            zero_point: op.zero_point,
+            isa,
+        };
+        (input.datum_type == u8::datum_type())
+            .then(|| Box::new(ElementWiseOp(Box::new(kernel), None)) as Box<dyn TypedOp>)
     } else if let Some(op) = node.op_as::<ElementWiseOp>() {
         let q = op.0.downcast_ref::<QuantizeLinearU8>()?;
         let kernel = QuantizeU8 {
@@ -684,6 +706,48 @@ mod tests {
                 );
             }
         }
+        Ok(())
+    }
+
+    /// Every uint8 value, at lengths that leave tails after the vector
+    /// blocks, against tract's own `DequantizeLinearF32`, through the
+    /// graph substitution, at every level; an int8 input left to tract.
+    #[test]
+    fn substitute_matches_tract_dequantize_linear() -> TractResult<()> {
+        for (len, scale, zero_point) in
+            [(256 * 3 + 7, 0.0711f32, 128), (53, 2.5, 0), (16, 1e-3, 255)]
+        {
+            let xs: Vec<u8> = (0..len).map(|i| (i * 89 % 256) as u8).collect();
+            let input = tensor1(&xs);
+            let mut model = TypedModel::default();
+            let source = model.add_source("x", u8::fact([len]))?;
+            let out =
+                model.wire_node("dq", DequantizeLinearF32 { scale, zero_point }, &[source])?;
+            model.select_output_outlets(&out)?;
+            let want = model
+                .clone()
+                .into_runnable()?
+                .run(tvec!(input.clone().into()))?;
+            for isa in Isa::supported() {
+                let mut ours = model.clone();
+                assert_eq!(substitute(&mut ours, isa), 1, "{isa}");
+                assert_eq!(ours.node(1).op.name(), "DequantizeU8");
+                let got = ours.into_runnable()?.run(tvec!(input.clone().into()))?;
+                assert_eq!(
+                    got[0].try_as_plain_ram()?.as_slice::<f32>()?,
+                    want[0].try_as_plain_ram()?.as_slice::<f32>()?,
+                    "{isa}: {len} values, scale {scale}, zero point {zero_point}"
+                );
+            }
+        }
+        let mut model = TypedModel::default();
+        let source = model.add_source("x", i8::fact([8]))?;
+        let op = DequantizeLinearF32 {
+            scale: 0.5,
+            zero_point: 3,
+        };
+        model.wire_node("dq", op, &[source])?;
+        assert_eq!(substitute(&mut model, Isa::best()), 0, "int8 input");
         Ok(())
     }
 

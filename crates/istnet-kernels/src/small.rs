@@ -1,4 +1,5 @@
-//! The small operators: uint8 quantization ([`QuantizeU8`]), the
+//! The small operators: uint8 quantization ([`QuantizeU8`]) and
+//! dequantization ([`DequantizeU8`]), the
 //! subtraction of a repeated row ([`SubRepeated`]), and the maximum
 //! ([`MaxOverLastAxis`]) and mean ([`MeanOverAxis`]) over one axis, each
 //! giving tract's values where tract takes passes of its own.
@@ -38,22 +39,12 @@ impl QuantizeU8 {
     /// in tract.
     pub fn run(&self, xs: &[f32], ys: &mut [u8]) {
         #[cfg(target_arch = "aarch64")]
-        let (xs, ys) = {
-            let whole = xs.len().min(ys.len()) / 16 * 16;
-            let (xs, tail_xs) = xs.split_at(whole);
-            let (ys, tail_ys) = ys.split_at_mut(whole);
-            self.run_neon(xs, ys);
-            (tail_xs, tail_ys)
-        };
+        let (xs, ys) = in_blocks(xs, ys, 16, |xs, ys| self.run_neon(xs, ys));
         #[cfg(target_arch = "x86_64")]
         let (xs, ys) = if self.isa.avx2() {
-            let whole = xs.len().min(ys.len()) / 32 * 32;
-            let (xs, tail_xs) = xs.split_at(whole);
-            let (ys, tail_ys) = ys.split_at_mut(whole);
             // SAFETY: an `Isa` at avx2 or above exists only where the CPU
             // has AVX2 (`Isa::new`).
-            unsafe { self.run_avx2(xs, ys) };
-            (tail_xs, tail_ys)
+            in_blocks(xs, ys, 32, |xs, ys| unsafe { self.run_avx2(xs, ys) })
         } else {
             (xs, ys)
         };
@@ -143,18 +134,150 @@ impl ElementWiseMiniOp for QuantizeU8 {
     }
 
     fn eval_out_of_place(&self, t: &Tensor, _out_dt: Option<DatumType>) -> TractResult<Tensor> {
-        // SAFETY: `run` writes every value of `out` (as long as `t`).
-        let mut out = unsafe { Tensor::uninitialized::<u8>(t.shape())? };
-        let xs = t.try_as_plain_ram()?;
-        let mut ys = out.try_as_plain_ram_mut()?;
-        self.run(xs.as_slice::<f32>()?, ys.as_slice_mut::<u8>()?);
-        Ok(out)
+        converted::<f32, u8>(t, |xs, ys| self.run(xs, ys))
     }
 
     fn info(&self) -> TractResult<Vec<String>> {
         Ok(vec![format!(
             "multiplier: {} zero_point: {} at {}",
             self.multiplier, self.zero_point, self.isa
+        )])
+    }
+}
+
+/// The tensor of `t`'s shape whose values `run(t's values, them)` writes
+/// (every one).
+fn converted<X: Datum, Y: Datum>(
+    t: &Tensor,
+    run: impl FnOnce(&[X], &mut [Y]),
+) -> TractResult<Tensor> {
+    // SAFETY: `run` writes every value of `out` (the callers' kernels
+    // write one per input value).
+    let mut out = unsafe { Tensor::uninitialized::<Y>(t.shape())? };
+    let xs = t.try_as_plain_ram()?;
+    let mut ys = out.try_as_plain_ram_mut()?;
+    run(xs.as_slice::<X>()?, ys.as_slice_mut::<Y>()?);
+    Ok(out)
+}
+
+/// `vector(x, y)` on the whole blocks of `block` values of `xs` and
+/// `ys` (the shorter's length); what is left of both after them.
+fn in_blocks<'a, X, Y>(
+    xs: &'a [X],
+    ys: &'a mut [Y],
+    block: usize,
+    vector: impl FnOnce(&[X], &mut [Y]),
+) -> (&'a [X], &'a mut [Y]) {
+    let whole = xs.len().min(ys.len()) / block * block;
+    let (xs, tail_xs) = xs.split_at(whole);
+    let (ys, tail_ys) = ys.split_at_mut(whole);
+    vector(xs, ys);
+    (tail_xs, tail_ys)
+}
+
+/// `(x − zero_point) · scale` of uint8 values, as f32: tract's
+/// `DequantizeLinearF32` of uint8 (every uint8-to-float border of an int8
+/// graph), which converts one value at a time; here 16 (NEON) or 32
+/// (AVX2) at a time: widened, the zero point subtracted in i32, converted
+/// exactly and multiplied once, tract's values.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DequantizeU8 {
+    pub scale: f32,
+    pub zero_point: i32,
+    /// The instructions: AVX2 at `avx2` and above, NEON on aarch64.
+    pub isa: Isa,
+}
+
+impl Eq for DequantizeU8 {}
+
+impl DequantizeU8 {
+    /// Dequantizes `xs` into `ys` (same length).
+    pub fn run(&self, xs: &[u8], ys: &mut [f32]) {
+        #[cfg(target_arch = "aarch64")]
+        let (xs, ys) = in_blocks(xs, ys, 16, |xs, ys| self.run_neon(xs, ys));
+        #[cfg(target_arch = "x86_64")]
+        let (xs, ys) = if self.isa.avx2() {
+            // SAFETY: an `Isa` at avx2 or above exists only where the CPU
+            // has AVX2 (`Isa::new`).
+            in_blocks(xs, ys, 32, |xs, ys| unsafe { self.run_avx2(xs, ys) })
+        } else {
+            (xs, ys)
+        };
+        for (x, y) in xs.iter().zip(ys.iter_mut()) {
+            *y = (i32::from(*x) - self.zero_point) as f32 * self.scale;
+        }
+    }
+
+    /// Thirty-two values at a time in AVX2 registers, eight per
+    /// widening load.
+    ///
+    /// # Safety
+    /// The CPU has AVX2.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn run_avx2(&self, xs: &[u8], ys: &mut [f32]) {
+        use std::arch::x86_64::*;
+        let (scale, zero_point) = (
+            _mm256_set1_ps(self.scale),
+            _mm256_set1_epi32(self.zero_point),
+        );
+        for (x, y) in xs.chunks_exact(32).zip(ys.chunks_exact_mut(32)) {
+            for (x, y) in x.chunks_exact(8).zip(y.chunks_exact_mut(8)) {
+                // SAFETY: `x` holds the 8 bytes loaded, `y` the 8 f32
+                // stored.
+                unsafe {
+                    let v = _mm256_cvtepu8_epi32(_mm_loadl_epi64(x.as_ptr().cast()));
+                    let v = _mm256_cvtepi32_ps(_mm256_sub_epi32(v, zero_point));
+                    _mm256_storeu_ps(y.as_mut_ptr(), _mm256_mul_ps(v, scale));
+                }
+            }
+        }
+    }
+
+    /// Sixteen values at a time in NEON registers.
+    #[cfg(target_arch = "aarch64")]
+    fn run_neon(&self, xs: &[u8], ys: &mut [f32]) {
+        use std::arch::aarch64::*;
+        // SAFETY: NEON is part of every aarch64 target; each `x` holds 16
+        // bytes and each `y` 16 f32 (chunks_exact).
+        unsafe {
+            let (scale, zero_point) = (vdupq_n_f32(self.scale), vdupq_n_s32(self.zero_point));
+            let value = |v: uint16x4_t| {
+                let v = vsubq_s32(vreinterpretq_s32_u32(vmovl_u16(v)), zero_point);
+                vmulq_f32(vcvtq_f32_s32(v), scale)
+            };
+            for (x, y) in xs.chunks_exact(16).zip(ys.chunks_exact_mut(16)) {
+                let v = vld1q_u8(x.as_ptr());
+                let (low, high) = (vmovl_u8(vget_low_u8(v)), vmovl_high_u8(v));
+                let out = float32x4x4_t(
+                    value(vget_low_u16(low)),
+                    value(vget_high_u16(low)),
+                    value(vget_low_u16(high)),
+                    value(vget_high_u16(high)),
+                );
+                vst1q_f32_x4(y.as_mut_ptr(), out);
+            }
+        }
+    }
+}
+
+impl ElementWiseMiniOp for DequantizeU8 {
+    fn name(&self) -> String {
+        "DequantizeU8".into()
+    }
+
+    fn output_type(&self, input_type: DatumType) -> Option<DatumType> {
+        (input_type == u8::datum_type()).then(f32::datum_type)
+    }
+
+    fn eval_out_of_place(&self, t: &Tensor, _out_dt: Option<DatumType>) -> TractResult<Tensor> {
+        converted::<u8, f32>(t, |xs, ys| self.run(xs, ys))
+    }
+
+    fn info(&self) -> TractResult<Vec<String>> {
+        Ok(vec![format!(
+            "scale: {} zero_point: {} at {}",
+            self.scale, self.zero_point, self.isa
         )])
     }
 }

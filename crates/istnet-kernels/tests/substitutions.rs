@@ -107,6 +107,12 @@ fn wanted(onnx: &Path, isa: Isa) -> TractResult<BTreeMap<&'static str, usize>> {
     } else {
         wanted.insert("MaxOverLastAxis", onnx_nodes(onnx, max_over_neighbours)?);
     }
+    if isa.neon() {
+        // On aarch64 the resizings whose matrices skip terms (tract's
+        // NEON products keep the others): the PSP priors from 3 and from
+        // 6 and the three x2 upsamplings, two products each.
+        wanted.insert("SparseProduct", 10);
+    }
     // The int8 products' packed operands (the activations of each
     // quantized 1x1 convolution), where tract's int8 kernels read panels
     // of four rows: those of the dot-product and VNNI instructions
@@ -196,7 +202,7 @@ fn exported_graphs() {
 /// kernels may take) are tract's, and elsewhere all are, and there some
 /// of PointNet++'s maxima over the neighbours are left out of the plan
 /// (pooled into the product before them); every float-to-uint8 border is
-/// `QuantizeU8`.
+/// `QuantizeU8`, every uint8-to-float one `DequantizeU8`.
 #[test]
 fn shipped_int8_graph_runs_its_products_on_integer_kernels() {
     use tract_onnx::tract_core::internal::DimLike;
@@ -210,10 +216,13 @@ fn shipped_int8_graph_runs_its_products_on_integer_kernels() {
     for isa in Isa::supported() {
         let (model, _) = optimise_with_kernels(&onnx, &facts, isa).expect("the plan");
         let (mut ours, mut matvec_by_tract, mut matrices_by_tract, mut quantize) = (0, 0, 0, 0);
+        let (mut dequantize, mut dequantize_by_tract) = (0, 0);
         for node in model.nodes() {
             match node.op().name().as_ref() {
                 "ProductK4" => ours += 1,
                 "QuantizeU8" => quantize += 1,
+                "DequantizeU8" => dequantize += 1,
+                "DequantizeLinearF32" => dequantize_by_tract += 1,
                 _ => {}
             }
             let Some(op) = node.op_as::<OptMatMul>() else {
@@ -246,6 +255,11 @@ fn shipped_int8_graph_runs_its_products_on_integer_kernels() {
         );
         assert_eq!(ours + matrices_by_tract + matvec_by_tract, products, "{at}");
         assert_eq!(quantize, borders, "{at}: QuantizeU8");
+        assert!(dequantize > 0, "{at}: no DequantizeU8");
+        assert_eq!(
+            dequantize_by_tract, 0,
+            "{at}: tract's DequantizeLinearF32 left"
+        );
         if isa.int8_products() && tract_reads_k4_panels() {
             assert_eq!(matrices_by_tract, 0, "{at}");
             assert!(matvec_by_tract <= 3, "{at}");
