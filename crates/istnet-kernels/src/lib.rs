@@ -48,8 +48,8 @@
 //!   vector registers. On aarch64, NEON's rounding conversion and
 //!   saturating narrowings do the same in fewer instructions.
 //!   [`DequantizeU8`] for tract's `DequantizeLinearF32` of uint8 (the
-//!   borders back to float), which converts one value at a time: widened,
-//!   offset, converted and scaled 16 (NEON) or 32 (AVX2) at a time.
+//!   borders back to float), which converts one value at a time on x86:
+//!   widened, offset, converted and scaled eight at a time in AVX2.
 //! - [`MaxOverLastAxis`] for tract's `OptMaxPool` where the window is the
 //!   whole last axis (PointNet++'s max over the K neighbours, a (1, K)
 //!   max pool in the export): tract walks the window one tap at a time
@@ -677,6 +677,32 @@ mod tests {
         }
     }
 
+    /// tract's output of a model of `op` alone on `input`, and at every
+    /// level the output with the substitute (one node changed, a `kind`).
+    fn alone_at_every_level(
+        op: impl Into<Box<dyn TypedOp>>,
+        input: &Tensor,
+        kind: &str,
+    ) -> TractResult<(TValue, Vec<(Isa, TValue)>)> {
+        let mut model = TypedModel::default();
+        let source = model.add_source("x", input.datum_type().fact(input.shape()))?;
+        let out = model.wire_node("op", op, &[source])?;
+        model.select_output_outlets(&out)?;
+        let run = |model: TypedModel| -> TractResult<TValue> {
+            let mut outputs = model.into_runnable()?.run(tvec!(input.clone().into()))?;
+            outputs.pop().context("no output")
+        };
+        let want = run(model.clone())?;
+        let mut got = vec![];
+        for isa in Isa::supported() {
+            let mut ours = model.clone();
+            assert_eq!(substitute(&mut ours, isa), 1, "{isa}");
+            assert_eq!(ours.node(1).op.name(), kind);
+            got.push((isa, run(ours)?));
+        }
+        Ok((want, got))
+    }
+
     /// Every value of a dense grid, ties included, against tract's own
     /// operator, through the graph substitution.
     #[test]
@@ -684,24 +710,13 @@ mod tests {
         let xs: Vec<f32> = (-40_000..40_007).map(|i| i as f32 * 0.0125).collect();
         let input = tensor1(&xs);
         for (scale, zero_point) in [(0.1f32, 0u8), (0.05, 128), (0.0173, 3), (2.0, 255)] {
-            let mut model = TypedModel::default();
-            let source = model.add_source("x", f32::fact([xs.len()]))?;
             let tract_op = quantize_linear_u8(scale.recip(), zero_point);
-            let out = model.wire_node("q", tract_op, &[source])?;
-            model.select_output_outlets(&out)?;
-            let want = model
-                .clone()
-                .into_runnable()?
-                .run(tvec!(input.clone().into()))?;
-            for isa in Isa::supported() {
-                let mut ours = model.clone();
-                assert_eq!(substitute(&mut ours, isa), 1);
-                assert_eq!(ours.node(1).op.name(), "QuantizeU8");
-                let got = ours.into_runnable()?.run(tvec!(input.clone().into()))?;
-                assert_eq!(got[0].datum_type(), u8::datum_type());
+            let (want, got) = alone_at_every_level(tract_op, &input, "QuantizeU8")?;
+            for (isa, got) in got {
+                assert_eq!(got.datum_type(), u8::datum_type());
                 assert_eq!(
-                    got[0].try_as_plain_ram()?.as_slice::<u8>()?,
-                    want[0].try_as_plain_ram()?.as_slice::<u8>()?,
+                    got.try_as_plain_ram()?.as_slice::<u8>()?,
+                    want.try_as_plain_ram()?.as_slice::<u8>()?,
                     "{isa}: scale {scale} zero point {zero_point}"
                 );
             }
@@ -718,24 +733,12 @@ mod tests {
             [(256 * 3 + 7, 0.0711f32, 128), (53, 2.5, 0), (16, 1e-3, 255)]
         {
             let xs: Vec<u8> = (0..len).map(|i| (i * 89 % 256) as u8).collect();
-            let input = tensor1(&xs);
-            let mut model = TypedModel::default();
-            let source = model.add_source("x", u8::fact([len]))?;
-            let out =
-                model.wire_node("dq", DequantizeLinearF32 { scale, zero_point }, &[source])?;
-            model.select_output_outlets(&out)?;
-            let want = model
-                .clone()
-                .into_runnable()?
-                .run(tvec!(input.clone().into()))?;
-            for isa in Isa::supported() {
-                let mut ours = model.clone();
-                assert_eq!(substitute(&mut ours, isa), 1, "{isa}");
-                assert_eq!(ours.node(1).op.name(), "DequantizeU8");
-                let got = ours.into_runnable()?.run(tvec!(input.clone().into()))?;
+            let op = DequantizeLinearF32 { scale, zero_point };
+            let (want, got) = alone_at_every_level(op, &tensor1(&xs), "DequantizeU8")?;
+            for (isa, got) in got {
                 assert_eq!(
-                    got[0].try_as_plain_ram()?.as_slice::<f32>()?,
-                    want[0].try_as_plain_ram()?.as_slice::<f32>()?,
+                    got.try_as_plain_ram()?.as_slice::<f32>()?,
+                    want.try_as_plain_ram()?.as_slice::<f32>()?,
                     "{isa}: {len} values, scale {scale}, zero point {zero_point}"
                 );
             }

@@ -509,15 +509,23 @@ impl PackK4 {
             && shape.get(mn_axis) == Some(&mn)
             && output.shape.as_concrete() == Some(&kernel.output_shape()[..]);
         // `run` reads contiguous rows or contiguous columns (the axes
-        // after one of the two have length 1). Elsewhere tract's copy is
-        // as fast as a gather here would be.
-        let contiguous = |axis: usize| shape[axis + 1..].iter().all(|&d| d == 1);
+        // after one of the two have length 1), or matrices interleaved
+        // along the last axis. Elsewhere tract's copy is as fast as a
+        // gather here would be.
         (input.datum_type.size_of() == 1
             && fits
             && k > 0
             && mn > 0
-            && (contiguous(mn_axis) || contiguous(k_axis) || kernel.depth().is_some()))
+            && (kernel.contiguous(mn_axis)
+                || kernel.contiguous(k_axis)
+                || kernel.depth().is_some()))
         .then_some(kernel)
+    }
+
+    /// Whether the axes after `axis` all have length 1: its values are
+    /// contiguous.
+    fn contiguous(&self, axis: usize) -> bool {
+        self.shape[axis + 1..].iter().all(|&d| d == 1)
     }
 
     /// The length of the last axis where it is neither k nor mn (and
@@ -526,11 +534,10 @@ impl PackK4 {
     /// batches PointNet++'s convolutions over the neighbours so).
     fn depth(&self) -> Option<usize> {
         let last = self.shape.len().checked_sub(1)?;
-        let contiguous = |axis: usize| self.shape[axis + 1..].iter().all(|&d| d == 1);
         (last != self.k_axis
             && last != self.mn_axis
-            && !contiguous(self.k_axis)
-            && !contiguous(self.mn_axis))
+            && !self.contiguous(self.k_axis)
+            && !self.contiguous(self.mn_axis))
         .then_some(self.shape[last])
     }
 

@@ -177,14 +177,16 @@ fn in_blocks<'a, X, Y>(
 
 /// `(x − zero_point) · scale` of uint8 values, as f32: tract's
 /// `DequantizeLinearF32` of uint8 (every uint8-to-float border of an int8
-/// graph), which converts one value at a time; here 16 (NEON) or 32
-/// (AVX2) at a time: widened, the zero point subtracted in i32, converted
-/// exactly and multiplied once, tract's values.
+/// graph), which converts one value at a time on x86; here eight at a
+/// time in AVX2: widened, the zero point subtracted in i32, converted
+/// exactly and multiplied once, tract's values. Elsewhere the plain loop,
+/// which the compiler vectorises on aarch64 (as it does tract's: a NEON
+/// version cost the same).
 #[derive(Debug, Clone, PartialEq)]
 pub struct DequantizeU8 {
     pub scale: f32,
     pub zero_point: i32,
-    /// The instructions: AVX2 at `avx2` and above, NEON on aarch64.
+    /// The instructions: AVX2 at `avx2` and above.
     pub isa: Isa,
 }
 
@@ -193,13 +195,11 @@ impl Eq for DequantizeU8 {}
 impl DequantizeU8 {
     /// Dequantizes `xs` into `ys` (same length).
     pub fn run(&self, xs: &[u8], ys: &mut [f32]) {
-        #[cfg(target_arch = "aarch64")]
-        let (xs, ys) = in_blocks(xs, ys, 16, |xs, ys| self.run_neon(xs, ys));
         #[cfg(target_arch = "x86_64")]
         let (xs, ys) = if self.isa.avx2() {
             // SAFETY: an `Isa` at avx2 or above exists only where the CPU
             // has AVX2 (`Isa::new`).
-            in_blocks(xs, ys, 32, |xs, ys| unsafe { self.run_avx2(xs, ys) })
+            in_blocks(xs, ys, 8, |xs, ys| unsafe { self.run_avx2(xs, ys) })
         } else {
             (xs, ys)
         };
@@ -208,8 +208,7 @@ impl DequantizeU8 {
         }
     }
 
-    /// Thirty-two values at a time in AVX2 registers, eight per
-    /// widening load.
+    /// Eight values at a time in AVX2 registers: one widening load each.
     ///
     /// # Safety
     /// The CPU has AVX2.
@@ -221,41 +220,12 @@ impl DequantizeU8 {
             _mm256_set1_ps(self.scale),
             _mm256_set1_epi32(self.zero_point),
         );
-        for (x, y) in xs.chunks_exact(32).zip(ys.chunks_exact_mut(32)) {
-            for (x, y) in x.chunks_exact(8).zip(y.chunks_exact_mut(8)) {
-                // SAFETY: `x` holds the 8 bytes loaded, `y` the 8 f32
-                // stored.
-                unsafe {
-                    let v = _mm256_cvtepu8_epi32(_mm_loadl_epi64(x.as_ptr().cast()));
-                    let v = _mm256_cvtepi32_ps(_mm256_sub_epi32(v, zero_point));
-                    _mm256_storeu_ps(y.as_mut_ptr(), _mm256_mul_ps(v, scale));
-                }
-            }
-        }
-    }
-
-    /// Sixteen values at a time in NEON registers.
-    #[cfg(target_arch = "aarch64")]
-    fn run_neon(&self, xs: &[u8], ys: &mut [f32]) {
-        use std::arch::aarch64::*;
-        // SAFETY: NEON is part of every aarch64 target; each `x` holds 16
-        // bytes and each `y` 16 f32 (chunks_exact).
-        unsafe {
-            let (scale, zero_point) = (vdupq_n_f32(self.scale), vdupq_n_s32(self.zero_point));
-            let value = |v: uint16x4_t| {
-                let v = vsubq_s32(vreinterpretq_s32_u32(vmovl_u16(v)), zero_point);
-                vmulq_f32(vcvtq_f32_s32(v), scale)
-            };
-            for (x, y) in xs.chunks_exact(16).zip(ys.chunks_exact_mut(16)) {
-                let v = vld1q_u8(x.as_ptr());
-                let (low, high) = (vmovl_u8(vget_low_u8(v)), vmovl_high_u8(v));
-                let out = float32x4x4_t(
-                    value(vget_low_u16(low)),
-                    value(vget_high_u16(low)),
-                    value(vget_low_u16(high)),
-                    value(vget_high_u16(high)),
-                );
-                vst1q_f32_x4(y.as_mut_ptr(), out);
+        for (x, y) in xs.chunks_exact(8).zip(ys.chunks_exact_mut(8)) {
+            // SAFETY: `x` holds the 8 bytes loaded, `y` the 8 f32 stored.
+            unsafe {
+                let v = _mm256_cvtepu8_epi32(_mm_loadl_epi64(x.as_ptr().cast()));
+                let v = _mm256_cvtepi32_ps(_mm256_sub_epi32(v, zero_point));
+                _mm256_storeu_ps(y.as_mut_ptr(), _mm256_mul_ps(v, scale));
             }
         }
     }
