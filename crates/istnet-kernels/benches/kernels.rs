@@ -57,6 +57,7 @@ fn quantize(c: &mut Criterion) {
     let ours = kernels::QuantizeU8 {
         multiplier,
         zero_point,
+        int8: false,
         isa: kernels::Isa::best(),
     };
     let tract = QuantizeLinearU8 {

@@ -176,7 +176,7 @@ mod strided;
 mod testing;
 mod transpose;
 
-pub use conv::{DirectConv, Layout, Patches};
+pub use conv::{Activation, DirectConv, Layout, Patches};
 pub use gather::{ElementGather, RowGather, WeightedGather};
 pub use interpolation::{Contracted, SparseProduct};
 pub use isa::{Isa, Level, ISTNET_ISA};
@@ -205,7 +205,7 @@ use tract_onnx::tract_core::ops::math::{add, Add};
 use tract_onnx::tract_core::ops::matmul::optimized::OptMatMul;
 use tract_onnx::tract_core::ops::matmul::pack::OptMatMulPack;
 use tract_onnx::tract_core::ops::nn::{Reduce, Reducer};
-use tract_onnx::tract_core::ops::quant::{DequantizeLinearF32, QuantizeLinearU8};
+use tract_onnx::tract_core::ops::quant::{DequantizeLinearF32, OffsetU8asI8, QuantizeLinearU8};
 
 /// Puts the crate's kernels in place of the tract operators they replace,
 /// where they apply (f32 input for [`QuantizeU8`] and [`MeanOverAxis`],
@@ -239,7 +239,80 @@ pub fn substitute(model: &mut TypedModel, isa: Isa) -> usize {
             }
         }
     }
-    changed + pool_products(model)
+    let pooled = pool_products(model);
+    changed + pooled + offsets_taken_in(model)
+}
+
+/// Takes each of tract's `OffsetU8asI8` (uint8 values offset by −128 into
+/// int8, before tract's int8 products and packs) into the [`ProductK4`]
+/// or [`QuantizeU8`] that computes its input, where it is that node's one
+/// consumer (neither of them an output of `model`) and its output plain
+/// int8: that node then writes the int8 values
+/// ([`ProductK4::with_int8_output`], [`QuantizeU8::int8`]), and the
+/// offset's consumers read them; the offset is left without any. Returns
+/// how many nodes changed. (Where a consumer cannot be rewired, all keep
+/// reading the offset of the producer's uint8 values.)
+fn offsets_taken_in(model: &mut TypedModel) -> usize {
+    let mut taken = 0;
+    for id in 0..model.nodes().len() {
+        let node = model.node(id);
+        let (Some(&input), Some(output)) = (node.inputs.first(), node.outputs.first()) else {
+            continue;
+        };
+        let offset = OutletId::new(id, 0);
+        let producer = model.node(input.node);
+        let alone = producer.outputs.len() == 1
+            && producer.outputs[0].successors.len() == 1
+            && !model.outputs.contains(&input)
+            && !model.outputs.contains(&offset);
+        let is_offset = node
+            .op_as::<ElementWiseOp>()
+            .is_some_and(|op| op.0.downcast_ref::<OffsetU8asI8>().is_some());
+        if !is_offset || !alone || output.fact.datum_type != i8::datum_type() {
+            continue;
+        }
+        let quantize = producer
+            .op_as::<ElementWiseOp>()
+            .and_then(|op| op.0.downcast_ref::<QuantizeU8>());
+        let op: Box<dyn TypedOp> = if let Some(product) = producer.op_as::<ProductK4>() {
+            Box::new(product.with_int8_output())
+        } else if let Some(quantize) = quantize {
+            let int8 = QuantizeU8 {
+                int8: true,
+                ..quantize.clone()
+            };
+            Box::new(ElementWiseOp(Box::new(int8), None))
+        } else {
+            continue;
+        };
+        let Ok(inputs) = model.node_input_facts(input.node) else {
+            continue;
+        };
+        let inputs: TVec<TypedFact> = inputs.into_iter().cloned().collect();
+        let Ok(facts) = op.output_facts(&inputs.iter().collect::<TVec<_>>()) else {
+            continue;
+        };
+        if facts.first().map(|f| (f.datum_type, &f.shape))
+            != Some((i8::datum_type(), &output.fact.shape))
+        {
+            continue;
+        }
+        let successors = output.successors.clone();
+        let producer = model.node_mut(input.node);
+        let fact = std::mem::replace(&mut producer.outputs[0].fact, facts[0].clone());
+        let op = std::mem::replace(&mut producer.op, op);
+        if successors.iter().all(|s| model.add_edge(input, *s).is_ok()) {
+            taken += 1;
+            continue;
+        }
+        // Back as it was: the producer's uint8, read by the offset.
+        let producer = model.node_mut(input.node);
+        (producer.outputs[0].fact, producer.op) = (fact, op);
+        for successor in successors {
+            let _ = model.add_edge(offset, successor);
+        }
+    }
+    taken
 }
 
 /// Makes each [`ProductK4`] whose one consumer is a [`MaxOverLastAxis`]
@@ -523,6 +596,9 @@ fn decluttered_replacement(
     if let Some(found) = SubRepeated::with_relu(model, node) {
         return Some(found.boxed());
     }
+    if let Some(found) = DequantizeU8::with_activation(model, node, isa) {
+        return Some(found.boxed());
+    }
     if isa.avx2() {
         if let Some(found) = conv::replacing(model, node, isa) {
             return Some(found.boxed());
@@ -609,6 +685,7 @@ fn replacement(model: &TypedModel, node: &TypedNode, isa: Isa) -> Option<Box<dyn
         let kernel = DequantizeU8 {
             scale: op.scale,
             zero_point: op.zero_point,
+            activation: Activation::None,
             isa,
         };
         (input.datum_type == u8::datum_type())
@@ -618,6 +695,7 @@ fn replacement(model: &TypedModel, node: &TypedNode, isa: Isa) -> Option<Box<dyn
         let kernel = QuantizeU8 {
             multiplier: q.scale,
             zero_point: q.zero_point,
+            int8: false,
             isa,
         };
         (input.datum_type == f32::datum_type())
@@ -669,6 +747,7 @@ mod tests {
             let q = QuantizeU8 {
                 multiplier: 1.0,
                 zero_point: 128,
+                int8: false,
                 isa,
             };
             let mut ys = vec![0u8; n];
@@ -751,6 +830,67 @@ mod tests {
         };
         model.wire_node("dq", op, &[source])?;
         assert_eq!(substitute(&mut model, Isa::best()), 0, "int8 input");
+        Ok(())
+    }
+
+    /// A ReLU and a PReLU of one slope after a dequantization, as the
+    /// export writes them (tract's `Max` and `Min` with zero, the second
+    /// times the slope, their sum): taken into [`DequantizeU8`] on the
+    /// decluttered graph at every level, tract's values bit for bit over
+    /// every uint8 value and a tail after the vector blocks; a sum of both
+    /// clips without the slope is left to tract.
+    #[test]
+    fn takes_the_activation_after_dequantize() -> TractResult<()> {
+        use tract_onnx::tract_core::ops::math::{max, min, mul};
+        let shape = [2, 3, 5, 7];
+        let xs: Vec<u8> = (0..210).map(|i| (i * 89 % 256) as u8).collect();
+        let input = Tensor::from_shape(&shape, &xs)?;
+        let cases = [
+            ("relu", Some(Activation::Relu)),
+            ("prelu", Some(Activation::PRelu { slope: 0.3 })),
+            ("clips", None),
+        ];
+        for (case, wanted) in cases {
+            let mut model = TypedModel::default();
+            let source = model.add_source("x", u8::fact(shape))?;
+            let op = DequantizeLinearF32 {
+                scale: 0.0711,
+                zero_point: 131,
+            };
+            let x = model.wire_node("dq", op, &[source])?[0];
+            let zero = model.add_const("zero", tensor4(&[[[[0.0f32]]]]))?;
+            let positive = model.wire_node("max", max(), &[x, zero])?;
+            let y = if case == "relu" {
+                positive
+            } else {
+                let mut negative = model.wire_node("min", min(), &[x, zero])?[0];
+                if case == "prelu" {
+                    let slope = model.add_const("slope", tensor4(&[[[[0.3f32]]]]))?;
+                    negative = model.wire_node("mul", mul(), &[negative, slope])?[0];
+                }
+                model.wire_node("add", add(), &[positive[0], negative])?
+            };
+            model.select_output_outlets(&y)?;
+            let want = model.clone().into_optimized()?.into_runnable()?;
+            let want = want.run(tvec![input.clone().into_tvalue()])?;
+            for isa in Isa::supported() {
+                let mut ours = model.clone().into_decluttered()?;
+                substitute_decluttered(&mut ours, isa)?;
+                let last = ours.node(ours.outputs[0].node);
+                let taken = last
+                    .op_as::<ElementWiseOp>()
+                    .and_then(|op| op.0.downcast_ref::<DequantizeU8>())
+                    .map(|op| op.activation);
+                assert_eq!(taken, wanted, "{case} at {isa}: {last}");
+                let got = ours.into_optimized()?.into_runnable()?;
+                let got = got.run(tvec![input.clone().into_tvalue()])?;
+                assert_eq!(
+                    got[0].try_as_plain_ram()?.as_slice::<f32>()?,
+                    want[0].try_as_plain_ram()?.as_slice::<f32>()?,
+                    "{case} at {isa}"
+                );
+            }
+        }
         Ok(())
     }
 

@@ -135,7 +135,7 @@ impl Operand {
 /// The requantization after the sums, as tract's aarch64 kernel computes
 /// it for the rounding rule `PlusInf`: `(2·v·mult + 2^(shift − 1)) >>
 /// shift` (the low 32 bits), plus the zero point, clamped to
-/// `low..=high`, its low byte stored.
+/// `low..=high`, its low byte stored, `flip` xored into it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 struct Requant {
     mult: i32,
@@ -144,16 +144,21 @@ struct Requant {
     zero_point: i32,
     high: i32,
     low: i32,
+    /// 0, or 0x80 where the bytes are offset by −128 into int8 (tract's
+    /// `OffsetU8asI8` after the product, taken in:
+    /// [`ProductK4::with_int8_output`]).
+    flip: u8,
 }
 
 impl Requant {
     fn apply(&self, v: i32) -> u8 {
         let doubled = 2 * i128::from(v) * i128::from(self.mult);
         let scaled = ((doubled + (1i128 << (self.shift - 1))) >> self.shift) as i32;
-        scaled
+        let byte = scaled
             .wrapping_add(self.zero_point)
             .min(self.high)
-            .max(self.low) as u8
+            .max(self.low) as u8;
+        byte ^ self.flip
     }
 }
 
@@ -316,10 +321,20 @@ impl ProductK4 {
                 zero_point,
                 high,
                 low,
+                flip: 0,
             },
             c_shape,
             max_over: None,
         })
+    }
+
+    /// This product with its bytes offset by −128 into int8 (each
+    /// uint8 value's sign bit flipped): tract's `OffsetU8asI8` after it,
+    /// taken in.
+    pub fn with_int8_output(&self) -> ProductK4 {
+        let mut op = self.clone();
+        op.requant.flip = 0x80;
+        op
     }
 
     /// This product followed by the maximum over the output's last axis
@@ -453,7 +468,18 @@ impl ProductK4 {
                 coords[axis] = 0;
             }
         }
+        // SAFETY: int8 has uint8's size, and every byte is an int8 value.
+        unsafe { c.set_datum_type(self.output_type()) };
         Ok(c)
+    }
+
+    /// uint8, or int8 where the bytes are flipped into it.
+    fn output_type(&self) -> DatumType {
+        if self.requant.flip == 0 {
+            u8::datum_type()
+        } else {
+            i8::datum_type()
+        }
     }
 
     /// The panels at `coords` of the operand in a tile's lanes and of the
@@ -1104,10 +1130,12 @@ mod neon {
             let (v0, v1) = (scale(s[2 * j]), scale(s[2 * j + 1]));
             vqaddq_s16(vqmovn_high_s32(vqmovn_s32(v0), v1), zero_point)
         };
+        let flip = vdupq_n_u8(requant.flip);
         for (pair, bytes) in out.as_flattened_mut().chunks_exact_mut(2 * R).enumerate() {
             let both = vqmovun_high_s16(vqmovun_s16(row(2 * pair)), row(2 * pair + 1));
+            let both = veorq_u8(vmaxq_u8(vminq_u8(both, high), low), flip);
             // SAFETY: `bytes` is 16 bytes, two output rows.
-            unsafe { vst1q_u8(bytes.as_mut_ptr(), vmaxq_u8(vminq_u8(both, high), low)) };
+            unsafe { vst1q_u8(bytes.as_mut_ptr(), both) };
         }
     }
 
@@ -1410,12 +1438,13 @@ mod x86 {
                     let shift = _mm_cvtsi32_si128(requant.shift as i32 - 1);
                     let zero_point = set1_epi32(requant.zero_point);
                     let (high, low) = (set1_epi32(requant.high), set1_epi32(requant.low));
+                    let flip = set1_epi32(i32::from(requant.flip));
                     let scale = |v| sra_epi64(add_epi64(mul_epi32(v, mult), round), shift);
                     for ((row, v), constant) in out.iter_mut().zip(v).zip(constants) {
                         let v = add_epi32(add_epi32(*v, lane_offsets), set1_epi32(*constant));
                         let odd = slli_epi64::<32>(scale(srli_epi64::<32>(v)));
                         let scaled = add_epi32(blend_odd(scale(v), odd), zero_point);
-                        store_bytes(row, max_epi32(min_epi32(scaled, high), low));
+                        store_bytes(row, xor(max_epi32(min_epi32(scaled, high), low), flip));
                     }
                 }
 
@@ -1520,7 +1549,7 @@ impl EvalOp for ProductK4 {
 
 impl TypedOp for ProductK4 {
     fn output_facts(&self, _inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
-        Ok(tvec!(u8::fact(&*self.output_shape())))
+        Ok(tvec!(self.output_type().fact(&*self.output_shape())))
     }
 
     as_op!();
@@ -1535,7 +1564,9 @@ mod tests {
     use tract_onnx::tract_core::ops::cast::cast;
     use tract_onnx::tract_core::ops::cnn::{Conv, KernelFormat, PaddingSpec, PoolSpec};
     use tract_onnx::tract_core::ops::einsum::EinSum;
+    use tract_onnx::tract_core::ops::element_wise::ElementWiseOp;
     use tract_onnx::tract_core::ops::nn::DataFormat;
+    use tract_onnx::tract_core::ops::quant::{quantize_linear_u8, OffsetU8asI8};
 
     /// The panels' width of the tests that build panels by hand.
     const R: usize = 8;
@@ -1564,6 +1595,7 @@ mod tests {
             zero_point: 10,
             high: 200,
             low: 3,
+            flip: 0,
         };
         let cases = [
             (6, 12),
@@ -1645,6 +1677,7 @@ mod tests {
                     zero_point: 0,
                     high: 255,
                     low: 0,
+                    flip: 0,
                 },
                 Requant {
                     mult: 1_563_300_864,
@@ -1652,6 +1685,7 @@ mod tests {
                     zero_point: 117,
                     high: 255,
                     low: 117,
+                    flip: 0,
                 },
                 Requant {
                     mult: 2_000_000_000,
@@ -1659,6 +1693,7 @@ mod tests {
                     zero_point: 255,
                     high: 200,
                     low: 30,
+                    flip: 0,
                 },
             ] {
                 let want: [[u8; R]; R] = std::array::from_fn(|j| {
@@ -1711,6 +1746,7 @@ mod tests {
             zero_point: 117,
             high: 250,
             low: 5,
+            flip: 0,
         };
         let lane_offsets: [i32; R] = std::array::from_fn(|i| i as i32 * 911 - 3000);
         let across_offsets: [i32; R] = std::array::from_fn(|j| 2000 - j as i32 * 613);
@@ -1843,6 +1879,7 @@ mod tests {
             zero_point: 20,
             high: 250,
             low: 20,
+            flip: 0,
         };
         let padded = |len: usize, f: &dyn Fn(usize) -> i32| -> Vec<i32> {
             (0..len.div_ceil(r) * r)
@@ -1962,6 +1999,7 @@ mod tests {
                 zero_point: 0,
                 high: 255,
                 low: 0,
+                flip: 0,
             },
             max_over: None,
         };
@@ -2012,6 +2050,7 @@ mod tests {
                 zero_point: 0,
                 high: 255,
                 low: 0,
+                flip: 0,
             },
             max_over: None,
         };
@@ -2027,6 +2066,22 @@ mod tests {
         let twice = product(tvec![8, 8, 16], 0).with_max_over_last_axis();
         assert!(twice.and_then(|p| p.with_max_over_last_axis()).is_none());
         Ok(())
+    }
+
+    /// The outputs of `model` run on `x`.
+    fn ran(model: TypedModel, x: &Tensor) -> TractResult<TVec<TValue>> {
+        model.into_runnable()?.run(tvec!(x.clone().into()))
+    }
+
+    /// This CPU's best level where `ProductK4` replaces tract's products
+    /// there; else none, said on stderr.
+    fn isa_with_tiles() -> Option<Isa> {
+        let isa = Isa::best();
+        if !has_tiles(isa, 8) {
+            eprintln!("ProductK4 does not replace tract's products on this CPU: nothing compared");
+            return None;
+        }
+        Some(isa)
     }
 
     /// A quantized 2-D convolution as the ONNX importer writes one
@@ -2054,9 +2109,39 @@ mod tests {
         zero_points: (i32, i32),
         pooled: bool,
     ) -> TractResult<TypedModel> {
-        let channels = input[1];
         let mut model = TypedModel::default();
         let x = model.add_source("x", u8::fact(input))?;
+        let conv = (outputs, kernel, strides, padding, zero_points);
+        let mut y = tvec![wire_quantized_conv(&mut model, x, "conv", conv)?];
+        if pooled {
+            let width = model
+                .outlet_fact(y[0])?
+                .shape
+                .as_concrete()
+                .context("shape")?[3];
+            y = model.wire_node("max", MaxOverLastAxis::tract_pool(outputs, width), &y)?;
+            y = model.wire_node("cast", cast(i32::datum_type()), &y)?;
+        }
+        model.select_output_outlets(&y)?;
+        model.into_optimized()
+    }
+
+    /// A quantized convolution of `outputs` channels, `kernel`, `strides`,
+    /// `padding`, input and output `zero_points`, of the uint8 NCHW
+    /// images `x`, into `model` as `name`.
+    fn wire_quantized_conv(
+        model: &mut TypedModel,
+        x: OutletId,
+        name: &str,
+        (outputs, kernel, strides, padding, zero_points): (
+            usize,
+            [usize; 2],
+            [usize; 2],
+            PaddingSpec,
+            (i32, i32),
+        ),
+    ) -> TractResult<OutletId> {
+        let channels = model.outlet_fact(x)?.shape[1].to_usize()?;
         let weights: Vec<i8> = bytes(outputs * channels * kernel[0] * kernel[1], 7)
             .into_iter()
             .map(|b| b as i8)
@@ -2075,7 +2160,7 @@ mod tests {
         ];
         let mut wires = tvec![x];
         for (i, c) in consts.into_iter().enumerate() {
-            wires.push(model.add_const(format!("c{i}"), c)?);
+            wires.push(model.add_const(format!("{name}.c{i}"), c)?);
         }
         let pool_spec = PoolSpec {
             data_format: DataFormat::NCHW,
@@ -2087,18 +2172,7 @@ mod tests {
             output_channels: outputs,
         };
         let conv = Conv::new(pool_spec, KernelFormat::OIHW, 1, Some(u8::datum_type()));
-        let mut y = model.wire_node("conv", conv, &wires)?;
-        if pooled {
-            let width = model
-                .outlet_fact(y[0])?
-                .shape
-                .as_concrete()
-                .context("shape")?[3];
-            y = model.wire_node("max", MaxOverLastAxis::tract_pool(outputs, width), &y)?;
-            y = model.wire_node("cast", cast(i32::datum_type()), &y)?;
-        }
-        model.select_output_outlets(&y)?;
-        model.into_optimized()
+        Ok(model.wire_node(name, conv, &wires)?[0])
     }
 
     /// A quantized matrix product `expr` of the constant int8 `a` (m x k)
@@ -2154,11 +2228,9 @@ mod tests {
     /// product's n (the longer of the two).
     #[test]
     fn substitute_matches_tract_products() -> TractResult<()> {
-        let isa = Isa::best();
-        if !has_tiles(isa, 8) {
-            eprintln!("ProductK4 does not replace tract's products on this CPU: nothing compared");
+        let Some(isa) = isa_with_tiles() else {
             return Ok(());
-        }
+        };
         let same = PaddingSpec::SameUpper;
         let valid = PaddingSpec::Valid;
         let convs = [
@@ -2222,10 +2294,7 @@ mod tests {
                 continue;
             }
             let x = tensor1(&bytes(input.iter().product(), 3)).into_shape(&input)?;
-            let want = model
-                .clone()
-                .into_runnable()?
-                .run(tvec!(x.clone().into()))?;
+            let want = ran(model.clone(), &x)?;
             let mut changed = model;
             substitute(&mut changed, isa);
             let products: Vec<&ProductK4> = changed
@@ -2235,13 +2304,73 @@ mod tests {
                 .collect();
             assert_eq!(products.len(), 1, "{name}: one ProductK4");
             assert_eq!(products[0].max_over.is_some(), pooled, "{name}: pooled");
-            let got = changed.into_runnable()?.run(tvec!(x.into()))?;
+            let got = ran(changed, &x)?;
             assert_eq!(got[0], want[0], "{name}");
             compared += 1;
         }
         if compared == 0 {
             eprintln!("tract's int8 products read no PackedI8K4 panels ProductK4 runs on this CPU: nothing compared");
         }
+        Ok(())
+    }
+
+    /// Float images quantized, a 3x3 and a 1x1 quantized convolution after
+    /// it: tract offsets the uint8 values into int8 before each product's
+    /// patches or pack. Both offsets are taken in (the quantization and
+    /// the first product write int8, no offset is left with a consumer),
+    /// with tract's bytes.
+    #[test]
+    fn takes_in_the_offsets_before_products() -> TractResult<()> {
+        let Some(isa) = isa_with_tiles() else {
+            return Ok(());
+        };
+        let input = [1, 8, 11, 13];
+        let mut model = TypedModel::default();
+        let x = model.add_source("x", f32::fact(input))?;
+        let x = model.wire_node("quantize", quantize_linear_u8(1.0 / 0.021_3, 3), &[x])?[0];
+        let same = PaddingSpec::SameUpper;
+        let y = wire_quantized_conv(&mut model, x, "a", (20, [3, 3], [1, 1], same, (3, 7)))?;
+        let valid = PaddingSpec::Valid;
+        let y = wire_quantized_conv(&mut model, y, "b", (12, [1, 1], [1, 1], valid, (7, 90)))?;
+        model.select_output_outlets(&[y])?;
+        let model = model.into_optimized()?;
+        let offsets = |model: &TypedModel| {
+            let offset = |n: &&TypedNode| {
+                n.op_as::<ElementWiseOp>()
+                    .is_some_and(|op| op.0.downcast_ref::<OffsetU8asI8>().is_some())
+            };
+            let read = |n: &TypedNode| !n.outputs[0].successors.is_empty();
+            model
+                .nodes()
+                .iter()
+                .filter(offset)
+                .filter(|n| read(n))
+                .count()
+        };
+        assert_eq!(offsets(&model), 2, "tract's plan");
+        let xs: Vec<f32> = (0..input.iter().product::<usize>())
+            .map(|i| (i * 37 % 301) as f32 * 0.011 - 0.3)
+            .collect();
+        let x = tensor1(&xs).into_shape(&input)?;
+        let want = ran(model.clone(), &x)?;
+        let mut changed = model;
+        substitute(&mut changed, isa);
+        assert_eq!(offsets(&changed), 0, "offsets left");
+        let written: Vec<(String, DatumType)> = changed
+            .nodes()
+            .iter()
+            .map(|n| (n.op.name().to_string(), n.outputs[0].fact.datum_type))
+            .filter(|(name, _)| name == "QuantizeU8" || name == "ProductK4")
+            .collect();
+        let wanted = [
+            ("QuantizeU8", DatumType::I8),
+            ("ProductK4", DatumType::I8),
+            ("ProductK4", DatumType::U8),
+        ];
+        let wanted = wanted.map(|(name, dt)| (name.to_string(), dt));
+        assert_eq!(written, wanted, "outputs");
+        let got = ran(changed, &x)?;
+        assert_eq!(got[0], want[0]);
         Ok(())
     }
 }

@@ -7,11 +7,13 @@
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::binary::TypedBinOp;
 use tract_onnx::tract_core::ops::cnn::{MaxPool, OptMaxPool, PaddingSpec, PoolSpec};
-use tract_onnx::tract_core::ops::element_wise::ElementWiseMiniOp;
+use tract_onnx::tract_core::ops::element_wise::{ElementWiseMiniOp, ElementWiseOp};
 use tract_onnx::tract_core::ops::math::{Max, Sub};
 use tract_onnx::tract_core::ops::nn::DataFormat;
+use tract_onnx::tract_core::ops::quant::DequantizeLinearF32;
 
-use crate::{constant_input, in_halves, Isa, Replacement};
+use crate::conv::activation_after;
+use crate::{constant_input, in_halves, Activation, Isa, Replacement};
 
 /// `round(x · multiplier) + zero_point`, saturated to `0..=255`, of f32
 /// values: ONNX QuantizeLinear to uint8, `multiplier` being 1/scale.
@@ -19,6 +21,9 @@ use crate::{constant_input, in_halves, Isa, Replacement};
 pub struct QuantizeU8 {
     pub multiplier: f32,
     pub zero_point: u8,
+    /// The values offset by −128 into int8 (each byte's sign bit
+    /// flipped): tract's `OffsetU8asI8` after it, taken in.
+    pub int8: bool,
     /// The instructions: AVX2 blocks at `avx2` and above, NEON on aarch64.
     pub isa: Isa,
 }
@@ -35,8 +40,17 @@ const ROUND: f32 = 12_582_912.0;
 const LIMIT: f32 = 512.0;
 
 impl QuantizeU8 {
-    /// Quantizes `xs` into `ys` (same length). NaN gives the zero point, as
-    /// in tract.
+    /// The byte xored into each value: the sign bit for int8.
+    fn flip(&self) -> u8 {
+        if self.int8 {
+            0x80
+        } else {
+            0
+        }
+    }
+
+    /// Quantizes `xs` into `ys` (same length; the bytes of int8 values if
+    /// `int8`). NaN gives the zero point, as in tract.
     pub fn run(&self, xs: &[f32], ys: &mut [u8]) {
         #[cfg(target_arch = "aarch64")]
         let (xs, ys) = in_blocks(xs, ys, 16, |xs, ys| self.run_neon(xs, ys));
@@ -67,6 +81,7 @@ impl QuantizeU8 {
         let (low, high) = (_mm256_set1_ps(-LIMIT), _mm256_set1_ps(LIMIT));
         let zero_point = _mm256_set1_epi16(i16::from(self.zero_point));
         let order = _mm256_setr_epi32(0, 4, 1, 5, 2, 6, 3, 7);
+        let flip = _mm256_set1_epi8(self.flip() as i8);
         let round = |x: &[f32]| {
             // SAFETY: `x` holds 8 f32 (chunks of 32, split in four below).
             let v = _mm256_mul_ps(unsafe { _mm256_loadu_ps(x.as_ptr()) }, multiplier);
@@ -79,6 +94,7 @@ impl QuantizeU8 {
             let first = _mm256_adds_epi16(first, zero_point);
             let second = _mm256_adds_epi16(second, zero_point);
             let bytes = _mm256_permutevar8x32_epi32(_mm256_packus_epi16(first, second), order);
+            let bytes = _mm256_xor_si256(bytes, flip);
             // SAFETY: `y` holds 32 bytes.
             unsafe { _mm256_storeu_si256(y.as_mut_ptr().cast(), bytes) };
         }
@@ -96,6 +112,7 @@ impl QuantizeU8 {
         unsafe {
             let multiplier = vdupq_n_f32(self.multiplier);
             let zero_point = vdupq_n_s16(i16::from(self.zero_point));
+            let flip = vdupq_n_u8(self.flip());
             let round = |v| vcvtnq_s32_f32(vmulq_f32(v, multiplier));
             for (x, y) in xs.chunks_exact(16).zip(ys.chunks_exact_mut(16)) {
                 let v = vld1q_f32_x4(x.as_ptr());
@@ -103,13 +120,15 @@ impl QuantizeU8 {
                 let high = vqmovn_high_s32(vqmovn_s32(round(v.2)), round(v.3));
                 let low = vqaddq_s16(low, zero_point);
                 let high = vqaddq_s16(high, zero_point);
-                vst1q_u8(y.as_mut_ptr(), vqmovun_high_s16(vqmovun_s16(low), high));
+                let bytes = vqmovun_high_s16(vqmovun_s16(low), high);
+                vst1q_u8(y.as_mut_ptr(), veorq_u8(bytes, flip));
             }
         }
     }
 
     fn run_scalar(&self, xs: &[f32], ys: &mut [u8]) {
         let zero_point = i32::from(self.zero_point);
+        let flip = self.flip();
         for (x, y) in xs.iter().zip(ys.iter_mut()) {
             let scaled = x * self.multiplier;
             let scaled = if scaled.is_nan() {
@@ -119,7 +138,7 @@ impl QuantizeU8 {
             };
             // The sum's low mantissa bits are the rounded value, offset.
             let rounded = (scaled + ROUND).to_bits() as i32 - ROUND.to_bits() as i32;
-            *y = (rounded + zero_point).clamp(0, 255) as u8;
+            *y = (rounded + zero_point).clamp(0, 255) as u8 ^ flip;
         }
     }
 }
@@ -130,17 +149,31 @@ impl ElementWiseMiniOp for QuantizeU8 {
     }
 
     fn output_type(&self, input_type: DatumType) -> Option<DatumType> {
-        (input_type == f32::datum_type()).then(u8::datum_type)
+        let output = if self.int8 {
+            i8::datum_type()
+        } else {
+            u8::datum_type()
+        };
+        (input_type == f32::datum_type()).then_some(output)
     }
 
     fn eval_out_of_place(&self, t: &Tensor, _out_dt: Option<DatumType>) -> TractResult<Tensor> {
-        converted::<f32, u8>(t, |xs, ys| self.run(xs, ys))
+        let mut out = converted::<f32, u8>(t, |xs, ys| self.run(xs, ys))?;
+        if self.int8 {
+            // SAFETY: int8 has uint8's size, and every byte is an int8
+            // value.
+            unsafe { out.set_datum_type(i8::datum_type()) };
+        }
+        Ok(out)
     }
 
     fn info(&self) -> TractResult<Vec<String>> {
         Ok(vec![format!(
-            "multiplier: {} zero_point: {} at {}",
-            self.multiplier, self.zero_point, self.isa
+            "multiplier: {} zero_point: {}{} at {}",
+            self.multiplier,
+            self.zero_point,
+            if self.int8 { " into int8" } else { "" },
+            self.isa
         )])
     }
 }
@@ -175,17 +208,20 @@ fn in_blocks<'a, X, Y>(
     (tail_xs, tail_ys)
 }
 
-/// `(x − zero_point) · scale` of uint8 values, as f32: tract's
-/// `DequantizeLinearF32` of uint8 (every uint8-to-float border of an int8
-/// graph), which converts one value at a time on x86; here eight at a
-/// time in AVX2: widened, the zero point subtracted in i32, converted
-/// exactly and multiplied once, tract's values. Elsewhere the plain loop,
-/// which the compiler vectorises on aarch64 (as it does tract's: a NEON
-/// version cost the same).
+/// `activation((x − zero_point) · scale)` of uint8 values, as f32:
+/// tract's `DequantizeLinearF32` of uint8 (every uint8-to-float border of
+/// an int8 graph), which converts one value at a time on x86, and the
+/// ReLU or PReLU that may follow it alone (the decoder's upsamplings: tract
+/// takes two more passes over the floats); here eight at a time in AVX2:
+/// widened, the zero point subtracted in i32, converted exactly,
+/// multiplied once and activated as tract's operators compute it, tract's
+/// values. Elsewhere the plain loop, which the compiler vectorises on
+/// aarch64 (as it does tract's: a NEON version cost the same).
 #[derive(Debug, Clone, PartialEq)]
 pub struct DequantizeU8 {
     pub scale: f32,
     pub zero_point: i32,
+    pub activation: Activation,
     /// The instructions: AVX2 at `avx2` and above.
     pub isa: Isa,
 }
@@ -193,6 +229,34 @@ pub struct DequantizeU8 {
 impl Eq for DequantizeU8 {}
 
 impl DequantizeU8 {
+    /// Where `node` of the decluttered `model` is tract's
+    /// `DequantizeLinearF32` of uint8 whose output feeds only a ReLU or a
+    /// PReLU of one slope: the dequantization with that activation, in
+    /// place of the activation's last node.
+    pub(crate) fn with_activation(
+        model: &TypedModel,
+        node: &TypedNode,
+        isa: Isa,
+    ) -> Option<Replacement<ElementWiseOp>> {
+        let op = node.op_as::<DequantizeLinearF32>()?;
+        let input = *node.inputs.first()?;
+        if model.outlet_fact(input).ok()?.datum_type != u8::datum_type() {
+            return None;
+        }
+        let (activation, last) = activation_after(model, node)?;
+        let kernel = DequantizeU8 {
+            scale: op.scale,
+            zero_point: op.zero_point,
+            activation,
+            isa,
+        };
+        Some(Replacement {
+            op: ElementWiseOp(Box::new(kernel), None),
+            inputs: tvec![input],
+            replaced: OutletId::new(last, 0),
+        })
+    }
+
     /// Dequantizes `xs` into `ys` (same length).
     pub fn run(&self, xs: &[u8], ys: &mut [f32]) {
         #[cfg(target_arch = "x86_64")]
@@ -204,11 +268,14 @@ impl DequantizeU8 {
             (xs, ys)
         };
         for (x, y) in xs.iter().zip(ys.iter_mut()) {
-            *y = (i32::from(*x) - self.zero_point) as f32 * self.scale;
+            let value = (i32::from(*x) - self.zero_point) as f32 * self.scale;
+            *y = self.activation.apply(value);
         }
     }
 
-    /// Eight values at a time in AVX2 registers: one widening load each.
+    /// Eight values at a time in AVX2 registers: one widening load each,
+    /// the activation as [`Activation::apply`] computes it (no NaN comes
+    /// of a uint8 value), one loop per activation.
     ///
     /// # Safety
     /// The CPU has AVX2.
@@ -220,13 +287,48 @@ impl DequantizeU8 {
             _mm256_set1_ps(self.scale),
             _mm256_set1_epi32(self.zero_point),
         );
-        for (x, y) in xs.chunks_exact(8).zip(ys.chunks_exact_mut(8)) {
-            // SAFETY: `x` holds the 8 bytes loaded, `y` the 8 f32 stored.
-            unsafe {
-                let v = _mm256_cvtepu8_epi32(_mm_loadl_epi64(x.as_ptr().cast()));
-                let v = _mm256_cvtepi32_ps(_mm256_sub_epi32(v, zero_point));
-                _mm256_storeu_ps(y.as_mut_ptr(), _mm256_mul_ps(v, scale));
+        let zero = _mm256_setzero_ps();
+        // SAFETY: the CPU has AVX2 (this function's contract).
+        unsafe {
+            match self.activation {
+                Activation::None => dequantized_avx2(xs, ys, scale, zero_point, |v| v),
+                Activation::Relu => {
+                    dequantized_avx2(xs, ys, scale, zero_point, |v| _mm256_max_ps(v, zero))
+                }
+                Activation::PRelu { slope } => {
+                    let slope = _mm256_set1_ps(slope);
+                    dequantized_avx2(xs, ys, scale, zero_point, |v| {
+                        let negative = _mm256_mul_ps(_mm256_min_ps(v, zero), slope);
+                        _mm256_add_ps(_mm256_max_ps(v, zero), negative)
+                    })
+                }
             }
+        }
+    }
+}
+
+/// [`DequantizeU8::run_avx2`]'s loop, `activate` applied to each vector of
+/// eight dequantized values.
+///
+/// # Safety
+/// The CPU has AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn dequantized_avx2(
+    xs: &[u8],
+    ys: &mut [f32],
+    scale: std::arch::x86_64::__m256,
+    zero_point: std::arch::x86_64::__m256i,
+    activate: impl Fn(std::arch::x86_64::__m256) -> std::arch::x86_64::__m256,
+) {
+    use std::arch::x86_64::*;
+    for (x, y) in xs.chunks_exact(8).zip(ys.chunks_exact_mut(8)) {
+        // SAFETY: `x` holds the 8 bytes loaded, `y` the 8 f32 stored.
+        unsafe {
+            let v = _mm256_cvtepu8_epi32(_mm_loadl_epi64(x.as_ptr().cast()));
+            let v = _mm256_cvtepi32_ps(_mm256_sub_epi32(v, zero_point));
+            _mm256_storeu_ps(y.as_mut_ptr(), activate(_mm256_mul_ps(v, scale)));
         }
     }
 }
@@ -246,8 +348,8 @@ impl ElementWiseMiniOp for DequantizeU8 {
 
     fn info(&self) -> TractResult<Vec<String>> {
         Ok(vec![format!(
-            "scale: {} zero_point: {} at {}",
-            self.scale, self.zero_point, self.isa
+            "scale: {} zero_point: {} {:?} at {}",
+            self.scale, self.zero_point, self.activation, self.isa
         )])
     }
 }

@@ -58,6 +58,14 @@ fn found(onnx: &Path, isa: Isa) -> TractResult<BTreeMap<&'static str, usize>> {
     Ok(counts)
 }
 
+/// The names of the outputs of the ONNX graph's `op_type` nodes.
+fn onnx_outputs(onnx: &Path, op_type: &str) -> TractResult<Vec<String>> {
+    let proto = tract_onnx::onnx().proto_model_for_path(onnx)?;
+    let graph = proto.graph.context("no graph")?;
+    let nodes = graph.node.iter().filter(|n| n.op_type == op_type);
+    Ok(nodes.flat_map(|n| n.output.iter().cloned()).collect())
+}
+
 /// The ONNX file's nodes that `wanted` picks.
 fn onnx_nodes(onnx: &Path, wanted: impl Fn(&NodeProto) -> bool) -> TractResult<usize> {
     let proto = tract_onnx::onnx().proto_model_for_path(onnx)?;
@@ -202,15 +210,26 @@ fn exported_graphs() {
 /// kernels may take) are tract's, and elsewhere all are, and there some
 /// of PointNet++'s maxima over the neighbours are left out of the plan
 /// (pooled into the product before them); every float-to-uint8 border is
-/// `QuantizeU8`, every uint8-to-float one `DequantizeU8`.
+/// `QuantizeU8`, every uint8-to-float one `DequantizeU8`, the PReLUs after
+/// the dequantizations (their clips) taken into it; tract's offsets of
+/// uint8 values into int8 run only where the node before them is not the
+/// crate's `ProductK4` or `QuantizeU8`, or feeds others too.
 #[test]
 fn shipped_int8_graph_runs_its_products_on_integer_kernels() {
+    use istnet_kernels::{Activation, DequantizeU8};
     use tract_onnx::tract_core::internal::DimLike;
+    use tract_onnx::tract_core::ops::element_wise::ElementWiseOp;
     use tract_onnx::tract_core::ops::matmul::optimized::OptMatMul;
     let onnx = vectors::in_workspace("models/istnet-edge-int8.onnx");
     let products = onnx_nodes(&onnx, |n| n.op_type == "QLinearConv").expect("the int8 graph");
     let borders = onnx_nodes(&onnx, |n| n.op_type == "QuantizeLinear").expect("the int8 graph");
+    let dequantized = onnx_outputs(&onnx, "DequantizeLinear").expect("the int8 graph");
+    let prelus = onnx_nodes(&onnx, |n| {
+        n.op_type == "Clip" && n.input.first().is_some_and(|i| dequantized.contains(i))
+    })
+    .expect("the int8 graph");
     assert!(products > 60, "{products} int8 convolutions");
+    assert!(prelus > 0, "no PReLU after a dequantization");
     let v = vectors::Vectors::read(&onnx.with_extension("vectors")).expect("vectors");
     let facts = vectors::facts(v.inputs.iter().map(|n| &n.tensor));
     for isa in Isa::supported() {
@@ -242,6 +261,23 @@ fn shipped_int8_graph_runs_its_products_on_integer_kernels() {
             }
         }
         let plan = model.eval_order().expect("the plan's order");
+        let ours_before = |node: &TypedNode| {
+            let input = model.node(node.inputs[0].node);
+            let name = input.op().name();
+            (name == "ProductK4" || name == "QuantizeU8") && input.outputs[0].successors.len() == 1
+        };
+        let offsets_kept = plan
+            .iter()
+            .map(|&id| model.node(id))
+            .filter(|node| node.op().name() == "OffsetU8asI8")
+            .filter(|node| ours_before(node))
+            .count();
+        let with_prelu = plan
+            .iter()
+            .filter_map(|&id| model.node(id).op_as::<ElementWiseOp>())
+            .filter_map(|op| op.0.downcast_ref::<DequantizeU8>())
+            .filter(|op| matches!(op.activation, Activation::PRelu { .. }))
+            .count();
         let maxima = |nodes: &mut dyn Iterator<Item = usize>| {
             nodes
                 .filter(|&id| model.node(id).op().name() == "MaxOverLastAxis")
@@ -259,6 +295,11 @@ fn shipped_int8_graph_runs_its_products_on_integer_kernels() {
         assert_eq!(
             dequantize_by_tract, 0,
             "{at}: tract's DequantizeLinearF32 left"
+        );
+        assert_eq!(with_prelu, prelus, "{at}: PReLUs taken into DequantizeU8");
+        assert_eq!(
+            offsets_kept, 0,
+            "{at}: offsets after ProductK4 or QuantizeU8"
         );
         if isa.int8_products() && tract_reads_k4_panels() {
             assert_eq!(matrices_by_tract, 0, "{at}");

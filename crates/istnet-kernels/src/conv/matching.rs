@@ -312,7 +312,7 @@ pub(super) fn max_after(
 
 /// The activation `node`'s output feeds alone, and its last node: a
 /// ReLU, or a PReLU of one slope.
-pub(super) fn activation_after(
+pub(crate) fn activation_after(
     model: &TypedModel,
     node: &TypedNode,
 ) -> Option<(Activation, usize)> {

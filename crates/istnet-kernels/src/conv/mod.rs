@@ -129,6 +129,7 @@ mod x86;
 
 pub use geometry::Patches;
 use geometry::*;
+pub(crate) use matching::activation_after;
 use matching::*;
 pub(super) use matching::{prefetch_next, replacing};
 use threading::*;
@@ -295,7 +296,7 @@ pub enum Activation {
 
 impl Activation {
     /// The activation of one sum.
-    fn apply(self, sum: f32) -> f32 {
+    pub(crate) fn apply(self, sum: f32) -> f32 {
         match self {
             Activation::None => sum,
             Activation::Relu => sum.max(0.0),
