@@ -46,10 +46,19 @@
 //!   exactly as tract does, and leaves the integer in the low mantissa
 //!   bits: multiply, clamp, add, integer subtract and saturate, all in
 //!   vector registers. On aarch64, NEON's rounding conversion and
-//!   saturating narrowings do the same in fewer instructions.
-//!   [`DequantizeU8`] for tract's `DequantizeLinearF32` of uint8 (the
-//!   borders back to float), which converts one value at a time on x86:
-//!   widened, offset, converted and scaled eight at a time in AVX2.
+//!   saturating narrowings do the same in fewer instructions; with
+//!   AVX-512, sixteen values a register. [`DequantizeU8`] for tract's
+//!   `DequantizeLinearF32` of uint8 (the borders back to float), which
+//!   converts one value at a time on x86: widened, offset, converted and
+//!   scaled eight (AVX2) or sixteen (AVX-512) at a time, with the ReLU or
+//!   PReLU that follows it alone (decluttered) taken in.
+//!   [`RequantizedSum`] for a dequantization, the `Add` of another value,
+//!   the activation and the quantization after them (the estimators'
+//!   per-point features plus their global one, the ResNet shortcuts read
+//!   once): one pass from bytes to bytes in place of four over floats.
+//!   Where tract offsets uint8 values into int8 for its int8 products
+//!   (`OffsetU8asI8`), the [`QuantizeU8`], [`RequantizedSum`] or
+//!   [`ProductK4`] before it writes the int8 values itself.
 //! - [`MaxOverLastAxis`] for tract's `OptMaxPool` where the window is the
 //!   whole last axis (PointNet++'s max over the K neighbours, a (1, K)
 //!   max pool in the export): tract walks the window one tap at a time
@@ -184,7 +193,9 @@ pub use panels::{PackK4, PatchesK4};
 pub use plan::{keep_freed_memory, optimise, optimise_with_kernels, plan, plan_for};
 pub use pool::WindowMax;
 pub use product::ProductK4;
-pub use small::{DequantizeU8, MaxOverLastAxis, MeanOverAxis, QuantizeU8, SubRepeated};
+pub use small::{
+    DequantizeU8, MaxOverLastAxis, MeanOverAxis, QuantizeU8, RequantizedSum, SubRepeated,
+};
 /// The tract these kernels patch, for callers that run their plans.
 pub use tract_onnx;
 
@@ -218,7 +229,9 @@ use tract_onnx::tract_core::ops::quant::{DequantizeLinearF32, OffsetU8asI8, Quan
 /// no possible tie for the requantization rule, and then SDOT on this CPU
 /// and a uint8 output for [`ProductK4`]), and skips integer round
 /// trips through `TDim`; then makes each [`ProductK4`] and the
-/// [`MaxOverLastAxis`] after it one product ([`pool_products`]). Returns
+/// [`MaxOverLastAxis`] after it one product ([`pool_products`]), and
+/// takes tract's offsets of uint8 values into int8 into the kernels
+/// before them ([`offsets_taken_in`]). Returns
 /// how many nodes changed (a skipped round trip counts its second cast; a
 /// consumer that cannot be rewired keeps reading the cast, with the same
 /// values; a pooled product counts once more).
@@ -276,6 +289,8 @@ fn offsets_taken_in(model: &mut TypedModel) -> usize {
             .and_then(|op| op.0.downcast_ref::<QuantizeU8>());
         let op: Box<dyn TypedOp> = if let Some(product) = producer.op_as::<ProductK4>() {
             Box::new(product.with_int8_output())
+        } else if let Some(sum) = producer.op_as::<RequantizedSum>() {
+            Box::new(sum.with_int8_output())
         } else if let Some(quantize) = quantize {
             let int8 = QuantizeU8 {
                 int8: true,
@@ -599,6 +614,9 @@ fn decluttered_replacement(
     if let Some(found) = DequantizeU8::with_activation(model, node, isa) {
         return Some(found.boxed());
     }
+    if let Some(found) = RequantizedSum::replacing(model, node, isa) {
+        return Some(found.boxed());
+    }
     if isa.avx2() {
         if let Some(found) = conv::replacing(model, node, isa) {
             return Some(found.boxed());
@@ -891,6 +909,93 @@ mod tests {
                 );
             }
         }
+        Ok(())
+    }
+
+    /// A dequantization, the `Add` of an f32 addend (one value per row, or
+    /// one per value with a NaN among them), a ReLU, a PReLU or none, then
+    /// a quantization, as the export writes them: one [`RequantizedSum`]
+    /// on the decluttered graph at every level, tract's bytes (rows of 37
+    /// values: two blocks of sixteen and a tail); shapes it does not take
+    /// refused with an error naming them.
+    #[test]
+    fn requantizes_a_sum_after_a_dequantization() -> TractResult<()> {
+        use tract_onnx::tract_core::ops::math::{max, min, mul};
+        let shape = [2, 3, 37];
+        let n = shape.iter().product::<usize>();
+        let xs: Vec<u8> = (0..n).map(|i| (i * 89 % 256) as u8).collect();
+        let x = Tensor::from_shape(&shape, &xs)?;
+        let mut values: Vec<f32> = (0..n).map(|i| (i % 23) as f32 * 0.37 - 4.0).collect();
+        values[40] = f32::NAN;
+        let same = Tensor::from_shape(&shape, &values)?;
+        let per_row = Tensor::from_shape(&[2, 3, 1], &[-3.0f32, -1.5, 0.0, 0.25, 2.0, 7.5])?;
+        for activation in ["none", "relu", "prelu"] {
+            for addend in [&per_row, &same] {
+                let case = format!("{activation}, addend {:?}", addend.shape());
+                let mut model = TypedModel::default();
+                let source = model.add_source("x", u8::fact(shape))?;
+                let other = model.add_source("addend", f32::fact(addend.shape()))?;
+                let op = DequantizeLinearF32 {
+                    scale: 0.0711,
+                    zero_point: 131,
+                };
+                let dequantized = model.wire_node("dq", op, &[source])?[0];
+                let mut y = model.wire_node("add", add(), &[dequantized, other])?[0];
+                let zero = model.add_const("zero", tensor3(&[[[0.0f32]]]))?;
+                if activation != "none" {
+                    let positive = model.wire_node("max", max(), &[y, zero])?[0];
+                    y = if activation == "relu" {
+                        positive
+                    } else {
+                        let slope = model.add_const("slope", tensor3(&[[[0.3f32]]]))?;
+                        let negative = model.wire_node("min", min(), &[y, zero])?[0];
+                        let negative = model.wire_node("mul", mul(), &[negative, slope])?[0];
+                        model.wire_node("prelu", add(), &[positive, negative])?[0]
+                    };
+                }
+                let y = model.wire_node("q", quantize_linear_u8(1.0 / 0.043, 17), &[y])?;
+                model.select_output_outlets(&y)?;
+                let inputs = tvec![x.clone().into_tvalue(), addend.clone().into_tvalue()];
+                let want = model.clone().into_optimized()?.into_runnable()?;
+                let want = want.run(inputs.clone())?;
+                for isa in Isa::supported() {
+                    let mut ours = model.clone().into_decluttered()?;
+                    substitute_decluttered(&mut ours, isa)?;
+                    let last = ours.node(ours.outputs[0].node);
+                    assert_eq!(last.op.name(), "RequantizedSum", "{case} at {isa}: {last}");
+                    let got = ours
+                        .into_optimized()?
+                        .into_runnable()?
+                        .run(inputs.clone())?;
+                    assert_eq!(
+                        got[0].try_as_plain_ram()?.as_slice::<u8>()?,
+                        want[0].try_as_plain_ram()?.as_slice::<u8>()?,
+                        "{case} at {isa}"
+                    );
+                }
+            }
+        }
+        let op = RequantizedSum {
+            dequantize: DequantizeU8 {
+                scale: 0.5,
+                zero_point: 3,
+                activation: Activation::None,
+                isa: Isa::best(),
+            },
+            activation: Activation::Relu,
+            quantize: QuantizeU8 {
+                multiplier: 2.0,
+                zero_point: 0,
+                int8: false,
+                isa: Isa::best(),
+            },
+        };
+        let wrong = Tensor::zero::<f32>(&[2, 1, 37])?;
+        let error = op
+            .run(&x, &wrong)
+            .err()
+            .context("an addend of the wrong shape")?;
+        assert!(format!("{error}").contains("[2, 1, 37]"), "{error}");
         Ok(())
     }
 

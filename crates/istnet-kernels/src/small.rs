@@ -1,5 +1,6 @@
-//! The small operators: uint8 quantization ([`QuantizeU8`]) and
-//! dequantization ([`DequantizeU8`]), the
+//! The small operators: uint8 quantization ([`QuantizeU8`]),
+//! dequantization ([`DequantizeU8`]) and the requantization of a sum
+//! ([`RequantizedSum`]), the
 //! subtraction of a repeated row ([`SubRepeated`]), and the maximum
 //! ([`MaxOverLastAxis`]) and mean ([`MeanOverAxis`]) over one axis, each
 //! giving tract's values where tract takes passes of its own.
@@ -8,9 +9,9 @@ use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::binary::TypedBinOp;
 use tract_onnx::tract_core::ops::cnn::{MaxPool, OptMaxPool, PaddingSpec, PoolSpec};
 use tract_onnx::tract_core::ops::element_wise::{ElementWiseMiniOp, ElementWiseOp};
-use tract_onnx::tract_core::ops::math::{Max, Sub};
+use tract_onnx::tract_core::ops::math::{Add, Max, Sub};
 use tract_onnx::tract_core::ops::nn::DataFormat;
-use tract_onnx::tract_core::ops::quant::DequantizeLinearF32;
+use tract_onnx::tract_core::ops::quant::{DequantizeLinearF32, QuantizeLinearU8};
 
 use crate::conv::activation_after;
 use crate::{constant_input, in_halves, Activation, Isa, Replacement};
@@ -55,7 +56,11 @@ impl QuantizeU8 {
         #[cfg(target_arch = "aarch64")]
         let (xs, ys) = in_blocks(xs, ys, 16, |xs, ys| self.run_neon(xs, ys));
         #[cfg(target_arch = "x86_64")]
-        let (xs, ys) = if self.isa.avx2() {
+        let (xs, ys) = if self.isa.avx512() {
+            // SAFETY: an `Isa` at avx512 or above exists only where the CPU
+            // has AVX-512F (`Isa::new`).
+            in_blocks(xs, ys, 16, |xs, ys| unsafe { self.run_avx512(xs, ys) })
+        } else if self.isa.avx2() {
             // SAFETY: an `Isa` at avx2 or above exists only where the CPU
             // has AVX2 (`Isa::new`).
             in_blocks(xs, ys, 32, |xs, ys| unsafe { self.run_avx2(xs, ys) })
@@ -97,6 +102,21 @@ impl QuantizeU8 {
             let bytes = _mm256_xor_si256(bytes, flip);
             // SAFETY: `y` holds 32 bytes.
             unsafe { _mm256_storeu_si256(y.as_mut_ptr().cast(), bytes) };
+        }
+    }
+
+    /// Sixteen values at a time in AVX-512 registers
+    /// ([`avx512::Quantizer`]).
+    ///
+    /// # Safety
+    /// The CPU has AVX-512F.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn run_avx512(&self, xs: &[f32], ys: &mut [u8]) {
+        let quantizer = avx512::Quantizer::new(self);
+        let (xs, ys) = (xs.as_chunks::<16>().0, ys.as_chunks_mut::<16>().0);
+        for (x, y) in xs.iter().zip(ys) {
+            quantizer.store(avx512::load(x), y);
         }
     }
 
@@ -260,7 +280,11 @@ impl DequantizeU8 {
     /// Dequantizes `xs` into `ys` (same length).
     pub fn run(&self, xs: &[u8], ys: &mut [f32]) {
         #[cfg(target_arch = "x86_64")]
-        let (xs, ys) = if self.isa.avx2() {
+        let (xs, ys) = if self.isa.avx512() {
+            // SAFETY: an `Isa` at avx512 or above exists only where the CPU
+            // has AVX-512F (`Isa::new`).
+            in_blocks(xs, ys, 16, |xs, ys| unsafe { self.run_avx512(xs, ys) })
+        } else if self.isa.avx2() {
             // SAFETY: an `Isa` at avx2 or above exists only where the CPU
             // has AVX2 (`Isa::new`).
             in_blocks(xs, ys, 8, |xs, ys| unsafe { self.run_avx2(xs, ys) })
@@ -301,6 +325,46 @@ impl DequantizeU8 {
                         let negative = _mm256_mul_ps(_mm256_min_ps(v, zero), slope);
                         _mm256_add_ps(_mm256_max_ps(v, zero), negative)
                     })
+                }
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+impl DequantizeU8 {
+    /// Sixteen values at a time in AVX-512 registers, activated as in
+    /// [`run_avx2`](Self::run_avx2).
+    ///
+    /// # Safety
+    /// The CPU has AVX-512F.
+    #[target_feature(enable = "avx512f")]
+    unsafe fn run_avx512(&self, xs: &[u8], ys: &mut [f32]) {
+        use std::arch::x86_64::*;
+        let dequantizer = avx512::Dequantizer::new(self);
+        let (xs, ys) = (xs.as_chunks::<16>().0, ys.as_chunks_mut::<16>().0);
+        let zero = _mm512_setzero_ps();
+        let store = |y: &mut [f32; 16], v| {
+            // SAFETY: `y` is the 16 f32 stored.
+            unsafe { _mm512_storeu_ps(y.as_mut_ptr(), v) }
+        };
+        match self.activation {
+            Activation::None => {
+                for (x, y) in xs.iter().zip(ys) {
+                    store(y, dequantizer.of(x));
+                }
+            }
+            Activation::Relu => {
+                for (x, y) in xs.iter().zip(ys) {
+                    store(y, _mm512_max_ps(dequantizer.of(x), zero));
+                }
+            }
+            Activation::PRelu { slope } => {
+                let slope = _mm512_set1_ps(slope);
+                for (x, y) in xs.iter().zip(ys) {
+                    let v = dequantizer.of(x);
+                    let negative = _mm512_mul_ps(_mm512_min_ps(v, zero), slope);
+                    store(y, _mm512_add_ps(_mm512_max_ps(v, zero), negative));
                 }
             }
         }
@@ -351,6 +415,383 @@ impl ElementWiseMiniOp for DequantizeU8 {
             "scale: {} zero_point: {} {:?} at {}",
             self.scale, self.zero_point, self.activation, self.isa
         )])
+    }
+}
+
+/// `quantize(activation(dequantize(x) + addend))` of a uint8 tensor `x`
+/// and an f32 `addend` of its shape or of one value per row (its last
+/// axis of length 1): tract's `DequantizeLinearF32`, the `Add`, the ReLU
+/// if there is one and the `QuantizeLinearU8` after it, four passes over
+/// the values in float (the estimators' per-point features plus their
+/// global feature, `2 x 256 x 512`), in one, a row's chunk at a time
+/// through a buffer in cache: [`DequantizeU8`] and [`QuantizeU8`]'s
+/// values, the sum and activation between them as tract computes them
+/// (where tract's `Max` gives NaN, on aarch64, `Activation::apply` gives
+/// zero: both quantize to the zero point).
+#[derive(Debug, Clone, PartialEq)]
+pub struct RequantizedSum {
+    /// The dequantization of `x` (no activation of its own).
+    pub dequantize: DequantizeU8,
+    pub activation: Activation,
+    pub quantize: QuantizeU8,
+}
+
+impl Eq for RequantizedSum {}
+
+/// Values dequantized, summed and quantized at a time: a buffer of f32 in
+/// the first level of cache.
+const SUM_CHUNK: usize = 256;
+
+impl RequantizedSum {
+    /// Where `node` of the decluttered `model` is tract's `Add` of a
+    /// `DequantizeLinearF32` of uint8 read nowhere else and of an f32
+    /// addend of the sum's shape or of one value per row, followed (after
+    /// a ReLU or PReLU of one slope read nowhere else, if there is one)
+    /// by a `QuantizeLinearU8` alone: the kernel, reading the uint8 input
+    /// and the addend, for the quantization's outlet.
+    pub(crate) fn replacing(
+        model: &TypedModel,
+        node: &TypedNode,
+        isa: Isa,
+    ) -> Option<Replacement<Self>> {
+        let add = node.op_as::<TypedBinOp>()?;
+        let sum = &node.outputs.first()?.fact;
+        let shape = sum.shape.as_concrete()?;
+        if !add.0.is::<Add>() || add.1.is_some() || sum.datum_type != f32::datum_type() {
+            return None;
+        }
+        let dequantized = |slot: usize| {
+            let input = model.node(node.inputs.get(slot)?.node);
+            let op = input.op_as::<DequantizeLinearF32>()?;
+            let x = model.outlet_fact(*input.inputs.first()?).ok()?;
+            (x.datum_type == u8::datum_type()
+                && x.shape == sum.shape
+                && input.outputs.first()?.successors.len() == 1)
+                .then_some((slot, *input.inputs.first()?, op))
+        };
+        let (slot, x, dequantize) = dequantized(0).or_else(|| dequantized(1))?;
+        let addend = *node.inputs.get(1 - slot)?;
+        let addend_fact = model.outlet_fact(addend).ok()?;
+        let addend_shape = addend_fact.shape.as_concrete()?;
+        let rows = shape.len().checked_sub(1)?;
+        let fits = addend_shape.len() == shape.len()
+            && addend_shape[..rows] == shape[..rows]
+            && (addend_shape[rows] == shape[rows] || addend_shape[rows] == 1);
+        if !fits || addend_fact.datum_type != f32::datum_type() {
+            return None;
+        }
+        let (activation, last) =
+            activation_after(model, node).unwrap_or((Activation::None, node.id));
+        let [next] = model.node(last).outputs.first()?.successors.as_slice() else {
+            return None;
+        };
+        let quantization = model.node(next.node);
+        let quantize = quantization.op_as::<ElementWiseOp>()?;
+        let q = quantize.0.downcast_ref::<QuantizeLinearU8>()?;
+        if quantize.1.is_some_and(|dt| dt != u8::datum_type()) {
+            return None;
+        }
+        Some(Replacement {
+            op: RequantizedSum {
+                dequantize: DequantizeU8 {
+                    scale: dequantize.scale,
+                    zero_point: dequantize.zero_point,
+                    activation: Activation::None,
+                    isa,
+                },
+                activation,
+                quantize: QuantizeU8 {
+                    multiplier: q.scale,
+                    zero_point: q.zero_point,
+                    int8: false,
+                    isa,
+                },
+            },
+            inputs: tvec![x, addend],
+            replaced: OutletId::new(quantization.id, 0),
+        })
+    }
+
+    /// The same, its bytes offset by −128 into int8 ([`QuantizeU8::int8`]).
+    pub fn with_int8_output(&self) -> RequantizedSum {
+        let mut op = self.clone();
+        op.quantize.int8 = true;
+        op
+    }
+
+    /// The requantized sums of `x` (uint8) and `addend` (f32, of `x`'s
+    /// shape or with its last axis of length 1), into a new tensor of
+    /// `x`'s shape: uint8, or int8 where [`QuantizeU8::int8`].
+    pub fn run(&self, x: &Tensor, addend: &Tensor) -> TractResult<Tensor> {
+        let shape = x.shape();
+        let rows = shape.len().saturating_sub(1);
+        let per_row = addend.shape().last() == Some(&1);
+        ensure!(
+            !shape.is_empty()
+                && x.datum_type() == u8::datum_type()
+                && addend.datum_type() == f32::datum_type()
+                && addend.rank() == shape.len()
+                && addend.shape()[..rows] == shape[..rows]
+                && (per_row || addend.shape()[rows] == shape[rows]),
+            "RequantizedSum: {:?} {:?} plus {:?} {:?}, wanted uint8 plus f32 of its shape \
+             or one value per row",
+            x.datum_type(),
+            shape,
+            addend.datum_type(),
+            addend.shape()
+        );
+        let row = shape[rows];
+        let addend = addend.try_as_plain_ram()?;
+        let addend = addend.as_slice::<f32>()?;
+        #[cfg(target_arch = "x86_64")]
+        if self.quantize.isa.avx512() {
+            let mut out = converted::<u8, u8>(x, |xs, ys| {
+                // SAFETY: an `Isa` at avx512 or above exists only where the
+                // CPU has AVX-512F (`Isa::new`).
+                unsafe { self.run_avx512(xs, (addend, per_row), row, ys) }
+            })?;
+            if self.quantize.int8 {
+                // SAFETY: int8 has uint8's size, and every byte is an int8
+                // value.
+                unsafe { out.set_datum_type(i8::datum_type()) };
+            }
+            return Ok(out);
+        }
+        let mut out = converted::<u8, u8>(x, |xs, ys| match self.activation {
+            Activation::None => self.chunks(xs, (addend, per_row), row, ys, |s| s),
+            Activation::Relu => self.chunks(xs, (addend, per_row), row, ys, |s| s.max(0.0)),
+            Activation::PRelu { slope } => self.chunks(xs, (addend, per_row), row, ys, |s| {
+                s.max(0.0) + slope * s.min(0.0)
+            }),
+        })?;
+        if self.quantize.int8 {
+            // SAFETY: int8 has uint8's size, and every byte is an int8
+            // value.
+            unsafe { out.set_datum_type(i8::datum_type()) };
+        }
+        Ok(out)
+    }
+}
+
+impl RequantizedSum {
+    /// [`run`](Self::run)'s chunks of the rows of `xs` (`row` values
+    /// each) into `ys`, with one value of `addend` per row (`per_row`) or
+    /// a value per value, `activate` applied to each sum (as
+    /// [`Activation::apply`]), in a loop of its own for each activation
+    /// (so that the compiler vectorises it).
+    #[inline(always)]
+    fn chunks(
+        &self,
+        xs: &[u8],
+        (addend, per_row): (&[f32], bool),
+        row: usize,
+        ys: &mut [u8],
+        activate: impl Fn(f32) -> f32,
+    ) {
+        let mut sums = [0f32; SUM_CHUNK];
+        for (r, (xs, ys)) in xs.chunks(row).zip(ys.chunks_mut(row)).enumerate() {
+            for (c, (xs, ys)) in xs
+                .chunks(SUM_CHUNK)
+                .zip(ys.chunks_mut(SUM_CHUNK))
+                .enumerate()
+            {
+                let sums = &mut sums[..xs.len()];
+                self.dequantize.run(xs, sums);
+                if per_row {
+                    let a = addend[r];
+                    sums.iter_mut().for_each(|s| *s = activate(*s + a));
+                } else {
+                    let addend = &addend[r * row + c * SUM_CHUNK..][..sums.len()];
+                    for (s, a) in sums.iter_mut().zip(addend) {
+                        *s = activate(*s + a);
+                    }
+                }
+                self.quantize.run(sums, ys);
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+impl RequantizedSum {
+    /// [`run`](Self::run)'s values in AVX-512 registers, sixteen at a
+    /// time from the uint8 input to the quantized bytes; one loop per
+    /// activation.
+    ///
+    /// # Safety
+    /// The CPU has AVX-512F.
+    #[target_feature(enable = "avx512f")]
+    unsafe fn run_avx512(&self, xs: &[u8], addend: (&[f32], bool), row: usize, ys: &mut [u8]) {
+        use std::arch::x86_64::*;
+        let zero = _mm512_setzero_ps();
+        match self.activation {
+            Activation::None => self.rows_avx512(xs, addend, row, ys, |v| v),
+            Activation::Relu => self.rows_avx512(xs, addend, row, ys, |v| _mm512_max_ps(v, zero)),
+            Activation::PRelu { slope } => {
+                let slope = _mm512_set1_ps(slope);
+                self.rows_avx512(xs, addend, row, ys, |v| {
+                    let negative = _mm512_mul_ps(_mm512_min_ps(v, zero), slope);
+                    _mm512_add_ps(_mm512_max_ps(v, zero), negative)
+                })
+            }
+        }
+    }
+
+    /// [`run_avx512`](Self::run_avx512) for one activation, `activate` on
+    /// sixteen sums: rows of `row` values where the addend has one value
+    /// per row, else all values as one row; each row's tail of fewer than
+    /// sixteen through copies padded to sixteen.
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    fn rows_avx512(
+        &self,
+        xs: &[u8],
+        (addend, per_row): (&[f32], bool),
+        row: usize,
+        ys: &mut [u8],
+        activate: impl Fn(std::arch::x86_64::__m512) -> std::arch::x86_64::__m512,
+    ) {
+        use std::arch::x86_64::*;
+        let dequantizer = avx512::Dequantizer::new(&self.dequantize);
+        let quantizer = avx512::Quantizer::new(&self.quantize);
+        let row = if per_row { row } else { xs.len() };
+        for (r, (xs, ys)) in xs.chunks(row).zip(ys.chunks_mut(row)).enumerate() {
+            let (blocks, tail) = xs.as_chunks::<16>();
+            let (outputs, tail_outputs) = ys.as_chunks_mut::<16>();
+            let row_addend = if per_row { &addend[r..=r] } else { addend };
+            let one = _mm512_set1_ps(row_addend[0]);
+            let (addend_blocks, addend_tail) = row_addend.as_chunks::<16>();
+            let sum = |x: &[u8; 16], a: Option<&[f32; 16]>, y: &mut [u8; 16]| {
+                let a = a.map_or(one, |a| avx512::load(a));
+                quantizer.store(activate(_mm512_add_ps(dequantizer.of(x), a)), y);
+            };
+            for (i, (x, y)) in blocks.iter().zip(outputs.iter_mut()).enumerate() {
+                sum(x, (!per_row).then(|| &addend_blocks[i]), y);
+            }
+            if !tail.is_empty() {
+                let (mut x, mut a, mut y) = ([0u8; 16], [0f32; 16], [0u8; 16]);
+                x[..tail.len()].copy_from_slice(tail);
+                if !per_row {
+                    a[..tail.len()].copy_from_slice(addend_tail);
+                }
+                sum(&x, (!per_row).then_some(&a), &mut y);
+                tail_outputs.copy_from_slice(&y[..tail.len()]);
+            }
+        }
+    }
+}
+
+impl Op for RequantizedSum {
+    fn name(&self) -> StaticName {
+        "RequantizedSum".into()
+    }
+
+    fn info(&self) -> TractResult<Vec<String>> {
+        let mut info = self.dequantize.info()?;
+        info.push(format!("plus the addend, {:?}", self.activation));
+        info.extend(self.quantize.info()?);
+        Ok(info)
+    }
+
+    op_as_typed_op!();
+}
+
+eval_by_run_of_two!(RequantizedSum);
+
+impl TypedOp for RequantizedSum {
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        let x = inputs.first().context("RequantizedSum: no input")?;
+        let output = self
+            .quantize
+            .output_type(f32::datum_type())
+            .context("RequantizedSum: no output type")?;
+        Ok(tvec!(output.fact(x.shape.clone())))
+    }
+
+    as_op!();
+}
+
+/// The conversions' blocks of sixteen values in AVX-512 registers: the
+/// values of [`DequantizeU8::run`] and [`QuantizeU8::run`]'s scalar paths
+/// (for the quantization NaN masked to 0, clamped to ±`LIMIT`, one
+/// rounding `vcvtps2dq` to nearest, ties to even, the zero point added, a
+/// maximum with zero and `vpmovusdb`'s unsigned saturation to a byte).
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use std::arch::x86_64::*;
+
+    use super::{DequantizeU8, QuantizeU8, LIMIT};
+
+    /// The 16 f32 of `x`.
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    pub(super) fn load(x: &[f32; 16]) -> __m512 {
+        // SAFETY: `x` is the 16 f32 loaded.
+        unsafe { _mm512_loadu_ps(x.as_ptr()) }
+    }
+
+    /// A [`DequantizeU8`]'s constants in registers (its activation apart).
+    #[derive(Clone, Copy)]
+    pub(super) struct Dequantizer {
+        scale: __m512,
+        zero_point: __m512i,
+    }
+
+    impl Dequantizer {
+        #[target_feature(enable = "avx512f")]
+        pub(super) fn new(op: &DequantizeU8) -> Dequantizer {
+            Dequantizer {
+                scale: _mm512_set1_ps(op.scale),
+                zero_point: _mm512_set1_epi32(op.zero_point),
+            }
+        }
+
+        /// The 16 bytes of `x`, dequantized.
+        #[target_feature(enable = "avx512f")]
+        #[inline]
+        pub(super) fn of(self, x: &[u8; 16]) -> __m512 {
+            // SAFETY: `x` is the 16 bytes loaded.
+            let v = _mm512_cvtepu8_epi32(unsafe { _mm_loadu_si128(x.as_ptr().cast()) });
+            _mm512_mul_ps(
+                _mm512_cvtepi32_ps(_mm512_sub_epi32(v, self.zero_point)),
+                self.scale,
+            )
+        }
+    }
+
+    /// A [`QuantizeU8`]'s constants in registers.
+    #[derive(Clone, Copy)]
+    pub(super) struct Quantizer {
+        multiplier: __m512,
+        zero_point: __m512i,
+        flip: __m128i,
+    }
+
+    impl Quantizer {
+        #[target_feature(enable = "avx512f")]
+        pub(super) fn new(op: &QuantizeU8) -> Quantizer {
+            Quantizer {
+                multiplier: _mm512_set1_ps(op.multiplier),
+                zero_point: _mm512_set1_epi32(i32::from(op.zero_point)),
+                flip: _mm_set1_epi8(op.flip() as i8),
+            }
+        }
+
+        /// The 16 values of `v`, quantized, into `y`.
+        #[target_feature(enable = "avx512f")]
+        #[inline]
+        pub(super) fn store(self, v: __m512, y: &mut [u8; 16]) {
+            let v = _mm512_mul_ps(v, self.multiplier);
+            let v = _mm512_maskz_mov_ps(_mm512_cmp_ps_mask::<_CMP_ORD_Q>(v, v), v);
+            let v = _mm512_max_ps(
+                _mm512_min_ps(v, _mm512_set1_ps(LIMIT)),
+                _mm512_set1_ps(-LIMIT),
+            );
+            let v = _mm512_add_epi32(_mm512_cvtps_epi32(v), self.zero_point);
+            let bytes = _mm512_cvtusepi32_epi8(_mm512_max_epi32(v, _mm512_setzero_si512()));
+            // SAFETY: `y` is the 16 bytes stored.
+            unsafe { _mm_storeu_si128(y.as_mut_ptr().cast(), _mm_xor_si128(bytes, self.flip)) }
+        }
     }
 }
 

@@ -28,7 +28,7 @@ use tract_onnx::prelude::*;
 mod vectors;
 
 /// The kernels' operators, by name.
-const KINDS: [&str; 13] = [
+const KINDS: [&str; 14] = [
     "DirectConv",
     "SparseProduct",
     "WeightedGather",
@@ -39,6 +39,7 @@ const KINDS: [&str; 13] = [
     "MaxOverLastAxis",
     "WindowMax",
     "QuantizeU8",
+    "RequantizedSum",
     "PatchesK4",
     "PackK4",
     "ProductK4",
@@ -73,6 +74,46 @@ fn onnx_nodes(onnx: &Path, wanted: impl Fn(&NodeProto) -> bool) -> TractResult<u
     Ok(graph.node.iter().filter(|n| wanted(n)).count())
 }
 
+/// The ONNX file's quantizations of a sum of a dequantization and another
+/// value, through a ReLU or not, each of the three read only by the next.
+fn requantized_sums(onnx: &Path) -> TractResult<usize> {
+    let proto = tract_onnx::onnx().proto_model_for_path(onnx)?;
+    let graph = proto.graph.context("no graph")?;
+    let producer = |name: &str| {
+        graph
+            .node
+            .iter()
+            .find(|n| n.output.iter().any(|o| o == name))
+    };
+    let alone = |node: &NodeProto| {
+        let output = node.output.first();
+        let readers = graph.node.iter().flat_map(|n| &n.input);
+        readers.filter(|i| Some(*i) == output).count() == 1
+    };
+    let sum_of_dequantized = |node: &NodeProto| {
+        node.op_type == "Add"
+            && alone(node)
+            && node
+                .input
+                .iter()
+                .any(|i| producer(i).is_some_and(|n| n.op_type == "DequantizeLinear" && alone(n)))
+    };
+    let quantizations = graph.node.iter().filter(|n| n.op_type == "QuantizeLinear");
+    Ok(quantizations
+        .filter_map(|q| producer(q.input.first()?))
+        .filter(|x| match x.op_type.as_str() {
+            "Relu" => {
+                alone(x)
+                    && x.input
+                        .first()
+                        .and_then(|i| producer(i))
+                        .is_some_and(sum_of_dequantized)
+            }
+            _ => sum_of_dequantized(x),
+        })
+        .count())
+}
+
 /// Whether `node` is a `MaxPool` whose kernel is `(1, K)`.
 fn max_over_neighbours(node: &NodeProto) -> bool {
     node.op_type == "MaxPool"
@@ -94,7 +135,11 @@ fn wanted(onnx: &Path, isa: Isa) -> TractResult<BTreeMap<&'static str, usize>> {
             "WindowMax",
             onnx_nodes(onnx, |n| n.op_type == "MaxPool" && !max_over_neighbours(n))?,
         ),
-        ("QuantizeU8", op("QuantizeLinear")?),
+        (
+            "QuantizeU8",
+            op("QuantizeLinear")? - requantized_sums(onnx)?,
+        ),
+        ("RequantizedSum", requantized_sums(onnx)?),
         // PointNet++: four levels of grouping, each a gather of the
         // neighbours' rows and of the centroids' (8), the three-NN
         // interpolation of four feature propagations (4 weighted, 4
@@ -210,8 +255,10 @@ fn exported_graphs() {
 /// kernels may take) are tract's, and elsewhere all are, and there some
 /// of PointNet++'s maxima over the neighbours are left out of the plan
 /// (pooled into the product before them); every float-to-uint8 border is
-/// `QuantizeU8`, every uint8-to-float one `DequantizeU8`, the PReLUs after
-/// the dequantizations (their clips) taken into it; tract's offsets of
+/// `QuantizeU8` or, after the sum of a dequantization and another value,
+/// `RequantizedSum`, every other uint8-to-float one `DequantizeU8`, the
+/// PReLUs after the dequantizations (their clips) taken into it; tract's
+/// offsets of
 /// uint8 values into int8 run only where the node before them is not the
 /// crate's `ProductK4` or `QuantizeU8`, or feeds others too.
 #[test]
@@ -230,16 +277,22 @@ fn shipped_int8_graph_runs_its_products_on_integer_kernels() {
     .expect("the int8 graph");
     assert!(products > 60, "{products} int8 convolutions");
     assert!(prelus > 0, "no PReLU after a dequantization");
+    let requantized = requantized_sums(&onnx).expect("the int8 graph");
+    assert!(
+        requantized > 0,
+        "no quantization of a sum after a dequantization"
+    );
     let v = vectors::Vectors::read(&onnx.with_extension("vectors")).expect("vectors");
     let facts = vectors::facts(v.inputs.iter().map(|n| &n.tensor));
     for isa in Isa::supported() {
         let (model, _) = optimise_with_kernels(&onnx, &facts, isa).expect("the plan");
         let (mut ours, mut matvec_by_tract, mut matrices_by_tract, mut quantize) = (0, 0, 0, 0);
-        let (mut dequantize, mut dequantize_by_tract) = (0, 0);
+        let (mut dequantize, mut dequantize_by_tract, mut sums) = (0, 0, 0);
         for node in model.nodes() {
             match node.op().name().as_ref() {
                 "ProductK4" => ours += 1,
                 "QuantizeU8" => quantize += 1,
+                "RequantizedSum" => sums += 1,
                 "DequantizeU8" => dequantize += 1,
                 "DequantizeLinearF32" => dequantize_by_tract += 1,
                 _ => {}
@@ -290,7 +343,12 @@ fn shipped_int8_graph_runs_its_products_on_integer_kernels() {
              tract {matrices_by_tract} products and {matvec_by_tract} matrix-vector ones"
         );
         assert_eq!(ours + matrices_by_tract + matvec_by_tract, products, "{at}");
-        assert_eq!(quantize, borders, "{at}: QuantizeU8");
+        assert_eq!(sums, requantized, "{at}: RequantizedSum");
+        assert_eq!(
+            quantize + sums,
+            borders,
+            "{at}: QuantizeU8 and RequantizedSum"
+        );
         assert!(dequantize > 0, "{at}: no DequantizeU8");
         assert_eq!(
             dequantize_by_tract, 0,
