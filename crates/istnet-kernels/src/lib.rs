@@ -89,7 +89,8 @@
 //!   minus their centroid's, after the first-layer rewrite): tract walks
 //!   both through ndarray's generic broadcasting; here each row is one
 //!   slice minus another, and the ReLU after it (decluttered, before
-//!   tract's code generation) is taken in.
+//!   tract's code generation) is taken in, and in the int8 graph the
+//!   quantization after that (sixteen values a register with AVX-512).
 //! - [`PatchesK4`] for tract's `Im2col` and [`PackK4`] for tract's
 //!   `OptMatMulPack` where they write the `PackedI8K4` panels of the int8
 //!   dot-product kernels (the activations of quantized 3x3 and 1x1
@@ -291,6 +292,11 @@ fn offsets_taken_in(model: &mut TypedModel) -> usize {
             Box::new(product.with_int8_output())
         } else if let Some(sum) = producer.op_as::<RequantizedSum>() {
             Box::new(sum.with_int8_output())
+        } else if let Some(sub) = producer
+            .op_as::<SubRepeated>()
+            .and_then(|op| op.with_int8_output())
+        {
+            Box::new(sub)
         } else if let Some(quantize) = quantize {
             let int8 = QuantizeU8 {
                 int8: true,
@@ -542,10 +548,10 @@ const SPLIT_VALUES: usize = 1 << 14;
 /// alone): in two halves of whole units at once ([`at_once`]) inside
 /// [`on_two_threads`] where `ys` holds at least [`SPLIT_VALUES`] values,
 /// else in one pass here; the values are the same either way.
-fn in_halves(
-    ys: &mut [f32],
+fn in_halves<T: Send>(
+    ys: &mut [T],
     per_unit: usize,
-    pass: impl Fn(Range<usize>, &mut [f32]) -> TractResult<()> + Sync,
+    pass: impl Fn(Range<usize>, &mut [T]) -> TractResult<()> + Sync,
 ) -> TractResult<()> {
     let units = ys.len() / per_unit.max(1);
     if on_two() && units > 1 && ys.len() >= SPLIT_VALUES {
@@ -609,6 +615,9 @@ fn decluttered_replacement(
         return Some(found.boxed());
     }
     if let Some(found) = SubRepeated::with_relu(model, node) {
+        return Some(found.boxed());
+    }
+    if let Some(found) = SubRepeated::quantized(model, node, isa) {
         return Some(found.boxed());
     }
     if let Some(found) = DequantizeU8::with_activation(model, node, isa) {
@@ -851,6 +860,33 @@ mod tests {
         Ok(())
     }
 
+    /// tract's outputs of `model` run on `inputs` against the outputs at
+    /// every level of `model` decluttered with the substitutes (bit for
+    /// bit), the last node of which `taken` checks (its message `case`).
+    fn decluttered_at_every_level(
+        model: &TypedModel,
+        inputs: TVec<TValue>,
+        case: &str,
+        taken: impl Fn(&TypedNode) -> bool,
+    ) -> TractResult<()> {
+        let want = model.clone().into_optimized()?.into_runnable()?;
+        let want = want.run(inputs.clone())?;
+        for isa in Isa::supported() {
+            let mut ours = model.clone().into_decluttered()?;
+            substitute_decluttered(&mut ours, isa)?;
+            let last = ours.node(ours.outputs[0].node);
+            assert!(taken(last), "{case} at {isa}: {last}");
+            let got = ours
+                .into_optimized()?
+                .into_runnable()?
+                .run(inputs.clone())?;
+            let bytes = |t: &TValue| t.try_as_plain_ram().map(|t| t.as_bytes().to_vec());
+            assert_eq!(got[0].datum_type(), want[0].datum_type(), "{case} at {isa}");
+            assert_eq!(bytes(&got[0])?, bytes(&want[0])?, "{case} at {isa}");
+        }
+        Ok(())
+    }
+
     /// A ReLU and a PReLU of one slope after a dequantization, as the
     /// export writes them (tract's `Max` and `Min` with zero, the second
     /// times the slope, their sum): taken into [`DequantizeU8`] on the
@@ -889,25 +925,14 @@ mod tests {
                 model.wire_node("add", add(), &[positive[0], negative])?
             };
             model.select_output_outlets(&y)?;
-            let want = model.clone().into_optimized()?.into_runnable()?;
-            let want = want.run(tvec![input.clone().into_tvalue()])?;
-            for isa in Isa::supported() {
-                let mut ours = model.clone().into_decluttered()?;
-                substitute_decluttered(&mut ours, isa)?;
-                let last = ours.node(ours.outputs[0].node);
+            let inputs = tvec![input.clone().into_tvalue()];
+            decluttered_at_every_level(&model, inputs, case, |last| {
                 let taken = last
                     .op_as::<ElementWiseOp>()
                     .and_then(|op| op.0.downcast_ref::<DequantizeU8>())
                     .map(|op| op.activation);
-                assert_eq!(taken, wanted, "{case} at {isa}: {last}");
-                let got = ours.into_optimized()?.into_runnable()?;
-                let got = got.run(tvec![input.clone().into_tvalue()])?;
-                assert_eq!(
-                    got[0].try_as_plain_ram()?.as_slice::<f32>()?,
-                    want[0].try_as_plain_ram()?.as_slice::<f32>()?,
-                    "{case} at {isa}"
-                );
-            }
+                taken == wanted
+            })?;
         }
         Ok(())
     }
@@ -956,23 +981,9 @@ mod tests {
                 let y = model.wire_node("q", quantize_linear_u8(1.0 / 0.043, 17), &[y])?;
                 model.select_output_outlets(&y)?;
                 let inputs = tvec![x.clone().into_tvalue(), addend.clone().into_tvalue()];
-                let want = model.clone().into_optimized()?.into_runnable()?;
-                let want = want.run(inputs.clone())?;
-                for isa in Isa::supported() {
-                    let mut ours = model.clone().into_decluttered()?;
-                    substitute_decluttered(&mut ours, isa)?;
-                    let last = ours.node(ours.outputs[0].node);
-                    assert_eq!(last.op.name(), "RequantizedSum", "{case} at {isa}: {last}");
-                    let got = ours
-                        .into_optimized()?
-                        .into_runnable()?
-                        .run(inputs.clone())?;
-                    assert_eq!(
-                        got[0].try_as_plain_ram()?.as_slice::<u8>()?,
-                        want[0].try_as_plain_ram()?.as_slice::<u8>()?,
-                        "{case} at {isa}"
-                    );
-                }
+                decluttered_at_every_level(&model, inputs, &case, |last| {
+                    last.op.name() == "RequantizedSum"
+                })?;
             }
         }
         let op = RequantizedSum {
@@ -1208,6 +1219,41 @@ mod tests {
         Ok(())
     }
 
+    /// A `Sub` of a repeated row, tract's `Max` with zero and a
+    /// quantization after them (decluttered): one [`SubRepeated`] with its
+    /// ReLU and the quantization at every level, tract's bytes (NaN and
+    /// infinities among the values; rows of two vector blocks, with a
+    /// tail and without).
+    #[test]
+    fn quantizes_the_differences() -> TractResult<()> {
+        for row in [40, 32] {
+            quantizes_the_differences_of_rows(row)?;
+        }
+        Ok(())
+    }
+
+    fn quantizes_the_differences_of_rows(row: usize) -> TractResult<()> {
+        use tract_onnx::tract_core::ops::math::{max, sub};
+        let (a_shape, b_shape) = ([6, 5, row], [6, 1, row]);
+        let a = Tensor::from_shape(&a_shape, &special_values(30 * row, 1))?;
+        let b = Tensor::from_shape(&b_shape, &special_values(6 * row, 5))?;
+        let mut model = TypedModel::default();
+        let x = model.add_source("a", f32::fact(a_shape))?;
+        let y = model.add_source("b", f32::fact(b_shape))?;
+        let difference = model.wire_node("sub", sub(), &[x, y])?;
+        let zero = model.add_const("zero", tensor3(&[[[0.0f32]]]))?;
+        let relu = model.wire_node("relu", max(), &[difference[0], zero])?;
+        let out = model.wire_node("q", quantize_linear_u8(1.0 / 0.021, 9), &relu)?;
+        model.select_output_outlets(&out)?;
+        let inputs = tvec![a.into_tvalue(), b.into_tvalue()];
+        let case = format!("rows of {row}");
+        decluttered_at_every_level(&model, inputs, &case, |last| {
+            let taken = last.op_as::<SubRepeated>();
+            taken.is_some_and(|op| op.relu && op.quantize.is_some())
+        })?;
+        Ok(())
+    }
+
     /// Hand-derived: rows of three, repeated twice, two outer indices.
     #[test]
     fn sub_repeated_by_hand() -> TractResult<()> {
@@ -1217,6 +1263,7 @@ mod tests {
         let got = SubRepeated {
             axis: 1,
             relu: false,
+            quantize: None,
         }
         .run(&a, &b)?;
         let want = [0f32, 1., 2., 3., 4., 5., 0., 10., 20., 30., 40., 50.];
@@ -1225,6 +1272,7 @@ mod tests {
         let err = SubRepeated {
             axis: 1,
             relu: false,
+            quantize: None,
         }
         .run(&a, &wrong)
         .map(|_| ())
@@ -1238,7 +1286,8 @@ mod tests {
         assert_eq!(
             SubRepeated {
                 axis: 1,
-                relu: false
+                relu: false,
+                quantize: None,
             }
             .run(&empty, &b)?
             .shape(),
@@ -1279,6 +1328,7 @@ mod tests {
         let sub = SubRepeated {
             axis: 2,
             relu: true,
+            quantize: None,
         };
         let data = tensor(&[3, 500, 16], 5)?;
         let at: Vec<i64> = (0..6001).map(|i| (i * 37 % 1000) as i64 - 500).collect();

@@ -442,6 +442,10 @@ impl Eq for RequantizedSum {}
 /// the first level of cache.
 const SUM_CHUNK: usize = 256;
 
+/// Differences quantized at a time ([`SubRepeated`]): whole rows of the
+/// export's 16 to 64 values, in a buffer in the first level of cache.
+const QUANTIZED_CHUNK: usize = 1024;
+
 impl RequantizedSum {
     /// Where `node` of the decluttered `model` is tract's `Add` of a
     /// `DequantizeLinearF32` of uint8 read nowhere else and of an f32
@@ -947,18 +951,25 @@ impl TypedOp for MaxOverLastAxis {
 /// the one row of `b`, for every index before it; through a ReLU where
 /// tract's `Max` with zero follows (PointNet++'s first layer of each
 /// grouping, after the first-layer rewrite: left to tract, 9 passes of
-/// their own).
-#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+/// their own), and quantized where a `QuantizeLinearU8` reads it alone
+/// (the int8 graph's: a row at a time through a buffer in cache, in
+/// place of a pass of its own over the floats).
+#[derive(Debug, Clone, PartialEq)]
 pub struct SubRepeated {
     /// The axis `b` is repeated along.
     pub axis: usize,
     /// Whether the differences go through a ReLU.
     pub relu: bool,
+    /// The quantization of the differences, if they are quantized.
+    pub quantize: Option<QuantizeU8>,
 }
+
+impl Eq for SubRepeated {}
 
 impl SubRepeated {
     /// `a − b`, `b` of length 1 on [`axis`](Self::axis) and otherwise of
-    /// `a`'s shape, into a new tensor of `a`'s shape.
+    /// `a`'s shape, into a new tensor of `a`'s shape: f32, or the bytes of
+    /// [`quantize`](Self::quantize).
     pub fn run(&self, a: &Tensor, b: &Tensor) -> TractResult<Tensor> {
         let (shape, axis) = (a.shape(), self.axis);
         ensure!(
@@ -973,20 +984,132 @@ impl SubRepeated {
             b.shape()
         );
         let row: usize = shape[axis + 1..].iter().product();
-        let repeats = shape[axis];
-        // SAFETY: every value is written before it is read: the rows below
-        // write every value (`a` is whole blocks of `repeats` rows, `b`
-        // one row per block).
-        let mut out = unsafe { Tensor::uninitialized::<f32>(shape)? };
         let (xs, ys) = (a.try_as_plain_ram()?, b.try_as_plain_ram()?);
         let (xs, ys) = (xs.as_slice::<f32>()?, ys.as_slice::<f32>()?);
-        let block = row * repeats;
+        if self.relu {
+            self.differences(xs, ys, shape, row, |x, y| relu(x - y))
+        } else {
+            self.differences(xs, ys, shape, row, |x, y| x - y)
+        }
+    }
+
+    /// [`run`](Self::run) for one `difference` of a value of `a` and one
+    /// of `b`.
+    #[inline(always)]
+    fn differences(
+        &self,
+        xs: &[f32],
+        ys: &[f32],
+        shape: &[usize],
+        row: usize,
+        difference: impl Fn(f32, f32) -> f32 + Sync,
+    ) -> TractResult<Tensor> {
+        let Some(quantize) = &self.quantize else {
+            return self.blocks(xs, ys, shape, row, |xs, y, zs: &mut [f32]| {
+                for (x, z) in xs.chunks_exact(row).zip(zs.chunks_exact_mut(row)) {
+                    for ((x, y), z) in x.iter().zip(y).zip(z) {
+                        *z = difference(*x, *y);
+                    }
+                }
+            });
+        };
+        // As many whole rows at a time through the buffer as fit in it, or
+        // a longer row's chunks.
+        let rows = (QUANTIZED_CHUNK / row.max(1)).max(1);
+        let mut out = self.blocks(xs, ys, shape, row, |xs, y, zs: &mut [u8]| {
+            #[cfg(target_arch = "x86_64")]
+            if quantize.isa.avx512() && row.is_multiple_of(16) {
+                // SAFETY: an `Isa` at avx512 or above exists only where the
+                // CPU has AVX-512F (`Isa::new`).
+                unsafe { self.quantized_avx512(quantize, xs, y, zs) };
+                return;
+            }
+            let mut buffer = [0f32; QUANTIZED_CHUNK];
+            let mut quantized = |xs: &[f32], y: &[f32], zs: &mut [u8]| {
+                let differences = &mut buffer[..xs.len()];
+                for (x, d) in xs.chunks(y.len()).zip(differences.chunks_mut(y.len())) {
+                    for ((x, y), d) in x.iter().zip(y).zip(d) {
+                        *d = difference(*x, *y);
+                    }
+                }
+                quantize.run(differences, zs);
+            };
+            if row <= QUANTIZED_CHUNK {
+                for (xs, zs) in xs.chunks(rows * row).zip(zs.chunks_mut(rows * row)) {
+                    quantized(xs, y, zs);
+                }
+                return;
+            }
+            for (xs, zs) in xs.chunks(row).zip(zs.chunks_mut(row)) {
+                let chunks = xs.chunks(QUANTIZED_CHUNK).zip(y.chunks(QUANTIZED_CHUNK));
+                for ((xs, y), zs) in chunks.zip(zs.chunks_mut(QUANTIZED_CHUNK)) {
+                    quantized(xs, y, zs);
+                }
+            }
+        })?;
+        if quantize.int8 {
+            // SAFETY: int8 has uint8's size, and every byte is an int8
+            // value.
+            unsafe { out.set_datum_type(i8::datum_type()) };
+        }
+        Ok(out)
+    }
+
+    /// One block's rows `xs` minus `y` (rows of a multiple of sixteen
+    /// values), through the ReLU if there is one (`vmaxps` with zero: zero
+    /// for NaN, as tract's `Max` on x86), quantized into `zs`, sixteen
+    /// values a register ([`avx512::Quantizer`]).
+    ///
+    /// # Safety
+    /// The CPU has AVX-512F.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn quantized_avx512(&self, quantize: &QuantizeU8, xs: &[f32], y: &[f32], zs: &mut [u8]) {
+        use std::arch::x86_64::*;
+        let quantizer = avx512::Quantizer::new(quantize);
+        let y = y.as_chunks::<16>().0;
+        let rows = xs
+            .chunks_exact(16 * y.len())
+            .zip(zs.chunks_exact_mut(16 * y.len()));
+        let zero = _mm512_setzero_ps();
+        for (x, z) in rows {
+            let values = x.as_chunks::<16>().0.iter().zip(y);
+            let values = values.zip(z.as_chunks_mut::<16>().0);
+            if self.relu {
+                for ((x, y), z) in values {
+                    let d = _mm512_sub_ps(avx512::load(x), avx512::load(y));
+                    quantizer.store(_mm512_max_ps(d, zero), z);
+                }
+            } else {
+                for ((x, y), z) in values {
+                    quantizer.store(_mm512_sub_ps(avx512::load(x), avx512::load(y)), z);
+                }
+            }
+        }
+    }
+
+    /// The tensor of `shape` whose blocks `write(a's rows, b's row, its
+    /// rows)` writes, each `shape[axis]` rows of `row` values of `a`
+    /// (`xs`) and one of `b` (`ys`), in two halves of whole blocks on two
+    /// threads ([`in_halves`]).
+    fn blocks<T: Datum>(
+        &self,
+        xs: &[f32],
+        ys: &[f32],
+        shape: &[usize],
+        row: usize,
+        write: impl Fn(&[f32], &[f32], &mut [T]) + Sync,
+    ) -> TractResult<Tensor> {
+        let block = row * shape[self.axis];
+        // SAFETY: every value is written before it is read: the blocks
+        // below write every value (`a` is whole blocks of `repeats` rows,
+        // `b` one row per block).
+        let mut out = unsafe { Tensor::uninitialized::<T>(shape)? };
         if block == 0 {
             return Ok(out);
         }
         let mut zs = out.try_as_plain_ram_mut()?;
-        let zs = zs.as_slice_mut::<f32>()?;
-        // By blocks, each `repeats` rows of `a` and one of `b`.
+        let zs = zs.as_slice_mut::<T>()?;
         in_halves(zs, block, |blocks, zs| {
             let xs = &xs[blocks.start * block..blocks.end * block];
             let ys = &ys[blocks.start * row..blocks.end * row];
@@ -995,22 +1118,49 @@ impl SubRepeated {
                 .zip(zs.chunks_exact_mut(block))
                 .zip(ys.chunks_exact(row))
             {
-                for (xs, zs) in xs.chunks_exact(row).zip(zs.chunks_exact_mut(row)) {
-                    let rows = xs.iter().zip(zs.iter_mut()).zip(y);
-                    if self.relu {
-                        for ((x, z), y) in rows {
-                            *z = relu(x - y);
-                        }
-                    } else {
-                        for ((x, z), y) in rows {
-                            *z = x - y;
-                        }
-                    }
-                }
+                write(xs, y, zs);
             }
             Ok(())
         })?;
         Ok(out)
+    }
+
+    /// Where `node` of a decluttered `model` is tract's `QuantizeLinearU8`
+    /// of f32 and the one consumer of a [`SubRepeated`] without a
+    /// quantization (the one [`with_relu`](Self::with_relu) put there):
+    /// the kernel with the quantization, for its outlet.
+    pub(crate) fn quantized(
+        model: &TypedModel,
+        node: &TypedNode,
+        isa: Isa,
+    ) -> Option<Replacement<Self>> {
+        let quantize = node.op_as::<ElementWiseOp>()?;
+        let q = quantize.0.downcast_ref::<QuantizeLinearU8>()?;
+        let sub_node = model.node(node.inputs.first()?.node);
+        let sub = sub_node.op_as::<SubRepeated>()?;
+        let single = sub_node.outputs.first()?.successors.len() == 1;
+        (single && sub.quantize.is_none() && quantize.1.is_none_or(|dt| dt == u8::datum_type()))
+            .then(|| Replacement {
+                op: SubRepeated {
+                    quantize: Some(QuantizeU8 {
+                        multiplier: q.scale,
+                        zero_point: q.zero_point,
+                        int8: false,
+                        isa,
+                    }),
+                    ..sub.clone()
+                },
+                inputs: sub_node.inputs.iter().copied().collect(),
+                replaced: OutletId::new(node.id, 0),
+            })
+    }
+
+    /// The same, its bytes offset by −128 into int8 ([`QuantizeU8::int8`]);
+    /// none without a quantization.
+    pub fn with_int8_output(&self) -> Option<SubRepeated> {
+        let mut op = self.clone();
+        op.quantize.as_mut()?.int8 = true;
+        Some(op)
     }
 
     /// The kernel for tract's `op` on `a` and `b`, if it is a `Sub` of
@@ -1025,7 +1175,11 @@ impl SubRepeated {
         }
         let mut differing = (0..a.len()).filter(|&i| a[i] != b[i]);
         let axis = differing.next()?;
-        (differing.next().is_none() && b[axis] == 1).then_some(SubRepeated { axis, relu: false })
+        (differing.next().is_none() && b[axis] == 1).then_some(SubRepeated {
+            axis,
+            relu: false,
+            quantize: None,
+        })
     }
 
     /// Where `node` of a decluttered `model` is tract's `Max` of a
@@ -1076,7 +1230,11 @@ impl Op for SubRepeated {
 
     fn info(&self) -> TractResult<Vec<String>> {
         let relu = if self.relu { ", then ReLU" } else { "" };
-        Ok(vec![format!("axis: {}{relu}", self.axis)])
+        let mut info = vec![format!("axis: {}{relu}", self.axis)];
+        if let Some(q) = &self.quantize {
+            info.extend(q.info()?);
+        }
+        Ok(info)
     }
 
     op_as_typed_op!();
@@ -1087,7 +1245,13 @@ eval_by_run_of_two!(SubRepeated);
 impl TypedOp for SubRepeated {
     fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
         let a = inputs.first().context("SubRepeated: no input")?;
-        Ok(tvec!(f32::fact(a.shape.clone())))
+        let output = match &self.quantize {
+            Some(q) => q
+                .output_type(f32::datum_type())
+                .context("SubRepeated: no output type")?,
+            None => f32::datum_type(),
+        };
+        Ok(tvec!(output.fact(a.shape.clone())))
     }
 
     as_op!();

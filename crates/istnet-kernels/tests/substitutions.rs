@@ -77,39 +77,72 @@ fn onnx_nodes(onnx: &Path, wanted: impl Fn(&NodeProto) -> bool) -> TractResult<u
 /// The ONNX file's quantizations of a sum of a dequantization and another
 /// value, through a ReLU or not, each of the three read only by the next.
 fn requantized_sums(onnx: &Path) -> TractResult<usize> {
-    let proto = tract_onnx::onnx().proto_model_for_path(onnx)?;
-    let graph = proto.graph.context("no graph")?;
-    let producer = |name: &str| {
-        graph
-            .node
-            .iter()
-            .find(|n| n.output.iter().any(|o| o == name))
-    };
-    let alone = |node: &NodeProto| {
-        let output = node.output.first();
-        let readers = graph.node.iter().flat_map(|n| &n.input);
-        readers.filter(|i| Some(*i) == output).count() == 1
-    };
-    let sum_of_dequantized = |node: &NodeProto| {
+    quantizations_of(onnx, false, |graph, node| {
         node.op_type == "Add"
-            && alone(node)
-            && node
-                .input
-                .iter()
-                .any(|i| producer(i).is_some_and(|n| n.op_type == "DequantizeLinear" && alone(n)))
-    };
-    let quantizations = graph.node.iter().filter(|n| n.op_type == "QuantizeLinear");
+            && node.input.iter().any(|i| {
+                graph
+                    .producer(i)
+                    .is_some_and(|n| n.op_type == "DequantizeLinear" && graph.alone(n))
+            })
+    })
+}
+
+/// The ONNX file's quantizations of the ReLU of a difference (PointNet++'s
+/// grouped features minus their centroid's), each read only by the next.
+fn quantized_differences(onnx: &Path) -> TractResult<usize> {
+    quantizations_of(onnx, true, |_, node| node.op_type == "Sub")
+}
+
+/// The ONNX graph's nodes, looked up by their outputs.
+struct Graph(Vec<NodeProto>);
+
+impl Graph {
+    fn producer(&self, output: &str) -> Option<&NodeProto> {
+        self.0.iter().find(|n| n.output.iter().any(|o| o == output))
+    }
+
+    /// The node before `node`'s first input, or, where that is a
+    /// transpose read once (it leaves with tract's declutter), the node
+    /// before it.
+    fn before_transpose(&self, node: &NodeProto) -> Option<&NodeProto> {
+        let before = self.producer(node.input.first()?)?;
+        match before.op_type.as_str() {
+            "Transpose" if self.alone(before) => self.producer(before.input.first()?),
+            _ => Some(before),
+        }
+    }
+
+    /// Whether `node`'s first output is read once.
+    fn alone(&self, node: &NodeProto) -> bool {
+        let output = node.output.first();
+        let readers = self.0.iter().flat_map(|n| &n.input);
+        readers.filter(|i| Some(*i) == output).count() == 1
+    }
+}
+
+/// The ONNX file's `QuantizeLinear`s of a node `source` picks, through a
+/// ReLU (or, unless `relu`, not) and a transpose or not, each read only by
+/// the next.
+fn quantizations_of(
+    onnx: &Path,
+    relu: bool,
+    source: impl Fn(&Graph, &NodeProto) -> bool,
+) -> TractResult<usize> {
+    let proto = tract_onnx::onnx().proto_model_for_path(onnx)?;
+    let graph = Graph(proto.graph.context("no graph")?.node);
+    let picked = |node: &NodeProto| graph.alone(node) && source(&graph, node);
+    let quantizations = graph.0.iter().filter(|n| n.op_type == "QuantizeLinear");
     Ok(quantizations
-        .filter_map(|q| producer(q.input.first()?))
+        .filter_map(|q| graph.before_transpose(q))
         .filter(|x| match x.op_type.as_str() {
             "Relu" => {
-                alone(x)
+                graph.alone(x)
                     && x.input
                         .first()
-                        .and_then(|i| producer(i))
-                        .is_some_and(sum_of_dequantized)
+                        .and_then(|i| graph.producer(i))
+                        .is_some_and(picked)
             }
-            _ => sum_of_dequantized(x),
+            _ => !relu && picked(x),
         })
         .count())
 }
@@ -137,7 +170,7 @@ fn wanted(onnx: &Path, isa: Isa) -> TractResult<BTreeMap<&'static str, usize>> {
         ),
         (
             "QuantizeU8",
-            op("QuantizeLinear")? - requantized_sums(onnx)?,
+            op("QuantizeLinear")? - requantized_sums(onnx)? - quantized_differences(onnx)?,
         ),
         ("RequantizedSum", requantized_sums(onnx)?),
         // PointNet++: four levels of grouping, each a gather of the
@@ -256,14 +289,15 @@ fn exported_graphs() {
 /// of PointNet++'s maxima over the neighbours are left out of the plan
 /// (pooled into the product before them); every float-to-uint8 border is
 /// `QuantizeU8` or, after the sum of a dequantization and another value,
-/// `RequantizedSum`, every other uint8-to-float one `DequantizeU8`, the
+/// `RequantizedSum`, or, after PointNet++'s differences, their
+/// `SubRepeated`, every other uint8-to-float one `DequantizeU8`, the
 /// PReLUs after the dequantizations (their clips) taken into it; tract's
 /// offsets of
 /// uint8 values into int8 run only where the node before them is not the
 /// crate's `ProductK4` or `QuantizeU8`, or feeds others too.
 #[test]
 fn shipped_int8_graph_runs_its_products_on_integer_kernels() {
-    use istnet_kernels::{Activation, DequantizeU8};
+    use istnet_kernels::{Activation, DequantizeU8, SubRepeated};
     use tract_onnx::tract_core::internal::DimLike;
     use tract_onnx::tract_core::ops::element_wise::ElementWiseOp;
     use tract_onnx::tract_core::ops::matmul::optimized::OptMatMul;
@@ -278,6 +312,8 @@ fn shipped_int8_graph_runs_its_products_on_integer_kernels() {
     assert!(products > 60, "{products} int8 convolutions");
     assert!(prelus > 0, "no PReLU after a dequantization");
     let requantized = requantized_sums(&onnx).expect("the int8 graph");
+    let quantized = quantized_differences(&onnx).expect("the int8 graph");
+    assert!(quantized > 0, "no quantization of a difference");
     assert!(
         requantized > 0,
         "no quantization of a sum after a dequantization"
@@ -288,11 +324,18 @@ fn shipped_int8_graph_runs_its_products_on_integer_kernels() {
         let (model, _) = optimise_with_kernels(&onnx, &facts, isa).expect("the plan");
         let (mut ours, mut matvec_by_tract, mut matrices_by_tract, mut quantize) = (0, 0, 0, 0);
         let (mut dequantize, mut dequantize_by_tract, mut sums) = (0, 0, 0);
+        let mut differences = 0;
         for node in model.nodes() {
             match node.op().name().as_ref() {
                 "ProductK4" => ours += 1,
                 "QuantizeU8" => quantize += 1,
                 "RequantizedSum" => sums += 1,
+                "SubRepeated" => {
+                    let quantized = node
+                        .op_as::<SubRepeated>()
+                        .and_then(|op| op.quantize.as_ref());
+                    differences += usize::from(quantized.is_some());
+                }
                 "DequantizeU8" => dequantize += 1,
                 "DequantizeLinearF32" => dequantize_by_tract += 1,
                 _ => {}
@@ -344,10 +387,11 @@ fn shipped_int8_graph_runs_its_products_on_integer_kernels() {
         );
         assert_eq!(ours + matrices_by_tract + matvec_by_tract, products, "{at}");
         assert_eq!(sums, requantized, "{at}: RequantizedSum");
+        assert_eq!(differences, quantized, "{at}: SubRepeated quantized");
         assert_eq!(
-            quantize + sums,
+            quantize + sums + differences,
             borders,
-            "{at}: QuantizeU8 and RequantizedSum"
+            "{at}: quantizations"
         );
         assert!(dequantize > 0, "{at}: no DequantizeU8");
         assert_eq!(
