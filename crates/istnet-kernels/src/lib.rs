@@ -107,7 +107,9 @@
 //!   stores tiles a byte at a time; here the per-channel constants are
 //!   summed once per product and each tile is one SDOT or `vpdpbusd`
 //!   loop followed by one epilogue in vector registers and whole-row
-//!   stores (the `product` module).
+//!   stores (the `product` module); where the next int8 product packs the
+//!   output alone, the tiles' words go straight into its panels instead
+//!   (tract's pack between them leaves the plan).
 //! - [`MeanOverAxis`] for tract's `Reduce<Mean>` of one f32 axis (the
 //!   estimators' means over the points): tract walks an ndarray view per
 //!   output for any axis but the first; here rows are summed as vectors.
@@ -231,8 +233,9 @@ use tract_onnx::tract_core::ops::quant::{DequantizeLinearF32, OffsetU8asI8, Quan
 /// and a uint8 output for [`ProductK4`]), and skips integer round
 /// trips through `TDim`; then makes each [`ProductK4`] and the
 /// [`MaxOverLastAxis`] after it one product ([`pool_products`]), and
-/// takes tract's offsets of uint8 values into int8 into the kernels
-/// before them ([`offsets_taken_in`]). Returns
+/// takes tract's offsets of uint8 values into int8, and the packs of
+/// products' outputs, into the kernels before them
+/// ([`offsets_taken_in`]). Returns
 /// how many nodes changed (a skipped round trip counts its second cast; a
 /// consumer that cannot be rewired keeps reading the cast, with the same
 /// values; a pooled product counts once more).
@@ -258,52 +261,77 @@ pub fn substitute(model: &mut TypedModel, isa: Isa) -> usize {
 }
 
 /// Takes each of tract's `OffsetU8asI8` (uint8 values offset by −128 into
-/// int8, before tract's int8 products and packs) into the [`ProductK4`]
-/// or [`QuantizeU8`] that computes its input, where it is that node's one
-/// consumer (neither of them an output of `model`) and its output plain
-/// int8: that node then writes the int8 values
-/// ([`ProductK4::with_int8_output`], [`QuantizeU8::int8`]), and the
-/// offset's consumers read them; the offset is left without any. Returns
-/// how many nodes changed. (Where a consumer cannot be rewired, all keep
-/// reading the offset of the producer's uint8 values.)
+/// int8, before tract's int8 products and packs) into the [`ProductK4`],
+/// [`QuantizeU8`], [`RequantizedSum`] or [`SubRepeated`] that computes its
+/// input, where it is that node's one consumer (neither of them an output
+/// of `model`) and its output plain int8: that node then writes the int8
+/// values ([`ProductK4::with_int8_output`], [`QuantizeU8::int8`]), and the
+/// offset's consumers read them; the offset is left without any. Then
+/// each [`PackK4`] of a [`ProductK4`]'s output into the product
+/// ([`ProductK4::with_packed_output`]) the same way. Returns how many
+/// nodes changed. (Where a consumer cannot be rewired, all keep reading
+/// the node taken in, which reads the producer's output as before.)
 fn offsets_taken_in(model: &mut TypedModel) -> usize {
-    let mut taken = 0;
+    let offsets = taken_into_producers(model, |node, producer| {
+        let is_offset = node
+            .op_as::<ElementWiseOp>()
+            .is_some_and(|op| op.0.downcast_ref::<OffsetU8asI8>().is_some());
+        if !is_offset || node.outputs.first()?.fact.datum_type != i8::datum_type() {
+            return None;
+        }
+        let quantize = producer
+            .op_as::<ElementWiseOp>()
+            .and_then(|op| op.0.downcast_ref::<QuantizeU8>());
+        if let Some(product) = producer.op_as::<ProductK4>() {
+            Some(Box::new(product.with_int8_output()))
+        } else if let Some(sum) = producer.op_as::<RequantizedSum>() {
+            Some(Box::new(sum.with_int8_output()))
+        } else if let Some(sub) = producer.op_as::<SubRepeated>() {
+            Some(Box::new(sub.with_int8_output()?))
+        } else {
+            let int8 = QuantizeU8 {
+                int8: true,
+                ..quantize?.clone()
+            };
+            Some(Box::new(ElementWiseOp(Box::new(int8), None)))
+        }
+    });
+    let packs = taken_into_producers(model, |node, producer| {
+        let pack = node.op_as::<PackK4>()?;
+        let product = producer.op_as::<ProductK4>()?.with_packed_output(pack)?;
+        Some(Box::new(product))
+    });
+    offsets + packs
+}
+
+/// Puts `taken(node, its input's node)`, where it gives an operator, in
+/// place of the operator of `node`'s input's node, where `node` is that
+/// node's one consumer (but for nodes left without consumers of their
+/// own; neither of them an output of `model`) and the
+/// operator's output fact is `node`'s: `node`'s consumers then read it,
+/// and `node` is left without any. Returns how many nodes changed.
+fn taken_into_producers(
+    model: &mut TypedModel,
+    taken: impl Fn(&TypedNode, &TypedNode) -> Option<Box<dyn TypedOp>>,
+) -> usize {
+    let mut changed = 0;
     for id in 0..model.nodes().len() {
         let node = model.node(id);
         let (Some(&input), Some(output)) = (node.inputs.first(), node.outputs.first()) else {
             continue;
         };
-        let offset = OutletId::new(id, 0);
+        let consumer = OutletId::new(id, 0);
         let producer = model.node(input.node);
+        // Nodes an earlier change left without consumers read nothing.
+        let read = |inlet: &&InletId| {
+            let reader = model.node(inlet.node);
+            inlet.node == id || reader.outputs.iter().any(|o| !o.successors.is_empty())
+        };
         let alone = producer.outputs.len() == 1
-            && producer.outputs[0].successors.len() == 1
+            && producer.outputs[0].successors.iter().filter(read).count() == 1
             && !model.outputs.contains(&input)
-            && !model.outputs.contains(&offset);
-        let is_offset = node
-            .op_as::<ElementWiseOp>()
-            .is_some_and(|op| op.0.downcast_ref::<OffsetU8asI8>().is_some());
-        if !is_offset || !alone || output.fact.datum_type != i8::datum_type() {
-            continue;
-        }
-        let quantize = producer
-            .op_as::<ElementWiseOp>()
-            .and_then(|op| op.0.downcast_ref::<QuantizeU8>());
-        let op: Box<dyn TypedOp> = if let Some(product) = producer.op_as::<ProductK4>() {
-            Box::new(product.with_int8_output())
-        } else if let Some(sum) = producer.op_as::<RequantizedSum>() {
-            Box::new(sum.with_int8_output())
-        } else if let Some(sub) = producer
-            .op_as::<SubRepeated>()
-            .and_then(|op| op.with_int8_output())
-        {
-            Box::new(sub)
-        } else if let Some(quantize) = quantize {
-            let int8 = QuantizeU8 {
-                int8: true,
-                ..quantize.clone()
-            };
-            Box::new(ElementWiseOp(Box::new(int8), None))
-        } else {
+            && !model.outputs.contains(&consumer);
+        let Some(op) = taken(node, producer).filter(|_| alone) else {
             continue;
         };
         let Ok(inputs) = model.node_input_facts(input.node) else {
@@ -313,9 +341,7 @@ fn offsets_taken_in(model: &mut TypedModel) -> usize {
         let Ok(facts) = op.output_facts(&inputs.iter().collect::<TVec<_>>()) else {
             continue;
         };
-        if facts.first().map(|f| (f.datum_type, &f.shape))
-            != Some((i8::datum_type(), &output.fact.shape))
-        {
+        if facts.first() != Some(&output.fact) {
             continue;
         }
         let successors = output.successors.clone();
@@ -323,17 +349,17 @@ fn offsets_taken_in(model: &mut TypedModel) -> usize {
         let fact = std::mem::replace(&mut producer.outputs[0].fact, facts[0].clone());
         let op = std::mem::replace(&mut producer.op, op);
         if successors.iter().all(|s| model.add_edge(input, *s).is_ok()) {
-            taken += 1;
+            changed += 1;
             continue;
         }
-        // Back as it was: the producer's uint8, read by the offset.
+        // Back as it was, read by the node taken in.
         let producer = model.node_mut(input.node);
         (producer.outputs[0].fact, producer.op) = (fact, op);
         for successor in successors {
-            let _ = model.add_edge(offset, successor);
+            let _ = model.add_edge(consumer, successor);
         }
     }
-    taken
+    changed
 }
 
 /// Makes each [`ProductK4`] whose one consumer is a [`MaxOverLastAxis`]

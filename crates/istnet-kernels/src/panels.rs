@@ -208,7 +208,7 @@ fn interleave<const R: usize>(rows: [&[u8]; 4], mn: usize, blocks: &mut [u8], pa
 /// One panel's block of four rows: column `i` of the four at `4·i`,
 /// eight columns at a time ([`interleave_eight`]).
 #[inline(always)]
-fn write_block<const R: usize>(columns: [&[u8; R]; 4], block: &mut [u8]) {
+pub(crate) fn write_block<const R: usize>(columns: [&[u8; R]; 4], block: &mut [u8]) {
     let (groups, rest) = block[..4 * R].as_chunks_mut::<32>();
     let [a, b, c, d] = columns.map(|column| column.as_chunks::<8>().0);
     for ((((out, a), b), c), d) in groups.iter_mut().zip(a).zip(b).zip(c).zip(d) {
@@ -282,7 +282,7 @@ fn interleave_eight(rows: [&[u8; 8]; 4], out: &mut [u8; 32]) {
 
 /// One `PackedI8K4` value under construction: `k` rows of `mn` columns,
 /// written four rows at a time.
-struct PanelWriter<'f> {
+pub(crate) struct PanelWriter<'f> {
     format: &'f PackedI8K4,
     k: usize,
     mn: usize,
@@ -292,7 +292,7 @@ struct PanelWriter<'f> {
 }
 
 impl<'f> PanelWriter<'f> {
-    fn new(format: &'f PackedI8K4, k: usize, mn: usize) -> PanelWriter<'f> {
+    pub(crate) fn new(format: &'f PackedI8K4, k: usize, mn: usize) -> PanelWriter<'f> {
         PanelWriter {
             format,
             k,
@@ -305,7 +305,7 @@ impl<'f> PanelWriter<'f> {
     /// The bytes of one value: zeroed, or with `whole` (the caller calls
     /// [`write`](Self::write) for every block of four rows, which writes
     /// every byte) as the allocator leaves them.
-    fn buffer(&self, whole: bool) -> TractResult<Tensor> {
+    pub(crate) fn buffer(&self, whole: bool) -> TractResult<Tensor> {
         let len = self.format.len(self.k, self.mn);
         let align = self.format.alignment();
         if whole {
@@ -333,14 +333,19 @@ impl<'f> PanelWriter<'f> {
         Ok(())
     }
 
+    /// Columns per panel.
+    pub(crate) fn columns(&self) -> usize {
+        self.format.r
+    }
+
     /// Where the four values of column `m` in rows `4·block ..` start.
-    fn word(&self, m: usize, block: usize) -> usize {
+    pub(crate) fn word(&self, m: usize, block: usize) -> usize {
         let r = self.format.r;
         (m / r) * self.panel_len + block * 4 * r + (m % r) * 4
     }
 
     /// `packed`, written, as the value tract's products read.
-    fn value(&self, packed: Tensor) -> TractResult<Box<dyn MMMInputValue>> {
+    pub(crate) fn value(&self, packed: Tensor) -> TractResult<Box<dyn MMMInputValue>> {
         Ok(Box::new(EagerPackedInput {
             fact: PackedExoticFact {
                 format: Box::new(self.format.clone()),
@@ -644,6 +649,27 @@ impl PackK4 {
         Ok(values)
     }
 
+    /// Whether this packs the k x mn matrices of an output of `shape`
+    /// whose rows are along `k_axis` and columns along `mn_axis`.
+    pub(crate) fn packs(&self, shape: &[usize], k_axis: usize, mn_axis: usize) -> bool {
+        *self.shape == *shape && self.k_axis == k_axis && self.mn_axis == mn_axis
+    }
+
+    /// The panels' format.
+    pub(crate) fn format(&self) -> &PackedI8K4 {
+        &self.format
+    }
+
+    /// The panels of all matrices, `values` in the order of the other
+    /// axes, as the tensor this operator outputs (of `datum_type`).
+    pub(crate) fn output(
+        &self,
+        values: TVec<Box<dyn MMMInputValue>>,
+        datum_type: DatumType,
+    ) -> Tensor {
+        PackedMatrixStorage::new_batched(&self.output_shape(), values).into_tensor(datum_type)
+    }
+
     /// The input's axes other than k and mn, in order: the output's.
     fn other_axes(&self) -> impl Iterator<Item = usize> + '_ {
         (0..self.shape.len()).filter(|&a| a != self.k_axis && a != self.mn_axis)
@@ -677,8 +703,7 @@ impl EvalOp for PackK4 {
     fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
         let input = inputs.first().context("PackK4: no input")?;
         let values = self.run(input.try_as_plain_ram()?.as_bytes())?;
-        let storage = PackedMatrixStorage::new_batched(&self.output_shape(), values);
-        Ok(tvec!(storage.into_tensor(input.datum_type()).into_tvalue()))
+        Ok(tvec!(self.output(values, input.datum_type()).into_tvalue()))
     }
 }
 

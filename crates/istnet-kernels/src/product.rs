@@ -50,7 +50,8 @@ use tract_onnx::tract_core::ops::matmul::ModePicker;
 use tract_onnx::tract_core::{as_op, op_as_typed_op, op_out_of_plan};
 
 use super::{at_once, constant_input, on_two};
-use crate::Isa;
+use crate::panels::{write_block, PanelWriter};
+use crate::{Isa, PackK4};
 
 /// Bytes of one block of an `r`-column panel: four k values of each of
 /// its columns.
@@ -188,6 +189,9 @@ pub struct ProductK4 {
     /// The last axis, a batch axis, where the output is the maximum over
     /// it (that axis of length 1): [`ProductK4::with_max_over_last_axis`].
     max_over: Option<usize>,
+    /// The next product's panels, where this writes them in place of its
+    /// output: [`ProductK4::with_packed_output`].
+    packed: Option<PackK4>,
 }
 
 impl ProductK4 {
@@ -325,6 +329,7 @@ impl ProductK4 {
             },
             c_shape,
             max_over: None,
+            packed: None,
         })
     }
 
@@ -337,12 +342,31 @@ impl ProductK4 {
         op
     }
 
+    /// This product writing the panels `pack` makes of its output
+    /// (tract's `OptMatMulPack` after it, taken in), where `pack` packs
+    /// the output's matrices along the product's m and n axes (either as
+    /// their k), and the output is not pooled: each tile's words go
+    /// straight to their places in the panels.
+    pub fn with_packed_output(&self, pack: &PackK4) -> Option<ProductK4> {
+        let (m, n) = (self.m_axis, self.n_axis);
+        let fits = self.max_over.is_none()
+            && self.packed.is_none()
+            && (pack.packs(&self.c_shape, m, n) || pack.packs(&self.c_shape, n, m));
+        fits.then(|| ProductK4 {
+            packed: Some(pack.clone()),
+            ..self.clone()
+        })
+    }
+
     /// This product followed by the maximum over the output's last axis
     /// (kept with length 1), as one product, where that axis is a batch
     /// axis of at most [`MAX_POOLED`] batches and no sum plus constants
     /// can leave i32 (so the maximum of the sums orders them as the
     /// requantized values: the same bytes).
     pub fn with_max_over_last_axis(&self) -> Option<ProductK4> {
+        if self.packed.is_some() {
+            return None;
+        }
         let axis = self.c_shape.len().checked_sub(1)?;
         let batches = self.c_shape[axis];
         let largest = |offsets: &[i32]| offsets.iter().map(|o| i64::from(*o).abs()).max();
@@ -380,16 +404,19 @@ impl ProductK4 {
 
     /// The output for `inputs`, in tiles of `R` x `R`.
     fn run_tiles<const R: usize>(&self, inputs: &[TValue], tiles: Tiles<R>) -> TractResult<Tensor> {
+        if let Some(pack) = &self.packed {
+            return self.run_packed(inputs, tiles, pack);
+        }
         let shape = &self.output_shape();
         let stride = |axis: usize| shape[axis + 1..].iter().product::<usize>();
         let (m_stride, n_stride) = (stride(self.m_axis), stride(self.n_axis));
         // The tile's lanes run along the output's contiguous axis where
         // one of its two is, so that each of its rows is one 8-byte store.
         let a_lanes = m_stride == 1 || n_stride != 1;
-        let (lane_offsets, across_offsets, lane_stride, across_stride) = if a_lanes {
-            (&self.row_offsets, &self.col_offsets, m_stride, n_stride)
+        let (lane_stride, across_stride) = if a_lanes {
+            (m_stride, n_stride)
         } else {
-            (&self.col_offsets, &self.row_offsets, n_stride, m_stride)
+            (n_stride, m_stride)
         };
         let batch_axes: TVec<usize> = (0..shape.len())
             .filter(|&a| a != self.m_axis && a != self.n_axis)
@@ -403,15 +430,7 @@ impl ProductK4 {
                 && stride(a) == 1
                 && shape[a].is_multiple_of(R)
         });
-        let layout = Layout {
-            tiles,
-            blocks: self.k.div_ceil(4),
-            requant: self.requant,
-            lane_offsets: lane_offsets.as_chunks().0,
-            across_offsets: across_offsets.as_chunks().0,
-            lane_stride,
-            across_stride,
-        };
+        let layout = self.layout(tiles, a_lanes, (lane_stride, across_stride));
         // SAFETY: every byte is written: each batch's m x n outputs, once.
         let mut c = unsafe { Tensor::uninitialized::<u8>(shape)? };
         let mut bytes = c.try_as_plain_ram_mut()?;
@@ -471,6 +490,80 @@ impl ProductK4 {
         // SAFETY: int8 has uint8's size, and every byte is an int8 value.
         unsafe { c.set_datum_type(self.output_type()) };
         Ok(c)
+    }
+
+    /// What the tiles share, with the rows' constants in the lanes where
+    /// `a_lanes` (else the columns'), and the `(lane, across)` strides.
+    fn layout<const R: usize>(
+        &self,
+        tiles: Tiles<R>,
+        a_lanes: bool,
+        (lane_stride, across_stride): (usize, usize),
+    ) -> Layout<'_, R> {
+        let (lane_offsets, across_offsets) = if a_lanes {
+            (&self.row_offsets, &self.col_offsets)
+        } else {
+            (&self.col_offsets, &self.row_offsets)
+        };
+        Layout {
+            tiles,
+            blocks: self.k.div_ceil(4),
+            requant: self.requant,
+            lane_offsets: lane_offsets.as_chunks().0,
+            across_offsets: across_offsets.as_chunks().0,
+            lane_stride,
+            across_stride,
+        }
+    }
+
+    /// The panels `pack` makes of the output for `inputs`, each batch's
+    /// tiles written into its matrix's panels ([`PackedSink`]).
+    fn run_packed<const R: usize>(
+        &self,
+        inputs: &[TValue],
+        tiles: Tiles<R>,
+        pack: &PackK4,
+    ) -> TractResult<Tensor> {
+        let shape = &self.c_shape;
+        let stride = |axis: usize| shape[axis + 1..].iter().product::<usize>();
+        let a_lanes = stride(self.m_axis) == 1 || stride(self.n_axis) != 1;
+        // The panels' words are placed by `PackedSink`, not by strides.
+        let layout = self.layout(tiles, a_lanes, (0, 0));
+        let k_axis = if pack.packs(shape, self.m_axis, self.n_axis) {
+            self.m_axis
+        } else {
+            self.n_axis
+        };
+        let mn_axis = self.m_axis + self.n_axis - k_axis;
+        let (k, mn) = (shape[k_axis], shape[mn_axis]);
+        let writer = PanelWriter::new(pack.format(), k, mn);
+        let batch_axes: TVec<usize> = (0..shape.len())
+            .filter(|&a| a != self.m_axis && a != self.n_axis)
+            .collect();
+        let mut coords: TVec<usize> = tvec![0; shape.len()];
+        let mut values: TVec<Box<dyn MMMInputValue>> = tvec!();
+        for _ in 0..batch_axes.iter().map(|&a| shape[a]).product::<usize>() {
+            let (lanes, across) = self.operands(inputs, &coords, a_lanes, layout.blocks)?;
+            // Zeroed: the panels' columns past n and rows past m.
+            let mut panels = writer.buffer(false)?;
+            let sink = PackedSink {
+                out: Output::of(panels.as_bytes_mut()),
+                writer: &writer,
+                k_in_lanes: (k_axis == self.m_axis) == a_lanes,
+                k,
+                mn,
+            };
+            layout.run_packed(lanes, across, &sink)?;
+            values.push(writer.value(panels)?);
+            for &axis in batch_axes.iter().rev() {
+                coords[axis] += 1;
+                if coords[axis] < shape[axis] {
+                    break;
+                }
+                coords[axis] = 0;
+            }
+        }
+        Ok(pack.output(values, self.output_type()))
     }
 
     /// uint8, or int8 where the bytes are flipped into it.
@@ -599,6 +692,26 @@ impl<const R: usize> Layout<'_, R> {
     fn run(&self, lanes: Panels<R>, across: Panels<R>, out: &mut [u8]) -> TractResult<()> {
         self.store(&lanes, &across, 1, out, |lp, ap, tile| {
             self.tile(lanes.panel(lp), across.panel(ap), lp, ap, tile)
+        })
+    }
+
+    /// One batch's tiles into the next product's panels, `sink`.
+    fn run_packed(
+        &self,
+        lanes: Panels<R>,
+        across: Panels<R>,
+        sink: &PackedSink,
+    ) -> TractResult<()> {
+        self.in_two(lanes.count(), across.count(), 1, |lps, aps| {
+            let mut tile = [[0u8; R]; R];
+            for lp in lps {
+                for ap in aps.clone() {
+                    self.tile(lanes.panel(lp), across.panel(ap), lp, ap, &mut tile);
+                    // SAFETY: tile (lp, ap)'s words, which no other part
+                    // writes (`in_two`).
+                    unsafe { sink.put(lp, ap, &tile) };
+                }
+            }
         })
     }
 
@@ -761,6 +874,80 @@ const MAX_POOLED: usize = 64;
 /// product's batch is one part ([`Layout::in_two`]): a hand-over to the
 /// helper thread costs about as much as a few hundred.
 const SPLIT_BLOCKS: usize = 4096;
+
+/// One matrix's panels of the next product (`PackedI8K4` of k rows and
+/// mn columns: two of the product's output axes), into which tiles are
+/// written: each column's four values of a block one word
+/// ([`PanelWriter::word`]).
+struct PackedSink<'a> {
+    out: Output<'a>,
+    writer: &'a PanelWriter<'a>,
+    /// Whether the tiles' lanes run along k (else along mn).
+    k_in_lanes: bool,
+    k: usize,
+    mn: usize,
+}
+
+impl PackedSink<'_> {
+    /// Tile (lane panel `lp`, row panel `ap`)'s values at their words.
+    /// Where all of the tile's rows and lanes exist: with k in the lanes,
+    /// each tile row's words as they are; with mn in the lanes and the
+    /// tile inside one panel, each four rows interleaved into one block
+    /// ([`write_block`]). Else value by value (rows past k, which the
+    /// tile does not hold, stay zero).
+    ///
+    /// # Safety
+    /// No other thread writes these words meanwhile.
+    unsafe fn put<const R: usize>(&self, lp: usize, ap: usize, tile: &[[u8; R]; R]) {
+        let (first_row, first_column) = if self.k_in_lanes {
+            (lp * R, ap * R)
+        } else {
+            (ap * R, lp * R)
+        };
+        let rows = first_row..(first_row + R).min(self.k);
+        let columns = first_column..(first_column + R).min(self.mn);
+        let whole = rows.len() == R && columns.len() == R;
+        if whole && self.k_in_lanes {
+            for (j, values) in tile.iter().enumerate() {
+                let (words, _) = values.as_chunks::<4>();
+                for (q, word) in words.iter().enumerate() {
+                    let at = self.writer.word(first_column + j, first_row / 4 + q);
+                    // SAFETY: the caller's guarantee; `write` checks the
+                    // bounds.
+                    unsafe { self.out.write(at, word) };
+                }
+            }
+            return;
+        }
+        let r = self.writer.columns();
+        if whole && r.is_multiple_of(R) {
+            let mut block = [0u8; 64];
+            for (q, four) in tile.as_chunks::<4>().0.iter().enumerate() {
+                let block = &mut block[..4 * R];
+                write_block(four.each_ref(), block);
+                let at = self.writer.word(first_column, first_row / 4 + q);
+                // SAFETY: as above; the tile's R columns are consecutive
+                // words of one panel (it starts at a multiple of R, which
+                // divides the panel's columns).
+                unsafe { self.out.write(at, block) };
+            }
+            return;
+        }
+        for column in columns {
+            for row in rows.clone() {
+                let (i, j) = (row - first_row, column - first_column);
+                let value = if self.k_in_lanes {
+                    tile[j][i]
+                } else {
+                    tile[i][j]
+                };
+                let at = self.writer.word(column, row / 4) + row % 4;
+                // SAFETY: as above.
+                unsafe { self.out.write(at, std::slice::from_ref(&value)) };
+            }
+        }
+    }
+}
 
 /// The output bytes of a batch, written by the tiles of one or two parts
 /// at once ([`Layout::in_two`]) through a pointer: each part writes bytes
@@ -1549,7 +1736,11 @@ impl EvalOp for ProductK4 {
 
 impl TypedOp for ProductK4 {
     fn output_facts(&self, _inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
-        Ok(tvec!(self.output_type().fact(&*self.output_shape())))
+        let output = self.output_type().fact(&*self.output_shape());
+        match &self.packed {
+            Some(pack) => pack.output_facts(&[&output]),
+            None => Ok(tvec!(output)),
+        }
     }
 
     as_op!();
@@ -1928,6 +2119,7 @@ mod tests {
                 col_offsets: col_offsets.clone(),
                 requant,
                 max_over: None,
+                packed: None,
             };
             let product = match pooled {
                 true => product
@@ -2002,6 +2194,7 @@ mod tests {
                 flip: 0,
             },
             max_over: None,
+            packed: None,
         };
         let input = || Operand::Input {
             slot: 0,
@@ -2053,6 +2246,7 @@ mod tests {
                 flip: 0,
             },
             max_over: None,
+            packed: None,
         };
         let pooled = |c_shape: TVec<usize>, row_offset| {
             product(c_shape, row_offset)
@@ -2310,6 +2504,54 @@ mod tests {
         }
         if compared == 0 {
             eprintln!("tract's int8 products read no PackedI8K4 panels ProductK4 runs on this CPU: nothing compared");
+        }
+        Ok(())
+    }
+
+    /// Two quantized convolutions in a row: where the first is 1x1, its
+    /// product writes the second's panels (tract's pack between them
+    /// taken in), with tract's bytes: products tract batches over the last
+    /// axis, m and n that are no multiples of the tiles, a depth that is no
+    /// multiple of four, tiles along either of the panels' axes, panels
+    /// narrower than the tiles; after a 3x3 one tract reshapes the output
+    /// before its pack, which is left.
+    #[test]
+    fn writes_the_next_products_panels() -> TractResult<()> {
+        let Some(isa) = isa_with_tiles() else {
+            return Ok(());
+        };
+        let (same, valid) = (PaddingSpec::SameUpper, PaddingSpec::Valid);
+        let cases = [
+            ([1, 8, 11, 13], 20, [3, 3], same, 12, false),
+            ([1, 16, 24, 16], 12, [1, 1], valid.clone(), 17, true),
+            ([1, 16, 20, 32], 32, [1, 1], valid.clone(), 16, true),
+            ([1, 64, 9, 1], 70, [1, 1], valid.clone(), 33, true),
+            ([1, 12, 7, 5], 9, [1, 1], valid.clone(), 7, true),
+            ([1, 12, 16, 5], 16, [1, 1], valid.clone(), 7, true),
+            ([1, 12, 32, 3], 32, [1, 1], valid, 7, true),
+        ];
+        for (input, first, kernel, padding, second, wanted) in cases {
+            let case = format!("{input:?} x {first} {kernel:?} x {second}");
+            let mut model = TypedModel::default();
+            let x = model.add_source("x", u8::fact(input))?;
+            let conv = (first, kernel, [1, 1], padding, (3, 7));
+            let y = wire_quantized_conv(&mut model, x, "a", conv)?;
+            let one = (second, [1, 1], [1, 1], PaddingSpec::Valid, (7, 90));
+            let y = wire_quantized_conv(&mut model, y, "b", one)?;
+            model.select_output_outlets(&[y])?;
+            let model = model.into_optimized()?;
+            let x = tensor1(&bytes(input.iter().product(), 3)).into_shape(&input)?;
+            let want = ran(model.clone(), &x)?;
+            let mut changed = model;
+            substitute(&mut changed, isa);
+            let packing = changed
+                .nodes()
+                .iter()
+                .filter_map(|n| n.op_as::<ProductK4>())
+                .any(|p| p.packed.is_some());
+            assert_eq!(packing, wanted, "{case}");
+            let got = ran(changed, &x)?;
+            assert_eq!(got[0], want[0], "{case}");
         }
         Ok(())
     }

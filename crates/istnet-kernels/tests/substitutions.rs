@@ -291,8 +291,9 @@ fn exported_graphs() {
 /// `QuantizeU8` or, after the sum of a dequantization and another value,
 /// `RequantizedSum`, or, after PointNet++'s differences, their
 /// `SubRepeated`, every other uint8-to-float one `DequantizeU8`, the
-/// PReLUs after the dequantizations (their clips) taken into it; tract's
-/// offsets of
+/// PReLUs after the dequantizations (their clips) taken into it; no
+/// `PackK4` of a `ProductK4`'s output read by nothing else (the product
+/// writes the panels); tract's offsets of
 /// uint8 values into int8 run only where the node before them is not the
 /// crate's `ProductK4` or `QuantizeU8`, or feeds others too.
 #[test]
@@ -357,17 +358,22 @@ fn shipped_int8_graph_runs_its_products_on_integer_kernels() {
             }
         }
         let plan = model.eval_order().expect("the plan's order");
-        let ours_before = |node: &TypedNode| {
+        // Whether `node`'s input is one of `kinds` read by `node` alone in
+        // the plan.
+        let alone_after = |node: &TypedNode, kinds: &[&str]| {
             let input = model.node(node.inputs[0].node);
-            let name = input.op().name();
-            (name == "ProductK4" || name == "QuantizeU8") && input.outputs[0].successors.len() == 1
+            let readers = input.outputs[0].successors.iter();
+            let read = readers.filter(|s| plan.contains(&s.node)).count();
+            kinds.contains(&input.op().name().as_ref()) && read == 1
         };
-        let offsets_kept = plan
-            .iter()
-            .map(|&id| model.node(id))
-            .filter(|node| node.op().name() == "OffsetU8asI8")
-            .filter(|node| ours_before(node))
-            .count();
+        let kept = |kind: &str, after: &[&str]| {
+            plan.iter()
+                .map(|&id| model.node(id))
+                .filter(|node| node.op().name() == kind && alone_after(node, after))
+                .count()
+        };
+        let offsets_kept = kept("OffsetU8asI8", &["ProductK4", "QuantizeU8"]);
+        let packs_kept = kept("PackK4", &["ProductK4"]);
         let with_prelu = plan
             .iter()
             .filter_map(|&id| model.node(id).op_as::<ElementWiseOp>())
@@ -403,6 +409,7 @@ fn shipped_int8_graph_runs_its_products_on_integer_kernels() {
             offsets_kept, 0,
             "{at}: offsets after ProductK4 or QuantizeU8"
         );
+        assert_eq!(packs_kept, 0, "{at}: packs of a ProductK4's output alone");
         if isa.int8_products() && tract_reads_k4_panels() {
             assert_eq!(matrices_by_tract, 0, "{at}");
             assert!(matvec_by_tract <= 3, "{at}");
