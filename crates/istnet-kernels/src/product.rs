@@ -544,7 +544,7 @@ impl ProductK4 {
         let mut values: TVec<Box<dyn MMMInputValue>> = tvec!();
         for _ in 0..batch_axes.iter().map(|&a| shape[a]).product::<usize>() {
             let (lanes, across) = self.operands(inputs, &coords, a_lanes, layout.blocks)?;
-            // Zeroed: the panels' columns past n and rows past m.
+            // Zeroed: the panels' columns past mn and rows past k.
             let mut panels = writer.buffer(false)?;
             let sink = PackedSink {
                 out: Output::of(panels.as_bytes_mut()),
