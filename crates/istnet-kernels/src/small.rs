@@ -41,6 +41,17 @@ const ROUND: f32 = 12_582_912.0;
 const LIMIT: f32 = 512.0;
 
 impl QuantizeU8 {
+    /// `bytes`, the values [`run`](Self::run) wrote, as the type this
+    /// outputs: int8 where [`int8`](Self::int8).
+    fn typed(&self, mut bytes: Tensor) -> Tensor {
+        if self.int8 {
+            // SAFETY: int8 has uint8's size, and every byte is an int8
+            // value.
+            unsafe { bytes.set_datum_type(i8::datum_type()) };
+        }
+        bytes
+    }
+
     /// The byte xored into each value: the sign bit for int8.
     fn flip(&self) -> u8 {
         if self.int8 {
@@ -178,13 +189,7 @@ impl ElementWiseMiniOp for QuantizeU8 {
     }
 
     fn eval_out_of_place(&self, t: &Tensor, _out_dt: Option<DatumType>) -> TractResult<Tensor> {
-        let mut out = converted::<f32, u8>(t, |xs, ys| self.run(xs, ys))?;
-        if self.int8 {
-            // SAFETY: int8 has uint8's size, and every byte is an int8
-            // value.
-            unsafe { out.set_datum_type(i8::datum_type()) };
-        }
-        Ok(out)
+        Ok(self.typed(converted::<f32, u8>(t, |xs, ys| self.run(xs, ys))?))
     }
 
     fn info(&self) -> TractResult<Vec<String>> {
@@ -258,11 +263,7 @@ impl DequantizeU8 {
         node: &TypedNode,
         isa: Isa,
     ) -> Option<Replacement<ElementWiseOp>> {
-        let op = node.op_as::<DequantizeLinearF32>()?;
-        let input = *node.inputs.first()?;
-        if model.outlet_fact(input).ok()?.datum_type != u8::datum_type() {
-            return None;
-        }
+        let (op, input) = dequantization_of_uint8(model, node)?;
         let (activation, last) = activation_after(model, node)?;
         let kernel = DequantizeU8 {
             scale: op.scale,
@@ -371,6 +372,17 @@ impl DequantizeU8 {
     }
 }
 
+/// Where `node` of `model` is tract's `DequantizeLinearF32` of uint8: its
+/// operator and its input.
+fn dequantization_of_uint8<'m>(
+    model: &'m TypedModel,
+    node: &'m TypedNode,
+) -> Option<(&'m DequantizeLinearF32, OutletId)> {
+    let op = node.op_as::<DequantizeLinearF32>()?;
+    let input = *node.inputs.first()?;
+    (model.outlet_fact(input).ok()?.datum_type == u8::datum_type()).then_some((op, input))
+}
+
 /// [`DequantizeU8::run_avx2`]'s loop, `activate` applied to each vector of
 /// eight dequantized values.
 ///
@@ -466,12 +478,10 @@ impl RequantizedSum {
         }
         let dequantized = |slot: usize| {
             let input = model.node(node.inputs.get(slot)?.node);
-            let op = input.op_as::<DequantizeLinearF32>()?;
-            let x = model.outlet_fact(*input.inputs.first()?).ok()?;
-            (x.datum_type == u8::datum_type()
-                && x.shape == sum.shape
+            let (op, x) = dequantization_of_uint8(model, input)?;
+            (model.outlet_fact(x).ok()?.shape == sum.shape
                 && input.outputs.first()?.successors.len() == 1)
-                .then_some((slot, *input.inputs.first()?, op))
+                .then_some((slot, x, op))
         };
         let (slot, x, dequantize) = dequantized(0).or_else(|| dequantized(1))?;
         let addend = *node.inputs.get(1 - slot)?;
@@ -547,33 +557,23 @@ impl RequantizedSum {
         let row = shape[rows];
         let addend = addend.try_as_plain_ram()?;
         let addend = addend.as_slice::<f32>()?;
-        #[cfg(target_arch = "x86_64")]
-        if self.quantize.isa.avx512() {
-            let mut out = converted::<u8, u8>(x, |xs, ys| {
+        let out = converted::<u8, u8>(x, |xs, ys| {
+            #[cfg(target_arch = "x86_64")]
+            if self.quantize.isa.avx512() {
                 // SAFETY: an `Isa` at avx512 or above exists only where the
                 // CPU has AVX-512F (`Isa::new`).
-                unsafe { self.run_avx512(xs, (addend, per_row), row, ys) }
-            })?;
-            if self.quantize.int8 {
-                // SAFETY: int8 has uint8's size, and every byte is an int8
-                // value.
-                unsafe { out.set_datum_type(i8::datum_type()) };
+                unsafe { self.run_avx512(xs, (addend, per_row), row, ys) };
+                return;
             }
-            return Ok(out);
-        }
-        let mut out = converted::<u8, u8>(x, |xs, ys| match self.activation {
-            Activation::None => self.chunks(xs, (addend, per_row), row, ys, |s| s),
-            Activation::Relu => self.chunks(xs, (addend, per_row), row, ys, |s| s.max(0.0)),
-            Activation::PRelu { slope } => self.chunks(xs, (addend, per_row), row, ys, |s| {
-                s.max(0.0) + slope * s.min(0.0)
-            }),
+            match self.activation {
+                Activation::None => self.chunks(xs, (addend, per_row), row, ys, |s| s),
+                Activation::Relu => self.chunks(xs, (addend, per_row), row, ys, |s| s.max(0.0)),
+                Activation::PRelu { slope } => self.chunks(xs, (addend, per_row), row, ys, |s| {
+                    s.max(0.0) + slope * s.min(0.0)
+                }),
+            }
         })?;
-        if self.quantize.int8 {
-            // SAFETY: int8 has uint8's size, and every byte is an int8
-            // value.
-            unsafe { out.set_datum_type(i8::datum_type()) };
-        }
-        Ok(out)
+        Ok(self.quantize.typed(out))
     }
 }
 
@@ -1016,7 +1016,7 @@ impl SubRepeated {
         // As many whole rows at a time through the buffer as fit in it, or
         // a longer row's chunks.
         let rows = (QUANTIZED_CHUNK / row.max(1)).max(1);
-        let mut out = self.blocks(xs, ys, shape, row, |xs, y, zs: &mut [u8]| {
+        let out = self.blocks(xs, ys, shape, row, |xs, y, zs: &mut [u8]| {
             #[cfg(target_arch = "x86_64")]
             if quantize.isa.avx512() && row.is_multiple_of(16) {
                 // SAFETY: an `Isa` at avx512 or above exists only where the
@@ -1047,12 +1047,7 @@ impl SubRepeated {
                 }
             }
         })?;
-        if quantize.int8 {
-            // SAFETY: int8 has uint8's size, and every byte is an int8
-            // value.
-            unsafe { out.set_datum_type(i8::datum_type()) };
-        }
-        Ok(out)
+        Ok(quantize.typed(out))
     }
 
     /// One block's rows `xs` minus `y` (rows of a multiple of sixteen
