@@ -94,9 +94,11 @@
 //! - [`PatchesK4`] for tract's `Im2col` and [`PackK4`] for tract's
 //!   `OptMatMulPack` where they write the `PackedI8K4` panels of the int8
 //!   dot-product kernels (the activations of quantized 3x3 and 1x1
-//!   convolutions): tract stores them one byte at a time; here whole rows
-//!   are copied, then interleaved in vector registers (the `panels`
-//!   module).
+//!   convolutions): tract stores them one byte at a time; here the
+//!   image is copied once with its padding around it, and each panel's
+//!   blocks of four rows read from it as spans and interleaved in vector
+//!   registers, one panel after the other (in two halves inside
+//!   [`on_two_threads`]; the `panels` module).
 //! - For tract's `OptMatMul` (every int8 product), the requantization
 //!   after the product rounds ties by the rule with the shortest kernel
 //!   code where no tie can occur (the `requant` module); tract rounds
@@ -110,6 +112,13 @@
 //!   stores (the `product` module); where the next int8 product packs the
 //!   output alone, the tiles' words go straight into its panels instead
 //!   (tract's pack between them leaves the plan).
+//! - [`ConvK4`] for a [`PatchesK4`] and the [`ProductK4`] that reads it
+//!   alone, where the convolution keeps the image's size (stride 1, the
+//!   padding half the dilated kernel) on x86 with AVX-512 VNNI: the
+//!   patches of a 3x3 are nine times the image, written and read back;
+//!   here the image is copied once into planes of four channels per
+//!   position and each tile's block of one tap is one masked load of
+//!   them (the `implicit` module).
 //! - [`MeanOverAxis`] for tract's `Reduce<Mean>` of one f32 axis (the
 //!   estimators' means over the points): tract walks an ndarray view per
 //!   output for any axis but the first; here rows are summed as vectors.
@@ -175,6 +184,8 @@ macro_rules! eval_by_run_of_two {
 mod conv;
 mod gather;
 mod helper;
+#[cfg(target_arch = "x86_64")]
+mod implicit;
 mod interpolation;
 pub mod isa;
 mod panels;
@@ -190,6 +201,8 @@ mod transpose;
 
 pub use conv::{Activation, DirectConv, Layout, Patches};
 pub use gather::{ElementGather, RowGather, WeightedGather};
+#[cfg(target_arch = "x86_64")]
+pub use implicit::ConvK4;
 pub use interpolation::{Contracted, SparseProduct};
 pub use isa::{Isa, Level, ISTNET_ISA};
 pub use panels::{PackK4, PatchesK4};
@@ -235,7 +248,8 @@ use tract_onnx::tract_core::ops::quant::{DequantizeLinearF32, OffsetU8asI8, Quan
 /// [`MaxOverLastAxis`] after it one product ([`pool_products`]), and
 /// takes tract's offsets of uint8 values into int8, and the packs of
 /// products' outputs, into the kernels before them
-/// ([`offsets_taken_in`]). Returns
+/// ([`offsets_taken_in`]), and each [`PatchesK4`] into the product that
+/// reads it, as a [`ConvK4`], where that runs it. Returns
 /// how many nodes changed (a skipped round trip counts its second cast; a
 /// consumer that cannot be rewired keeps reading the cast, with the same
 /// values; a pooled product counts once more).
@@ -257,7 +271,10 @@ pub fn substitute(model: &mut TypedModel, isa: Isa) -> usize {
         }
     }
     let pooled = pool_products(model);
-    changed + pooled + offsets_taken_in(model)
+    let offsets = offsets_taken_in(model);
+    #[cfg(target_arch = "x86_64")]
+    let offsets = offsets + implicit::patches_taken_in(model, isa);
+    changed + pooled + offsets
 }
 
 /// Takes each of tract's `OffsetU8asI8` (uint8 values offset by −128 into

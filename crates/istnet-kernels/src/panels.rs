@@ -25,25 +25,27 @@ use tract_onnx::tract_core::ops::cnn::PoolSpec;
 use tract_onnx::tract_core::ops::matmul::pack::{DynPackedExoticFact, OptMatMulPack};
 use tract_onnx::tract_core::{as_op, op_as_typed_op, op_out_of_plan};
 
+use super::in_halves;
+
 /// Where the taps of one 2-D convolution read its input, for one input
 /// shape: channels × rows × columns, any axis order, batched or not.
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
-struct Geometry {
-    batches: usize,
-    channels: usize,
+pub(crate) struct Geometry {
+    pub(crate) batches: usize,
+    pub(crate) channels: usize,
     /// Input rows and columns.
-    input: [usize; 2],
+    pub(crate) input: [usize; 2],
     /// Output rows and columns.
-    output: [usize; 2],
-    kernel: [usize; 2],
-    strides: [usize; 2],
-    dilations: [usize; 2],
+    pub(crate) output: [usize; 2],
+    pub(crate) kernel: [usize; 2],
+    pub(crate) strides: [usize; 2],
+    pub(crate) dilations: [usize; 2],
     /// Padding before the first row and column.
-    padding: [usize; 2],
+    pub(crate) padding: [usize; 2],
     /// Element strides of the input: batch, channel, row, column.
-    batch_stride: usize,
-    channel_stride: usize,
-    input_strides: [usize; 2],
+    pub(crate) batch_stride: usize,
+    pub(crate) channel_stride: usize,
+    pub(crate) input_strides: [usize; 2],
 }
 
 impl Geometry {
@@ -76,109 +78,225 @@ impl Geometry {
     }
 
     /// Rows of the im2col matrix: channels × taps.
-    fn k(&self) -> usize {
+    pub(crate) fn k(&self) -> usize {
         self.channels * self.kernel[0] * self.kernel[1]
     }
 
     /// Columns of the im2col matrix: output pixels.
-    fn mn(&self) -> usize {
+    pub(crate) fn mn(&self) -> usize {
         self.output[0] * self.output[1]
     }
 
-    /// Row `row` of batch `batch`'s im2col matrix into `out` (at least
-    /// [`mn`](Self::mn) long): the input under one tap for every output
-    /// pixel, `pad` where the tap falls outside the input.
-    fn fill_row(&self, input: &[u8], batch: usize, row: usize, pad: u8, out: &mut [u8]) {
-        let taps = self.kernel[0] * self.kernel[1];
-        let (channel, tap) = (row / taps, row % taps);
-        let (ky, kx) = (tap / self.kernel[1], tap % self.kernel[1]);
-        let base = batch * self.batch_stride + channel * self.channel_stride;
-        let [sy, sx] = self.strides;
-        let [in_h, in_w] = self.input;
-        let [out_h, out_w] = self.output;
-        let [row_stride, column_stride] = self.input_strides;
-        // Output pixel (y, x) reads input (y·sy + first_y, x·sx + first_x),
-        // inside the input for y in rows and x in columns.
-        let first_y = (ky * self.dilations[0]) as isize - self.padding[0] as isize;
-        let first_x = (kx * self.dilations[1]) as isize - self.padding[1] as isize;
-        let rows = first_valid(first_y, sy, out_h)..first_valid(first_y - in_h as isize, sy, out_h);
-        let columns =
-            first_valid(first_x, sx, out_w)..first_valid(first_x - in_w as isize, sx, out_w);
-        let out = &mut out[..out_h * out_w];
-        if rows.is_empty() || columns.is_empty() {
-            out.fill(pad);
-            return;
-        }
-        out[..rows.start * out_w].fill(pad);
-        out[rows.end * out_w..].fill(pad);
-        let at = |y: usize, x: usize| {
-            let y = (y * sy) as isize + first_y;
-            let x = (x * sx) as isize + first_x;
-            (base as isize + y * row_stride as isize + x * column_stride as isize) as usize
-        };
-        if sy == 1 && sx == 1 && column_stride == 1 && row_stride == out_w && in_w == out_w {
-            // Output rows are input rows shifted by a constant: one copy
-            // for all of them, then the columns outside the input (which
-            // the copy filled from the neighbouring rows) set to pad.
-            let from = rows.start * out_w + columns.start;
-            let to = (rows.end - 1) * out_w + columns.end;
-            let src = at(rows.start, columns.start);
-            out[from..to].copy_from_slice(&input[src..src + (to - from)]);
-            pad_columns(out, out_w, rows, columns, pad);
-            return;
-        }
-        let step = sx * column_stride;
-        for y in rows.clone() {
-            let valid = &mut out[y * out_w + columns.start..y * out_w + columns.end];
-            let src = at(y, columns.start);
-            let span = &input[src..src + (valid.len() - 1) * step + 1];
-            match step {
-                1 => valid.copy_from_slice(span),
-                2 => every_second(span, valid),
-                _ => {
-                    for (o, &v) in valid.iter_mut().zip(span.iter().step_by(step)) {
+    /// Fails unless `input` holds every value this geometry reads, as
+    /// `what` says.
+    pub(crate) fn check(&self, input: &[u8], what: &str) -> TractResult<()> {
+        let last = (self.batches.max(1) - 1) * self.batch_stride
+            + (self.channels - 1) * self.channel_stride
+            + (self.input[0] - 1) * self.input_strides[0]
+            + (self.input[1] - 1) * self.input_strides[1];
+        ensure!(
+            last < input.len(),
+            "{what}: input of {} bytes, geometry {self:?}",
+            input.len()
+        );
+        Ok(())
+    }
+
+    /// Rows and columns of the input with its padding ([`Padded`]): the
+    /// leading padding, the input, and as far as any tap of any output
+    /// pixel reaches.
+    fn padded_size(&self) -> [usize; 2] {
+        std::array::from_fn(|a| {
+            let reach = (self.output[a] - 1) * self.strides[a]
+                + (self.kernel[a] - 1) * self.dilations[a]
+                + 1;
+            (self.padding[a] + self.input[a]).max(reach)
+        })
+    }
+}
+
+/// One batch of a convolution's input copied with its padding around it,
+/// `slack` bytes before and after: output pixel (y, x)'s tap (ky, kx) of
+/// channel c reads `slack + y·sy·width + x·sx` plus the tap's offset
+/// `c·plane + ky·dy·width + kx·dx`, inside the copy for every pixel and
+/// tap, so that a panel's pixels along one output row read one span.
+struct Padded {
+    bytes: Vec<u8>,
+    width: usize,
+    plane: usize,
+    slack: usize,
+}
+
+impl Padded {
+    /// Batch `batch` of `input` (checked to hold every value the
+    /// geometry reads), `pad` around it; `bytes` reused.
+    fn of(
+        g: &Geometry,
+        input: &[u8],
+        batch: usize,
+        pad: u8,
+        slack: usize,
+        bytes: Vec<u8>,
+    ) -> Padded {
+        let [height, width] = g.padded_size();
+        let plane = height * width;
+        let mut bytes = bytes;
+        bytes.clear();
+        bytes.resize(2 * slack + g.channels * plane, pad);
+        let [row_stride, column_stride] = g.input_strides;
+        let [top, left] = g.padding;
+        for c in 0..g.channels {
+            let base = batch * g.batch_stride + c * g.channel_stride;
+            for y in 0..g.input[0] {
+                let at = slack + c * plane + (top + y) * width + left;
+                let out = &mut bytes[at..at + g.input[1]];
+                let from = base + y * row_stride;
+                if column_stride == 1 {
+                    out.copy_from_slice(&input[from..from + g.input[1]]);
+                } else {
+                    let values = input[from..].iter().step_by(column_stride);
+                    for (o, &v) in out.iter_mut().zip(values) {
                         *o = v;
                     }
                 }
             }
         }
-        pad_columns(out, out_w, rows, columns, pad);
-    }
-}
-
-/// `out[i] = span[2·i]` (`span` 2·len − 1 long): the stride-2
-/// convolutions' rows, in pairs the compiler deinterleaves in vector
-/// registers (`ld2` on aarch64), where a step-by iterator copies a byte at
-/// a time.
-fn every_second(span: &[u8], out: &mut [u8]) {
-    let (pairs, _) = span.as_chunks::<2>();
-    for (o, pair) in out.iter_mut().zip(pairs) {
-        *o = pair[0];
-    }
-    if let (Some(o), Some(&v)) = (out.get_mut(pairs.len()), span.get(2 * pairs.len())) {
-        *o = v;
-    }
-}
-
-/// Sets the columns outside `columns` of rows `rows` of `out` (rows
-/// `width` long) to `pad`, one column at a time down the rows: a row at a
-/// time, each row's one or two padding values would cost a call to the C
-/// library's `memset`.
-fn pad_columns(out: &mut [u8], width: usize, rows: Range<usize>, columns: Range<usize>, pad: u8) {
-    for x in (0..columns.start).chain(columns.end..width) {
-        let column = out[rows.start * width + x..].iter_mut().step_by(width);
-        for value in column.take(rows.len()) {
-            *value = pad;
+        Padded {
+            bytes,
+            width,
+            plane,
+            slack,
         }
     }
+
+    /// Where row `row` of the im2col matrix (channel × tap) reads, from
+    /// where its output pixel's tap (0, 0) does.
+    fn tap_offsets(&self, g: &Geometry) -> Vec<usize> {
+        let [kh, kw] = g.kernel;
+        let [dy, dx] = g.dilations;
+        (0..g.k())
+            .map(|row| {
+                let (c, tap) = (row / (kh * kw), row % (kh * kw));
+                c * self.plane + (tap / kw) * dy * self.width + (tap % kw) * dx
+            })
+            .collect()
+    }
 }
 
-/// The first output column x (of `width`) with x·stride + offset ≥ 0.
-fn first_valid(offset: isize, stride: usize, width: usize) -> usize {
-    if offset >= 0 {
-        0
-    } else {
-        ((-offset) as usize).div_ceil(stride).min(width)
+/// Runs of one panel's pixels along one output row that [`PanelReads`]
+/// reads span by span; more are read pixel by pixel.
+const MAX_RUNS: usize = 4;
+
+/// How the `R` pixels of one panel read a row of the im2col matrix from
+/// the padded input ([`Padded`]), at the row's tap offset.
+enum PanelReads<const R: usize> {
+    /// All `R` along one output row, one input column apart: the `R`
+    /// bytes from here.
+    Whole(usize),
+    /// Runs along output rows, `step` (1 or 2) input columns apart: for
+    /// each, the lanes it fills (0xFF) and where lane 0 would read (lane
+    /// i reads `step·i` bytes on).
+    Runs {
+        step: usize,
+        runs: TVec<([u8; R], usize)>,
+    },
+    /// Each pixel's own read; none past mn.
+    Each([Option<usize>; R]),
+}
+
+impl<const R: usize> PanelReads<R> {
+    /// The reads of panel `p` of `g`'s output pixels in `padded`
+    /// (whose slack is at least 2R).
+    fn of(g: &Geometry, padded: &Padded, p: usize) -> PanelReads<R> {
+        let [sy, sx] = g.strides;
+        let out_w = g.output[1];
+        let at = |m: usize| padded.slack + (m / out_w) * sy * padded.width + (m % out_w) * sx;
+        let first = p * R;
+        let valid = (g.mn() - first).min(R);
+        if sx <= 2 {
+            let mut runs = TVec::new();
+            let mut i = 0;
+            while i < valid && runs.len() < MAX_RUNS {
+                let m = first + i;
+                let len = (out_w - m % out_w).min(valid - i);
+                let mut lanes = [0u8; R];
+                lanes[i..i + len].fill(0xFF);
+                runs.push((lanes, at(m) - sx * i));
+                i += len;
+            }
+            if i == valid {
+                return match runs.as_slice() {
+                    [(_, from)] if sx == 1 && valid == R => PanelReads::Whole(*from),
+                    _ => PanelReads::Runs { step: sx, runs },
+                };
+            }
+        }
+        PanelReads::Each(std::array::from_fn(|i| (i < valid).then(|| at(first + i))))
+    }
+
+    /// The panel's blocks of the im2col rows that read at `offsets` (the
+    /// largest `last`) into `panel`: the reads checked once against
+    /// `padded`, then each block of four rows from one way of reading.
+    fn write(
+        &self,
+        padded: &[u8],
+        offsets: &[usize],
+        last: usize,
+        panel: &mut [u8],
+    ) -> TractResult<()> {
+        let end = match self {
+            PanelReads::Whole(from) => from + R,
+            PanelReads::Runs { step, runs } => {
+                runs.iter().map(|r| r.1 + step * R).max().unwrap_or(0)
+            }
+            PanelReads::Each(reads) => reads.iter().flatten().map(|r| r + 1).max().unwrap_or(0),
+        };
+        ensure!(
+            end + last <= padded.len(),
+            "PatchesK4: reads to {} in a padded input of {} bytes",
+            end + last,
+            padded.len()
+        );
+        let span = |at: usize| -> [u8; R] { *padded[at..].first_chunk().unwrap_or(&[0; R]) };
+        match self {
+            PanelReads::Whole(from) => blocks(panel, offsets, |offset| span(from + offset)),
+            PanelReads::Runs { step: 1, runs } => blocks(panel, offsets, |offset| {
+                let mut row = [0u8; R];
+                for (lanes, from) in runs {
+                    let values = span(from + offset);
+                    for ((b, v), lane) in row.iter_mut().zip(values).zip(lanes) {
+                        *b |= v & lane;
+                    }
+                }
+                row
+            }),
+            PanelReads::Runs { runs, .. } => blocks(panel, offsets, |offset| {
+                let mut row = [0u8; R];
+                for (lanes, from) in runs {
+                    let at = from + offset;
+                    let (pairs, _) = padded[at..at + 2 * R].as_chunks::<2>();
+                    for ((b, pair), lane) in row.iter_mut().zip(pairs).zip(lanes) {
+                        *b |= pair[0] & lane;
+                    }
+                }
+                row
+            }),
+            PanelReads::Each(reads) => blocks::<R>(panel, offsets, |offset| {
+                std::array::from_fn(|i| reads[i].map_or(0, |from| padded[from + offset]))
+            }),
+        }
+        Ok(())
+    }
+}
+
+/// The blocks of one panel from its rows, `row(offset)` for each im2col
+/// row's offset (zeros past k).
+#[inline(always)]
+fn blocks<const R: usize>(panel: &mut [u8], offsets: &[usize], row: impl Fn(usize) -> [u8; R]) {
+    for (block, offsets) in panel.chunks_exact_mut(4 * R).zip(offsets.chunks(4)) {
+        let rows: [[u8; R]; 4] =
+            std::array::from_fn(|i| offsets.get(i).map_or([0; R], |&o| row(o)));
+        write_block(rows.each_ref(), block);
     }
 }
 
@@ -368,6 +486,12 @@ pub struct PatchesK4 {
 }
 
 impl PatchesK4 {
+    /// Where its taps read.
+    #[cfg(target_arch = "x86_64")]
+    pub(crate) fn geometry(&self) -> &Geometry {
+        &self.geometry
+    }
+
     /// The replacement for `im2col`, whose input is `input` and whose
     /// output is `output`, if it is one this kernel writes.
     pub fn replacing(im2col: &Im2Col, input: &TypedFact, output: &TypedFact) -> Option<PatchesK4> {
@@ -390,35 +514,48 @@ impl PatchesK4 {
     pub fn run(&self, input: &[u8], pad: u8) -> TractResult<TVec<Box<dyn MMMInputValue>>> {
         let g = &self.geometry;
         let (k, mn) = (g.k(), g.mn());
-        let last = (g.batches.max(1) - 1) * g.batch_stride
-            + (g.channels - 1) * g.channel_stride
-            + (g.input[0] - 1) * g.input_strides[0]
-            + (g.input[1] - 1) * g.input_strides[1];
-        ensure!(
-            last < input.len(),
-            "PatchesK4: input of {} bytes, geometry {g:?}",
-            input.len()
-        );
+        g.check(input, "PatchesK4")?;
         let writer = PanelWriter::new(&self.format, k, mn);
-        // Four im2col rows at a time.
-        let mut rows = vec![0u8; 4 * mn];
+        let slack = 2 * self.format.r;
+        let mut bytes = Vec::new();
         let mut values: TVec<Box<dyn MMMInputValue>> = tvec!();
         for batch in 0..g.batches {
+            let padded = Padded::of(g, input, batch, pad, slack, bytes);
+            let offsets = padded.tap_offsets(g);
             let mut packed = writer.buffer(true)?;
-            for block in 0..k.div_ceil(4) {
-                let first = 4 * block;
-                for (i, row) in rows.chunks_exact_mut(mn).enumerate() {
-                    if first + i < k {
-                        g.fill_row(input, batch, first + i, pad, row);
-                    }
+            let panel_len = self.format.single_panel_len(k);
+            in_halves(packed.as_bytes_mut(), panel_len, |panels, out| {
+                match self.format.r {
+                    4 => self.write_panels::<4>(&padded, &offsets, panels, out),
+                    8 => self.write_panels::<8>(&padded, &offsets, panels, out),
+                    16 => self.write_panels::<16>(&padded, &offsets, panels, out),
+                    32 => self.write_panels::<32>(&padded, &offsets, panels, out),
+                    r => bail!("PatchesK4: no panels of {r} columns"),
                 }
-                let four =
-                    std::array::from_fn(|i| (first + i < k).then(|| &rows[i * mn..(i + 1) * mn]));
-                writer.write(packed.as_bytes_mut(), block, four)?;
-            }
+            })?;
             values.push(writer.value(packed)?);
+            bytes = padded.bytes;
         }
         Ok(values)
+    }
+
+    /// Panels `panels` of the patches of `padded` (whose im2col rows read
+    /// at `offsets`) into `out`, one after the other: each block of four
+    /// rows from the panel's reads of them ([`PanelReads`]).
+    fn write_panels<const R: usize>(
+        &self,
+        padded: &Padded,
+        offsets: &[usize],
+        panels: Range<usize>,
+        out: &mut [u8],
+    ) -> TractResult<()> {
+        let panel_len = self.format.single_panel_len(self.geometry.k());
+        let last = offsets.iter().copied().max().unwrap_or(0);
+        for (p, panel) in panels.zip(out.chunks_exact_mut(panel_len)) {
+            let reads = PanelReads::<R>::of(&self.geometry, padded, p);
+            reads.write(&padded.bytes, offsets, last, panel)?;
+        }
+        Ok(())
     }
 }
 

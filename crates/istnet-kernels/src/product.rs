@@ -52,6 +52,8 @@ use tract_onnx::tract_core::{as_op, op_as_typed_op, op_out_of_plan};
 use super::{at_once, constant_input, on_two};
 use crate::panels::{write_block, PanelWriter};
 use crate::{Isa, PackK4};
+#[cfg(target_arch = "x86_64")]
+pub(crate) use x86::conv_tile;
 
 /// Bytes of one block of an `r`-column panel: four k values of each of
 /// its columns.
@@ -72,7 +74,7 @@ fn has_tiles(isa: Isa, r: usize) -> bool {
 /// One operand's panels: an input of the node (with the mapping of the
 /// output's axes to the input's batch axes) or a constant.
 #[derive(Debug, Clone, PartialEq, Eq)]
-enum Operand {
+pub(crate) enum Operand {
     Input {
         slot: usize,
         mapping: TVec<(usize, usize)>,
@@ -138,7 +140,7 @@ impl Operand {
 /// shift` (the low 32 bits), plus the zero point, clamped to
 /// `low..=high`, its low byte stored, `flip` xored into it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-struct Requant {
+pub(crate) struct Requant {
     mult: i32,
     /// The whole right shift, 33 to 62 (tract's shift plus 32).
     shift: u32,
@@ -170,28 +172,28 @@ impl Requant {
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ProductK4 {
     /// The instructions of its tiles.
-    isa: Isa,
+    pub(crate) isa: Isa,
     /// Columns per panel of both operands, and the tile's width on both
     /// axes: 8 or 16.
-    r: usize,
-    c_shape: TVec<usize>,
-    m_axis: usize,
-    n_axis: usize,
-    k: usize,
-    a: Operand,
-    b: Operand,
+    pub(crate) r: usize,
+    pub(crate) c_shape: TVec<usize>,
+    pub(crate) m_axis: usize,
+    pub(crate) n_axis: usize,
+    pub(crate) k: usize,
+    pub(crate) a: Operand,
+    pub(crate) b: Operand,
     /// The sum of the per-row constants (the bias, minus the zero-point
     /// terms), one per row, zeros past m to a whole tile.
-    row_offsets: Vec<i32>,
+    pub(crate) row_offsets: Vec<i32>,
     /// The same per column.
-    col_offsets: Vec<i32>,
-    requant: Requant,
+    pub(crate) col_offsets: Vec<i32>,
+    pub(crate) requant: Requant,
     /// The last axis, a batch axis, where the output is the maximum over
     /// it (that axis of length 1): [`ProductK4::with_max_over_last_axis`].
-    max_over: Option<usize>,
+    pub(crate) max_over: Option<usize>,
     /// The next product's panels, where this writes them in place of its
     /// output: [`ProductK4::with_packed_output`].
-    packed: Option<PackK4>,
+    pub(crate) packed: Option<PackK4>,
 }
 
 impl ProductK4 {
@@ -385,7 +387,7 @@ impl ProductK4 {
 
     /// The output's shape: the product's, with the axis of the maximum
     /// of length 1.
-    fn output_shape(&self) -> TVec<usize> {
+    pub(crate) fn output_shape(&self) -> TVec<usize> {
         let mut shape = self.c_shape.clone();
         if let Some(axis) = self.max_over {
             shape[axis] = 1;
@@ -494,7 +496,7 @@ impl ProductK4 {
 
     /// What the tiles share, with the rows' constants in the lanes where
     /// `a_lanes` (else the columns'), and the `(lane, across)` strides.
-    fn layout<const R: usize>(
+    pub(crate) fn layout<const R: usize>(
         &self,
         tiles: Tiles<R>,
         a_lanes: bool,
@@ -567,7 +569,7 @@ impl ProductK4 {
     }
 
     /// uint8, or int8 where the bytes are flipped into it.
-    fn output_type(&self) -> DatumType {
+    pub(crate) fn output_type(&self) -> DatumType {
         if self.requant.flip == 0 {
             u8::datum_type()
         } else {
@@ -594,7 +596,7 @@ impl ProductK4 {
 /// One operand's panels of `R` columns for one batch, checked to hold
 /// `mn` columns of `blocks` blocks.
 #[derive(Clone, Copy)]
-struct Panels<'t, const R: usize> {
+pub(crate) struct Panels<'t, const R: usize> {
     bytes: &'t [u8],
     panel_bytes: usize,
     mn: usize,
@@ -650,6 +652,16 @@ impl<'t, const R: usize> Panels<'t, R> {
         &self.bytes[p * self.panel_bytes..][..self.len]
     }
 
+    #[cfg(target_arch = "x86_64")]
+    /// `mn` columns whose tiles read elsewhere ([`crate::ConvK4`]): their
+    /// count and the valid columns of each panel, no bytes.
+    pub(crate) fn columns(mn: usize) -> Panels<'t, R> {
+        Panels {
+            mn,
+            ..Panels::EMPTY
+        }
+    }
+
     fn count(&self) -> usize {
         self.mn.div_ceil(R)
     }
@@ -663,13 +675,13 @@ impl<'t, const R: usize> Panels<'t, R> {
 /// What a product's tiles share: the kernels, the depth in blocks, the
 /// requantization, the constants of the lanes' and of the rows' columns,
 /// and the strides of both in the output.
-struct Layout<'t, const R: usize> {
+pub(crate) struct Layout<'t, const R: usize> {
     tiles: Tiles<R>,
     blocks: usize,
-    requant: Requant,
+    pub(crate) requant: Requant,
     /// One tile's constants per chunk.
-    lane_offsets: &'t [[i32; R]],
-    across_offsets: &'t [[i32; R]],
+    pub(crate) lane_offsets: &'t [[i32; R]],
+    pub(crate) across_offsets: &'t [[i32; R]],
     lane_stride: usize,
     across_stride: usize,
 }
@@ -754,7 +766,7 @@ impl<const R: usize> Layout<'_, R> {
     /// each), into `out` (from the output's first value): each row of a
     /// tile one store where the lanes are contiguous, else a byte at a
     /// time.
-    fn store(
+    pub(crate) fn store(
         &self,
         lanes: &Panels<R>,
         across: &Panels<R>,
@@ -1058,7 +1070,7 @@ type Transpose<const R: usize> = fn([&[u8; R]; R], &mut [[u8; R]; R]);
 /// The kernels of `R` x `R` tiles: the tile, the tile pooled over
 /// batches, and the transposition of `R` batches' rows.
 #[derive(Clone, Copy)]
-struct Tiles<const R: usize> {
+pub(crate) struct Tiles<const R: usize> {
     kernel: TileKernel<R>,
     max_kernel: MaxTileKernel<R>,
     transpose: Transpose<R>,
@@ -1111,7 +1123,7 @@ fn tiles_8(isa: Isa) -> Tiles<8> {
 /// 16 x 16 tiles: zmm VNNI at `avx512vnni`, else [`portable_tile`]; on
 /// x86 the transposition in SSE2 at every level.
 #[cfg_attr(not(target_arch = "x86_64"), allow(unused_variables))]
-fn tiles_16(isa: Isa) -> Tiles<16> {
+pub(crate) fn tiles_16(isa: Isa) -> Tiles<16> {
     #[cfg(target_arch = "x86_64")]
     {
         let (kernel, max_kernel): (TileKernel<16>, MaxTileKernel<16>) = if isa.avx512_vnni() {
@@ -1611,7 +1623,7 @@ mod x86 {
                 /// `constants[j]`, requantized.
                 #[inline]
                 #[target_feature(enable = "avx2,avx512f,avx512bw,avx512vl,avx512vnni")]
-                fn requantize(
+                pub(in super::super) fn requantize(
                     v: &[Vector; R],
                     constants: &[i32; R],
                     lane_offsets: &[i32; R],
@@ -1684,6 +1696,61 @@ mod x86 {
     vnni_tiles!(w16, 16, zmm);
     vnni_tiles!(w8, 8, ymm);
 
+    /// [`crate::ConvK4`]'s tile of 16 positions by 16 output channels:
+    /// per group of four input channels and tap, the positions' 16 words
+    /// of the planes at the tap's offset from `first` (one load, the
+    /// lanes outside the image's columns for the tap's column the pad
+    /// value instead: `masks[column]`), their sign bits flipped, one
+    /// `vpdpbusd` per output channel against its four weights broadcast
+    /// from `across` (the blocks in the same order); the weights' column
+    /// sums are in `across_offsets` already. The CPU must have AVX-512 F,
+    /// BW, VL and VNNI.
+    #[target_feature(enable = "avx2,avx512f,avx512bw,avx512vl,avx512vnni")]
+    pub(in super::super) fn conv_tile(
+        planes: &[u8],
+        reads: &crate::implicit::ConvReads,
+        across: &[u8],
+        lane_offsets: &[i32; 16],
+        across_offsets: &[i32; 16],
+        requant: &super::Requant,
+        out: &mut [[u8; 16]; 16],
+    ) {
+        use std::arch::x86_64::_mm512_mask_loadu_epi32;
+        use zmm::*;
+        let taps = reads.taps();
+        let blocks = reads.groups * taps.len();
+        assert!(
+            reads.end() <= planes.len() && across.len() >= 64 * blocks,
+            "ConvK4: tile reads to {} of {} bytes, {blocks} blocks of {} bytes of weights",
+            reads.end(),
+            planes.len(),
+            across.len()
+        );
+        let (flip, pad) = (set1_epi8(-128), set1_epi8(reads.pad as i8));
+        let mut sums: [Vector; 16] = [setzero(); 16];
+        let per_group = 64 * taps.len();
+        for (group, weights) in across[..64 * blocks].chunks_exact(per_group).enumerate() {
+            let base = reads.first + group * reads.group_bytes;
+            for (&(offset, column), a) in taps.iter().zip(weights.chunks_exact(64)) {
+                // SAFETY: 64 bytes from base + offset lie within `planes`
+                // (asserted: `end` is past the last group's last tap's).
+                let l = unsafe {
+                    _mm512_mask_loadu_epi32(
+                        pad,
+                        reads.masks[column],
+                        planes.as_ptr().add(base + offset).cast(),
+                    )
+                };
+                let l = xor(l, flip);
+                for (sum, column) in sums.iter_mut().zip(a.chunks_exact(4)) {
+                    let column = i32::from_le_bytes([column[0], column[1], column[2], column[3]]);
+                    *sum = dpbusd(*sum, l, set1_epi32(column));
+                }
+            }
+        }
+        w16::requantize(&sums, across_offsets, lane_offsets, requant, out)
+    }
+
     /// `rows` transposed, `out[i][d] = rows[d][i]`, 16 x 16 bytes: four
     /// rounds of SSE2 unpacks of row pairs (bytes, pairs, quadruples,
     /// halves), each putting pair p's low half at p and its high half at
@@ -1747,7 +1814,7 @@ impl TypedOp for ProductK4 {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::substitute;
     use crate::MaxOverLastAxis;
@@ -1763,7 +1830,7 @@ mod tests {
     const R: usize = 8;
 
     /// A deterministic spread of bytes.
-    fn bytes(len: usize, seed: u32) -> Vec<u8> {
+    pub(crate) fn bytes(len: usize, seed: u32) -> Vec<u8> {
         let mut x = seed.wrapping_mul(2_654_435_761).wrapping_add(1);
         (0..len)
             .map(|_| {
@@ -2263,7 +2330,7 @@ mod tests {
     }
 
     /// The outputs of `model` run on `x`.
-    fn ran(model: TypedModel, x: &Tensor) -> TractResult<TVec<TValue>> {
+    pub(crate) fn ran(model: TypedModel, x: &Tensor) -> TractResult<TVec<TValue>> {
         model.into_runnable()?.run(tvec!(x.clone().into()))
     }
 
@@ -2327,13 +2394,22 @@ mod tests {
         model: &mut TypedModel,
         x: OutletId,
         name: &str,
-        (outputs, kernel, strides, padding, zero_points): (
-            usize,
-            [usize; 2],
-            [usize; 2],
-            PaddingSpec,
-            (i32, i32),
-        ),
+        conv: QuantizedConv,
+    ) -> TractResult<OutletId> {
+        wire_dilated_quantized_conv(model, x, name, conv, 1)
+    }
+
+    /// A quantized convolution's outputs, kernel, strides, padding and
+    /// input and output zero points.
+    pub(crate) type QuantizedConv = (usize, [usize; 2], [usize; 2], PaddingSpec, (i32, i32));
+
+    /// The same with the kernel dilated by `dilation` on both axes.
+    pub(crate) fn wire_dilated_quantized_conv(
+        model: &mut TypedModel,
+        x: OutletId,
+        name: &str,
+        (outputs, kernel, strides, padding, zero_points): QuantizedConv,
+        dilation: usize,
     ) -> TractResult<OutletId> {
         let channels = model.outlet_fact(x)?.shape[1].to_usize()?;
         let weights: Vec<i8> = bytes(outputs * channels * kernel[0] * kernel[1], 7)
@@ -2360,7 +2436,7 @@ mod tests {
             data_format: DataFormat::NCHW,
             kernel_shape: tvec![kernel[0], kernel[1]],
             padding,
-            dilations: None,
+            dilations: Some(tvec![dilation, dilation]),
             strides: Some(tvec![strides[0], strides[1]]),
             input_channels: channels,
             output_channels: outputs,
@@ -2496,8 +2572,14 @@ mod tests {
                 .iter()
                 .filter_map(|n| n.op_as::<ProductK4>())
                 .collect();
-            assert_eq!(products.len(), 1, "{name}: one ProductK4");
-            assert_eq!(products[0].max_over.is_some(), pooled, "{name}: pooled");
+            let convs = changed
+                .nodes()
+                .iter()
+                .filter(|n| n.op.name() == "ConvK4")
+                .count();
+            assert_eq!(products.len() + convs, 1, "{name}: one ProductK4 or ConvK4");
+            let pooled_here = products.first().is_some_and(|p| p.max_over.is_some());
+            assert_eq!(pooled_here, pooled, "{name}: pooled");
             let got = ran(changed, &x)?;
             assert_eq!(got[0], want[0], "{name}");
             compared += 1;
@@ -2598,10 +2680,15 @@ mod tests {
         let mut changed = model;
         substitute(&mut changed, isa);
         assert_eq!(offsets(&changed), 0, "offsets left");
+        // The 3x3's patches and product are one ConvK4 where it runs.
+        let product = |name: &str| {
+            let name = if name == "ConvK4" { "ProductK4" } else { name };
+            name.to_string()
+        };
         let written: Vec<(String, DatumType)> = changed
             .nodes()
             .iter()
-            .map(|n| (n.op.name().to_string(), n.outputs[0].fact.datum_type))
+            .map(|n| (product(&n.op.name()), n.outputs[0].fact.datum_type))
             .filter(|(name, _)| name == "QuantizeU8" || name == "ProductK4")
             .collect();
         let wanted = [

@@ -325,10 +325,14 @@ fn shipped_int8_graph_runs_its_products_on_integer_kernels() {
         let (model, _) = optimise_with_kernels(&onnx, &facts, isa).expect("the plan");
         let (mut ours, mut matvec_by_tract, mut matrices_by_tract, mut quantize) = (0, 0, 0, 0);
         let (mut dequantize, mut dequantize_by_tract, mut sums) = (0, 0, 0);
-        let mut differences = 0;
+        let (mut differences, mut convs) = (0, 0);
         for node in model.nodes() {
             match node.op().name().as_ref() {
                 "ProductK4" => ours += 1,
+                "ConvK4" => {
+                    ours += 1;
+                    convs += 1;
+                }
                 "QuantizeU8" => quantize += 1,
                 "RequantizedSum" => sums += 1,
                 "SubRepeated" => {
@@ -372,7 +376,7 @@ fn shipped_int8_graph_runs_its_products_on_integer_kernels() {
                 .filter(|node| node.op().name() == kind && alone_after(node, after))
                 .count()
         };
-        let offsets_kept = kept("OffsetU8asI8", &["ProductK4", "QuantizeU8"]);
+        let offsets_kept = kept("OffsetU8asI8", &["ProductK4", "ConvK4", "QuantizeU8"]);
         let packs_kept = kept("PackK4", &["ProductK4"]);
         let with_prelu = plan
             .iter()
@@ -388,7 +392,8 @@ fn shipped_int8_graph_runs_its_products_on_integer_kernels() {
         let all_maxima = maxima(&mut (0..model.nodes().len()));
         let pooled = all_maxima - maxima(&mut plan.iter().copied());
         let at = format!(
-            "at {isa}: {ours} ProductK4 ({pooled} of {all_maxima} maxima pooled), \
+            "at {isa}: {ours} ProductK4 or ConvK4 ({convs} ConvK4, {pooled} of {all_maxima} \
+             maxima pooled), \
              tract {matrices_by_tract} products and {matvec_by_tract} matrix-vector ones"
         );
         assert_eq!(ours + matrices_by_tract + matvec_by_tract, products, "{at}");
@@ -414,6 +419,8 @@ fn shipped_int8_graph_runs_its_products_on_integer_kernels() {
             assert_eq!(matrices_by_tract, 0, "{at}");
             assert!(matvec_by_tract <= 3, "{at}");
             assert!(pooled > 0, "{at}");
+            // The 3x3s that keep the image's size, patches and product one.
+            assert_eq!(convs > 0, isa.avx512_vnni(), "{at}: ConvK4");
         } else {
             assert_eq!((ours, pooled), (0, 0), "{at}");
         }
