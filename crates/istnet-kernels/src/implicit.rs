@@ -232,6 +232,9 @@ impl ConvK4 {
         let mut bytes = c.try_as_plain_ram_mut()?;
         let out = bytes.as_slice_mut::<u8>()?;
         let mut planes = vec![pad; self.groups() * group_bytes];
+        // The same for every batch and output channel panel.
+        let masks: Vec<[u16; MAX_COLUMNS]> =
+            (0..hw.div_ceil(R)).map(|lp| self.masks(lp * R)).collect();
         let (lanes, across) = (Panels::<R>::columns(hw), Panels::<R>::columns(outputs));
         for (batch, out) in out.chunks_exact_mut(outputs * hw).enumerate() {
             self.fill(image, batch, pad, before, group_bytes, &mut planes);
@@ -242,7 +245,7 @@ impl ConvK4 {
                     groups: self.groups(),
                     taps: &taps,
                     last,
-                    masks: self.masks(lp * R),
+                    masks: masks[lp],
                     pad,
                 };
                 let weights = &self.weights[ap * panel_bytes..(ap + 1) * panel_bytes];
