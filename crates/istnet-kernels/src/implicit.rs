@@ -23,7 +23,7 @@
 //! On x86 with AVX-512 VNNI (16-column panels); elsewhere the two stay
 //! apart (the module is x86's alone).
 
-use tract_linalg::mmm::{EagerPackedInput, PackedMatrixStorage};
+use tract_linalg::mmm::EagerPackedInput;
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::{as_op, op_as_typed_op, op_out_of_plan};
 
@@ -132,18 +132,7 @@ impl ConvK4 {
         {
             return None;
         }
-        let weights = match &product.a {
-            Operand::Const(value) => value.clone(),
-            Operand::Input { slot, .. } => {
-                let fact = model.outlet_fact(*node.inputs.get(*slot)?).ok()?;
-                let storage = fact.konst.as_ref()?;
-                let storage = storage.try_storage_as::<PackedMatrixStorage>().ok()?;
-                let [value] = storage.values() else {
-                    return None;
-                };
-                value.downcast_ref::<EagerPackedInput>()?.clone()
-            }
-        };
+        let weights = product.a.constant(model, node)?;
         let outputs = shape[product.m_axis];
         if weights.mn != outputs || weights.fact.k != g.k() {
             return None;

@@ -83,6 +83,27 @@ pub(crate) enum Operand {
 }
 
 impl Operand {
+    /// The panels of a constant operand: its own, or the constant that
+    /// `node`'s input it reads holds (one value for every batch).
+    pub(crate) fn constant(
+        &self,
+        model: &TypedModel,
+        node: &TypedNode,
+    ) -> Option<EagerPackedInput> {
+        match self {
+            Operand::Const(value) => Some(value.clone()),
+            Operand::Input { slot, .. } => {
+                let fact = model.outlet_fact(*node.inputs.get(*slot)?).ok()?;
+                let storage = fact.konst.as_ref()?;
+                let storage = storage.try_storage_as::<PackedMatrixStorage>().ok()?;
+                let [value] = storage.values() else {
+                    return None;
+                };
+                value.downcast_ref::<EagerPackedInput>().cloned()
+            }
+        }
+    }
+
     fn of(operand: &MatMulOperand, mapping: &MapOutputAxisToInput) -> Option<Operand> {
         Some(match operand {
             MatMulOperand::Input(slot) => Operand::Input {
@@ -187,6 +208,12 @@ pub struct ProductK4 {
     pub(crate) row_offsets: Vec<i32>,
     /// The same per column.
     pub(crate) col_offsets: Vec<i32>,
+    /// `row_offsets` less 128 times each row's sum of a constant `a`
+    /// (VNNI's tiles flip the lanes' sign bits, and take those sums out
+    /// of the rows across them), and the same of `col_offsets` for a
+    /// constant `b`: [`Layout`] takes them where that operand is the
+    /// tile's rows, so that its tiles need not sum them.
+    folded: [Option<Vec<i32>>; 2],
     pub(crate) requant: Requant,
     /// The last axis, a batch axis, where the output is the maximum over
     /// it (that axis of length 1): [`ProductK4::with_max_over_last_axis`].
@@ -311,16 +338,26 @@ impl ProductK4 {
         if specs.next().is_some() || (*sm, *sn) != (m_axis, n_axis) {
             return None;
         }
+        let (a, b) = (
+            Operand::of(a, &geo.c_to_a_axis_mapping)?,
+            Operand::of(b, &geo.c_to_b_axis_mapping)?,
+        );
+        let fold = |operand: &Operand, offsets: &[i32]| {
+            let value = operand.constant(model, node)?;
+            folded_sums(offsets, &value, r, k)
+        };
+        let folded = [fold(&a, &row_offsets), fold(&b, &col_offsets)];
         Some(ProductK4 {
             isa,
             r,
             m_axis,
             n_axis,
             k,
-            a: Operand::of(a, &geo.c_to_a_axis_mapping)?,
-            b: Operand::of(b, &geo.c_to_b_axis_mapping)?,
+            a,
+            b,
             row_offsets,
             col_offsets,
+            folded,
             requant: Requant {
                 mult,
                 shift,
@@ -502,10 +539,16 @@ impl ProductK4 {
         a_lanes: bool,
         (lane_stride, across_stride): (usize, usize),
     ) -> Layout<'_, R> {
-        let (lane_offsets, across_offsets) = if a_lanes {
-            (&self.row_offsets, &self.col_offsets)
+        let (lane_offsets, across_offsets, folded) = if a_lanes {
+            (&self.row_offsets, &self.col_offsets, &self.folded[1])
         } else {
-            (&self.col_offsets, &self.row_offsets)
+            (&self.col_offsets, &self.row_offsets, &self.folded[0])
+        };
+        // Constant rows' sums folded into their constants, where the tiles
+        // would take them out and no maximum over batches needs them.
+        let (tiles, across_offsets) = match (tiles.folded, folded, self.max_over) {
+            (Some(kernel), Some(folded), None) => (Tiles { kernel, ..tiles }, folded),
+            _ => (tiles, across_offsets),
         };
         Layout {
             tiles,
@@ -591,6 +634,26 @@ impl ProductK4 {
         let b = Panels::checked(self.b.panels(inputs, coords)?, "b", n, self.k, blocks)?;
         Ok(if a_lanes { (a, b) } else { (b, a) })
     }
+}
+
+/// `offsets` (one per column of `value`, padded to whole panels) less 128
+/// times each column's sum over `k` of `value`'s int8 panels (`r`
+/// columns each).
+fn folded_sums(offsets: &[i32], value: &EagerPackedInput, r: usize, k: usize) -> Option<Vec<i32>> {
+    let bytes = value.packed.as_bytes();
+    let mut folded = offsets.to_vec();
+    for (j, offset) in folded.iter_mut().enumerate().take(value.mn) {
+        let panel = bytes.get((j / r) * value.panel_bytes..)?;
+        let mut sum = 0i32;
+        for b in 0..k.div_ceil(4) {
+            let at = b * 4 * r + (j % r) * 4;
+            for &v in panel.get(at..at + 4)? {
+                sum += i32::from(v as i8);
+            }
+        }
+        *offset = offset.wrapping_sub(sum.wrapping_mul(128));
+    }
+    Some(folded)
 }
 
 /// One operand's panels of `R` columns for one batch, checked to hold
@@ -1072,6 +1135,9 @@ type Transpose<const R: usize> = fn([&[u8; R]; R], &mut [[u8; R]; R]);
 #[derive(Clone, Copy)]
 pub(crate) struct Tiles<const R: usize> {
     kernel: TileKernel<R>,
+    /// The tile for constant rows whose column sums are folded into the
+    /// rows' constants, where the kernel takes them out itself (VNNI).
+    folded: Option<TileKernel<R>>,
     max_kernel: MaxTileKernel<R>,
     transpose: Transpose<R>,
 }
@@ -1095,6 +1161,7 @@ fn tiles_8(isa: Isa) -> Tiles<8> {
             max_kernel: |pairs, blocks, per_lane, per_row, requant, tile| unsafe {
                 neon::max_tile(pairs, blocks, per_lane, per_row, requant, tile)
             },
+            folded: None,
             transpose: neon::transpose,
         };
     }
@@ -1110,12 +1177,19 @@ fn tiles_8(isa: Isa) -> Tiles<8> {
             max_kernel: |pairs, blocks, per_lane, per_row, requant, tile| unsafe {
                 x86::w8::max_tile(pairs, blocks, per_lane, per_row, requant, tile)
             },
+            // SAFETY: as for the tile.
+            folded: Some(
+                |lanes, across, blocks, per_lane, per_row, requant, tile| unsafe {
+                    x86::w8::folded_tile(lanes, across, blocks, per_lane, per_row, requant, tile)
+                },
+            ),
             transpose,
         };
     }
     Tiles {
         kernel: portable_tile,
         max_kernel: portable_max_tile,
+        folded: None,
         transpose,
     }
 }
@@ -1126,23 +1200,31 @@ fn tiles_8(isa: Isa) -> Tiles<8> {
 pub(crate) fn tiles_16(isa: Isa) -> Tiles<16> {
     #[cfg(target_arch = "x86_64")]
     {
-        let (kernel, max_kernel): (TileKernel<16>, MaxTileKernel<16>) = if isa.avx512_vnni() {
-            (
+        if isa.avx512_vnni() {
+            return Tiles {
                 // SAFETY: as in `tiles_8`.
-                |lanes, across, blocks, per_lane, per_row, requant, tile| unsafe {
+                kernel: |lanes, across, blocks, per_lane, per_row, requant, tile| unsafe {
                     x86::w16::tile(lanes, across, blocks, per_lane, per_row, requant, tile)
                 },
                 // SAFETY: as in `tiles_8`.
-                |pairs, blocks, per_lane, per_row, requant, tile| unsafe {
+                max_kernel: |pairs, blocks, per_lane, per_row, requant, tile| unsafe {
                     x86::w16::max_tile(pairs, blocks, per_lane, per_row, requant, tile)
                 },
-            )
-        } else {
-            (portable_tile, portable_max_tile)
-        };
+                // SAFETY: as in `tiles_8`.
+                folded: Some(
+                    |lanes, across, blocks, per_lane, per_row, requant, tile| unsafe {
+                        x86::w16::folded_tile(
+                            lanes, across, blocks, per_lane, per_row, requant, tile,
+                        )
+                    },
+                ),
+                transpose: x86::transpose_16,
+            };
+        }
         Tiles {
-            kernel,
-            max_kernel,
+            kernel: portable_tile,
+            max_kernel: portable_max_tile,
+            folded: None,
             transpose: x86::transpose_16,
         }
     }
@@ -1150,6 +1232,7 @@ pub(crate) fn tiles_16(isa: Isa) -> Tiles<16> {
     Tiles {
         kernel: portable_tile,
         max_kernel: portable_max_tile,
+        folded: None,
         transpose,
     }
 }
@@ -1588,11 +1671,15 @@ mod x86 {
                 const R: usize = $r;
 
                 /// The tile's sums of the flipped lanes (row j's in
-                /// `sums[j]`: 128 times its column's sum too much) and
-                /// the rows' column sums.
+                /// `sums[j]`: 128 times its column's sum too much) and,
+                /// where `SUMS`, the rows' column sums (else zeros).
                 #[inline]
                 #[target_feature(enable = "avx2,avx512f,avx512bw,avx512vl,avx512vnni")]
-                fn dot(lanes: &[u8], across: &[u8], blocks: usize) -> ([Vector; R], [i32; R]) {
+                fn dot<const SUMS: bool>(
+                    lanes: &[u8],
+                    across: &[u8],
+                    blocks: usize,
+                ) -> ([Vector; R], [i32; R]) {
                     let len = blocks * block(R);
                     let (lanes, across) = (&lanes[..len], &across[..len]);
                     let (flip, ones) = (set1_epi8(-128), set1_epi8(1));
@@ -1606,7 +1693,9 @@ mod x86 {
                         let (l, rows) =
                             unsafe { (loadu(l.as_ptr().cast()), loadu(a.as_ptr().cast())) };
                         let l = xor(l, flip);
-                        column_sums = dpbusd(column_sums, ones, rows);
+                        if SUMS {
+                            column_sums = dpbusd(column_sums, ones, rows);
+                        }
                         for (sum, column) in sums.iter_mut().zip(a.chunks_exact(4)) {
                             let column =
                                 i32::from_le_bytes([column[0], column[1], column[2], column[3]]);
@@ -1659,11 +1748,28 @@ mod x86 {
                     requant: &Requant,
                     out: &mut [[u8; R]; R],
                 ) {
-                    let (sums, column_totals) = dot(lanes, across, blocks);
+                    let (sums, column_totals) = dot::<true>(lanes, across, blocks);
                     let constants: [i32; R] = std::array::from_fn(|j| {
                         across_offsets[j].wrapping_sub(column_totals[j].wrapping_mul(128))
                     });
                     requantize(&sums, &constants, lane_offsets, requant, out)
+                }
+
+                /// The same where 128 times the rows' column sums are
+                /// already out of `across_offsets` (constant rows:
+                /// [`super::super::ProductK4`]'s folded offsets).
+                #[target_feature(enable = "avx2,avx512f,avx512bw,avx512vl,avx512vnni")]
+                pub(in super::super) fn folded_tile(
+                    lanes: &[u8],
+                    across: &[u8],
+                    blocks: usize,
+                    lane_offsets: &[i32; R],
+                    across_offsets: &[i32; R],
+                    requant: &Requant,
+                    out: &mut [[u8; R]; R],
+                ) {
+                    let (sums, _) = dot::<false>(lanes, across, blocks);
+                    requantize(&sums, across_offsets, lane_offsets, requant, out)
                 }
 
                 /// The pooled tile kernel for panels of this many
@@ -1681,7 +1787,7 @@ mod x86 {
                 ) {
                     let mut most = [set1_epi32(i32::MIN); R];
                     for (lanes, across) in pairs {
-                        let (sums, column_totals) = dot(lanes, across, blocks);
+                        let (sums, column_totals) = dot::<true>(lanes, across, blocks);
                         for ((m, sum), total) in most.iter_mut().zip(sums).zip(column_totals) {
                             let exact = sub_epi32(sum, set1_epi32(total.wrapping_mul(128)));
                             *m = max_epi32(*m, exact);
@@ -2146,8 +2252,9 @@ pub(crate) mod tests {
         };
         let row_offsets = padded(m, &|i| i as i32 * 1000 - 4000);
         let col_offsets = padded(n, &|j| 3000 - j as i32 * 700);
-        // (m axis, n axis, batch axis, batches, the maximum over them)
-        for (m_axis, n_axis, batch_axis, batches, pooled) in [
+        // (m axis, n axis, batch axis, batches, the maximum over them),
+        // each with and without a's sums folded into its constants
+        let layouts = [
             (1, 2, 0, 3, false),
             (2, 0, 1, 3, false),
             (0, 1, 2, 16, false),
@@ -2155,7 +2262,9 @@ pub(crate) mod tests {
             (0, 1, 2, 16, true),
             (1, 0, 2, 5, true),
             (0, 1, 2, 1, true),
-        ] {
+        ];
+        let cases = layouts.into_iter().flat_map(|l| [(l, false), (l, true)]);
+        for ((m_axis, n_axis, batch_axis, batches, pooled), fold) in cases {
             let bs: Vec<Vec<i8>> = (0..batches)
                 .map(|b| {
                     let values = bytes(k * n, 50 + b as u32);
@@ -2170,6 +2279,12 @@ pub(crate) mod tests {
                 PackedMatrixStorage::new_batched(&[batches], values).into_tensor(i8::datum_type());
             let mut c_shape = tvec![0; 3];
             (c_shape[m_axis], c_shape[n_axis], c_shape[batch_axis]) = (m, n, batches);
+            let a_panels = packed(&a, k, r)?;
+            // The constant a's row sums folded into its constants (used
+            // where a is across the tiles and the product not pooled).
+            let folded = fold
+                .then(|| folded_sums(&row_offsets, &a_panels, r, k))
+                .flatten();
             let product = ProductK4 {
                 isa: Isa::best(),
                 r,
@@ -2177,13 +2292,14 @@ pub(crate) mod tests {
                 m_axis,
                 n_axis,
                 k,
-                a: Operand::Const(packed(&a, k, r)?),
+                a: Operand::Const(a_panels),
                 b: Operand::Input {
                     slot: 0,
                     mapping: tvec![(batch_axis, 0)],
                 },
                 row_offsets: row_offsets.clone(),
                 col_offsets: col_offsets.clone(),
+                folded: [folded, None],
                 requant,
                 max_over: None,
                 packed: None,
@@ -2252,6 +2368,7 @@ pub(crate) mod tests {
             b,
             row_offsets: vec![0; 8],
             col_offsets: vec![0; 8],
+            folded: [None, None],
             requant: Requant {
                 mult: 1 << 30,
                 shift: 33,
@@ -2304,6 +2421,7 @@ pub(crate) mod tests {
             },
             row_offsets: vec![row_offset; 8],
             col_offsets: vec![0; 8],
+            folded: [None, None],
             requant: Requant {
                 mult: 1 << 30,
                 shift: 33,
