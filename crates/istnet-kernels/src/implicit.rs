@@ -462,7 +462,8 @@ mod tests {
     /// channels not a multiple of 16, 1x3 and 3x1 kernels, two images,
     /// input zero points 0 and not (the pad value). Then a second 3x3
     /// after each, whose input the first writes in int8 (tract's offset
-    /// taken in): two ConvK4s.
+    /// taken in): two ConvK4s. Each on one thread and on two (the last
+    /// case's tiles enough to split).
     #[test]
     fn matches_tract_patches_and_product() -> TractResult<()> {
         let isa = Isa::best();
@@ -477,6 +478,7 @@ mod tests {
             ([1, 16, 6, 32], 40, [3, 3], 1, (77, 0)),
             ([1, 3, 9, 7], 17, [1, 3], 1, (200, 12)),
             ([1, 4, 20, 5], 18, [3, 1], 2, (1, 1)),
+            ([1, 32, 24, 24], 64, [3, 3], 1, (9, 100)),
         ];
         for (input, outputs, kernel, dilation, zero_points) in cases {
             for chained in [false, true] {
@@ -507,6 +509,8 @@ mod tests {
                     .filter(|n| n.op_is::<ConvK4>())
                     .count();
                 assert_eq!(convs, 1 + usize::from(chained), "{case}: ConvK4s");
+                let two = crate::on_two_threads(|| ran(changed.clone(), &x))?;
+                assert_eq!(two[0], want[0], "{case}, on two threads");
                 let got = ran(changed, &x)?;
                 assert_eq!(got[0], want[0], "{case}");
             }
