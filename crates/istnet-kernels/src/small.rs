@@ -220,6 +220,7 @@ fn converted<X: Datum, Y: Datum>(
 
 /// `vector(x, y)` on the whole blocks of `block` values of `xs` and
 /// `ys` (the shorter's length); what is left of both after them.
+#[cfg(any(target_arch = "aarch64", target_arch = "x86_64"))]
 fn in_blocks<'a, X, Y>(
     xs: &'a [X],
     ys: &'a mut [Y],
