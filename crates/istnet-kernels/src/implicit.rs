@@ -62,7 +62,7 @@ pub(crate) struct ConvReads<'t> {
     pub(crate) first: usize,
     pub(crate) group_bytes: usize,
     pub(crate) groups: usize,
-    taps: &'t [(usize, usize)],
+    pub(crate) taps: &'t [(usize, usize)],
     /// The largest tap offset.
     last: usize,
     pub(crate) masks: [u16; MAX_COLUMNS],
@@ -70,11 +70,6 @@ pub(crate) struct ConvReads<'t> {
 }
 
 impl ConvReads<'_> {
-    /// Each tap's byte offset and column.
-    pub(crate) fn taps(&self) -> &[(usize, usize)] {
-        self.taps
-    }
-
     /// One past the last byte the tile reads.
     pub(crate) fn end(&self) -> usize {
         self.first + self.groups.saturating_sub(1) * self.group_bytes + self.last + 4 * R

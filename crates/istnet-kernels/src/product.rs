@@ -1171,7 +1171,7 @@ fn tiles_8(isa: Isa) -> Tiles<8> {
             // SAFETY: an `Isa` at avx512vnni exists only where the CPU has
             // AVX-512 F, BW, VL and VNNI (`Isa::new`).
             kernel: |lanes, across, blocks, per_lane, per_row, requant, tile| unsafe {
-                x86::w8::tile(lanes, across, blocks, per_lane, per_row, requant, tile)
+                x86::w8::tile::<true>(lanes, across, blocks, per_lane, per_row, requant, tile)
             },
             // SAFETY: as for the tile.
             max_kernel: |pairs, blocks, per_lane, per_row, requant, tile| unsafe {
@@ -1180,7 +1180,7 @@ fn tiles_8(isa: Isa) -> Tiles<8> {
             // SAFETY: as for the tile.
             folded: Some(
                 |lanes, across, blocks, per_lane, per_row, requant, tile| unsafe {
-                    x86::w8::folded_tile(lanes, across, blocks, per_lane, per_row, requant, tile)
+                    x86::w8::tile::<false>(lanes, across, blocks, per_lane, per_row, requant, tile)
                 },
             ),
             transpose,
@@ -1204,7 +1204,7 @@ pub(crate) fn tiles_16(isa: Isa) -> Tiles<16> {
             return Tiles {
                 // SAFETY: as in `tiles_8`.
                 kernel: |lanes, across, blocks, per_lane, per_row, requant, tile| unsafe {
-                    x86::w16::tile(lanes, across, blocks, per_lane, per_row, requant, tile)
+                    x86::w16::tile::<true>(lanes, across, blocks, per_lane, per_row, requant, tile)
                 },
                 // SAFETY: as in `tiles_8`.
                 max_kernel: |pairs, blocks, per_lane, per_row, requant, tile| unsafe {
@@ -1213,7 +1213,7 @@ pub(crate) fn tiles_16(isa: Isa) -> Tiles<16> {
                 // SAFETY: as in `tiles_8`.
                 folded: Some(
                     |lanes, across, blocks, per_lane, per_row, requant, tile| unsafe {
-                        x86::w16::folded_tile(
+                        x86::w16::tile::<false>(
                             lanes, across, blocks, per_lane, per_row, requant, tile,
                         )
                     },
@@ -1736,10 +1736,13 @@ mod x86 {
                     }
                 }
 
-                /// The tile kernel for panels of this many columns; the
-                /// CPU must have AVX-512 F, BW, VL and VNNI.
+                /// The tile kernel for panels of this many columns; where
+                /// not `SUMS`, 128 times the rows' column sums are already
+                /// out of `across_offsets` (constant rows:
+                /// [`super::super::ProductK4`]'s folded offsets). The CPU
+                /// must have AVX-512 F, BW, VL and VNNI.
                 #[target_feature(enable = "avx2,avx512f,avx512bw,avx512vl,avx512vnni")]
-                pub(in super::super) fn tile(
+                pub(in super::super) fn tile<const SUMS: bool>(
                     lanes: &[u8],
                     across: &[u8],
                     blocks: usize,
@@ -1748,28 +1751,11 @@ mod x86 {
                     requant: &Requant,
                     out: &mut [[u8; R]; R],
                 ) {
-                    let (sums, column_totals) = dot::<true>(lanes, across, blocks);
+                    let (sums, column_totals) = dot::<SUMS>(lanes, across, blocks);
                     let constants: [i32; R] = std::array::from_fn(|j| {
                         across_offsets[j].wrapping_sub(column_totals[j].wrapping_mul(128))
                     });
                     requantize(&sums, &constants, lane_offsets, requant, out)
-                }
-
-                /// The same where 128 times the rows' column sums are
-                /// already out of `across_offsets` (constant rows:
-                /// [`super::super::ProductK4`]'s folded offsets).
-                #[target_feature(enable = "avx2,avx512f,avx512bw,avx512vl,avx512vnni")]
-                pub(in super::super) fn folded_tile(
-                    lanes: &[u8],
-                    across: &[u8],
-                    blocks: usize,
-                    lane_offsets: &[i32; R],
-                    across_offsets: &[i32; R],
-                    requant: &Requant,
-                    out: &mut [[u8; R]; R],
-                ) {
-                    let (sums, _) = dot::<false>(lanes, across, blocks);
-                    requantize(&sums, across_offsets, lane_offsets, requant, out)
                 }
 
                 /// The pooled tile kernel for panels of this many
@@ -1823,7 +1809,7 @@ mod x86 {
     ) {
         use std::arch::x86_64::_mm512_mask_loadu_epi32;
         use zmm::*;
-        let taps = reads.taps();
+        let taps = reads.taps;
         let blocks = reads.groups * taps.len();
         assert!(
             reads.end() <= planes.len() && across.len() >= 64 * blocks,
