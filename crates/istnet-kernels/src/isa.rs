@@ -195,6 +195,17 @@ impl Isa {
         self.0 == Level::Avx512Vnni
     }
 
+    /// AVX-512 VBMI's byte permutes as well as `avx512vnni`, where this
+    /// CPU has them (Ice Lake, Zen 4 and later; Cascade Lake has VNNI
+    /// without them). Not a level of its own: a kernel that uses them
+    /// falls back to what it runs at the levels below.
+    pub fn avx512_vbmi(self) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        return self.avx512_vnni() && std::arch::is_x86_feature_detected!("avx512vbmi");
+        #[cfg(not(target_arch = "x86_64"))]
+        false
+    }
+
     /// aarch64's NEON (at `neon` or `dotprod`).
     pub fn neon(self) -> bool {
         matches!(self.0, Level::Neon | Level::Dotprod)

@@ -98,7 +98,9 @@
 //!   image is copied once with its padding around it, and each panel's
 //!   blocks of four rows read from it as spans and interleaved in vector
 //!   registers, one panel after the other (in two halves inside
-//!   [`on_two_threads`]; the `panels` module).
+//!   [`on_two_threads`]; the `panels` module). With AVX-512 VBMI a
+//!   panel's block of four rows is one masked byte permute per 64-byte
+//!   load of the copy (strided convolutions, the stem's 7x7).
 //! - For tract's `OptMatMul` (every int8 product), the requantization
 //!   after the product rounds ties by the rule with the shortest kernel
 //!   code where no tie can occur (the `requant` module); tract rounds
@@ -747,7 +749,7 @@ fn replacement(model: &TypedModel, node: &TypedNode, isa: Isa) -> Option<Box<dyn
         RowGather::replacing(op, input).map(|op| Box::new(op) as Box<dyn TypedOp>)
     } else if let Some(im2col) = node.op_as::<Im2Col>() {
         let output = &node.outputs.first()?.fact;
-        PatchesK4::replacing(im2col, input, output).map(|op| Box::new(op) as Box<dyn TypedOp>)
+        PatchesK4::replacing(im2col, input, output, isa).map(|op| Box::new(op) as Box<dyn TypedOp>)
     } else if let Some(pack) = node.op_as::<OptMatMulPack>() {
         let output = &node.outputs.first()?.fact;
         PackK4::replacing(pack, input, output).map(|op| Box::new(op) as Box<dyn TypedOp>)

@@ -26,6 +26,7 @@ use tract_onnx::tract_core::ops::matmul::pack::{DynPackedExoticFact, OptMatMulPa
 use tract_onnx::tract_core::{as_op, op_as_typed_op, op_out_of_plan};
 
 use super::in_halves;
+use crate::Isa;
 
 /// Where the taps of one 2-D convolution read its input, for one input
 /// shape: channels × rows × columns, any axis order, batched or not.
@@ -119,11 +120,11 @@ impl Geometry {
 /// `slack` bytes before and after: output pixel (y, x)'s tap (ky, kx) of
 /// channel c reads `slack + y·sy·width + x·sx` plus the tap's offset
 /// `c·plane + ky·dy·width + kx·dx`, inside the copy for every pixel and
-/// tap, so that a panel's pixels along one output row read one span.
+/// tap, so that a panel's pixels along one output row read one span
+/// ([`tap_offsets`]).
 struct Padded {
     bytes: Vec<u8>,
     width: usize,
-    plane: usize,
     slack: usize,
 }
 
@@ -164,23 +165,23 @@ impl Padded {
         Padded {
             bytes,
             width,
-            plane,
             slack,
         }
     }
+}
 
-    /// Where row `row` of the im2col matrix (channel × tap) reads, from
-    /// where its output pixel's tap (0, 0) does.
-    fn tap_offsets(&self, g: &Geometry) -> Vec<usize> {
-        let [kh, kw] = g.kernel;
-        let [dy, dx] = g.dilations;
-        (0..g.k())
-            .map(|row| {
-                let (c, tap) = (row / (kh * kw), row % (kh * kw));
-                c * self.plane + (tap / kw) * dy * self.width + (tap % kw) * dx
-            })
-            .collect()
-    }
+/// Where row `row` of `g`'s im2col matrix (channel × tap) reads in its
+/// [`Padded`] input, from where its output pixel's tap (0, 0) does.
+fn tap_offsets(g: &Geometry) -> Vec<usize> {
+    let [height, width] = g.padded_size();
+    let [kh, kw] = g.kernel;
+    let [dy, dx] = g.dilations;
+    (0..g.k())
+        .map(|row| {
+            let (c, tap) = (row / (kh * kw), row % (kh * kw));
+            c * height * width + (tap / kw) * dy * width + (tap % kw) * dx
+        })
+        .collect()
 }
 
 /// Runs of one panel's pixels along one output row that [`PanelReads`]
@@ -242,8 +243,19 @@ impl<const R: usize> PanelReads<R> {
         padded: &[u8],
         offsets: &[usize],
         last: usize,
+        permutes: Option<&Permutes>,
         panel: &mut [u8],
     ) -> TractResult<()> {
+        #[cfg(target_arch = "x86_64")]
+        if let Some(blocks) = permutes {
+            if self.permuted(padded, blocks, panel)? {
+                return Ok(());
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        if let Some(&never) = permutes {
+            match never {}
+        }
         let end = match self {
             PanelReads::Whole(from) => from + R,
             PanelReads::Runs { step, runs } => {
@@ -286,6 +298,171 @@ impl<const R: usize> PanelReads<R> {
             }),
         }
         Ok(())
+    }
+
+    /// The panel's blocks as [`permute::write`] writes them, where the
+    /// panel's pixels read in runs along output rows (else false,
+    /// nothing written): the runs' reads checked against `padded`.
+    #[cfg(target_arch = "x86_64")]
+    fn permuted(
+        &self,
+        padded: &[u8],
+        blocks: &[permute::BlockPermutes],
+        panel: &mut [u8],
+    ) -> TractResult<bool> {
+        let runs: TVec<(u64, usize)> = match self {
+            PanelReads::Whole(from) => tvec![(u64::MAX, *from)],
+            PanelReads::Runs { runs, .. } => runs
+                .iter()
+                .map(|(lanes, from)| (permute::block_lanes(lanes), *from))
+                .collect(),
+            PanelReads::Each(_) => return Ok(false),
+        };
+        let reach = blocks.iter().filter_map(|b| b.reach()).max().unwrap_or(0);
+        let end = runs.iter().map(|r| r.1).max().unwrap_or(0) + reach;
+        ensure!(
+            end <= padded.len() && panel.len() >= 64 * blocks.len(),
+            "PatchesK4: permuted reads to {end} in a padded input of {} bytes, \
+             {} blocks in a panel of {} bytes",
+            padded.len(),
+            blocks.len(),
+            panel.len()
+        );
+        // SAFETY: every load ends by `end` inside `padded`, every block
+        // is stored inside `panel` (both checked above), and the plan
+        // exists only where the CPU has AVX-512 VBMI (`Isa::avx512_vbmi`).
+        unsafe { permute::write(padded, &runs, blocks, panel) };
+        Ok(true)
+    }
+}
+
+/// The blocks' byte permutes for panels of 16 pixels, where a
+/// [`PatchesK4`] uses them (x86 with AVX-512 VBMI).
+#[cfg(target_arch = "x86_64")]
+type Permutes = Vec<permute::BlockPermutes>;
+
+/// No byte permutes off x86.
+#[cfg(not(target_arch = "x86_64"))]
+type Permutes = std::convert::Infallible;
+
+/// The byte permutes of `g`'s blocks in panels of `format`, where `isa`
+/// has them.
+#[cfg(target_arch = "x86_64")]
+fn permutes_of(g: &Geometry, format: &PackedI8K4, isa: Isa) -> Option<Permutes> {
+    if !isa.avx512_vbmi() || format.r != 16 {
+        return None;
+    }
+    permute::BlockPermutes::of(&tap_offsets(g), g.strides[1])
+}
+
+/// The byte permutes of `g`'s blocks: none off x86.
+#[cfg(not(target_arch = "x86_64"))]
+fn permutes_of(_: &Geometry, _: &PackedI8K4, _: Isa) -> Option<Permutes> {
+    None
+}
+
+/// AVX-512 VBMI's way to write the blocks of a panel of 16 pixels that
+/// read along output rows: each block of four im2col rows is, for each
+/// run of the panel's pixels along one output row, one 64-byte load of
+/// the padded input per window that the four rows' reads fall in (one
+/// where the four taps are in one input row, up to four where they cross
+/// rows or channels) and one masked byte permute of it into the block.
+#[cfg(target_arch = "x86_64")]
+mod permute {
+    use std::arch::x86_64::*;
+
+    use tract_onnx::tract_core::internal::*;
+
+    /// Pixels per panel, bytes per block.
+    const R: usize = 16;
+    const BLOCK: usize = 4 * R;
+
+    /// One block of four im2col rows.
+    #[derive(Debug, Clone, PartialEq, Eq, Hash)]
+    pub(super) struct BlockPermutes {
+        /// Byte 4·i + j: where row j reads pixel i in its window.
+        index: [u8; BLOCK],
+        /// Each window: where it starts from a run's lane-0 read, and
+        /// the block's bytes it fills.
+        windows: TVec<(usize, u64)>,
+    }
+
+    impl BlockPermutes {
+        /// The blocks of the im2col rows that read at `offsets` (from
+        /// where a pixel's tap (0, 0) does), pixels `step` bytes apart;
+        /// none where 16 pixels' reads span more than one load.
+        pub(super) fn of(offsets: &[usize], step: usize) -> Option<Vec<BlockPermutes>> {
+            let room = (BLOCK - 1).checked_sub((R - 1) * step)?;
+            let blocks = offsets.chunks(4).map(|rows| {
+                let mut order: TVec<usize> = (0..rows.len()).collect();
+                order.sort_by_key(|&j| rows[j]);
+                let mut index = [0u8; BLOCK];
+                let mut windows: TVec<(usize, u64)> = tvec![];
+                for j in order {
+                    let offset = rows[j];
+                    let start = match windows.last() {
+                        Some(&(start, _)) if offset - start <= room => start,
+                        _ => offset,
+                    };
+                    let mut fills = 0u64;
+                    for i in 0..R {
+                        // At most `room` + 15·step < 64.
+                        index[4 * i + j] = (offset - start + step * i) as u8;
+                        fills |= 1 << (4 * i + j);
+                    }
+                    match windows.last_mut() {
+                        Some(window) if window.0 == start => window.1 |= fills,
+                        _ => windows.push((start, fills)),
+                    }
+                }
+                BlockPermutes { index, windows }
+            });
+            Some(blocks.collect())
+        }
+
+        /// One past the last byte its loads read, from a run's lane-0
+        /// read.
+        pub(super) fn reach(&self) -> Option<usize> {
+            self.windows.iter().map(|w| w.0 + BLOCK).max()
+        }
+    }
+
+    /// A run's pixels (0xFF lanes) as the block's bytes they fill.
+    pub(super) fn block_lanes(lanes: &[u8]) -> u64 {
+        let pixels = lanes.iter().take(R).enumerate().filter(|(_, &l)| l != 0);
+        pixels.fold(0, |bits, (i, _)| bits | 0xF << (4 * i))
+    }
+
+    /// Each block of `blocks` into its 64 bytes of `panel`: zeros, then
+    /// for each run (the block bytes it fills, where its lane 0 reads in
+    /// `padded`) and each window, one load and one masked permute.
+    ///
+    /// # Safety
+    /// The CPU has AVX-512 VBMI; every run's read plus every window's
+    /// `reach` is at most `padded.len()`, and `panel` holds 64 bytes per
+    /// block.
+    #[target_feature(enable = "avx512f,avx512bw,avx512vbmi")]
+    pub(super) unsafe fn write(
+        padded: &[u8],
+        runs: &[(u64, usize)],
+        blocks: &[BlockPermutes],
+        panel: &mut [u8],
+    ) {
+        for (b, block) in blocks.iter().enumerate() {
+            // SAFETY: the caller's bounds: each load inside `padded`,
+            // each store inside `panel`.
+            unsafe {
+                let index = _mm512_loadu_si512(block.index.as_ptr().cast());
+                let mut bytes = _mm512_setzero_si512();
+                for &(lanes, from) in runs {
+                    for &(start, fills) in &block.windows {
+                        let window = _mm512_loadu_si512(padded.as_ptr().add(from + start).cast());
+                        bytes = _mm512_mask_permutexvar_epi8(bytes, lanes & fills, index, window);
+                    }
+                }
+                _mm512_storeu_si512(panel.as_mut_ptr().add(BLOCK * b).cast(), bytes);
+            }
+        }
     }
 }
 
@@ -483,6 +660,10 @@ impl<'f> PanelWriter<'f> {
 pub struct PatchesK4 {
     geometry: Geometry,
     format: PackedI8K4,
+    /// The blocks' byte permutes, where this CPU has them (x86 with
+    /// AVX-512 VBMI) and the panels are of 16 pixels along output rows
+    /// at most four bytes apart.
+    permutes: Option<Permutes>,
 }
 
 impl PatchesK4 {
@@ -493,8 +674,13 @@ impl PatchesK4 {
     }
 
     /// The replacement for `im2col`, whose input is `input` and whose
-    /// output is `output`, if it is one this kernel writes.
-    pub fn replacing(im2col: &Im2Col, input: &TypedFact, output: &TypedFact) -> Option<PatchesK4> {
+    /// output is `output`, if it is one this kernel writes at `isa`.
+    pub fn replacing(
+        im2col: &Im2Col,
+        input: &TypedFact,
+        output: &TypedFact,
+        isa: Isa,
+    ) -> Option<PatchesK4> {
         let shape = input.shape.as_concrete()?;
         let packed = output.exotic_fact()?.downcast_ref::<PackedExoticFact>()?;
         let format = packed.format.downcast_ref::<PackedI8K4>()?;
@@ -504,6 +690,7 @@ impl PatchesK4 {
             && packed.mn.to_usize().ok() == Some(geometry.mn())
             && geometry.mn() > 0)
             .then(|| PatchesK4 {
+                permutes: permutes_of(&geometry, format, isa),
                 geometry,
                 format: format.clone(),
             })
@@ -516,12 +703,14 @@ impl PatchesK4 {
         let (k, mn) = (g.k(), g.mn());
         g.check(input, "PatchesK4")?;
         let writer = PanelWriter::new(&self.format, k, mn);
-        let slack = 2 * self.format.r;
+        // Room for a pixel's reads back to its run's lane 0 and for a
+        // permute's 64-byte load past the last byte read.
+        let slack = (2 * self.format.r).max(64);
+        let offsets = tap_offsets(g);
         let mut bytes = Vec::new();
         let mut values: TVec<Box<dyn MMMInputValue>> = tvec!();
         for batch in 0..g.batches {
             let padded = Padded::of(g, input, batch, pad, slack, bytes);
-            let offsets = padded.tap_offsets(g);
             let mut packed = writer.buffer(true)?;
             let panel_len = self.format.single_panel_len(k);
             in_halves(packed.as_bytes_mut(), panel_len, |panels, out| {
@@ -551,9 +740,10 @@ impl PatchesK4 {
     ) -> TractResult<()> {
         let panel_len = self.format.single_panel_len(self.geometry.k());
         let last = offsets.iter().copied().max().unwrap_or(0);
+        let permutes = self.permutes.as_ref().filter(|_| R == 16);
         for (p, panel) in panels.zip(out.chunks_exact_mut(panel_len)) {
             let reads = PanelReads::<R>::of(&self.geometry, padded, p);
-            reads.write(&padded.bytes, offsets, last, panel)?;
+            reads.write(&padded.bytes, offsets, last, permutes, panel)?;
         }
         Ok(())
     }
@@ -989,9 +1179,34 @@ mod tests {
                     [1, 1],
                 ),
             ),
+            // The stem's 7x7: panels along one output row and across two.
+            (
+                tvec![1, 3, 40, 40],
+                spec(DataFormat::NCHW, 3, [7, 7], explicit(3, 3), [2, 2], [1, 1]),
+            ),
+            (
+                tvec![1, 8, 24, 26],
+                spec(DataFormat::NCHW, 8, [3, 3], explicit(1, 1), [2, 2], [1, 1]),
+            ),
+            (
+                tvec![1, 4, 16, 32],
+                spec(DataFormat::NCHW, 4, [3, 3], explicit(1, 1), [1, 1], [1, 1]),
+            ),
+            (
+                tvec![1, 6, 20, 33],
+                spec(DataFormat::NCHW, 6, [3, 3], explicit(2, 2), [1, 1], [2, 2]),
+            ),
+            (
+                tvec![1, 4, 13, 14],
+                spec(DataFormat::NCHW, 4, [3, 3], explicit(1, 1), [3, 3], [1, 1]),
+            ),
         ];
+        let mut permuted = 0;
         for (kernel, packing) in &kernels {
-            for (shape, spec) in &cases {
+            for ((shape, spec), isa) in cases
+                .iter()
+                .flat_map(|c| Isa::supported().into_iter().map(move |i| (c, i)))
+            {
                 for (dt, pad) in [(DatumType::I8, None), (DatumType::U8, Some(131u8))] {
                     let len: usize = shape.iter().product();
                     let bytes: Vec<u8> = (0..len).map(|i| (i * 37 + 11) as u8).collect();
@@ -1016,15 +1231,22 @@ mod tests {
                         .clone()
                         .into_runnable()?
                         .run(tvec!(input.clone().into()))?;
-                    let what = format!("{} on {shape:?} {dt:?} {spec:?}", kernel.name());
-                    assert_eq!(substitute(&mut model, Isa::best()), 1, "{what}");
-                    assert_eq!(model.node(out[0].node).op.name(), "PatchesK4");
+                    let what = format!("{} at {isa} on {shape:?} {dt:?} {spec:?}", kernel.name());
+                    assert_eq!(substitute(&mut model, isa), 1, "{what}");
+                    let patches = model.node(out[0].node).op_as::<PatchesK4>();
+                    let patches = patches.with_context(|| format!("no PatchesK4: {what}"))?;
+                    let r = patches.format.r;
+                    let permutes = isa.avx512_vbmi() && r == 16;
+                    assert_eq!(patches.permutes.is_some(), permutes, "{what}");
+                    permuted += usize::from(permutes);
                     let got = model.into_runnable()?.run(tvec!(input.into()))?;
                     assert_eq!(got[0].shape(), want[0].shape(), "{what}");
                     assert_eq!(packed_bytes(&got[0])?, packed_bytes(&want[0])?, "{what}");
                 }
             }
         }
+        let vbmi = Isa::supported().iter().any(|isa| isa.avx512_vbmi());
+        assert_eq!(permuted > 0, vbmi, "byte permutes where this CPU has them");
         Ok(())
     }
 
@@ -1036,6 +1258,7 @@ mod tests {
         Ok(PatchesK4 {
             geometry,
             format: PackedI8K4::new(8),
+            permutes: None,
         })
     }
 
