@@ -448,7 +448,12 @@ fn pool_products(model: &mut TypedModel) -> usize {
 pub fn substitute_decluttered(model: &mut TypedModel, isa: Isa) -> TractResult<usize> {
     let mut changed = 0;
     for id in 0..model.nodes().len() {
-        if let Some(patch) = integer_offsets(model, model.node(id))? {
+        let node = model.node(id);
+        let patch = match integer_offsets(model, node)? {
+            Some(patch) => Some(patch),
+            None => merged_columns(model, node)?,
+        };
+        if let Some(patch) = patch {
             patch.apply(model)?;
             changed += 1;
         }
@@ -547,6 +552,68 @@ fn integer_offsets(model: &TypedModel, node: &TypedNode) -> TractResult<Option<T
         };
     }
     patch.shunt_outside(model, OutletId::new(node.id, 0), wire)?;
+    Ok(Some(patch))
+}
+
+/// Where `node` is a quantized `EinSum` (a 1x1 convolution of the int8
+/// graph) over an image whose rows are fewer than a panel's 16 columns
+/// (the last two axes of its first input are the output's last two, in no
+/// other input): the patch that merges rows and columns into one axis, a
+/// reshape before and one after. tract's code generation takes one axis
+/// as the product's columns and makes the others batches: here one
+/// product of rows × columns an image instead of one a row (the pyramid
+/// pooling's bottleneck: 12 products of 12 columns, each padded to two
+/// panels, an image).
+fn merged_columns(model: &TypedModel, node: &TypedNode) -> TractResult<Option<TypedModelPatch>> {
+    let Some(op) = node.op_as::<EinSum>().filter(|op| op.q_params.is_some()) else {
+        return Ok(None);
+    };
+    let Some(image) = node.inputs.first() else {
+        return Ok(None);
+    };
+    let Some(shape) = model
+        .outlet_fact(*image)?
+        .shape
+        .as_concrete()
+        .map(<[usize]>::to_vec)
+    else {
+        return Ok(None);
+    };
+    let (rank, out_rank) = (shape.len(), op.axes.rank(InOut::Out(0)));
+    if rank < 2 || out_rank < 2 {
+        return Ok(None);
+    }
+    let (height, width) = (shape[rank - 2], shape[rank - 1]);
+    let rows = op.axes.axis((InOut::In(0), rank - 2))?;
+    let columns = op.axes.axis((InOut::In(0), rank - 1))?;
+    let image_only = |axis: &tract_onnx::tract_core::axes::Axis, at: usize, out_at: usize| {
+        axis.inputs[0].as_slice() == [at]
+            && axis.outputs[0].as_slice() == [out_at]
+            && axis.inputs[1..].iter().all(|slots| slots.is_empty())
+    };
+    if !image_only(rows, rank - 2, out_rank - 2)
+        || !image_only(columns, rank - 1, out_rank - 1)
+        || height < 2
+        || !(2..16).contains(&width)
+    {
+        return Ok(None);
+    }
+    let (sides, merged) = (
+        tvec![height.to_dim(), width.to_dim()],
+        tvec![(height * width).to_dim()],
+    );
+    let mut patch = TypedModelPatch::new(format!("{} over rows and columns", node.name));
+    let mut inputs = patch.taps(model, &node.inputs)?;
+    let merge = AxisOp::Reshape(rank - 2, sides.clone(), merged.clone());
+    inputs[0] = patch.wire_node(format!("{}.merge_rows", node.name), merge, &inputs[..1])?[0];
+    let einsum = EinSum {
+        axes: op.axes.remove_axis(columns.repr)?,
+        ..op.clone()
+    };
+    let product = patch.wire_node(&node.name, einsum, &inputs)?;
+    let split = AxisOp::Reshape(out_rank - 2, merged, sides);
+    let output = patch.wire_node(format!("{}.split_rows", node.name), split, &product)?[0];
+    patch.shunt_outside(model, OutletId::new(node.id, 0), output)?;
     Ok(Some(patch))
 }
 

@@ -302,6 +302,7 @@ fn shipped_int8_graph_runs_its_products_on_integer_kernels() {
     use tract_onnx::tract_core::internal::DimLike;
     use tract_onnx::tract_core::ops::element_wise::ElementWiseOp;
     use tract_onnx::tract_core::ops::matmul::optimized::OptMatMul;
+    use tract_onnx::tract_core::ops::matmul::pack::DynPackedExoticFact;
     let onnx = vectors::in_workspace("models/istnet-edge-int8.onnx");
     let products = onnx_nodes(&onnx, |n| n.op_type == "QLinearConv").expect("the int8 graph");
     let borders = onnx_nodes(&onnx, |n| n.op_type == "QuantizeLinear").expect("the int8 graph");
@@ -325,8 +326,22 @@ fn shipped_int8_graph_runs_its_products_on_integer_kernels() {
         let (model, _) = optimise_with_kernels(&onnx, &facts, isa).expect("the plan");
         let (mut ours, mut matvec_by_tract, mut matrices_by_tract, mut quantize) = (0, 0, 0, 0);
         let (mut dequantize, mut dequantize_by_tract, mut sums) = (0, 0, 0);
-        let (mut differences, mut convs) = (0, 0);
+        let (mut differences, mut convs, mut narrow) = (0, 0, 0);
         for node in model.nodes() {
+            if node.op().name() == "PackK4" {
+                let fact = &node.outputs[0].fact;
+                let columns = fact
+                    .exotic_fact()
+                    .and_then(|f| f.downcast_ref::<DynPackedExoticFact>())
+                    .and_then(|f| f.mn.to_usize().ok());
+                let per_image: usize = fact
+                    .shape
+                    .iter()
+                    .skip(1)
+                    .filter_map(|d| d.to_usize().ok())
+                    .product();
+                narrow += usize::from(columns.is_some_and(|c| c < 16) && per_image > 1);
+            }
             match node.op().name().as_ref() {
                 "ProductK4" => ours += 1,
                 "ConvK4" => {
@@ -415,6 +430,12 @@ fn shipped_int8_graph_runs_its_products_on_integer_kernels() {
             "{at}: offsets after ProductK4 or QuantizeU8"
         );
         assert_eq!(packs_kept, 0, "{at}: packs of a ProductK4's output alone");
+        // An image's 1x1 convolutions are one product over its rows and
+        // columns, not one product per row of under a panel's columns.
+        assert_eq!(
+            narrow, 0,
+            "{at}: packs of under 16 columns, several an image"
+        );
         if isa.int8_products() && tract_reads_k4_panels() {
             assert_eq!(matrices_by_tract, 0, "{at}");
             assert!(matvec_by_tract <= 3, "{at}");
