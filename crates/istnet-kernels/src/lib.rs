@@ -819,7 +819,7 @@ fn replacement(model: &TypedModel, node: &TypedNode, isa: Isa) -> Option<Box<dyn
         PatchesK4::replacing(im2col, input, output, isa).map(|op| Box::new(op) as Box<dyn TypedOp>)
     } else if let Some(pack) = node.op_as::<OptMatMulPack>() {
         let output = &node.outputs.first()?.fact;
-        PackK4::replacing(pack, input, output).map(|op| Box::new(op) as Box<dyn TypedOp>)
+        PackK4::replacing(pack, input, output, isa).map(|op| Box::new(op) as Box<dyn TypedOp>)
     } else if let Some(op) = node.op_as::<DequantizeLinearF32>() {
         let kernel = DequantizeU8 {
             scale: op.scale,

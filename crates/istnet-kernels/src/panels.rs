@@ -807,6 +807,9 @@ pub struct PackK4 {
     shape: TVec<usize>,
     k_axis: usize,
     mn_axis: usize,
+    /// Whether contiguous columns are gathered a block at a time
+    /// (AVX-512, 16-column panels, k a multiple of four).
+    gathers: bool,
 }
 
 impl PackK4 {
@@ -819,6 +822,7 @@ impl PackK4 {
         pack: &OptMatMulPack,
         input: &TypedFact,
         output: &TypedFact,
+        isa: Isa,
     ) -> Option<PackK4> {
         let shape = input.shape.as_concrete()?;
         let packed = output
@@ -835,6 +839,7 @@ impl PackK4 {
             shape: shape.into(),
             k_axis,
             mn_axis,
+            gathers: isa.avx512() && format.r == 16 && k.is_multiple_of(4),
         };
         let fits = k_axis != mn_axis
             && shape.get(k_axis) == Some(&k)
@@ -929,8 +934,23 @@ impl PackK4 {
             }
             return Ok(values);
         }
+        let gathers = cfg!(target_arch = "x86_64") && self.gathers && mn_stride != 1;
         for base in offsets {
-            let mut packed = writer.buffer(mn_stride == 1)?;
+            let mut packed = writer.buffer(mn_stride == 1 || gathers)?;
+            #[cfg(target_arch = "x86_64")]
+            if gathers {
+                gather_columns(
+                    input,
+                    base,
+                    mn_stride,
+                    k,
+                    mn,
+                    packed.as_bytes_mut(),
+                    &writer,
+                )?;
+                values.push(writer.value(packed)?);
+                continue;
+            }
             if mn_stride == 1 {
                 // Each row is contiguous.
                 for block in 0..k.div_ceil(4) {
@@ -1014,6 +1034,87 @@ fn stated_axes(pack: &OptMatMulPack) -> Option<(usize, usize)> {
     let (_, axes) = info.first()?.rsplit_once("k axis: ")?;
     let (k, mn) = axes.split_once(", mn axis: ")?;
     Some((k.trim().parse().ok()?, mn.trim().parse().ok()?))
+}
+
+/// The panels of one k x mn matrix whose columns are contiguous in
+/// `input` (column m's k values from `base + m·stride`, k a multiple of
+/// four) into `packed`, every byte: each block of 16 columns' four
+/// values one masked 16-lane gather ([`gather_panels`]).
+#[cfg(target_arch = "x86_64")]
+fn gather_columns(
+    input: &[u8],
+    base: usize,
+    stride: usize,
+    k: usize,
+    mn: usize,
+    packed: &mut [u8],
+    writer: &PanelWriter,
+) -> TractResult<()> {
+    let blocks = k / 4;
+    let stride32 = i32::try_from(15 * stride).ok();
+    ensure!(
+        k.is_multiple_of(4)
+            && writer.columns() == 16
+            && writer.panel_len >= 64 * blocks
+            && packed.len() >= mn.div_ceil(16) * writer.panel_len
+            && (mn == 0 || base + (mn - 1) * stride + k <= input.len())
+            && stride32.is_some(),
+        "PackK4: {mn} columns of {k} values {stride} apart from {base} in {} bytes, \
+         {} bytes of panels",
+        input.len(),
+        packed.len()
+    );
+    // SAFETY: the bounds `gather_panels` states, checked above; AVX-512F,
+    // as `gathers` is set only at `avx512` and above.
+    unsafe { gather_panels(input, base, stride, mn, blocks, packed, writer.panel_len) };
+    Ok(())
+}
+
+/// [`gather_columns`]' panels: lane i of panel p's block b reads the 4
+/// bytes at `base + (16p + i)·stride + 4b`, lanes past mn zeros.
+///
+/// # Safety
+/// The CPU has AVX-512F; every valid lane's read is inside `input`,
+/// `15·stride` fits an i32, each panel of `panel_len` bytes holds
+/// `blocks` blocks of 64 and `packed` holds mn's panels.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn gather_panels(
+    input: &[u8],
+    base: usize,
+    stride: usize,
+    mn: usize,
+    blocks: usize,
+    packed: &mut [u8],
+    panel_len: usize,
+) {
+    use std::arch::x86_64::*;
+    let offsets = _mm512_mullo_epi32(
+        _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15),
+        _mm512_set1_epi32(stride as i32),
+    );
+    let panels = packed.chunks_exact_mut(panel_len).take(mn.div_ceil(16));
+    for (p, panel) in panels.enumerate() {
+        let valid = (mn - 16 * p).min(16);
+        let lanes = ((1u32 << valid) - 1) as __mmask16;
+        if panel.len() > 64 * blocks {
+            panel[64 * blocks..].fill(0);
+        }
+        // SAFETY: the caller's bounds: lane i < valid reads inside
+        // column 16p + i's values, each block stores inside the panel.
+        unsafe {
+            let first = input.as_ptr().add(base + 16 * p * stride);
+            for block in 0..blocks {
+                let words = _mm512_mask_i32gather_epi32::<1>(
+                    _mm512_setzero_si512(),
+                    lanes,
+                    offsets,
+                    first.add(4 * block).cast(),
+                );
+                _mm512_storeu_si512(panel.as_mut_ptr().add(64 * block).cast(), words);
+            }
+        }
+    }
 }
 
 impl Op for PackK4 {
@@ -1301,6 +1402,7 @@ mod tests {
                     shape: shape.into(),
                     k_axis,
                     mn_axis,
+                    gathers: false,
                 };
                 let depth = pack.depth().context(case.clone())?;
                 let n: usize = shape.iter().product();
@@ -1344,6 +1446,7 @@ mod tests {
                 shape: shape.into(),
                 k_axis,
                 mn_axis,
+                gathers: false,
             };
             assert_eq!(
                 pack.depth(),
@@ -1385,9 +1488,18 @@ mod tests {
             ("mk,kn->mn", tvec![24, 37], tvec![37, 37]),
             ("mk,nk->mn", tvec![20, 37], tvec![37, 37]),
             ("mk,bkn->bmn", tvec![16, 32], tvec![12, 32, 12]),
+            // k contiguous, a multiple of four (gathered with AVX-512).
+            ("mk,nk->mn", tvec![40, 64], tvec![37, 64]),
+            ("bmk,bnk->bmn", tvec![2, 33, 32], tvec![2, 20, 32]),
+            ("mbk,nk->bmn", tvec![21, 3, 16], tvec![24, 16]),
         ];
         let mut replaced = 0;
-        for (expr, a_shape, b_shape) in cases {
+        let levels = cases.iter().flat_map(|case| {
+            Isa::supported()
+                .into_iter()
+                .map(move |isa| (case.clone(), isa))
+        });
+        for ((expr, a_shape, b_shape), isa) in levels {
             let bytes = |shape: &[usize], seed: usize| {
                 let n: usize = shape.iter().product();
                 let v: Vec<i8> = (0..n)
@@ -1415,18 +1527,18 @@ mod tests {
             let before = k4_packs(&model);
             let inputs = tvec!(a.into_tvalue(), b.into_tvalue());
             let want = model.clone().into_runnable()?.run(inputs.clone())?;
-            let substituted = substitute(&mut model, Isa::best());
+            let substituted = substitute(&mut model, isa);
             assert_eq!(
                 substituted, before,
-                "{expr}: the PackedI8K4 packs, nothing else"
+                "{expr} at {isa}: the PackedI8K4 packs, nothing else"
             );
             assert_eq!(
                 k4_packs(&model),
                 0,
-                "{expr}: every PackedI8K4 pack replaced"
+                "{expr} at {isa}: every PackedI8K4 pack replaced"
             );
             let got = model.into_runnable()?.run(inputs)?;
-            assert_eq!(got[0], want[0], "{expr}");
+            assert_eq!(got[0], want[0], "{expr} at {isa}");
             replaced += substituted;
         }
         // On a CPU without int8 dot-product kernels tract packs otherwise.
