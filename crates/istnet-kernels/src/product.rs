@@ -480,7 +480,29 @@ impl ProductK4 {
             .copied()
             .filter(|&a| Some(a) != depth && Some(a) != self.max_over)
             .collect();
-        for _ in 0..outer.iter().map(|&a| shape[a]).product::<usize>() {
+        let batches = outer.iter().map(|&a| shape[a]).product::<usize>();
+        if depth.is_none() && self.max_over.is_none() && self.batches_in_two(batches, R) {
+            // Each batch's output at its base, the batches in two halves.
+            let mut parts = [(0, Panels::EMPTY, Panels::EMPTY); MAX_POOLED];
+            for part in &mut parts[..batches] {
+                let base: usize = outer.iter().map(|&a| coords[a] * stride(a)).sum();
+                let (lanes, across) = self.operands(inputs, &coords, a_lanes, layout.blocks)?;
+                *part = (base, lanes, across);
+                next_coords(&mut coords, &outer, shape);
+            }
+            let output = Output::of(out);
+            let half = |range: Range<usize>| {
+                for &(base, lanes, across) in &parts[range] {
+                    layout.run_at(lanes, across, &output, base)?;
+                }
+                Ok(())
+            };
+            at_once(|| half(0..batches / 2), || half(batches / 2..batches))?;
+            // SAFETY: int8 has uint8's size, and every byte is an int8 value.
+            unsafe { c.set_datum_type(self.output_type()) };
+            return Ok(c);
+        }
+        for _ in 0..batches {
             let base: usize = outer.iter().map(|&a| coords[a] * stride(a)).sum();
             match (depth, self.max_over) {
                 (Some(axis), _) => {
@@ -518,17 +540,23 @@ impl ProductK4 {
                     layout.run(lanes, across, &mut out[base..])?;
                 }
             }
-            for &axis in outer.iter().rev() {
-                coords[axis] += 1;
-                if coords[axis] < shape[axis] {
-                    break;
-                }
-                coords[axis] = 0;
-            }
+            next_coords(&mut coords, &outer, shape);
         }
         // SAFETY: int8 has uint8's size, and every byte is an int8 value.
         unsafe { c.set_datum_type(self.output_type()) };
         Ok(c)
+    }
+
+    /// Whether `batches` batches of this product's tiles (`R` x `R`) run
+    /// in two halves at once: two to [`MAX_POOLED`] of them, each too
+    /// little work to split ([`SPLIT_BLOCKS`]), all of them enough.
+    fn batches_in_two(&self, batches: usize, r: usize) -> bool {
+        let (m, n) = (self.c_shape[self.m_axis], self.c_shape[self.n_axis]);
+        let per_batch = m.div_ceil(r) * n.div_ceil(r) * self.k.div_ceil(4);
+        on_two()
+            && (2..=MAX_POOLED).contains(&batches)
+            && per_batch < SPLIT_BLOCKS
+            && per_batch * batches >= SPLIT_BLOCKS
     }
 
     /// What the tiles share, with the rows' constants in the lanes where
@@ -586,27 +614,52 @@ impl ProductK4 {
             .filter(|&a| a != self.m_axis && a != self.n_axis)
             .collect();
         let mut coords: TVec<usize> = tvec![0; shape.len()];
-        let mut values: TVec<Box<dyn MMMInputValue>> = tvec!();
-        for _ in 0..batch_axes.iter().map(|&a| shape[a]).product::<usize>() {
-            let (lanes, across) = self.operands(inputs, &coords, a_lanes, layout.blocks)?;
-            // Zeroed: the panels' columns past mn and rows past k.
-            let mut panels = writer.buffer(false)?;
+        let batches = batch_axes.iter().map(|&a| shape[a]).product::<usize>();
+        let k_in_lanes = (k_axis == self.m_axis) == a_lanes;
+        // One batch's tiles into its panels (zeroed: the panels' columns
+        // past mn and rows past k).
+        let run = |lanes: Panels<'_, R>, across: Panels<'_, R>, panels: &mut Tensor| {
             let sink = PackedSink {
                 out: Output::of(panels.as_bytes_mut()),
                 writer: &writer,
-                k_in_lanes: (k_axis == self.m_axis) == a_lanes,
+                k_in_lanes,
                 k,
                 mn,
             };
-            layout.run_packed(lanes, across, &sink)?;
-            values.push(writer.value(panels)?);
-            for &axis in batch_axes.iter().rev() {
-                coords[axis] += 1;
-                if coords[axis] < shape[axis] {
-                    break;
-                }
-                coords[axis] = 0;
+            layout.run_packed(lanes, across, &sink)
+        };
+        let mut values: TVec<Box<dyn MMMInputValue>> = tvec!();
+        if self.batches_in_two(batches, R) {
+            let mut operands = [(Panels::EMPTY, Panels::EMPTY); MAX_POOLED];
+            let mut panels = TVec::with_capacity(batches);
+            for pair in &mut operands[..batches] {
+                *pair = self.operands(inputs, &coords, a_lanes, layout.blocks)?;
+                panels.push(writer.buffer(false)?);
+                next_coords(&mut coords, &batch_axes, shape);
             }
+            let half = batches / 2;
+            let (first, second) = panels.split_at_mut(half);
+            let part = |operands: &[(Panels<R>, Panels<R>)], panels: &mut [Tensor]| {
+                for (&(lanes, across), panels) in operands.iter().zip(panels) {
+                    run(lanes, across, panels)?;
+                }
+                Ok(())
+            };
+            at_once(
+                || part(&operands[..half], first),
+                || part(&operands[half..batches], second),
+            )?;
+            for panels in panels {
+                values.push(writer.value(panels)?);
+            }
+            return Ok(pack.output(values, self.output_type()));
+        }
+        for _ in 0..batches {
+            let (lanes, across) = self.operands(inputs, &coords, a_lanes, layout.blocks)?;
+            let mut panels = writer.buffer(false)?;
+            run(lanes, across, &mut panels)?;
+            values.push(writer.value(panels)?);
+            next_coords(&mut coords, &batch_axes, shape);
         }
         Ok(pack.output(values, self.output_type()))
     }
@@ -633,6 +686,18 @@ impl ProductK4 {
         let a = Panels::checked(self.a.panels(inputs, coords)?, "a", m, self.k, blocks)?;
         let b = Panels::checked(self.b.panels(inputs, coords)?, "b", n, self.k, blocks)?;
         Ok(if a_lanes { (a, b) } else { (b, a) })
+    }
+}
+
+/// The next batch's coordinates along `axes` (row-major, the last the
+/// fastest), back to zeros after the last.
+fn next_coords(coords: &mut [usize], axes: &[usize], shape: &[usize]) {
+    for &axis in axes.iter().rev() {
+        coords[axis] += 1;
+        if coords[axis] < shape[axis] {
+            return;
+        }
+        coords[axis] = 0;
     }
 }
 
@@ -765,7 +830,19 @@ impl<const R: usize> Layout<'_, R> {
 
     /// One batch's tiles into `out` (from the batch's first output).
     fn run(&self, lanes: Panels<R>, across: Panels<R>, out: &mut [u8]) -> TractResult<()> {
-        self.store(&lanes, &across, 1, out, |lp, ap, tile| {
+        self.run_at(lanes, across, &Output::of(out), 0)
+    }
+
+    /// One batch's tiles into `out` from `base` (the batch's first
+    /// output), which no other thread writes meanwhile.
+    fn run_at(
+        &self,
+        lanes: Panels<R>,
+        across: Panels<R>,
+        out: &Output,
+        base: usize,
+    ) -> TractResult<()> {
+        self.store_at(&lanes, &across, 1, out, base, |lp, ap, tile| {
             self.tile(lanes.panel(lp), across.panel(ap), lp, ap, tile)
         })
     }
@@ -837,14 +914,27 @@ impl<const R: usize> Layout<'_, R> {
         out: &mut [u8],
         tile: impl Fn(usize, usize, &mut [[u8; R]; R]) + Sync,
     ) -> TractResult<()> {
-        let out = Output::of(out);
+        self.store_at(lanes, across, per_pair, &Output::of(out), 0, tile)
+    }
+
+    /// [`store`](Self::store) into `out` from `base`, whose outputs no
+    /// other thread writes meanwhile.
+    fn store_at(
+        &self,
+        lanes: &Panels<R>,
+        across: &Panels<R>,
+        per_pair: usize,
+        out: &Output,
+        first: usize,
+        tile: impl Fn(usize, usize, &mut [[u8; R]; R]) + Sync,
+    ) -> TractResult<()> {
         self.in_two(lanes.count(), across.count(), per_pair, |lps, aps| {
             let mut values = [[0u8; R]; R];
             for lp in lps {
                 let valid_lanes = lanes.valid(lp);
                 for ap in aps.clone() {
                     tile(lp, ap, &mut values);
-                    let base = lp * R * self.lane_stride + ap * R * self.across_stride;
+                    let base = first + lp * R * self.lane_stride + ap * R * self.across_stride;
                     let valid_rows = across.valid(ap);
                     // SAFETY (both writes): the outputs of lane panel lp
                     // and row panel ap, which no other part writes
@@ -2207,12 +2297,14 @@ pub(crate) mod tests {
     }
 
     /// The same with two threads, on products large enough to be split
-    /// (`SPLIT_BLOCKS`): along the lanes' panels or the rows'.
+    /// (`SPLIT_BLOCKS`): along the lanes' panels or the rows', or (each
+    /// batch too small to split, all of them not) by batches.
     #[test]
     fn runs_every_layout_on_two_threads() -> TractResult<()> {
         for r in [8, 16] {
             runs_every_layout_of_width(r, (300, 250, 64), true)?;
             runs_every_layout_of_width(r, (40, 600, 64), true)?;
+            runs_every_layout_of_width(r, (64, 64, 128), true)?;
         }
         Ok(())
     }
@@ -2714,7 +2806,9 @@ pub(crate) mod tests {
             ([1, 64, 9, 1], 70, [1, 1], valid.clone(), 33, true),
             ([1, 12, 7, 5], 9, [1, 1], valid.clone(), 7, true),
             ([1, 12, 16, 5], 16, [1, 1], valid.clone(), 7, true),
-            ([1, 12, 32, 3], 32, [1, 1], valid, 7, true),
+            ([1, 12, 32, 3], 32, [1, 1], valid.clone(), 7, true),
+            // Batches too small to split, enough to run in two halves.
+            ([1, 64, 24, 64], 64, [1, 1], valid, 16, true),
         ];
         for (input, first, kernel, padding, second, wanted) in cases {
             let case = format!("{input:?} x {first} {kernel:?} x {second}");
@@ -2736,8 +2830,10 @@ pub(crate) mod tests {
                 .filter_map(|n| n.op_as::<ProductK4>())
                 .any(|p| p.packed.is_some());
             assert_eq!(packing, wanted, "{case}");
-            let got = ran(changed, &x)?;
+            let got = ran(changed.clone(), &x)?;
             assert_eq!(got[0], want[0], "{case}");
+            let got = crate::on_two_threads(|| ran(changed, &x))?;
+            assert_eq!(got[0], want[0], "{case} on two threads");
         }
         Ok(())
     }
