@@ -1072,19 +1072,26 @@ impl PackedSink<'_> {
         let rows = first_row..(first_row + R).min(self.k);
         let columns = first_column..(first_column + R).min(self.mn);
         let whole = rows.len() == R && columns.len() == R;
+        let r = self.writer.columns();
         if whole && self.k_in_lanes {
+            // Column m's words of consecutive blocks are a block (4·r
+            // bytes) apart, consecutive columns of one panel a word.
+            let first = self.writer.word(first_column, first_row / 4);
+            let one_panel = first_column % r + R <= r;
             for (j, values) in tile.iter().enumerate() {
+                let start = match one_panel {
+                    true => first + 4 * j,
+                    false => self.writer.word(first_column + j, first_row / 4),
+                };
                 let (words, _) = values.as_chunks::<4>();
                 for (q, word) in words.iter().enumerate() {
-                    let at = self.writer.word(first_column + j, first_row / 4 + q);
                     // SAFETY: the caller's guarantee; `write` checks the
                     // bounds.
-                    unsafe { self.out.write(at, word) };
+                    unsafe { self.out.write(start + 4 * r * q, word) };
                 }
             }
             return;
         }
-        let r = self.writer.columns();
         if whole && r.is_multiple_of(R) {
             let mut block = [0u8; 64];
             for (q, four) in tile.as_chunks::<4>().0.iter().enumerate() {
@@ -2810,10 +2817,39 @@ pub(crate) mod tests {
             // Batches too small to split, enough to run in two halves.
             ([1, 64, 24, 64], 64, [1, 1], valid, 16, true),
         ];
-        for (input, first, kernel, padding, second, wanted) in cases {
-            let case = format!("{input:?} x {first} {kernel:?} x {second}");
+        // Images with their channels last, moved first before the
+        // convolutions (tract reads PointNet++'s grouped points so): the
+        // first product's tiles then run along the second's k.
+        let channels_last = [
+            ([1, 24, 16, 64], 32, 48, true),
+            ([1, 20, 32, 16], 16, 32, true),
+        ];
+        let channels_last = channels_last
+            .into_iter()
+            .map(|(input, first, second, wanted)| {
+                (
+                    input,
+                    true,
+                    first,
+                    [1, 1],
+                    PaddingSpec::Valid,
+                    second,
+                    wanted,
+                )
+            });
+        let cases = cases
+            .into_iter()
+            .map(|(input, first, kernel, padding, second, wanted)| {
+                (input, false, first, kernel, padding, second, wanted)
+            })
+            .chain(channels_last);
+        for (input, last, first, kernel, padding, second, wanted) in cases {
+            let case = format!("{input:?} (channels last: {last}) x {first} {kernel:?} x {second}");
             let mut model = TypedModel::default();
-            let x = model.add_source("x", u8::fact(input))?;
+            let mut x = model.add_source("x", u8::fact(input))?;
+            if last {
+                x = model.wire_node("first", AxisOp::Move(3, 1), &[x])?[0];
+            }
             let conv = (first, kernel, [1, 1], padding, (3, 7));
             let y = wire_quantized_conv(&mut model, x, "a", conv)?;
             let one = (second, [1, 1], [1, 1], PaddingSpec::Valid, (7, 90));
