@@ -100,7 +100,9 @@
 //!   registers, one panel after the other (in two halves inside
 //!   [`on_two_threads`]; the `panels` module). With AVX-512 VBMI a
 //!   panel's block of four rows is one masked byte permute per 64-byte
-//!   load of the copy (strided convolutions, the stem's 7x7).
+//!   load of the copy (strided convolutions, the stem's 7x7); with
+//!   AVX-512, where each column's values are contiguous (PointNet++'s
+//!   grouped points), a block of 16 columns is one gather.
 //! - For tract's `OptMatMul` (every int8 product), the requantization
 //!   after the product rounds ties by the rule with the shortest kernel
 //!   code where no tie can occur (the `requant` module); tract rounds
@@ -132,10 +134,17 @@
 //!   casts leave the plan. Where the offsets did not fold away (a batch),
 //!   [`substitute_decluttered`] adds them to the int64 indices as int64
 //!   (where tract sums them as `TDim`, with both casts).
+//! - Quantized 1x1 convolutions of images narrower than a panel (16
+//!   columns): tract's code generation makes one product per image row
+//!   of them (the pyramid pooling's bottleneck: 12 products of 12
+//!   columns an image); [`substitute_decluttered`] reshapes the image's
+//!   rows and columns into one axis around the convolution, one product
+//!   an image.
 //!
 //! Inside [`on_two_threads`], [`DirectConv`], [`SparseProduct`],
 //! [`SubRepeated`] and [`RowGather`] run their larger passes in two
-//! halves, the second on the kernels' helper thread (the `helper` module:
+//! halves ([`ProductK4`] and [`ConvK4`] their tiles, or a product's
+//! batches where each is too small to split), the second on the kernels' helper thread (the `helper` module:
 //! one thread that spins between the plan's halves rather than being
 //! woken for each) and the first on the calling thread, with the values
 //! of one thread. tract's own operators stay on the calling thread.
@@ -441,7 +450,9 @@ fn pool_products(model: &mut TypedModel) -> usize {
 /// with weights and the sum over the neighbours, and [`SubRepeated`] with
 /// its ReLU in place of such a `Sub` and tract's `Max` with zero after
 /// it; and integer indices offset by constants through `TDim` and cast
-/// back (a batch's point indices) offset in their own type. On a
+/// back (a batch's point indices) offset in their own type; and the
+/// quantized 1x1 convolutions of images narrower than a panel read over
+/// their rows and columns as one axis (`merged_columns`). On a
 /// decluttered `model`, before tract's code generation, which makes
 /// every convolution and product a dense matrix product. Returns how
 /// many nodes changed.
