@@ -1071,7 +1071,9 @@ fn gather_columns(
 }
 
 /// [`gather_columns`]' panels: lane i of panel p's block b reads the 4
-/// bytes at `base + (16p + i)·stride + 4b`, lanes past mn zeros.
+/// bytes at `base + (16p + i)·stride + 4b`, lanes past mn zeros. A whole
+/// panel's blocks four at a time from one 16-byte load per column,
+/// transposed in registers; the rest one masked gather a block.
 ///
 /// # Safety
 /// The CPU has AVX-512F; every valid lane's read is inside `input`,
@@ -1093,6 +1095,8 @@ unsafe fn gather_panels(
         _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15),
         _mm512_set1_epi32(stride as i32),
     );
+    // After the transposition, word 4·(c % 4) + c / 4 is column c's.
+    let order = _mm512_setr_epi32(0, 4, 8, 12, 1, 5, 9, 13, 2, 6, 10, 14, 3, 7, 11, 15);
     let panels = packed.chunks_exact_mut(panel_len).take(mn.div_ceil(16));
     for (p, panel) in panels.enumerate() {
         let valid = (mn - 16 * p).min(16);
@@ -1100,20 +1104,61 @@ unsafe fn gather_panels(
         if panel.len() > 64 * blocks {
             panel[64 * blocks..].fill(0);
         }
+        let quads = if valid == 16 { blocks / 4 } else { 0 };
         // SAFETY: the caller's bounds: lane i < valid reads inside
-        // column 16p + i's values, each block stores inside the panel.
+        // column 16p + i's values (a quad's 16 bytes, blocks 4q to
+        // 4q + 3, are below its 4·blocks), each block stores inside the
+        // panel.
         unsafe {
             let first = input.as_ptr().add(base + 16 * p * stride);
-            for block in 0..blocks {
+            let out = panel.as_mut_ptr();
+            for quad in 0..quads {
+                let at = first.add(16 * quad);
+                // Register j: columns 4j to 4j + 3, a 128-bit lane each.
+                let [a, b, c, d] = [0, 4, 8, 12].map(|c| four_columns(at, stride, c));
+                let (ab_low, ab_high) = (_mm512_unpacklo_epi32(a, b), _mm512_unpackhi_epi32(a, b));
+                let (cd_low, cd_high) = (_mm512_unpacklo_epi32(c, d), _mm512_unpackhi_epi32(c, d));
+                let words = [
+                    _mm512_unpacklo_epi64(ab_low, cd_low),
+                    _mm512_unpackhi_epi64(ab_low, cd_low),
+                    _mm512_unpacklo_epi64(ab_high, cd_high),
+                    _mm512_unpackhi_epi64(ab_high, cd_high),
+                ];
+                for (w, word) in words.into_iter().enumerate() {
+                    let block = out.add(64 * (4 * quad + w));
+                    _mm512_storeu_si512(block.cast(), _mm512_permutexvar_epi32(order, word));
+                }
+            }
+            for block in 4 * quads..blocks {
                 let words = _mm512_mask_i32gather_epi32::<1>(
                     _mm512_setzero_si512(),
                     lanes,
                     offsets,
                     first.add(4 * block).cast(),
                 );
-                _mm512_storeu_si512(panel.as_mut_ptr().add(64 * block).cast(), words);
+                _mm512_storeu_si512(out.add(64 * block).cast(), words);
             }
         }
+    }
+}
+
+/// The 16 bytes at `at` of columns `first` to `first + 3` (`stride`
+/// bytes apart), one 128-bit lane each.
+///
+/// # Safety
+/// The CPU has AVX-512F; the four reads lie inside one slice.
+#[cfg(target_arch = "x86_64")]
+#[inline]
+#[target_feature(enable = "avx512f")]
+unsafe fn four_columns(at: *const u8, stride: usize, first: usize) -> std::arch::x86_64::__m512i {
+    use std::arch::x86_64::*;
+    // SAFETY: the caller's.
+    unsafe {
+        let column = |c: usize| _mm_loadu_si128(at.add((first + c) * stride).cast());
+        let v = _mm512_castsi128_si512(column(0));
+        let v = _mm512_inserti32x4::<1>(v, column(1));
+        let v = _mm512_inserti32x4::<2>(v, column(2));
+        _mm512_inserti32x4::<3>(v, column(3))
     }
 }
 
