@@ -1424,7 +1424,8 @@ mod tests {
     /// values of one thread bit for bit: the resizing's products of rows
     /// and of columns, the grouped points' subtraction with its ReLU,
     /// the grouping's gathers (three blocks, the second half starting
-    /// inside the second); an index outside the axis is the same error.
+    /// inside the second), the quantizing and dequantizing borders; an
+    /// index outside the axis is the same error.
     #[test]
     fn splits_passes_across_two_threads() -> TractResult<()> {
         let both = |run: &dyn Fn() -> TractResult<Tensor>| -> TractResult<(Tensor, Tensor)> {
@@ -1457,11 +1458,29 @@ mod tests {
         let at: Vec<i64> = (0..6001).map(|i| (i * 37 % 1000) as i64 - 500).collect();
         let indices = tensor1(&at);
         let gather = RowGather { axis: 1 };
-        let runs: [(&str, &dyn Fn() -> TractResult<Tensor>); 4] = [
+        // A tail past the halves' blocks of 64 values.
+        let floats = tensor(&[7, 10_001], 6)?;
+        let quantize = QuantizeU8 {
+            multiplier: 40.0,
+            zero_point: 128,
+            int8: true,
+            isa: Isa::best(),
+        };
+        let bytes: Vec<u8> = (0..70_007).map(|i| (i * 37 % 251) as u8).collect();
+        let bytes = tensor1(&bytes);
+        let dequantize = DequantizeU8 {
+            scale: 0.05,
+            zero_point: 100,
+            activation: Activation::PRelu { slope: 0.25 },
+            isa: Isa::best(),
+        };
+        let runs: [(&str, &dyn Fn() -> TractResult<Tensor>); 6] = [
             ("rows", &|| rows.run(&x_rows)),
             ("columns", &|| columns.run(&x_columns)),
             ("subtraction", &|| sub.run(&a, &b)),
             ("gather", &|| gather.run(&data, &indices)),
+            ("quantize", &|| quantize.eval_out_of_place(&floats, None)),
+            ("dequantize", &|| dequantize.eval_out_of_place(&bytes, None)),
         ];
         for (name, run) in runs {
             let (one, two) = both(run)?;

@@ -26,6 +26,8 @@ use tract_onnx::tract_core::ops::matmul::pack::{DynPackedExoticFact, OptMatMulPa
 use tract_onnx::tract_core::{as_op, op_as_typed_op, op_out_of_plan};
 
 use super::in_halves;
+#[cfg(target_arch = "x86_64")]
+use super::{at_once, on_two, SPLIT_VALUES};
 use crate::Isa;
 
 /// Where the taps of one 2-D convolution read its input, for one input
@@ -934,23 +936,38 @@ impl PackK4 {
             }
             return Ok(values);
         }
-        let gathers = cfg!(target_arch = "x86_64") && self.gathers && mn_stride != 1;
-        for base in offsets {
-            let mut packed = writer.buffer(mn_stride == 1 || gathers)?;
-            #[cfg(target_arch = "x86_64")]
-            if gathers {
-                gather_columns(
-                    input,
-                    base,
-                    mn_stride,
-                    k,
-                    mn,
-                    packed.as_bytes_mut(),
-                    &writer,
+        #[cfg(target_arch = "x86_64")]
+        if self.gathers && mn_stride != 1 {
+            // Every matrix's panels, in two halves of the matrices at once
+            // inside `on_two_threads` where they hold enough values.
+            let mut buffers = offsets
+                .iter()
+                .map(|_| writer.buffer(true))
+                .collect::<TractResult<Vec<Tensor>>>()?;
+            let fill = |bases: &[usize], buffers: &mut [Tensor]| -> TractResult<()> {
+                for (&base, packed) in bases.iter().zip(buffers) {
+                    let bytes = packed.as_bytes_mut();
+                    gather_columns(input, base, mn_stride, k, mn, bytes, &writer)?;
+                }
+                Ok(())
+            };
+            if on_two() && offsets.len() > 1 && offsets.len() * k * mn >= SPLIT_VALUES {
+                let half = offsets.len() / 2;
+                let (first, second) = buffers.split_at_mut(half);
+                at_once(
+                    || fill(&offsets[..half], first),
+                    || fill(&offsets[half..], second),
                 )?;
-                values.push(writer.value(packed)?);
-                continue;
+            } else {
+                fill(&offsets, &mut buffers)?;
             }
+            for packed in buffers {
+                values.push(writer.value(packed)?);
+            }
+            return Ok(values);
+        }
+        for base in offsets {
+            let mut packed = writer.buffer(mn_stride == 1)?;
             if mn_stride == 1 {
                 // Each row is contiguous.
                 for block in 0..k.div_ceil(4) {
@@ -1537,6 +1554,8 @@ mod tests {
             ("mk,nk->mn", tvec![40, 64], tvec![37, 64]),
             ("bmk,bnk->bmn", tvec![2, 33, 32], tvec![2, 20, 32]),
             ("mbk,nk->bmn", tvec![21, 3, 16], tvec![24, 16]),
+            // Enough matrices to pack in two halves on two threads.
+            ("nsk,sok->son", tvec![128, 32, 32], tvec![32, 24, 32]),
         ];
         let mut replaced = 0;
         let levels = cases.iter().flat_map(|case| {
@@ -1582,8 +1601,11 @@ mod tests {
                 0,
                 "{expr} at {isa}: every PackedI8K4 pack replaced"
             );
-            let got = model.into_runnable()?.run(inputs)?;
+            let plan = model.into_runnable()?;
+            let got = plan.run(inputs.clone())?;
             assert_eq!(got[0], want[0], "{expr} at {isa}");
+            let got = crate::on_two_threads(|| plan.run(inputs))?;
+            assert_eq!(got[0], want[0], "{expr} at {isa} on two threads");
             replaced += substituted;
         }
         // On a CPU without int8 dot-product kernels tract packs otherwise.

@@ -189,7 +189,9 @@ impl ElementWiseMiniOp for QuantizeU8 {
     }
 
     fn eval_out_of_place(&self, t: &Tensor, _out_dt: Option<DatumType>) -> TractResult<Tensor> {
-        Ok(self.typed(converted::<f32, u8>(t, |xs, ys| self.run(xs, ys))?))
+        Ok(self.typed(converted_in_halves::<f32, u8>(t, |xs, ys| {
+            self.run(xs, ys)
+        })?))
     }
 
     fn info(&self) -> TractResult<Vec<String>> {
@@ -216,6 +218,23 @@ fn converted<X: Datum, Y: Datum>(
     let mut ys = out.try_as_plain_ram_mut()?;
     run(xs.as_slice::<X>()?, ys.as_slice_mut::<Y>()?);
     Ok(out)
+}
+
+/// [`converted`] of a value-by-value `run`, in two halves of whole
+/// blocks of 64 values inside [`on_two_threads`](crate::on_two_threads)
+/// ([`in_halves`]).
+fn converted_in_halves<X: Datum, Y: Datum>(
+    t: &Tensor,
+    run: impl Fn(&[X], &mut [Y]) + Sync,
+) -> TractResult<Tensor> {
+    let mut split = Ok(());
+    let out = converted::<X, Y>(t, |xs, ys| {
+        split = in_halves(ys, 64, |blocks, ys| {
+            run(&xs[64 * blocks.start..][..ys.len()], ys);
+            Ok(())
+        });
+    })?;
+    split.map(|()| out)
 }
 
 /// `vector(x, y)` on the whole blocks of `block` values of `xs` and
@@ -420,7 +439,7 @@ impl ElementWiseMiniOp for DequantizeU8 {
     }
 
     fn eval_out_of_place(&self, t: &Tensor, _out_dt: Option<DatumType>) -> TractResult<Tensor> {
-        converted::<u8, f32>(t, |xs, ys| self.run(xs, ys))
+        converted_in_halves::<u8, f32>(t, |xs, ys| self.run(xs, ys))
     }
 
     fn info(&self) -> TractResult<Vec<String>> {
