@@ -249,8 +249,8 @@ impl<const R: usize> PanelReads<R> {
         panel: &mut [u8],
     ) -> TractResult<()> {
         #[cfg(target_arch = "x86_64")]
-        if let Some(blocks) = permutes {
-            if self.permuted(padded, blocks, panel)? {
+        if let Some(plan) = permutes {
+            if self.permuted(padded, plan, panel)? {
                 return Ok(());
             }
         }
@@ -306,12 +306,7 @@ impl<const R: usize> PanelReads<R> {
     /// panel's pixels read in runs along output rows (else false,
     /// nothing written): the runs' reads checked against `padded`.
     #[cfg(target_arch = "x86_64")]
-    fn permuted(
-        &self,
-        padded: &[u8],
-        blocks: &[permute::BlockPermutes],
-        panel: &mut [u8],
-    ) -> TractResult<bool> {
+    fn permuted(&self, padded: &[u8], plan: &permute::Plan, panel: &mut [u8]) -> TractResult<bool> {
         let runs: TVec<(u64, usize)> = match self {
             PanelReads::Whole(from) => tvec![(u64::MAX, *from)],
             PanelReads::Runs { runs, .. } => runs
@@ -320,8 +315,8 @@ impl<const R: usize> PanelReads<R> {
                 .collect(),
             PanelReads::Each(_) => return Ok(false),
         };
-        let reach = blocks.iter().filter_map(|b| b.reach()).max().unwrap_or(0);
-        let end = runs.iter().map(|r| r.1).max().unwrap_or(0) + reach;
+        let blocks = &plan.blocks;
+        let end = runs.iter().map(|r| r.1).max().unwrap_or(0) + plan.reach;
         ensure!(
             end <= padded.len() && panel.len() >= 64 * blocks.len(),
             "PatchesK4: permuted reads to {end} in a padded input of {} bytes, \
@@ -341,7 +336,7 @@ impl<const R: usize> PanelReads<R> {
 /// The blocks' byte permutes for panels of 16 pixels, where a
 /// [`PatchesK4`] uses them (x86 with AVX-512 VBMI).
 #[cfg(target_arch = "x86_64")]
-type Permutes = Vec<permute::BlockPermutes>;
+type Permutes = permute::Plan;
 
 /// No byte permutes off x86.
 #[cfg(not(target_arch = "x86_64"))]
@@ -354,7 +349,7 @@ fn permutes_of(g: &Geometry, format: &PackedI8K4, isa: Isa) -> Option<Permutes> 
     if !isa.avx512_vbmi() || format.r != 16 {
         return None;
     }
-    permute::BlockPermutes::of(&tap_offsets(g), g.strides[1])
+    permute::Plan::of(&tap_offsets(g), g.strides[1])
 }
 
 /// The byte permutes of `g`'s blocks: none off x86.
@@ -389,11 +384,19 @@ mod permute {
         windows: TVec<(usize, u64)>,
     }
 
-    impl BlockPermutes {
+    /// Every block's permutes, and one past the last byte any of their
+    /// loads reads from a run's lane-0 read.
+    #[derive(Debug, Clone, PartialEq, Eq, Hash)]
+    pub(super) struct Plan {
+        pub(super) blocks: Vec<BlockPermutes>,
+        pub(super) reach: usize,
+    }
+
+    impl Plan {
         /// The blocks of the im2col rows that read at `offsets` (from
         /// where a pixel's tap (0, 0) does), pixels `step` bytes apart;
         /// none where 16 pixels' reads span more than one load.
-        pub(super) fn of(offsets: &[usize], step: usize) -> Option<Vec<BlockPermutes>> {
+        pub(super) fn of(offsets: &[usize], step: usize) -> Option<Plan> {
             let room = (BLOCK - 1).checked_sub((R - 1) * step)?;
             let blocks = offsets.chunks(4).map(|rows| {
                 let mut order: TVec<usize> = (0..rows.len()).collect();
@@ -419,13 +422,10 @@ mod permute {
                 }
                 BlockPermutes { index, windows }
             });
-            Some(blocks.collect())
-        }
-
-        /// One past the last byte its loads read, from a run's lane-0
-        /// read.
-        pub(super) fn reach(&self) -> Option<usize> {
-            self.windows.iter().map(|w| w.0 + BLOCK).max()
+            let blocks: Vec<BlockPermutes> = blocks.collect();
+            let windows = blocks.iter().flat_map(|b| &b.windows);
+            let reach = windows.map(|w| w.0 + BLOCK).max().unwrap_or(0);
+            Some(Plan { blocks, reach })
         }
     }
 
@@ -440,9 +440,9 @@ mod permute {
     /// `padded`) and each window, one load and one masked permute.
     ///
     /// # Safety
-    /// The CPU has AVX-512 VBMI; every run's read plus every window's
-    /// `reach` is at most `padded.len()`, and `panel` holds 64 bytes per
-    /// block.
+    /// The CPU has AVX-512 VBMI; every run's read plus the blocks'
+    /// [`Plan::reach`] is at most `padded.len()`, and `panel` holds 64
+    /// bytes per block.
     #[target_feature(enable = "avx512f,avx512bw,avx512vbmi")]
     pub(super) unsafe fn write(
         padded: &[u8],

@@ -209,14 +209,14 @@ impl ElementWiseMiniOp for QuantizeU8 {
 /// (every one).
 fn converted<X: Datum, Y: Datum>(
     t: &Tensor,
-    run: impl FnOnce(&[X], &mut [Y]),
+    run: impl FnOnce(&[X], &mut [Y]) -> TractResult<()>,
 ) -> TractResult<Tensor> {
     // SAFETY: `run` writes every value of `out` (the callers' kernels
     // write one per input value).
     let mut out = unsafe { Tensor::uninitialized::<Y>(t.shape())? };
     let xs = t.try_as_plain_ram()?;
     let mut ys = out.try_as_plain_ram_mut()?;
-    run(xs.as_slice::<X>()?, ys.as_slice_mut::<Y>()?);
+    run(xs.as_slice::<X>()?, ys.as_slice_mut::<Y>()?)?;
     Ok(out)
 }
 
@@ -227,14 +227,12 @@ fn converted_in_halves<X: Datum, Y: Datum>(
     t: &Tensor,
     run: impl Fn(&[X], &mut [Y]) + Sync,
 ) -> TractResult<Tensor> {
-    let mut split = Ok(());
-    let out = converted::<X, Y>(t, |xs, ys| {
-        split = in_halves(ys, 64, |blocks, ys| {
+    converted::<X, Y>(t, |xs, ys| {
+        in_halves(ys, 64, |blocks, ys| {
             run(&xs[64 * blocks.start..][..ys.len()], ys);
             Ok(())
-        });
-    })?;
-    split.map(|()| out)
+        })
+    })
 }
 
 /// `vector(x, y)` on the whole blocks of `block` values of `xs` and
@@ -583,7 +581,7 @@ impl RequantizedSum {
                 // SAFETY: an `Isa` at avx512 or above exists only where the
                 // CPU has AVX-512F (`Isa::new`).
                 unsafe { self.run_avx512(xs, (addend, per_row), row, ys) };
-                return;
+                return Ok(());
             }
             match self.activation {
                 Activation::None => self.chunks(xs, (addend, per_row), row, ys, |s| s),
@@ -592,6 +590,7 @@ impl RequantizedSum {
                     s.max(0.0) + slope * s.min(0.0)
                 }),
             }
+            Ok(())
         })?;
         Ok(self.quantize.typed(out))
     }
