@@ -156,6 +156,11 @@ impl Operand {
     }
 }
 
+/// The largest whole right shift a product here takes (tract's to 62:
+/// scales under 2^−23), so that the zero point can join the x86 tiles'
+/// rounding constant.
+const MAX_SHIFT: u32 = 55;
+
 /// The requantization after the sums, as tract's aarch64 kernel computes
 /// it for the rounding rule `PlusInf`: `(2·v·mult + 2^(shift − 1)) >>
 /// shift` (the low 32 bits), plus the zero point, clamped to
@@ -163,7 +168,7 @@ impl Operand {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(crate) struct Requant {
     mult: i32,
-    /// The whole right shift, 33 to 62 (tract's shift plus 32).
+    /// The whole right shift, 33 to [`MAX_SHIFT`] (tract's shift plus 32).
     shift: u32,
     zero_point: i32,
     high: i32,
@@ -300,7 +305,7 @@ impl ProductK4 {
         let mult = scaler.mult.filter(|&m| m > 0)?;
         let shift = u32::try_from(scaler.shift + 32)
             .ok()
-            .filter(|s| (33..=62).contains(s))?;
+            .filter(|s| (33..=MAX_SHIFT).contains(s))?;
         if scaler.policy != RoundingPolicy::PlusInf {
             return None;
         }
@@ -1691,6 +1696,57 @@ mod neon {
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
+    use super::Requant;
+
+    /// How the tiles make bytes of the scaled sums (each
+    /// `(v·mult + 2^(shift − 2)) >> (shift − 1)` plus the zero point,
+    /// in 32 bits): where the upper clamp is 255, the lower clamp and then
+    /// a saturating narrowing, unsigned (`Unsigned`) or, with 128 less in
+    /// the zero point and the lower clamp, signed into int8 (`Signed`,
+    /// where the bytes' sign bits are flipped: `v − 128` is `v ^ 0x80`
+    /// for v in 0..=255); else both clamps, the flip, the low byte
+    /// (`Clamped`).
+    #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+    pub(super) enum Narrowing {
+        Unsigned,
+        Signed,
+        Clamped,
+    }
+
+    impl Narrowing {
+        pub(super) fn of(requant: &Requant) -> Narrowing {
+            match (requant.high, requant.flip) {
+                (255, 0) => Narrowing::Unsigned,
+                (255, 0x80) => Narrowing::Signed,
+                _ => Narrowing::Clamped,
+            }
+        }
+
+        /// 128 where the bytes are made signed, else 0.
+        fn offset(self) -> i32 {
+            if self == Narrowing::Signed {
+                128
+            } else {
+                0
+            }
+        }
+
+        /// The rounding constant with the zero point in it,
+        /// `2^(shift − 2) + zero point · 2^(shift − 1)`: the shift's
+        /// floor is the floor plus the zero point, and no sum leaves i64
+        /// (`|v·mult| < 2^62`, and the rest under 2^62 for shifts to
+        /// [`super::MAX_SHIFT`]).
+        pub(super) fn rounding(self, requant: &Requant) -> i64 {
+            let zero_point = i64::from(requant.zero_point - self.offset());
+            (1i64 << (requant.shift - 2)) + (zero_point << (requant.shift - 1))
+        }
+
+        /// The lower clamp of the scaled sums.
+        pub(super) fn low(self, requant: &Requant) -> i32 {
+            requant.low - self.offset()
+        }
+    }
+
     /// The intrinsics of zmm registers by the names the tiles use.
     mod zmm {
         use std::arch::x86_64::*;
@@ -1700,9 +1756,9 @@ mod x86 {
             _mm512_max_epi32 as max_epi32, _mm512_min_epi32 as min_epi32,
             _mm512_mul_epi32 as mul_epi32, _mm512_set1_epi32 as set1_epi32,
             _mm512_set1_epi64 as set1_epi64, _mm512_set1_epi8 as set1_epi8,
-            _mm512_setzero_si512 as setzero, _mm512_slli_epi64 as slli_epi64,
-            _mm512_sra_epi64 as sra_epi64, _mm512_srli_epi64 as srli_epi64,
-            _mm512_storeu_si512 as storeu, _mm512_sub_epi32 as sub_epi32, _mm512_xor_si512 as xor,
+            _mm512_setzero_si512 as setzero, _mm512_sra_epi64 as sra_epi64,
+            _mm512_srli_epi64 as srli_epi64, _mm512_storeu_si512 as storeu,
+            _mm512_sub_epi32 as sub_epi32, _mm512_xor_si512 as xor,
         };
 
         /// The odd 32-bit lanes of `odd`, the even ones of `even`.
@@ -1717,6 +1773,22 @@ mod x86 {
             // SAFETY: `row` is the 16 bytes stored.
             unsafe { _mm_storeu_si128(row.as_mut_ptr().cast(), _mm512_cvtepi32_epi8(v)) }
         }
+
+        /// Each of the 16 lanes of `v`, non-negative, at most 255, into
+        /// `row`.
+        #[target_feature(enable = "avx512f")]
+        pub(super) fn store_unsigned(row: &mut [u8; 16], v: Vector) {
+            // SAFETY: `row` is the 16 bytes stored.
+            unsafe { _mm_storeu_si128(row.as_mut_ptr().cast(), _mm512_cvtusepi32_epi8(v)) }
+        }
+
+        /// Each of the 16 lanes of `v`, at least −128, at most 127, into
+        /// `row` as int8.
+        #[target_feature(enable = "avx512f")]
+        pub(super) fn store_signed(row: &mut [u8; 16], v: Vector) {
+            // SAFETY: `row` is the 16 bytes stored.
+            unsafe { _mm_storeu_si128(row.as_mut_ptr().cast(), _mm512_cvtsepi32_epi8(v)) }
+        }
     }
 
     /// The intrinsics of ymm registers by the names the tiles use.
@@ -1728,9 +1800,9 @@ mod x86 {
             _mm256_max_epi32 as max_epi32, _mm256_min_epi32 as min_epi32,
             _mm256_mul_epi32 as mul_epi32, _mm256_set1_epi32 as set1_epi32,
             _mm256_set1_epi64x as set1_epi64, _mm256_set1_epi8 as set1_epi8,
-            _mm256_setzero_si256 as setzero, _mm256_slli_epi64 as slli_epi64,
-            _mm256_sra_epi64 as sra_epi64, _mm256_srli_epi64 as srli_epi64,
-            _mm256_storeu_si256 as storeu, _mm256_sub_epi32 as sub_epi32, _mm256_xor_si256 as xor,
+            _mm256_setzero_si256 as setzero, _mm256_sra_epi64 as sra_epi64,
+            _mm256_srli_epi64 as srli_epi64, _mm256_storeu_si256 as storeu,
+            _mm256_sub_epi32 as sub_epi32, _mm256_xor_si256 as xor,
         };
 
         /// The odd 32-bit lanes of `odd`, the even ones of `even`.
@@ -1745,6 +1817,22 @@ mod x86 {
             // SAFETY: `row` is the 8 bytes stored.
             unsafe { _mm_storel_epi64(row.as_mut_ptr().cast(), _mm256_cvtepi32_epi8(v)) }
         }
+
+        /// Each of the 8 lanes of `v`, non-negative, at most 255, into
+        /// `row`.
+        #[target_feature(enable = "avx512f,avx512vl")]
+        pub(super) fn store_unsigned(row: &mut [u8; 8], v: Vector) {
+            // SAFETY: `row` is the 8 bytes stored.
+            unsafe { _mm_storel_epi64(row.as_mut_ptr().cast(), _mm256_cvtusepi32_epi8(v)) }
+        }
+
+        /// Each of the 8 lanes of `v`, at least −128, at most 127, into
+        /// `row` as int8.
+        #[target_feature(enable = "avx512f,avx512vl")]
+        pub(super) fn store_signed(row: &mut [u8; 8], v: Vector) {
+            // SAFETY: `row` is the 8 bytes stored.
+            unsafe { _mm_storel_epi64(row.as_mut_ptr().cast(), _mm256_cvtsepi32_epi8(v)) }
+        }
     }
 
     /// Defines, in a module of its own, the tile kernels
@@ -1756,8 +1844,9 @@ mod x86 {
     /// 128 times the sums can be taken back out with the constants. Then
     /// tract's requantization, `(2·v·mult + 2^(shift − 1)) >> shift`, as
     /// `(v·mult + 2^(shift − 2)) >> (shift − 1)` (the same floor) in
-    /// 64-bit lanes, even and odd ones apart; the zero point, the clamps,
-    /// the low bytes.
+    /// 64-bit lanes, even and odd ones apart, the zero point in the
+    /// rounding constant; the clamps and the bytes as
+    /// [`super::Narrowing`] says.
     macro_rules! vnni_tiles {
         ($module:ident, $r:literal, $w:ident) => {
             pub(super) mod $module {
@@ -1806,7 +1895,7 @@ mod x86 {
                 }
 
                 /// Row j of `out`: `v[j]` plus the lanes' constants and
-                /// `constants[j]`, requantized.
+                /// `constants[j]`, requantized ([`super::Narrowing`]).
                 #[inline]
                 #[target_feature(enable = "avx2,avx512f,avx512bw,avx512vl,avx512vnni")]
                 pub(in super::super) fn requantize(
@@ -1816,20 +1905,41 @@ mod x86 {
                     requant: &Requant,
                     out: &mut [[u8; R]; R],
                 ) {
+                    use super::Narrowing;
                     // SAFETY: R i32 are one register's bytes.
                     let lane_offsets = unsafe { loadu(lane_offsets.as_ptr().cast()) };
+                    let narrowing = Narrowing::of(requant);
                     let mult = set1_epi64(i64::from(requant.mult));
-                    let round = set1_epi64(1 << (requant.shift - 2));
-                    let shift = _mm_cvtsi32_si128(requant.shift as i32 - 1);
-                    let zero_point = set1_epi32(requant.zero_point);
-                    let (high, low) = (set1_epi32(requant.high), set1_epi32(requant.low));
-                    let flip = set1_epi32(i32::from(requant.flip));
-                    let scale = |v| sra_epi64(add_epi64(mul_epi32(v, mult), round), shift);
-                    for ((row, v), constant) in out.iter_mut().zip(v).zip(constants) {
+                    let round = set1_epi64(narrowing.rounding(requant));
+                    let even_shift = _mm_cvtsi32_si128(requant.shift as i32 - 1);
+                    let odd_shift = _mm_cvtsi32_si128(requant.shift as i32 - 33);
+                    let low = set1_epi32(narrowing.low(requant));
+                    let scaled = |v: &Vector, constant: &i32| {
                         let v = add_epi32(add_epi32(*v, lane_offsets), set1_epi32(*constant));
-                        let odd = slli_epi64::<32>(scale(srli_epi64::<32>(v)));
-                        let scaled = add_epi32(blend_odd(scale(v), odd), zero_point);
-                        store_bytes(row, xor(max_epi32(min_epi32(scaled, high), low), flip));
+                        let even = sra_epi64(add_epi64(mul_epi32(v, mult), round), even_shift);
+                        let odd = mul_epi32(srli_epi64::<32>(v), mult);
+                        blend_odd(even, sra_epi64(add_epi64(odd, round), odd_shift))
+                    };
+                    let rows = out.iter_mut().zip(v).zip(constants);
+                    match narrowing {
+                        Narrowing::Unsigned => {
+                            for ((row, v), constant) in rows {
+                                store_unsigned(row, max_epi32(scaled(v, constant), low));
+                            }
+                        }
+                        Narrowing::Signed => {
+                            for ((row, v), constant) in rows {
+                                store_signed(row, max_epi32(scaled(v, constant), low));
+                            }
+                        }
+                        Narrowing::Clamped => {
+                            let high = set1_epi32(requant.high);
+                            let flip = set1_epi32(i32::from(requant.flip));
+                            for ((row, v), constant) in rows {
+                                let clamped = max_epi32(min_epi32(scaled(v, constant), high), low);
+                                store_bytes(row, xor(clamped, flip));
+                            }
+                        }
                     }
                 }
 
@@ -2142,6 +2252,30 @@ pub(crate) mod tests {
                     low: 30,
                     flip: 0,
                 },
+                Requant {
+                    mult: 1_563_300_864,
+                    shift: 38,
+                    zero_point: 100,
+                    high: 255,
+                    low: 0,
+                    flip: 0x80,
+                },
+                Requant {
+                    mult: 1_222_290_560,
+                    shift: 36,
+                    zero_point: 3,
+                    high: 90,
+                    low: 3,
+                    flip: 0x80,
+                },
+                Requant {
+                    mult: i32::MAX,
+                    shift: MAX_SHIFT,
+                    zero_point: 255,
+                    high: 255,
+                    low: 0,
+                    flip: 0,
+                },
             ] {
                 let want: [[u8; R]; R] = std::array::from_fn(|j| {
                     std::array::from_fn(|i| {
@@ -2168,6 +2302,70 @@ pub(crate) mod tests {
                     );
                     assert_eq!(got, want, "{name} kernel, {R} wide, k {k}, {requant:?}");
                 }
+            }
+        }
+    }
+
+    /// The AVX-512 tiles' requantization, 16 and 8 wide, against
+    /// [`Requant::apply`] at i32's extremes and around them, at the
+    /// smallest and largest shifts, with each way of making the bytes
+    /// (saturating unsigned and signed, clamped) and a lower clamp above
+    /// the upper.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn vector_requantization_is_tracts_at_the_extremes() {
+        if !Isa::best().avx512_vnni() {
+            return;
+        }
+        let mut values = vec![i32::MIN, i32::MIN + 1, -1, 0, 1, i32::MAX - 1, i32::MAX];
+        values.extend(bytes(4 * 57, 7).chunks_exact(4).map(|b| {
+            let v = i32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+            v >> (v as u32 % 24)
+        }));
+        let mut cases = Vec::new();
+        for (mult, shift) in [
+            (1 << 30, 33),
+            (i32::MAX, 33),
+            (1_500_000_001, 47),
+            (i32::MAX, MAX_SHIFT),
+        ] {
+            for (zero_point, high, low, flip) in [
+                (0, 255, 0, 0),
+                (255, 255, 17, 0),
+                (0, 255, 0, 0x80),
+                (200, 255, 200, 0x80),
+                (128, 140, 100, 0),
+                (7, 90, 3, 0x80),
+                (50, 20, 30, 0),
+            ] {
+                cases.push(Requant {
+                    mult,
+                    shift,
+                    zero_point,
+                    high,
+                    low,
+                    flip,
+                });
+            }
+        }
+        for requant in &cases {
+            for (row, chunk) in values.chunks(16).enumerate() {
+                let v: [i32; 16] = std::array::from_fn(|i| chunk.get(i).copied().unwrap_or(0));
+                let want: [u8; 16] = std::array::from_fn(|i| requant.apply(v[i]));
+                let zeros = [0i32; 16];
+                let mut wide = [[0u8; 16]; 16];
+                let mut narrow = [[0u8; 8]; 8];
+                // SAFETY: the CPU has AVX-512 F, BW, VL and VNNI (checked
+                // above); each vector is its 16 or 8 i32's bytes.
+                unsafe {
+                    use std::arch::x86_64::{_mm256_loadu_si256, _mm512_loadu_si512};
+                    let wide_v = [_mm512_loadu_si512(v.as_ptr().cast()); 16];
+                    let narrow_v = [_mm256_loadu_si256(v.as_ptr().cast()); 8];
+                    x86::w16::requantize(&wide_v, &zeros, &zeros, requant, &mut wide);
+                    x86::w8::requantize(&narrow_v, &[0; 8], &[0; 8], requant, &mut narrow);
+                }
+                assert_eq!(wide[5], want, "16 wide, row {row}, {requant:?}");
+                assert_eq!(narrow[3], want[..8], "8 wide, row {row}, {requant:?}");
             }
         }
     }
