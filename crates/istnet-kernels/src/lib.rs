@@ -855,7 +855,7 @@ fn replacement(model: &TypedModel, node: &TypedNode, isa: Isa) -> Option<Box<dyn
         if MaxOverLastAxis::replaces(pool, input) {
             Some(Box::new(MaxOverLastAxis))
         } else {
-            WindowMax::replacing(pool, input).map(|op| Box::new(op) as Box<dyn TypedOp>)
+            WindowMax::replacing(pool, input, isa).map(|op| Box::new(op) as Box<dyn TypedOp>)
         }
     }
 }

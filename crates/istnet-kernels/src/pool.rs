@@ -7,10 +7,13 @@
 //! visitor, one window and one value at a time. Here each output
 //! row is first the maximum, value by value, of its window's input rows
 //! (whole rows at once, which the compiler makes vector maxima), then
-//! each output the maximum of its window's columns in that row, a column
-//! of the window at a time (for strides 1 and 2 a constant stride, whose
-//! loads the compiler vectorises; `cargo bench --bench kernels --
-//! window_max` compares the two).
+//! each output the maximum of its window's columns in that row: for the
+//! ResNet stem's three columns by two, of consecutive pairs of the row
+//! padded with the lowest value (loads the compiler makes vector loads
+//! and shuffles); else a column of the window at a time (for strides 1
+//! and 2 a constant stride). On x86 both passes are compiled for AVX2,
+//! and u8 images' for AVX-512 BW, where the [`Isa`] has them (`cargo
+//! bench --bench kernels -- window_max` compares tract's and this).
 //!
 //! The maxima are tract's: from the type's lowest value (`f32::MIN`, 0), a
 //! value replaces the running maximum only when greater (so NaN never
@@ -23,6 +26,7 @@ use std::cell::RefCell;
 use std::ops::Range;
 
 use super::strided;
+use crate::Isa;
 
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::cnn::{OptMaxPool, PoolSpec};
@@ -41,6 +45,8 @@ pub struct WindowMax {
     /// Output height and width.
     output: [usize; 2],
     datum_type: DatumType,
+    /// The instructions of its passes.
+    isa: Isa,
 }
 
 thread_local! {
@@ -52,9 +58,14 @@ thread_local! {
 
 impl WindowMax {
     /// The pool of tract's `spec` on NCHW images of `input` (height,
-    /// width) of `datum_type`, if it is f32 or u8 with no dilation; `None`
-    /// for what it does not compute.
-    pub fn new(spec: &PoolSpec, input: [usize; 2], datum_type: DatumType) -> Option<WindowMax> {
+    /// width) of `datum_type`, if it is f32 or u8 with no dilation, in the
+    /// instructions of `isa`; `None` for what it does not compute.
+    pub fn new(
+        spec: &PoolSpec,
+        input: [usize; 2],
+        datum_type: DatumType,
+        isa: Isa,
+    ) -> Option<WindowMax> {
         let ones = |v: &Option<TVec<usize>>| v.as_ref().is_none_or(|v| v.iter().all(|&d| d == 1));
         let &[rows, columns] = spec.kernel_shape.as_slice() else {
             return None;
@@ -87,18 +98,19 @@ impl WindowMax {
             input,
             output: [y.convoluted, x.convoluted],
             datum_type,
+            isa,
         })
     }
 
     /// The substitute for tract's `pool` on `input`, if it is a max pool
     /// of f32 or u8 NCHW images with no index output.
-    pub(super) fn replacing(pool: &OptMaxPool, input: &TypedFact) -> Option<WindowMax> {
+    pub(super) fn replacing(pool: &OptMaxPool, input: &TypedFact, isa: Isa) -> Option<WindowMax> {
         let shape = input.shape.as_concrete()?;
         let &[_, _, height, width] = shape else {
             return None;
         };
         pool.with_index_outputs.is_none().then_some(())?;
-        WindowMax::new(&pool.pool_spec, [height, width], input.datum_type)
+        WindowMax::new(&pool.pool_spec, [height, width], input.datum_type, isa)
     }
 
     /// The input rows of output row `y`'s window inside the image.
@@ -130,44 +142,90 @@ impl WindowMax {
         let mut ys = output.try_as_plain_ram_mut()?;
         if self.datum_type == DatumType::U8 {
             let (xs, ys) = (xs.as_slice::<u8>()?, ys.as_slice_mut::<u8>()?);
-            BYTE_ROW.with_borrow_mut(|row| self.pool(xs, ys, 0, u8::max, row));
+            BYTE_ROW.with_borrow_mut(|row| self.pool_in(xs, ys, 0, row));
         } else {
             let (xs, ys) = (xs.as_slice::<f32>()?, ys.as_slice_mut::<f32>()?);
-            let max = |m: f32, v: f32| if v > m { v } else { m };
-            ROW.with_borrow_mut(|row| self.pool(xs, ys, f32::MIN, max, row));
+            ROW.with_borrow_mut(|row| self.pool_in(xs, ys, f32::MIN, row));
         }
         Ok(output)
     }
 
+    /// [`pool`](Self::pool) in the instructions of the pool's [`Isa`].
+    fn pool_in<T: Maximum>(&self, xs: &[T], ys: &mut [T], lowest: T, row: &mut Vec<T>) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if self.isa.avx512_vnni() && T::WIDE {
+                // SAFETY: an `Isa` at avx512vnni (the level with AVX-512
+                // BW) exists only where the CPU has AVX-512F and BW and
+                // AVX2 (`Isa::new`).
+                return unsafe { self.pool_avx512(xs, ys, lowest, row) };
+            }
+            if self.isa.avx2() {
+                // SAFETY: one at avx2 only where it has AVX2.
+                return unsafe { self.pool_avx2(xs, ys, lowest, row) };
+            }
+        }
+        self.pool(xs, ys, lowest, row)
+    }
+
+    /// [`pool`](Self::pool) compiled for AVX-512.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512bw,avx2")]
+    unsafe fn pool_avx512<T: Maximum>(&self, xs: &[T], ys: &mut [T], lowest: T, row: &mut Vec<T>) {
+        self.pool(xs, ys, lowest, row)
+    }
+
+    /// [`pool`](Self::pool) compiled for AVX2.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn pool_avx2<T: Maximum>(&self, xs: &[T], ys: &mut [T], lowest: T, row: &mut Vec<T>) {
+        self.pool(xs, ys, lowest, row)
+    }
+
     /// The pooled images `ys` of the images `xs`: every output the
-    /// `max(running, value)` over its window's values from `lowest`; `row`
-    /// the reused row of maxima over a window's input rows.
-    fn pool<T: Copy>(
-        &self,
-        xs: &[T],
-        ys: &mut [T],
-        lowest: T,
-        max: impl Fn(T, T) -> T,
-        row: &mut Vec<T>,
-    ) {
+    /// [`Maximum::max`] of the running maximum and each of its window's
+    /// values, from `lowest`; `row` the reused row of maxima over a
+    /// window's input rows, `before` values of `lowest` ahead of it and
+    /// as many after it as the last window reaches.
+    #[inline(always)]
+    fn pool<T: Maximum>(&self, xs: &[T], ys: &mut [T], lowest: T, row: &mut Vec<T>) {
         let [height, width] = self.input;
         let [rows, columns] = self.output;
         if xs.is_empty() || ys.is_empty() {
             return;
         }
-        row.resize(width, lowest);
+        let before = self.before[1];
+        // One value more than the last window reaches: the pairs below
+        // end with the first of a whole pair.
+        let reach = (columns - 1) * self.stride[1] + self.window[1] + 1;
+        row.clear();
+        row.resize(reach.max(before + width), lowest);
+        // The stem's three columns by two: output x is the maximum of
+        // pair x and the first of pair x + 1 of the padded row, whose
+        // padding, `lowest`, changes no maximum (the row's maxima are
+        // never below it, nor NaN).
+        let pairs = self.window[1] == 3 && self.stride[1] == 2;
         for (image, pooled) in xs
             .chunks_exact(height * width)
             .zip(ys.chunks_exact_mut(rows * columns))
         {
             for (y, pooled) in pooled.chunks_exact_mut(columns).enumerate() {
-                row.fill(lowest);
+                let inside = &mut row[before..before + width];
+                inside.fill(lowest);
                 let lines = self.rows(y);
                 for line in image[lines.start * width..lines.end * width].chunks_exact(width) {
-                    for (m, &v) in row.iter_mut().zip(line) {
-                        *m = max(*m, v);
+                    for (m, &v) in inside.iter_mut().zip(line) {
+                        *m = m.max(v);
                     }
                 }
+                if pairs {
+                    let pairs = row.as_chunks::<2>().0;
+                    for ((out, pair), next) in pooled.iter_mut().zip(pairs).zip(&pairs[1..]) {
+                        *out = pair[0].max(pair[1]).max(next[0]);
+                    }
+                    continue;
+                }
+                let row = &row[before..before + width];
                 pooled.fill(lowest);
                 for k in 0..self.window[1] {
                     let (stride, before) = (self.stride[1], self.before[1]);
@@ -177,11 +235,42 @@ impl WindowMax {
                     }
                     let first = outputs.start * stride + k - before;
                     strided::each(&mut pooled[outputs], &row[first..], stride, |m, v| {
-                        *m = max(*m, v);
+                        *m = m.max(v);
                     });
                 }
             }
         }
+    }
+}
+
+/// The values a [`WindowMax`] pools, and tract's maximum of them.
+trait Maximum: Copy {
+    /// Whether the passes run faster compiled for AVX-512 than for AVX2
+    /// (`cargo bench --bench kernels -- window_max`).
+    const WIDE: bool;
+
+    /// `value` where it is greater than `self`, else `self` (so NaN never
+    /// replaces a maximum).
+    fn max(self, value: Self) -> Self;
+}
+
+impl Maximum for f32 {
+    const WIDE: bool = false;
+    #[inline(always)]
+    fn max(self, value: f32) -> f32 {
+        if value > self {
+            value
+        } else {
+            self
+        }
+    }
+}
+
+impl Maximum for u8 {
+    const WIDE: bool = true;
+    #[inline(always)]
+    fn max(self, value: u8) -> u8 {
+        Ord::max(self, value)
     }
 }
 
@@ -231,7 +320,8 @@ mod tests {
     /// reaches past the image (ONNX's ceil mode); f32 values of both signs
     /// (a padding read as 0 would show), NaN, infinities, and a window of
     /// negative infinity and NaN only (`f32::MIN`, as tract gives); the
-    /// same windows on u8 images, with 0 and 255.
+    /// same windows on u8 images, with 0 and 255; at every level of this
+    /// CPU.
     #[test]
     fn matches_tract_max_pool() -> TractResult<()> {
         let cases = [
@@ -248,6 +338,13 @@ mod tests {
                 [7, 5],
             ),
             ([2, 2], [2, 2], PaddingSpec::Valid, [8, 6]),
+            ([3, 3], [2, 2], PaddingSpec::Valid, [7, 9]),
+            (
+                [3, 3],
+                [2, 2],
+                PaddingSpec::Explicit(tvec![2, 2], tvec![0, 0]),
+                [6, 7],
+            ),
             (
                 [3, 2],
                 [2, 1],
@@ -316,18 +413,25 @@ mod tests {
         let source = model.add_source("x", input.datum_type().fact(shape))?;
         let out = model.wire_node("pool", pool, &[source])?;
         model.select_output_outlets(&out)?;
-        let mut model = model.into_optimized()?;
+        let model = model.into_optimized()?;
         let want = model
             .clone()
             .into_runnable()?
             .run(tvec!(input.clone().into()))?;
-        assert_eq!(substitute(&mut model, Isa::best()), 1, "{case}");
-        let got = model.into_runnable()?.run(tvec!(input.into()))?;
-        assert_eq!(got[0].shape(), want[0].shape(), "{case}");
-        assert_eq!(got[0].datum_type(), want[0].datum_type(), "{case}");
-        let got = got[0].try_as_plain_ram()?;
         let want = want[0].try_as_plain_ram()?;
-        assert_eq!(got.as_bytes(), want.as_bytes(), "{case}");
+        for isa in Isa::supported() {
+            let case = format!("{case} at {isa}");
+            let mut model = model.clone();
+            assert_eq!(substitute(&mut model, isa), 1, "{case}");
+            let got = model.into_runnable()?.run(tvec!(input.clone().into()))?;
+            assert_eq!(got[0].shape(), want.shape(), "{case}");
+            assert_eq!(got[0].datum_type(), want.datum_type(), "{case}");
+            assert_eq!(
+                got[0].try_as_plain_ram()?.as_bytes(),
+                want.as_bytes(),
+                "{case}"
+            );
+        }
         Ok(())
     }
 
@@ -346,7 +450,7 @@ mod tests {
             input_channels: 1,
             output_channels: 1,
         };
-        let pool = WindowMax::new(&spec, [3, 4], DatumType::F32).context("a pool")?;
+        let pool = WindowMax::new(&spec, [3, 4], DatumType::F32, Isa::best()).context("a pool")?;
         let xs = [
             -1.0f32, -2.0, -3.0, -4.0, -5.0, -6.0, -7.0, -8.0, -9.0, -10.0, -11.0, -12.0,
         ];
