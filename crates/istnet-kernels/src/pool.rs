@@ -246,7 +246,7 @@ impl WindowMax {
 /// The values a [`WindowMax`] pools, and tract's maximum of them.
 trait Maximum: Copy {
     /// Whether the passes run faster compiled for AVX-512 than for AVX2
-    /// (`cargo bench --bench kernels -- window_max`).
+    /// (the stem's pools in `tract_check --profile`: u8's do, f32's not).
     const WIDE: bool;
 
     /// `value` where it is greater than `self`, else `self` (so NaN never
