@@ -247,6 +247,7 @@ impl WindowMax {
 trait Maximum: Copy {
     /// Whether the passes run faster compiled for AVX-512 than for AVX2
     /// (the stem's pools in `tract_check --profile`: u8's do, f32's not).
+    #[cfg(target_arch = "x86_64")]
     const WIDE: bool;
 
     /// `value` where it is greater than `self`, else `self` (so NaN never
@@ -255,6 +256,7 @@ trait Maximum: Copy {
 }
 
 impl Maximum for f32 {
+    #[cfg(target_arch = "x86_64")]
     const WIDE: bool = false;
     #[inline(always)]
     fn max(self, value: f32) -> f32 {
@@ -267,6 +269,7 @@ impl Maximum for f32 {
 }
 
 impl Maximum for u8 {
+    #[cfg(target_arch = "x86_64")]
     const WIDE: bool = true;
     #[inline(always)]
     fn max(self, value: u8) -> u8 {
