@@ -58,7 +58,12 @@
 //!   once): one pass from bytes to bytes in place of four over floats.
 //!   Where tract offsets uint8 values into int8 for its int8 products
 //!   (`OffsetU8asI8`), the [`QuantizeU8`], [`RequantizedSum`] or
-//!   [`ProductK4`] before it writes the int8 values itself.
+//!   [`ProductK4`] before it writes the int8 values itself. A
+//!   [`QuantizeU8`] of a `Concat` of [`DequantizeU8`]s (the estimators'
+//!   concatenated per-point features) is one [`TableConcat`], with
+//!   AVX-512 VBMI or NEON: each input's dequantization and the
+//!   quantization after them are one table of 256 bytes, looked up a
+//!   vector at a time (the `lookup` module).
 //! - [`MaxOverLastAxis`] for tract's `OptMaxPool` where the window is the
 //!   whole last axis (PointNet++'s max over the K neighbours, a (1, K)
 //!   max pool in the export): tract walks the window one tap at a time
@@ -68,7 +73,8 @@
 //! - [`WindowMax`] for tract's other f32 and u8 `OptMaxPool`s of NCHW
 //!   images (the ResNet stem's 3x3, stride 2): tract walks each window one value
 //!   at a time; here output rows are maxima of whole input rows, then of
-//!   each window's columns (the `pool` module).
+//!   each window's columns (for the stem's, of pairs of the row), compiled
+//!   for the CPU's vectors (the `pool` module).
 //! - [`ElementGather`] for tract's `GatherElements` of f32 data (the
 //!   chosen pixels' features, each point's category's coordinates):
 //!   tract looks values up one at a time through a growing vector or
@@ -199,6 +205,7 @@ mod helper;
 mod implicit;
 mod interpolation;
 pub mod isa;
+mod lookup;
 mod panels;
 mod plan;
 mod pool;
@@ -216,6 +223,7 @@ pub use gather::{ElementGather, RowGather, WeightedGather};
 pub use implicit::ConvK4;
 pub use interpolation::{Contracted, SparseProduct};
 pub use isa::{Isa, Level, ISTNET_ISA};
+pub use lookup::TableConcat;
 pub use panels::{PackK4, PatchesK4};
 pub use plan::{keep_freed_memory, optimise, optimise_with_kernels, plan, plan_for};
 pub use pool::WindowMax;
@@ -260,7 +268,9 @@ use tract_onnx::tract_core::ops::quant::{DequantizeLinearF32, OffsetU8asI8, Quan
 /// takes tract's offsets of uint8 values into int8, and the packs of
 /// products' outputs, into the kernels before them
 /// ([`offsets_taken_in`]), and each [`PatchesK4`] into the product that
-/// reads it, as a [`ConvK4`], where that runs it. Returns
+/// reads it, as a [`ConvK4`], where that runs it, and makes each
+/// quantization of a concatenation of dequantizations one
+/// [`TableConcat`] ([`concats_through_tables`]). Returns
 /// how many nodes changed (a skipped round trip counts its second cast; a
 /// consumer that cannot be rewired keeps reading the cast, with the same
 /// values; a pooled product counts once more).
@@ -285,7 +295,31 @@ pub fn substitute(model: &mut TypedModel, isa: Isa) -> usize {
     let offsets = offsets_taken_in(model);
     #[cfg(target_arch = "x86_64")]
     let offsets = offsets + implicit::patches_taken_in(model, isa);
-    changed + pooled + offsets
+    changed + pooled + offsets + concats_through_tables(model, isa)
+}
+
+/// Puts a [`TableConcat`] in place of each [`QuantizeU8`] of a
+/// concatenation of [`DequantizeU8`]s of uint8 tensors, where `isa` has
+/// vector lookups ([`TableConcat::replacing`]), reading the
+/// dequantizations' inputs; the concatenation, and each dequantization
+/// with no other consumer, are left without any. Returns how many nodes
+/// changed.
+fn concats_through_tables(model: &mut TypedModel, isa: Isa) -> usize {
+    let mut changed = 0;
+    for id in 0..model.nodes().len() {
+        let Some((op, inputs)) = TableConcat::replacing(model, model.node(id), isa) else {
+            continue;
+        };
+        model.node_mut(id).op = Box::new(op);
+        // Slot 0 replaces the concatenation, each next one is pushed in
+        // order: `add_edge` cannot refuse them.
+        let rewired = inputs
+            .iter()
+            .enumerate()
+            .all(|(slot, &input)| model.add_edge(input, InletId::new(id, slot)).is_ok());
+        changed += usize::from(rewired);
+    }
+    changed
 }
 
 /// Takes each of tract's `OffsetU8asI8` (uint8 values offset by −128 into

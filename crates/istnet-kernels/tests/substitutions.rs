@@ -326,7 +326,7 @@ fn shipped_int8_graph_runs_its_products_on_integer_kernels() {
         let (model, _) = optimise_with_kernels(&onnx, &facts, isa).expect("the plan");
         let (mut ours, mut matvec_by_tract, mut matrices_by_tract, mut quantize) = (0, 0, 0, 0);
         let (mut dequantize, mut dequantize_by_tract, mut sums) = (0, 0, 0);
-        let (mut differences, mut convs, mut narrow) = (0, 0, 0);
+        let (mut differences, mut convs, mut narrow, mut tables) = (0, 0, 0, 0);
         for node in model.nodes() {
             if node.op().name() == "PackK4" {
                 let fact = &node.outputs[0].fact;
@@ -349,6 +349,7 @@ fn shipped_int8_graph_runs_its_products_on_integer_kernels() {
                     convs += 1;
                 }
                 "QuantizeU8" => quantize += 1,
+                "TableConcat" => tables += 1,
                 "RequantizedSum" => sums += 1,
                 "SubRepeated" => {
                     let quantized = node
@@ -393,9 +394,12 @@ fn shipped_int8_graph_runs_its_products_on_integer_kernels() {
         };
         let offsets_kept = kept("OffsetU8asI8", &["ProductK4", "ConvK4", "QuantizeU8"]);
         let packs_kept = kept("PackK4", &["ProductK4"]);
-        let with_prelu = plan
+        // Over the model's nodes, not the plan's: a concatenation through
+        // tables reads past the dequantizations it made its tables of.
+        let with_prelu = model
+            .nodes()
             .iter()
-            .filter_map(|&id| model.node(id).op_as::<ElementWiseOp>())
+            .filter_map(|node| node.op_as::<ElementWiseOp>())
             .filter_map(|op| op.0.downcast_ref::<DequantizeU8>())
             .filter(|op| matches!(op.activation, Activation::PRelu { .. }))
             .count();
@@ -415,9 +419,15 @@ fn shipped_int8_graph_runs_its_products_on_integer_kernels() {
         assert_eq!(sums, requantized, "{at}: RequantizedSum");
         assert_eq!(differences, quantized, "{at}: SubRepeated quantized");
         assert_eq!(
-            quantize + sums + differences,
+            quantize + tables + sums + differences,
             borders,
             "{at}: quantizations"
+        );
+        let lookups = isa.avx512_vbmi() || isa.neon();
+        assert_eq!(
+            tables > 0,
+            lookups,
+            "{at}: {tables} concatenations through tables"
         );
         assert!(dequantize > 0, "{at}: no DequantizeU8");
         assert_eq!(
