@@ -1,4 +1,5 @@
-//! tract's `GatherElements` of f32 data by rows: [`ElementGather`]; and
+//! tract's `GatherElements` of f32 or uint8 data by rows:
+//! [`ElementGather`]; and
 //! PointNet++'s interpolation, a `Gather` of rows, their products with
 //! weights and the sum over the neighbours, as one pass:
 //! [`WeightedGather`].
@@ -11,7 +12,12 @@
 //! through ndarray's per-element coordinates. Here each row of the indices (its last axis) reads one row of
 //! the data, its offset from the row's coordinates counted once, and
 //! along the last axis the value 16 indices ahead is asked of the cache
-//! (the chosen pixels' reads are misses).
+//! (the chosen pixels' reads are misses). In the int8 graph the trunk's
+//! features are uint8 before their dequantization: [`substitute`]
+//! gathers them first and dequantizes the gathered values alone
+//! ([`ElementGather::before_dequantization`]).
+//!
+//! [`substitute`]: crate::substitute
 
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::array::{Gather, GatherElements};
@@ -19,24 +25,64 @@ use tract_onnx::tract_core::ops::binary::TypedBinOp;
 use tract_onnx::tract_core::ops::math::Mul;
 use tract_onnx::tract_core::ops::nn::{Reduce, Reducer};
 
+use tract_onnx::tract_core::ops::element_wise::ElementWiseOp;
+
 use super::conv::copy_short;
 use super::{in_halves, Replacement};
-use crate::Isa;
+use crate::{DequantizeU8, Isa};
 
 /// For every coordinate of `indices` (i64, or an integer type cast to
-/// it), the f32 data at that coordinate with `axis` replaced by the
-/// index there, negative ones counted from the end of `axis`: tract's
-/// `GatherElements` of f32 data. The output has the indices' shape; off
-/// `axis` the indices may be shorter than the data.
+/// it), the f32 or uint8 data at that coordinate with `axis` replaced by
+/// the index there, negative ones counted from the end of `axis`:
+/// tract's `GatherElements` of such data. The output has the indices'
+/// shape and the data's type; off `axis` the indices may be shorter than
+/// the data.
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
 pub struct ElementGather {
     pub axis: usize,
 }
 
 impl ElementGather {
-    /// The kernel for tract's `op` on f32 `data`.
+    /// The kernel for tract's `op` on f32 or uint8 `data`.
     pub(super) fn replacing(op: &GatherElements, data: &TypedFact) -> Option<ElementGather> {
-        (data.datum_type == f32::datum_type()).then_some(ElementGather { axis: op.axis })
+        [f32::datum_type(), u8::datum_type()]
+            .contains(&data.datum_type)
+            .then_some(ElementGather { axis: op.axis })
+    }
+
+    /// Where `node` of `model` is an [`ElementGather`] of the output of a
+    /// [`DequantizeU8`] read by it alone (and not an output of `model`):
+    /// the patch that gathers the uint8 values and dequantizes the
+    /// gathered ones (the same values: the dequantization and its
+    /// activation are value by value), for `node`'s consumers.
+    pub(crate) fn before_dequantization(
+        model: &TypedModel,
+        node: &TypedNode,
+    ) -> TractResult<Option<TypedModelPatch>> {
+        let (Some(gather), [data, indices]) = (node.op_as::<ElementGather>(), &*node.inputs) else {
+            return Ok(None);
+        };
+        let producer = model.node(data.node);
+        let dequantization = producer
+            .op_as::<ElementWiseOp>()
+            .filter(|op| op.0.downcast_ref::<DequantizeU8>().is_some());
+        let (Some(dequantization), [bytes]) = (dequantization, &*producer.inputs) else {
+            return Ok(None);
+        };
+        let output = OutletId::new(node.id, 0);
+        let alone = producer.outputs.len() == 1
+            && producer.outputs[0].successors.len() == 1
+            && !model.outputs.contains(data);
+        if !alone {
+            return Ok(None);
+        }
+        let mut patch = TypedModelPatch::new(format!("{} before its dequantization", node.name));
+        let inputs = patch.taps(model, &[*bytes, *indices])?;
+        let gathered = patch.wire_node(&node.name, gather.clone(), &inputs)?;
+        let name = format!("{}.dequantized", node.name);
+        let dequantized = patch.wire_node(name, dequantization.clone(), &gathered)?[0];
+        patch.shunt_outside(model, output, dequantized)?;
+        Ok(Some(patch))
     }
 
     /// The gather of `data` at `indices`; an error naming the index and
@@ -45,28 +91,47 @@ impl ElementGather {
     pub fn run(&self, data: &Tensor, indices: &Tensor) -> TractResult<Tensor> {
         let (shape, index_shape) = (data.shape(), indices.shape());
         let axis = self.axis;
+        let typed = [f32::datum_type(), u8::datum_type()].contains(&data.datum_type());
         ensure!(
-            data.datum_type() == f32::datum_type()
+            typed
                 && index_shape.len() == shape.len()
                 && axis < shape.len()
                 && index_shape.iter().zip(shape).enumerate().all(|(i, (&n, &d))| i == axis || n <= d),
-            "ElementGather: {:?} data of {shape:?} at indices of {index_shape:?} on axis {axis}, wanted f32 of \
-             the same rank, the indices no longer off the axis",
+            "ElementGather: {:?} data of {shape:?} at indices of {index_shape:?} on axis {axis}, wanted f32 \
+             or uint8 of the same rank, the indices no longer off the axis",
             data.datum_type()
         );
         let indices = indices.cast_to::<i64>()?;
         let indices = indices.try_as_plain_ram()?;
         let indices = indices.as_slice::<i64>()?;
+        let mut output = Tensor::zero_dt(data.datum_type(), index_shape)?;
+        if data.datum_type() == u8::datum_type() {
+            self.gather::<u8>(data, indices, index_shape, &mut output)?;
+        } else {
+            self.gather::<f32>(data, indices, index_shape, &mut output)?;
+        }
+        Ok(output)
+    }
+
+    /// [`run`](Self::run)'s gather of `data` (of type T) at `indices`
+    /// (of `index_shape`) into `output`.
+    fn gather<T: Datum + Copy>(
+        &self,
+        data: &Tensor,
+        indices: &[i64],
+        index_shape: &[usize],
+        output: &mut Tensor,
+    ) -> TractResult<()> {
+        let (shape, axis) = (data.shape(), self.axis);
         let xs = data.try_as_plain_ram()?;
-        let xs = xs.as_slice::<f32>()?;
-        let mut output = Tensor::zero::<f32>(index_shape)?;
+        let xs = xs.as_slice::<T>()?;
         let mut ys = output.try_as_plain_ram_mut()?;
-        let ys = ys.as_slice_mut::<f32>()?;
+        let ys = ys.as_slice_mut::<T>()?;
         let rank = shape.len();
         let last = rank - 1;
         let (row, length) = (index_shape[last], shape[axis]);
         if ys.is_empty() {
-            return Ok(output);
+            return Ok(());
         }
         // The data's strides, and the coordinates of the output row
         // (every axis but the last) with its offset in the data.
@@ -110,7 +175,7 @@ impl ElementGather {
                 coordinates[i] = 0;
             }
         }
-        Ok(output)
+        Ok(())
     }
 }
 
@@ -131,7 +196,7 @@ fn along(index: i64, length: usize) -> Option<usize> {
 const AHEAD: usize = 16;
 
 /// Asks the cache for `xs[index]` where `index` is inside `xs`.
-fn prefetch(xs: &[f32], index: i64) {
+fn prefetch<T>(xs: &[T], index: i64) {
     #[cfg(target_arch = "x86_64")]
     if let Some(value) = usize::try_from(index).ok().and_then(|i| xs.get(i)) {
         use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
@@ -159,8 +224,13 @@ eval_by_run_of_two!(ElementGather);
 
 impl TypedOp for ElementGather {
     fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
-        let indices = inputs.get(1).context("ElementGather: no indices")?;
-        Ok(tvec!(f32::fact(indices.shape.clone())))
+        let (Some(data), Some(indices)) = (inputs.first(), inputs.get(1)) else {
+            bail!(
+                "ElementGather: {} inputs, wanted data and indices",
+                inputs.len()
+            );
+        };
+        Ok(tvec!(data.datum_type.fact(indices.shape.clone())))
     }
 
     as_op!();
@@ -644,6 +714,71 @@ mod tests {
                 ours,
                 "{case}, i32"
             );
+            let bytes: Vec<u8> = (0..n).map(|i| (i * 89 % 256) as u8).collect();
+            let bytes = Tensor::from_shape(shape, &bytes)?;
+            let ours = ElementGather { axis }.run(&bytes, &indices)?;
+            assert_eq!(ours, tract(axis, &bytes, &indices)?, "{case}, uint8");
+        }
+        Ok(())
+    }
+
+    /// tract's dequantization of uint8 data and the gather of its output
+    /// (the trunk's features at the chosen pixels), optimised, against
+    /// the substitute's plan at every level of this CPU: the same values,
+    /// with the gather reading the uint8 data (and the one dequantization
+    /// left, of the gathered values); a dequantization read by another
+    /// node too stays before the gather.
+    #[test]
+    fn gathers_before_the_dequantization() -> TractResult<()> {
+        use tract_onnx::tract_core::ops::quant::DequantizeLinearF32;
+        for shared in [false, true] {
+            let mut model = TypedModel::default();
+            let x = model.add_source("x", u8::fact([1, 4, 90]))?;
+            let at = model.add_source("at", i64::fact([1, 4, 17]))?;
+            let op = DequantizeLinearF32 {
+                scale: 0.07,
+                zero_point: 9,
+            };
+            let dequantized = model.wire_node("dq", op, &[x])?[0];
+            let gathered = model.wire_node("gather", GatherElements::new(2), &[dequantized, at])?;
+            let outputs = if shared {
+                vec![gathered[0], dequantized]
+            } else {
+                vec![gathered[0]]
+            };
+            model.select_output_outlets(&outputs)?;
+            let model = model.into_optimized()?;
+            let bytes: Vec<u8> = (0..360).map(|i| (i * 89 % 256) as u8).collect();
+            let inputs = tvec![
+                Tensor::from_shape(&[1, 4, 90], &bytes)?.into_tvalue(),
+                indices(&[1, 4, 17], 90)?.into_tvalue(),
+            ];
+            let want = model.clone().into_runnable()?.run(inputs.clone())?;
+            for isa in Isa::supported() {
+                let case = format!("at {isa}, the dequantization shared: {shared}");
+                let mut model = model.clone();
+                crate::substitute(&mut model, isa);
+                let plan = model.eval_order()?;
+                let gathers: Vec<_> = plan
+                    .iter()
+                    .filter_map(|&id| {
+                        let node = model.node(id);
+                        node.op_is::<ElementGather>()
+                            .then(|| node.outputs[0].fact.datum_type)
+                    })
+                    .collect();
+                let read = if shared {
+                    f32::datum_type()
+                } else {
+                    u8::datum_type()
+                };
+                assert_eq!(gathers, [read], "{case}");
+                let got = model.into_runnable()?.run(inputs.clone())?;
+                assert_eq!(got.len(), want.len(), "{case}");
+                for (got, want) in got.iter().zip(&want) {
+                    assert_eq!(**got, **want, "{case}");
+                }
+            }
         }
         Ok(())
     }

@@ -75,11 +75,13 @@
 //!   at a time; here output rows are maxima of whole input rows, then of
 //!   each window's columns (for the stem's, of pairs of the row), compiled
 //!   for the CPU's vectors (the `pool` module).
-//! - [`ElementGather`] for tract's `GatherElements` of f32 data (the
-//!   chosen pixels' features, each point's category's coordinates):
+//! - [`ElementGather`] for tract's `GatherElements` of f32 or uint8 data
+//!   (the chosen pixels' features, each point's category's coordinates):
 //!   tract looks values up one at a time through a growing vector or
 //!   ndarray's coordinates; here each row of indices reads one row of the
-//!   data (the `gather` module).
+//!   data (the `gather` module). Where it gathers a [`DequantizeU8`]'s
+//!   output alone (the int8 graph), it gathers the uint8 values and the
+//!   gathered ones alone are dequantized.
 //! - [`RowGather`] for tract's `Gather` of f32 rows (PointNet++'s
 //!   grouping of neighbours' and centroids' features): tract copies each
 //!   row with a call to `memcpy`; here rows are copied inline (the
@@ -268,7 +270,9 @@ use tract_onnx::tract_core::ops::quant::{DequantizeLinearF32, OffsetU8asI8, Quan
 /// takes tract's offsets of uint8 values into int8, and the packs of
 /// products' outputs, into the kernels before them
 /// ([`offsets_taken_in`]), and each [`PatchesK4`] into the product that
-/// reads it, as a [`ConvK4`], where that runs it, and makes each
+/// reads it, as a [`ConvK4`], where that runs it; gathers uint8 values
+/// before their dequantization ([`ElementGather::before_dequantization`]),
+/// and makes each
 /// quantization of a concatenation of dequantizations one
 /// [`TableConcat`] ([`concats_through_tables`]). Returns
 /// how many nodes changed (a skipped round trip counts its second cast; a
@@ -287,6 +291,18 @@ pub fn substitute(model: &mut TypedModel, isa: Isa) -> usize {
                 .iter()
                 .all(|s| model.add_edge(source, *s).is_ok())
             {
+                changed += 1;
+            }
+        }
+    }
+    for id in 0..model.nodes().len() {
+        let patch = ElementGather::before_dequantization(model, model.node(id));
+        // Applied to a copy, so that a patch tract cannot make or apply
+        // leaves the model as it was.
+        if let Ok(Some(patch)) = patch {
+            let mut patched = model.clone();
+            if patch.apply(&mut patched).is_ok() {
+                *model = patched;
                 changed += 1;
             }
         }
