@@ -468,6 +468,20 @@ mod permute {
     }
 }
 
+/// `out[i] = span[2·i]` (`span` 2·len − 1 long): a stride-2
+/// convolution's output row, in pairs the compiler deinterleaves in
+/// vector registers (`ld2` on aarch64), where a step-by iterator copies a
+/// byte at a time.
+fn every_second(span: &[u8], out: &mut [u8]) {
+    let (pairs, _) = span.as_chunks::<2>();
+    for (o, pair) in out.iter_mut().zip(pairs) {
+        *o = pair[0];
+    }
+    if let (Some(o), Some(&v)) = (out.get_mut(pairs.len()), span.get(2 * pairs.len())) {
+        *o = v;
+    }
+}
+
 /// The blocks of one panel from its rows, `row(offset)` for each im2col
 /// row's offset (zeros past k).
 #[inline(always)]
@@ -710,10 +724,17 @@ impl PatchesK4 {
         let slack = (2 * self.format.r).max(64);
         let offsets = tap_offsets(g);
         let mut bytes = Vec::new();
+        let mut rows = Vec::new();
         let mut values: TVec<Box<dyn MMMInputValue>> = tvec!();
         for batch in 0..g.batches {
             let padded = Padded::of(g, input, batch, pad, slack, bytes);
             let mut packed = writer.buffer(true)?;
+            if self.format.r <= 8 {
+                self.write_rows(&padded, &offsets, &writer, packed.as_bytes_mut(), &mut rows)?;
+                values.push(writer.value(packed)?);
+                bytes = padded.bytes;
+                continue;
+            }
             let panel_len = self.format.single_panel_len(k);
             in_halves(packed.as_bytes_mut(), panel_len, |panels, out| {
                 match self.format.r {
@@ -728,6 +749,55 @@ impl PatchesK4 {
             bytes = padded.bytes;
         }
         Ok(values)
+    }
+
+    /// Every panel of the patches of `padded` (whose im2col rows read at
+    /// `offsets`) into `packed`, for panels of at most 8 columns (aarch64's,
+    /// AVX2's): four im2col rows at a time into `rows` (each output row a
+    /// copy from the padded image, or every second value of one for a
+    /// stride of 2), then interleaved into every panel's block of them
+    /// ([`PanelWriter::write`]: `st4` on aarch64). Per panel, as for wider
+    /// ones, each 8-byte block would be reads and stores of its own.
+    fn write_rows(
+        &self,
+        padded: &Padded,
+        offsets: &[usize],
+        writer: &PanelWriter,
+        packed: &mut [u8],
+        rows: &mut Vec<u8>,
+    ) -> TractResult<()> {
+        let g = &self.geometry;
+        let (mn, [_, width], [sy, sx]) = (g.mn(), g.output, g.strides);
+        rows.resize(4 * mn, 0);
+        for (block, offsets) in offsets.chunks(4).enumerate() {
+            for (row, &offset) in rows.chunks_exact_mut(mn).zip(offsets) {
+                for (y, out) in row.chunks_exact_mut(width).enumerate() {
+                    let from = padded.slack + y * sy * padded.width + offset;
+                    let span = padded
+                        .bytes
+                        .get(from..from + (width - 1) * sx + 1)
+                        .with_context(|| {
+                            format!(
+                                "PatchesK4: row {y} reads past the {} bytes of the padded input",
+                                padded.bytes.len()
+                            )
+                        })?;
+                    match sx {
+                        1 => out.copy_from_slice(span),
+                        2 => every_second(span, out),
+                        _ => {
+                            for (o, &v) in out.iter_mut().zip(span.iter().step_by(sx)) {
+                                *o = v;
+                            }
+                        }
+                    }
+                }
+            }
+            let four =
+                std::array::from_fn(|i| (i < offsets.len()).then(|| &rows[i * mn..(i + 1) * mn]));
+            writer.write(packed, block, four)?;
+        }
+        Ok(())
     }
 
     /// Panels `panels` of the patches of `padded` (whose im2col rows read
