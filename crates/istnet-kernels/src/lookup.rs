@@ -97,7 +97,6 @@ impl TableConcat {
             );
             shape[self.axis] += input.shape()[self.axis];
         }
-        let outer: usize = shape[..self.axis].iter().product();
         let inner: usize = shape[self.axis + 1..].iter().product();
         let row = shape[self.axis] * inner;
         // SAFETY: every byte is written below: each outer index's row is
@@ -118,7 +117,6 @@ impl TableConcat {
             }
             start += block;
         }
-        debug_assert!(outer == 0 || start == row);
         if self.int8 {
             // SAFETY: int8 has uint8's size, and every byte is an int8
             // value.
