@@ -272,10 +272,9 @@ use tract_onnx::tract_core::ops::quant::{DequantizeLinearF32, OffsetU8asI8, Quan
 /// ([`offsets_taken_in`]), and each [`PatchesK4`] into the product that
 /// reads it, as a [`ConvK4`], where that runs it; gathers uint8 values
 /// before their dequantization ([`ElementGather::before_dequantization`]),
-/// and makes each
-/// quantization of a concatenation of dequantizations one
-/// [`TableConcat`] ([`concats_through_tables`]). Returns
-/// how many nodes changed (a skipped round trip counts its second cast; a
+/// and makes each quantization of a concatenation of dequantizations one
+/// [`TableConcat`] ([`concats_through_tables`]). Returns how many nodes
+/// changed (a skipped round trip counts its second cast; a
 /// consumer that cannot be rewired keeps reading the cast, with the same
 /// values; a pooled product counts once more).
 pub fn substitute(model: &mut TypedModel, isa: Isa) -> usize {
