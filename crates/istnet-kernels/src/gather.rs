@@ -31,6 +31,9 @@ use super::conv::copy_short;
 use super::{in_halves, Replacement};
 use crate::{DequantizeU8, Isa};
 
+/// The data types an [`ElementGather`] gathers.
+const GATHERED: [DatumType; 2] = [DatumType::F32, DatumType::U8];
+
 /// For every coordinate of `indices` (i64, or an integer type cast to
 /// it), the f32 or uint8 data at that coordinate with `axis` replaced by
 /// the index there, negative ones counted from the end of `axis`:
@@ -45,7 +48,7 @@ pub struct ElementGather {
 impl ElementGather {
     /// The kernel for tract's `op` on f32 or uint8 `data`.
     pub(super) fn replacing(op: &GatherElements, data: &TypedFact) -> Option<ElementGather> {
-        [f32::datum_type(), u8::datum_type()]
+        GATHERED
             .contains(&data.datum_type)
             .then_some(ElementGather { axis: op.axis })
     }
@@ -91,7 +94,7 @@ impl ElementGather {
     pub fn run(&self, data: &Tensor, indices: &Tensor) -> TractResult<Tensor> {
         let (shape, index_shape) = (data.shape(), indices.shape());
         let axis = self.axis;
-        let typed = [f32::datum_type(), u8::datum_type()].contains(&data.datum_type());
+        let typed = GATHERED.contains(&data.datum_type());
         ensure!(
             typed
                 && index_shape.len() == shape.len()
