@@ -170,7 +170,8 @@ pub struct Expected {
     /// Instructions per inference of one object, the float edge graph.
     pub insns_per_inference_fp32: u64,
     /// The same for the int8 edge graph, where it was counted (x86
-    /// without VNNI runs tract's int8 too slowly for an emulator).
+    /// without VNNI runs tract's int8 too slowly for an emulator, and
+    /// qemu 7.2 emulates no AVX-VNNI).
     pub insns_per_inference_int8: Option<u64>,
     /// Instructions per frame of the whole pipeline, 5 objects, with the
     /// board's model.
@@ -188,9 +189,10 @@ pub struct Expected {
 
 /// The kernels' instruction-set levels by `ISTNET_ISA`'s names (the
 /// `model` feature's `Level::ALL`; a test keeps the two the same).
-pub const ISA_LEVELS: [&str; 6] = [
+pub const ISA_LEVELS: [&str; 7] = [
     "portable",
     "avx2",
+    "avxvnni",
     "avx512",
     "avx512vnni",
     "neon",

@@ -4,8 +4,9 @@
 //! An [`Isa`] exists only for a level this CPU runs ([`Isa::new`] checks
 //! the CPU), so a kernel that holds one may call the `unsafe fn`s of its
 //! level: that is every target-feature function's safety argument.
-//! `ISTNET_ISA` (`avx512vnni`, `avx512`, `avx2`, `portable` on x86-64; `dotprod`,
-//! `neon` on aarch64) picks a lower level than the CPU's best, so that
+//! `ISTNET_ISA` (`avx512vnni`, `avx512`, `avxvnni`, `avx2`, `portable` on
+//! x86-64; `dotprod`, `neon` on aarch64) picks a lower level than the
+//! CPU's best, so that
 //! every path runs, and is tested, on one machine. tract's own kernels
 //! follow the CPU whatever the level, or tract's `TRACT_CPU_ISA`, which
 //! [`Level::tract_cpu_isa`] spells for the same level: both set, a
@@ -25,8 +26,11 @@ pub enum Level {
     /// Plain Rust, every CPU (x86-64 without AVX2, or another
     /// architecture).
     Portable,
-    /// x86-64 with AVX2 and FMA (Intel N100 class boards).
+    /// x86-64 with AVX2 and FMA.
     Avx2,
+    /// x86-64 at `Avx2` with AVX-VNNI, the VEX form of `vpdpbusd`, and no
+    /// AVX-512 (Intel's Gracemont cores: N100 class boards).
+    AvxVnni,
     /// x86-64 with AVX-512F as well as AVX2 and FMA.
     Avx512,
     /// x86-64 at `Avx512` with AVX-512 VNNI, BW and VL: the int8 products'
@@ -41,9 +45,10 @@ pub enum Level {
 
 impl Level {
     /// Every level, in the order of [`Isa::supported`].
-    pub const ALL: [Level; 6] = [
+    pub const ALL: [Level; 7] = [
         Level::Portable,
         Level::Avx2,
+        Level::AvxVnni,
         Level::Avx512,
         Level::Avx512Vnni,
         Level::Neon,
@@ -55,6 +60,7 @@ impl Level {
         match self {
             Level::Portable => "portable",
             Level::Avx2 => "avx2",
+            Level::AvxVnni => "avxvnni",
             Level::Avx512 => "avx512",
             Level::Avx512Vnni => "avx512vnni",
             Level::Neon => "neon",
@@ -80,6 +86,7 @@ impl Level {
             #[cfg(not(target_arch = "x86_64"))]
             Level::Portable => "",
             Level::Avx2 => ABOVE_AVX2,
+            Level::AvxVnni => "-avx512f,-avx512vnni,-avx512fp16,-amx-int8,-amx-bf16",
             Level::Avx512 => "-avx512vnni,-avxvnni,-amx-int8,-amx-bf16",
             Level::Avx512Vnni => "",
             Level::Neon => "-dotprod,-fp16,-sve2,-sme,-sme2",
@@ -96,6 +103,10 @@ impl Level {
             Level::Avx2 => {
                 std::arch::is_x86_feature_detected!("avx2")
                     && std::arch::is_x86_feature_detected!("fma")
+            }
+            #[cfg(target_arch = "x86_64")]
+            Level::AvxVnni => {
+                Level::Avx2.runs_here() && std::arch::is_x86_feature_detected!("avxvnni")
             }
             #[cfg(target_arch = "x86_64")]
             Level::Avx512 => {
@@ -180,9 +191,17 @@ impl Isa {
         self.0
     }
 
-    /// AVX2 and FMA (x86-64 at `avx2` or `avx512`).
+    /// AVX2 and FMA (x86-64 at `avx2` or any level above it).
     pub fn avx2(self) -> bool {
-        matches!(self.0, Level::Avx2 | Level::Avx512 | Level::Avx512Vnni)
+        matches!(
+            self.0,
+            Level::Avx2 | Level::AvxVnni | Level::Avx512 | Level::Avx512Vnni
+        )
+    }
+
+    /// AVX-VNNI with AVX2 and FMA, no AVX-512.
+    pub fn avx_vnni(self) -> bool {
+        self.0 == Level::AvxVnni
     }
 
     /// AVX-512F, AVX2 and FMA.
@@ -217,10 +236,10 @@ impl Isa {
     }
 
     /// Whether the kernels run int8 products here (`ProductK4`: SDOT at
-    /// `dotprod`, `vpdpbusd` at `avx512vnni`), where an int8 model
-    /// outruns the float one.
+    /// `dotprod`, `vpdpbusd` at `avxvnni` and `avx512vnni`), where an
+    /// int8 model outruns the float one.
     pub fn int8_products(self) -> bool {
-        self.dotprod() || self.avx512_vnni()
+        self.dotprod() || self.avx_vnni() || self.avx512_vnni()
     }
 }
 

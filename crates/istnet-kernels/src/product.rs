@@ -23,7 +23,9 @@
 //! On x86 with AVX-512 VNNI the tiles are `vpdpbusd` (unsigned by signed
 //! bytes: the lanes' bytes flipped to unsigned, 128 times the rows'
 //! column sums taken back out) in zmm registers for 16-column panels and
-//! ymm for 8-column ones, with the same requantization in 64-bit lanes.
+//! ymm for 8-column ones, with the same requantization in 64-bit lanes;
+//! with AVX-VNNI and no AVX-512 (the N100 class), the 8-column tiles in
+//! the instruction's VEX form, the bytes made by AVX2's packs.
 //!
 //! Where the product's one consumer is the maximum over its last axis, a
 //! batch axis (the grouped points' max pool over their neighbours:
@@ -65,7 +67,7 @@ const fn block(r: usize) -> usize {
 /// is for the tests: it runs, slowly, on every CPU).
 fn has_tiles(isa: Isa, r: usize) -> bool {
     match r {
-        8 => isa.dotprod() || isa.avx512_vnni(),
+        8 => isa.int8_products(),
         16 => isa.avx512_vnni(),
         _ => false,
     }
@@ -1244,8 +1246,38 @@ pub(crate) struct Tiles<const R: usize> {
     transpose: Transpose<R>,
 }
 
-/// 8 x 8 tiles: SDOT and NEON at `dotprod`, ymm VNNI at `avx512vnni`,
-/// else [`portable_tile`].
+/// The [`Tiles`] of the x86 tile module `x86::$module` and the
+/// transposition `$transpose`, made only where the CPU has the module's
+/// features: the kernels' `unsafe` blocks rest on the caller's check.
+#[cfg(target_arch = "x86_64")]
+macro_rules! x86_tiles {
+    ($module:ident, $transpose:expr) => {
+        Tiles {
+            // SAFETY: the CPU has the module's features (the caller's
+            // `Isa`, which exists only where it has: `Isa::new`).
+            kernel: |lanes, across, blocks, per_lane, per_row, requant, tile| unsafe {
+                x86::$module::tile::<true>(lanes, across, blocks, per_lane, per_row, requant, tile)
+            },
+            // SAFETY: as for the tile.
+            max_kernel: |pairs, blocks, per_lane, per_row, requant, tile| unsafe {
+                x86::$module::max_tile(pairs, blocks, per_lane, per_row, requant, tile)
+            },
+            // SAFETY: as for the tile.
+            folded: Some(
+                |lanes, across, blocks, per_lane, per_row, requant, tile| unsafe {
+                    x86::$module::tile::<false>(
+                        lanes, across, blocks, per_lane, per_row, requant, tile,
+                    )
+                },
+            ),
+            transpose: $transpose,
+        }
+    };
+}
+
+/// 8 x 8 tiles: SDOT and NEON at `dotprod`, ymm VNNI at `avx512vnni`
+/// and (VEX-encoded, AVX2's narrowings) at `avxvnni`, else
+/// [`portable_tile`].
 #[cfg_attr(
     not(any(target_arch = "aarch64", target_arch = "x86_64")),
     allow(unused_variables)
@@ -1269,24 +1301,13 @@ fn tiles_8(isa: Isa) -> Tiles<8> {
     }
     #[cfg(target_arch = "x86_64")]
     if isa.avx512_vnni() {
-        return Tiles {
-            // SAFETY: an `Isa` at avx512vnni exists only where the CPU has
-            // AVX-512 F, BW, VL and VNNI (`Isa::new`).
-            kernel: |lanes, across, blocks, per_lane, per_row, requant, tile| unsafe {
-                x86::w8::tile::<true>(lanes, across, blocks, per_lane, per_row, requant, tile)
-            },
-            // SAFETY: as for the tile.
-            max_kernel: |pairs, blocks, per_lane, per_row, requant, tile| unsafe {
-                x86::w8::max_tile(pairs, blocks, per_lane, per_row, requant, tile)
-            },
-            // SAFETY: as for the tile.
-            folded: Some(
-                |lanes, across, blocks, per_lane, per_row, requant, tile| unsafe {
-                    x86::w8::tile::<false>(lanes, across, blocks, per_lane, per_row, requant, tile)
-                },
-            ),
-            transpose,
-        };
+        // The CPU has AVX-512 F, BW, VL and VNNI.
+        return x86_tiles!(w8, transpose);
+    }
+    #[cfg(target_arch = "x86_64")]
+    if isa.avx_vnni() {
+        // The CPU has AVX2 and AVX-VNNI.
+        return x86_tiles!(w8_vex, transpose);
     }
     Tiles {
         kernel: portable_tile,
@@ -1303,25 +1324,7 @@ pub(crate) fn tiles_16(isa: Isa) -> Tiles<16> {
     #[cfg(target_arch = "x86_64")]
     {
         if isa.avx512_vnni() {
-            return Tiles {
-                // SAFETY: as in `tiles_8`.
-                kernel: |lanes, across, blocks, per_lane, per_row, requant, tile| unsafe {
-                    x86::w16::tile::<true>(lanes, across, blocks, per_lane, per_row, requant, tile)
-                },
-                // SAFETY: as in `tiles_8`.
-                max_kernel: |pairs, blocks, per_lane, per_row, requant, tile| unsafe {
-                    x86::w16::max_tile(pairs, blocks, per_lane, per_row, requant, tile)
-                },
-                // SAFETY: as in `tiles_8`.
-                folded: Some(
-                    |lanes, across, blocks, per_lane, per_row, requant, tile| unsafe {
-                        x86::w16::tile::<false>(
-                            lanes, across, blocks, per_lane, per_row, requant, tile,
-                        )
-                    },
-                ),
-                transpose: x86::transpose_16,
-            };
+            return x86_tiles!(w16, x86::transpose_16);
         }
         Tiles {
             kernel: portable_tile,
@@ -1756,7 +1759,7 @@ mod x86 {
             _mm512_max_epi32 as max_epi32, _mm512_min_epi32 as min_epi32,
             _mm512_mul_epi32 as mul_epi32, _mm512_set1_epi32 as set1_epi32,
             _mm512_set1_epi64 as set1_epi64, _mm512_set1_epi8 as set1_epi8,
-            _mm512_setzero_si512 as setzero, _mm512_sra_epi64 as sra_epi64,
+            _mm512_setzero_si512 as setzero, _mm512_sra_epi32 as sra_epi32,
             _mm512_srli_epi64 as srli_epi64, _mm512_storeu_si512 as storeu,
             _mm512_sub_epi32 as sub_epi32, _mm512_xor_si512 as xor,
         };
@@ -1791,18 +1794,17 @@ mod x86 {
         }
     }
 
-    /// The intrinsics of ymm registers by the names the tiles use.
+    /// The AVX2 intrinsics of ymm registers by the names the tiles use.
     mod ymm {
         use std::arch::x86_64::*;
         pub(super) use std::arch::x86_64::{
             __m256i as Vector, _mm256_add_epi32 as add_epi32, _mm256_add_epi64 as add_epi64,
-            _mm256_dpbusd_epi32 as dpbusd, _mm256_loadu_si256 as loadu,
-            _mm256_max_epi32 as max_epi32, _mm256_min_epi32 as min_epi32,
-            _mm256_mul_epi32 as mul_epi32, _mm256_set1_epi32 as set1_epi32,
-            _mm256_set1_epi64x as set1_epi64, _mm256_set1_epi8 as set1_epi8,
-            _mm256_setzero_si256 as setzero, _mm256_sra_epi64 as sra_epi64,
-            _mm256_srli_epi64 as srli_epi64, _mm256_storeu_si256 as storeu,
-            _mm256_sub_epi32 as sub_epi32, _mm256_xor_si256 as xor,
+            _mm256_loadu_si256 as loadu, _mm256_max_epi32 as max_epi32,
+            _mm256_min_epi32 as min_epi32, _mm256_mul_epi32 as mul_epi32,
+            _mm256_set1_epi32 as set1_epi32, _mm256_set1_epi64x as set1_epi64,
+            _mm256_set1_epi8 as set1_epi8, _mm256_setzero_si256 as setzero,
+            _mm256_sra_epi32 as sra_epi32, _mm256_srli_epi64 as srli_epi64,
+            _mm256_storeu_si256 as storeu, _mm256_sub_epi32 as sub_epi32, _mm256_xor_si256 as xor,
         };
 
         /// The odd 32-bit lanes of `odd`, the even ones of `even`.
@@ -1810,6 +1812,13 @@ mod x86 {
         pub(super) fn blend_odd(even: Vector, odd: Vector) -> Vector {
             _mm256_blend_epi32::<0xAA>(even, odd)
         }
+    }
+
+    /// ymm registers with AVX-512 VL: `vpdpbusd` and the narrowings.
+    mod ymm_avx512 {
+        pub(super) use super::ymm::*;
+        pub(super) use std::arch::x86_64::_mm256_dpbusd_epi32 as dpbusd;
+        use std::arch::x86_64::*;
 
         /// The low byte of each of the 8 lanes of `v`, into `row`.
         #[target_feature(enable = "avx512f,avx512vl")]
@@ -1835,20 +1844,69 @@ mod x86 {
         }
     }
 
+    /// ymm registers with AVX-VNNI alone (no AVX-512: Intel's Gracemont
+    /// cores, the N100): `vpdpbusd` in its VEX form, and the narrowings as
+    /// AVX2's saturating packs, to 16 bits and then to bytes (each 128-bit
+    /// half of the register packs its own four lanes).
+    mod ymm_avxvnni {
+        pub(super) use super::ymm::*;
+        pub(super) use std::arch::x86_64::_mm256_dpbusd_avx_epi32 as dpbusd;
+        use std::arch::x86_64::*;
+
+        /// The four bytes at the start of each 128-bit half of `bytes`,
+        /// into `row`.
+        #[target_feature(enable = "avx2")]
+        fn store_halves(row: &mut [u8; 8], bytes: Vector) {
+            let (low, high) = (
+                _mm256_castsi256_si128(bytes),
+                _mm256_extracti128_si256::<1>(bytes),
+            );
+            // SAFETY: `row` is the 8 bytes stored.
+            unsafe { _mm_storel_epi64(row.as_mut_ptr().cast(), _mm_unpacklo_epi32(low, high)) }
+        }
+
+        /// Each of the 8 lanes of `v`, 0 to 255, into `row` (the lanes
+        /// are their low bytes).
+        #[target_feature(enable = "avx2")]
+        pub(super) fn store_bytes(row: &mut [u8; 8], v: Vector) {
+            store_unsigned(row, v)
+        }
+
+        /// Each of the 8 lanes of `v`, non-negative, at most 255, into
+        /// `row`.
+        #[target_feature(enable = "avx2")]
+        pub(super) fn store_unsigned(row: &mut [u8; 8], v: Vector) {
+            let words = _mm256_packs_epi32(v, v);
+            store_halves(row, _mm256_packus_epi16(words, words))
+        }
+
+        /// Each of the 8 lanes of `v`, at least −128, at most 127, into
+        /// `row` as int8.
+        #[target_feature(enable = "avx2")]
+        pub(super) fn store_signed(row: &mut [u8; 8], v: Vector) {
+            let words = _mm256_packs_epi32(v, v);
+            store_halves(row, _mm256_packs_epi16(words, words))
+        }
+    }
+
     /// Defines, in a module of its own, the tile kernels
     /// ([`super::TileKernel`], [`super::MaxTileKernel`]) for panels of
-    /// `$r` columns in the registers of module `$w`. Per block: the lanes'
-    /// bytes, their sign bits flipped (each `l + 128`, unsigned), one
-    /// `vpdpbusd` per row against its column's four bytes broadcast, and
-    /// one of ones against the rows' block for each column's sum, so that
-    /// 128 times the sums can be taken back out with the constants. Then
-    /// tract's requantization, `(2·v·mult + 2^(shift − 1)) >> shift`, as
+    /// `$r` columns in the registers of module `$w`, compiled for the
+    /// CPU features `$features`. Per block: the lanes' bytes, their
+    /// sign bits flipped (each `l + 128`, unsigned), one `vpdpbusd` per
+    /// row against its column's four bytes broadcast, and one of ones
+    /// against the rows' block for each column's sum, so that 128 times
+    /// the sums can be taken back out with the constants. Then tract's
+    /// requantization, `(2·v·mult + 2^(shift − 1)) >> shift`, as
     /// `(v·mult + 2^(shift − 2)) >> (shift − 1)` (the same floor) in
     /// 64-bit lanes, even and odd ones apart, the zero point in the
-    /// rounding constant; the clamps and the bytes as
-    /// [`super::Narrowing`] says.
+    /// rounding constant; as `shift − 1` is at least 32, each result is
+    /// its sum's high half shifted by `shift − 33`, so the even lanes'
+    /// high halves move down to their own places, the odd lanes' are
+    /// blended in, and one 32-bit arithmetic shift makes all; the
+    /// clamps and the bytes as [`super::Narrowing`] says.
     macro_rules! vnni_tiles {
-        ($module:ident, $r:literal, $w:ident) => {
+        ($module:ident, $r:literal, $w:ident, $features:literal) => {
             pub(super) mod $module {
                 use super::super::{block, Requant};
                 use super::$w::*;
@@ -1860,7 +1918,7 @@ mod x86 {
                 /// `sums[j]`: 128 times its column's sum too much) and,
                 /// where `SUMS`, the rows' column sums (else zeros).
                 #[inline]
-                #[target_feature(enable = "avx2,avx512f,avx512bw,avx512vl,avx512vnni")]
+                #[target_feature(enable = $features)]
                 fn dot<const SUMS: bool>(
                     lanes: &[u8],
                     across: &[u8],
@@ -1897,7 +1955,7 @@ mod x86 {
                 /// Row j of `out`: `v[j]` plus the lanes' constants and
                 /// `constants[j]`, requantized ([`super::Narrowing`]).
                 #[inline]
-                #[target_feature(enable = "avx2,avx512f,avx512bw,avx512vl,avx512vnni")]
+                #[target_feature(enable = $features)]
                 pub(in super::super) fn requantize(
                     v: &[Vector; R],
                     constants: &[i32; R],
@@ -1911,14 +1969,13 @@ mod x86 {
                     let narrowing = Narrowing::of(requant);
                     let mult = set1_epi64(i64::from(requant.mult));
                     let round = set1_epi64(narrowing.rounding(requant));
-                    let even_shift = _mm_cvtsi32_si128(requant.shift as i32 - 1);
-                    let odd_shift = _mm_cvtsi32_si128(requant.shift as i32 - 33);
+                    let shift = _mm_cvtsi32_si128(requant.shift as i32 - 33);
                     let low = set1_epi32(narrowing.low(requant));
                     let scaled = |v: &Vector, constant: &i32| {
                         let v = add_epi32(add_epi32(*v, lane_offsets), set1_epi32(*constant));
-                        let even = sra_epi64(add_epi64(mul_epi32(v, mult), round), even_shift);
-                        let odd = mul_epi32(srli_epi64::<32>(v), mult);
-                        blend_odd(even, sra_epi64(add_epi64(odd, round), odd_shift))
+                        let even = add_epi64(mul_epi32(v, mult), round);
+                        let odd = add_epi64(mul_epi32(srli_epi64::<32>(v), mult), round);
+                        sra_epi32(blend_odd(srli_epi64::<32>(even), odd), shift)
                     };
                     let rows = out.iter_mut().zip(v).zip(constants);
                     match narrowing {
@@ -1947,8 +2004,8 @@ mod x86 {
                 /// not `SUMS`, 128 times the rows' column sums are already
                 /// out of `across_offsets` (constant rows:
                 /// [`super::super::ProductK4`]'s folded offsets). The CPU
-                /// must have AVX-512 F, BW, VL and VNNI.
-                #[target_feature(enable = "avx2,avx512f,avx512bw,avx512vl,avx512vnni")]
+                /// must have the module's features.
+                #[target_feature(enable = $features)]
                 pub(in super::super) fn tile<const SUMS: bool>(
                     lanes: &[u8],
                     across: &[u8],
@@ -1968,8 +2025,8 @@ mod x86 {
                 /// The pooled tile kernel for panels of this many
                 /// columns: each batch's sums, 128 times the column sums
                 /// taken out, their maximum, requantized once; the CPU
-                /// must have AVX-512 F, BW, VL and VNNI.
-                #[target_feature(enable = "avx2,avx512f,avx512bw,avx512vl,avx512vnni")]
+                /// must have the module's features.
+                #[target_feature(enable = $features)]
                 pub(in super::super) fn max_tile(
                     pairs: &mut dyn Iterator<Item = (&[u8], &[u8])>,
                     blocks: usize,
@@ -1992,8 +2049,14 @@ mod x86 {
         };
     }
 
-    vnni_tiles!(w16, 16, zmm);
-    vnni_tiles!(w8, 8, ymm);
+    vnni_tiles!(w16, 16, zmm, "avx2,avx512f,avx512bw,avx512vl,avx512vnni");
+    vnni_tiles!(
+        w8,
+        8,
+        ymm_avx512,
+        "avx2,avx512f,avx512bw,avx512vl,avx512vnni"
+    );
+    vnni_tiles!(w8_vex, 8, ymm_avxvnni, "avx2,avxvnni");
 
     /// [`crate::ConvK4`]'s tile of 16 positions by 16 output channels:
     /// per group of four input channels and tap, the positions' 16 words
@@ -2306,7 +2369,8 @@ pub(crate) mod tests {
         }
     }
 
-    /// The AVX-512 tiles' requantization, 16 and 8 wide, against
+    /// The x86 tiles' requantization, 16 and 8 wide at AVX-512 and 8 wide
+    /// at AVX-VNNI, each where this CPU runs it, against
     /// [`Requant::apply`] at i32's extremes and around them, at the
     /// smallest and largest shifts, with each way of making the bytes
     /// (saturating unsigned and signed, clamped) and a lower clamp above
@@ -2314,7 +2378,10 @@ pub(crate) mod tests {
     #[cfg(target_arch = "x86_64")]
     #[test]
     fn vector_requantization_is_tracts_at_the_extremes() {
-        if !Isa::best().avx512_vnni() {
+        let avx512 = Isa::new(crate::Level::Avx512Vnni).is_some();
+        let vex = Isa::new(crate::Level::AvxVnni).is_some();
+        if !avx512 && !vex {
+            eprintln!("no vector requantization on this CPU: nothing compared");
             return;
         }
         let mut values = vec![i32::MIN, i32::MIN + 1, -1, 0, 1, i32::MAX - 1, i32::MAX];
@@ -2355,17 +2422,33 @@ pub(crate) mod tests {
                 let zeros = [0i32; 16];
                 let mut wide = [[0u8; 16]; 16];
                 let mut narrow = [[0u8; 8]; 8];
-                // SAFETY: the CPU has AVX-512 F, BW, VL and VNNI (checked
-                // above); each vector is its 16 or 8 i32's bytes.
-                unsafe {
+                // SAFETY: each vector is its 16 or 8 i32's bytes (AVX and
+                // AVX-512F loads, where the CPU has the levels').
+                let (wide_v, narrow_v) = unsafe {
                     use std::arch::x86_64::{_mm256_loadu_si256, _mm512_loadu_si512};
-                    let wide_v = [_mm512_loadu_si512(v.as_ptr().cast()); 16];
-                    let narrow_v = [_mm256_loadu_si256(v.as_ptr().cast()); 8];
-                    x86::w16::requantize(&wide_v, &zeros, &zeros, requant, &mut wide);
-                    x86::w8::requantize(&narrow_v, &[0; 8], &[0; 8], requant, &mut narrow);
+                    (
+                        avx512.then(|| [_mm512_loadu_si512(v.as_ptr().cast()); 16]),
+                        [_mm256_loadu_si256(v.as_ptr().cast()); 8],
+                    )
+                };
+                if let Some(wide_v) = wide_v {
+                    // SAFETY: the CPU has AVX-512 F, BW, VL and VNNI
+                    // (`avx512`).
+                    unsafe {
+                        x86::w16::requantize(&wide_v, &zeros, &zeros, requant, &mut wide);
+                        x86::w8::requantize(&narrow_v, &[0; 8], &[0; 8], requant, &mut narrow);
+                    }
+                    assert_eq!(wide[5], want, "16 wide, row {row}, {requant:?}");
+                    assert_eq!(narrow[3], want[..8], "8 wide, row {row}, {requant:?}");
                 }
-                assert_eq!(wide[5], want, "16 wide, row {row}, {requant:?}");
-                assert_eq!(narrow[3], want[..8], "8 wide, row {row}, {requant:?}");
+                if vex {
+                    let mut vex_rows = [[0u8; 8]; 8];
+                    // SAFETY: the CPU has AVX2 and AVX-VNNI (`vex`).
+                    unsafe {
+                        x86::w8_vex::requantize(&narrow_v, &[0; 8], &[0; 8], requant, &mut vex_rows)
+                    };
+                    assert_eq!(vex_rows[3], want[..8], "VEX, row {row}, {requant:?}");
+                }
             }
         }
     }
@@ -2486,7 +2569,8 @@ pub(crate) mod tests {
     }
 
     /// Products built by hand (constant a, a batched input b) of 8- and
-    /// 16-column panels in every output layout `run` tells apart, against
+    /// 16-column panels, at each level with tiles for them, in every
+    /// output layout `run` tells apart, against
     /// sums of the unpacked matrices: m contiguous (a in the lanes), n
     /// contiguous (b in the lanes), a contiguous batch axis of 16 (a tile's
     /// width of batches transposed together) and of 5 (a byte at a time),
@@ -2495,8 +2579,8 @@ pub(crate) mod tests {
     /// axes; constants per row and per column.
     #[test]
     fn runs_every_layout() -> TractResult<()> {
-        for r in [8, 16] {
-            runs_every_layout_of_width(r, (20, 17, 13), false)?;
+        for (isa, r) in levels_with_tiles() {
+            runs_every_layout_of_width(isa, r, (20, 17, 13), false)?;
         }
         Ok(())
     }
@@ -2506,15 +2590,31 @@ pub(crate) mod tests {
     /// batch too small to split, all of them not) by batches.
     #[test]
     fn runs_every_layout_on_two_threads() -> TractResult<()> {
-        for r in [8, 16] {
-            runs_every_layout_of_width(r, (300, 250, 64), true)?;
-            runs_every_layout_of_width(r, (40, 600, 64), true)?;
-            runs_every_layout_of_width(r, (64, 64, 128), true)?;
+        for (isa, r) in levels_with_tiles() {
+            runs_every_layout_of_width(isa, r, (300, 250, 64), true)?;
+            runs_every_layout_of_width(isa, r, (40, 600, 64), true)?;
+            runs_every_layout_of_width(isa, r, (64, 64, 128), true)?;
         }
         Ok(())
     }
 
+    /// Each level of this CPU with tiles, with each width it has them
+    /// for; where none has, the best level at both widths (the portable
+    /// tiles).
+    fn levels_with_tiles() -> Vec<(Isa, usize)> {
+        let with_tiles: Vec<(Isa, usize)> = Isa::supported()
+            .into_iter()
+            .flat_map(|isa| [(isa, 8), (isa, 16)])
+            .filter(|&(isa, r)| has_tiles(isa, r))
+            .collect();
+        if with_tiles.is_empty() {
+            return vec![(Isa::best(), 8), (Isa::best(), 16)];
+        }
+        with_tiles
+    }
+
     fn runs_every_layout_of_width(
+        isa: Isa,
         r: usize,
         (m, n, k): (usize, usize, usize),
         two_threads: bool,
@@ -2569,7 +2669,7 @@ pub(crate) mod tests {
                 .then(|| folded_sums(&row_offsets, &a_panels, r, k))
                 .flatten();
             let product = ProductK4 {
-                isa: Isa::best(),
+                isa,
                 r,
                 c_shape: c_shape.clone(),
                 m_axis,
@@ -2617,7 +2717,7 @@ pub(crate) mod tests {
                         assert_eq!(
                             Some(got[at]),
                             want,
-                            "{r} wide, {c_shape:?}, pooled: row {i}, column {j}"
+                            "{isa}, {r} wide, {c_shape:?}, pooled: row {i}, column {j}"
                         );
                         continue;
                     }
@@ -2625,7 +2725,7 @@ pub(crate) mod tests {
                         assert_eq!(
                             got[at + batch * strides[batch_axis]],
                             value(b, i, j),
-                            "{r} wide, {c_shape:?}: batch {batch}, row {i}, column {j}"
+                            "{isa}, {r} wide, {c_shape:?}: batch {batch}, row {i}, column {j}"
                         );
                     }
                 }

@@ -212,6 +212,29 @@ fn wanted(onnx: &Path, isa: Isa) -> TractResult<BTreeMap<&'static str, usize>> {
     Ok(wanted)
 }
 
+/// The widths of the panels the crate's int8 tiles read at `isa`
+/// (docs/MODEL.md, "Kernels"): 8 columns with SDOT and with AVX-VNNI's
+/// ymm registers, 8 and 16 with AVX-512 VNNI; none elsewhere.
+fn tile_widths(isa: Isa) -> &'static [usize] {
+    use istnet_kernels::Level;
+    match isa.level() {
+        Level::Dotprod | Level::AvxVnni => &[8],
+        Level::Avx512Vnni => &[8, 16],
+        _ => &[],
+    }
+}
+
+/// The width of the `PackedI8K4` panels tract's kernel reads in `op`,
+/// where it reads such panels of both operands.
+fn k4_width(op: &tract_onnx::tract_core::ops::matmul::optimized::OptMatMul) -> Option<usize> {
+    use tract_linalg::mmm::MMMInputFormat;
+    use tract_linalg::pack::PackedI8K4;
+    let r = |f: &dyn MMMInputFormat| f.downcast_ref::<PackedI8K4>().map(|f| f.r);
+    let (a, b) = op.mmm.first()?.packings().get(1)?;
+    let width = r(&**a)?;
+    (r(&**b)? == width).then_some(width)
+}
+
 /// Whether tract's int8 kernels on this CPU read `PackedI8K4` panels.
 fn tract_reads_k4_panels() -> bool {
     use tract_linalg::isa::{native, Isa as Tract};
@@ -322,9 +345,21 @@ fn shipped_int8_graph_runs_its_products_on_integer_kernels() {
     );
     let v = vectors::Vectors::read(&onnx.with_extension("vectors")).expect("vectors");
     let facts = vectors::facts(v.inputs.iter().map(|n| &n.tensor));
+    // The widths of tract's panels, at the most portable level (where
+    // tract runs every product): its kernels' choice, whatever the level.
+    let (portable, _) =
+        optimise_with_kernels(&onnx, &facts, Isa::supported()[0]).expect("the plan");
+    let tract_widths: Vec<usize> = portable
+        .nodes()
+        .iter()
+        .filter_map(|node| node.op_as::<OptMatMul>())
+        .filter_map(k4_width)
+        .collect();
     for isa in Isa::supported() {
         let (model, _) = optimise_with_kernels(&onnx, &facts, isa).expect("the plan");
+        let tiled = tile_widths(isa);
         let (mut ours, mut matvec_by_tract, mut matrices_by_tract, mut quantize) = (0, 0, 0, 0);
+        let mut tiled_by_tract = 0;
         let (mut dequantize, mut dequantize_by_tract, mut sums) = (0, 0, 0);
         let (mut differences, mut convs, mut narrow, mut tables) = (0, 0, 0, 0);
         for node in model.nodes() {
@@ -375,6 +410,7 @@ fn shipped_int8_graph_runs_its_products_on_integer_kernels() {
                 matvec_by_tract += 1;
             } else {
                 matrices_by_tract += 1;
+                tiled_by_tract += usize::from(k4_width(op).is_some_and(|r| tiled.contains(&r)));
             }
         }
         let plan = model.eval_order().expect("the plan's order");
@@ -447,11 +483,20 @@ fn shipped_int8_graph_runs_its_products_on_integer_kernels() {
             "{at}: packs of under 16 columns, several an image"
         );
         if isa.int8_products() && tract_reads_k4_panels() {
-            assert_eq!(matrices_by_tract, 0, "{at}");
+            assert_eq!(tiled_by_tract, 0, "{at}: of panels the level's tiles read");
             assert!(matvec_by_tract <= 3, "{at}");
-            assert!(pooled > 0, "{at}");
-            // The 3x3s that keep the image's size, patches and product one.
-            assert_eq!(convs > 0, isa.avx512_vnni(), "{at}: ConvK4");
+            if tract_widths.iter().all(|r| tiled.contains(r)) {
+                assert_eq!(matrices_by_tract, 0, "{at}");
+                assert!(pooled > 0, "{at}");
+            } else {
+                // tract follows the CPU, not the level (TRACT_CPU_ISA
+                // cuts it to the level's panels).
+                println!("{at}: tract's panels {tract_widths:?} wide, the tiles {tiled:?}");
+            }
+            // The 3x3s that keep the image's size, patches and product
+            // one, where tract packs 16-column panels.
+            let wide = isa.avx512_vnni() && tract_widths.contains(&16);
+            assert_eq!(convs > 0, wide, "{at}: ConvK4");
         } else {
             assert_eq!((ours, pooled), (0, 0), "{at}");
         }
