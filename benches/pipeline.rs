@@ -1,6 +1,8 @@
 //! The pipeline's figures, on simulated test-split frames with exactly 5
 //! objects each (held in memory, so the source's rendering or decoding is
-//! not timed), with the shipped model:
+//! not timed), with the shipped model `istnet run` takes on this CPU
+//! (`estimator::default_model`: int8 where the kernels run integer
+//! products):
 //!
 //! 1. per-object latency of each inference stage (segmenter, Prep,
 //!    estimator, post with tracking), frames of 1 and of 5 objects, one and
@@ -90,16 +92,27 @@ fn one_object(frames: &[(Frame, Annotation)]) -> Vec<(Frame, Annotation)> {
 const FLOAT: &str = "models/istnet-edge.onnx";
 const INT8: &str = "models/istnet-edge-int8.onnx";
 
+/// The shipped model `istnet run` takes at the kernels' level.
+fn pipeline_model() -> std::path::PathBuf {
+    let isa = istnet_edge::model::Isa::from_env().expect("isa");
+    let (model, _) = istnet_edge::estimator::default_model(isa);
+    root().join(model)
+}
+
 fn estimator(threads: Threads) -> Estimator {
-    estimator_of(FLOAT, threads)
+    estimator_at(&pipeline_model(), threads)
 }
 
 fn estimator_of(model: &str, threads: Threads) -> Estimator {
+    estimator_at(&root().join(model), threads)
+}
+
+fn estimator_at(model: &Path, threads: Threads) -> Estimator {
     let options = EstimatorOptions {
         threads,
         ..EstimatorOptions::default()
     };
-    Estimator::load(&root().join(model), options).expect("shipped model")
+    Estimator::load(model, options).expect("shipped model")
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -280,7 +293,10 @@ fn main() {
          to {} for `istnet run --source replay:...`)",
         recording.display()
     );
-    println!("\nper-object latency, median over the frames, ms:");
+    println!(
+        "\n{}, as `istnet run` takes it here; per-object latency, median over the frames, ms:",
+        pipeline_model().display()
+    );
     println!("| objects | threads | segment | prep | estimate | post + track |");
     println!("|---:|---:|---:|---:|---:|---:|");
     for (objects, frames) in [(1, &one), (5, &five)] {

@@ -436,10 +436,11 @@ pub fn shipped_int8_model() -> PathBuf {
 
 /// The shipped model `istnet run` takes without `--model`, and why: the
 /// int8 one where the kernels run integer dot products (`ProductK4`:
-/// aarch64 with the dot-product instructions, x86 with AVX-512 VNNI), the
-/// float one elsewhere (x86 without VNNI, where the crate's float kernels
-/// outrun tract's int8 products, and the Cortex-A72, which has no dot
-/// product). Both keep the same accuracy (models/MODEL_CARD.md, "int8").
+/// aarch64 with the dot-product instructions, x86 with AVX-512 VNNI or
+/// AVX-VNNI), the float one elsewhere (x86 without VNNI, where the
+/// crate's float kernels outrun tract's int8 products, and the
+/// Cortex-A72, which has no dot product). Both keep the same accuracy
+/// (models/MODEL_CARD.md, "int8").
 pub fn default_model(isa: Isa) -> (PathBuf, &'static str) {
     if isa.int8_products() {
         (

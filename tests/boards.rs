@@ -44,7 +44,7 @@ fn the_design_s_boards_are_there_and_parse() {
         ("raspberry-pi-4", Target::Aarch64, "neon"),
         ("jetson-orin-nano", Target::Aarch64, "dotprod"),
         ("rk3588", Target::Aarch64, "dotprod"),
-        ("intel-n100", Target::X86_64, "avx2"),
+        ("intel-n100", Target::X86_64, "avxvnni"),
         ("x86-64", Target::X86_64, "avx2"),
     ] {
         let board = all
@@ -84,8 +84,9 @@ fn each_board_runs_a_shipped_model_of_the_precision_and_recipe_it_names() {
                 serde_json::from_str(&property(&proto, "quantization")).expect("JSON");
             assert_eq!(quantization["recipe"], recipe.as_str(), "{name}");
         }
-        // Int8 only where the kernels have dot products: elsewhere the
-        // float model is the faster (docs/MODEL.md, "int8").
+        // Int8 on the boards whose int8 count qemu makes, those with the
+        // dot-product instructions: elsewhere the float model is the
+        // faster, or (the N100's AVX-VNNI) not counted (docs/BOARDS.md).
         assert_eq!(
             board.model.precision == Precision::Int8,
             board.cpu.isa == "dotprod",

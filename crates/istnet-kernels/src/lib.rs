@@ -116,7 +116,8 @@
 //!   code where no tie can occur (the `requant` module); tract rounds
 //!   ties to even, which costs three times the instructions on aarch64.
 //! - [`ProductK4`] for those products that end in uint8, on aarch64 with
-//!   the dot-product instructions and on x86 with AVX-512 VNNI: tract
+//!   the dot-product instructions and on x86 with AVX-512 VNNI or
+//!   AVX-VNNI: tract
 //!   matches every fused operation to every 8 x 8 (or 16 x 16) tile and
 //!   stores tiles a byte at a time; here the per-channel constants are
 //!   summed once per product and each tile is one SDOT or `vpdpbusd`
