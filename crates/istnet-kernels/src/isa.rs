@@ -6,11 +6,11 @@
 //! level: that is every target-feature function's safety argument.
 //! `ISTNET_ISA` (`avx512vnni`, `avx512`, `avxvnni`, `avx2`, `portable` on
 //! x86-64; `dotprod`, `neon` on aarch64) picks a lower level than the
-//! CPU's best, so that
-//! every path runs, and is tested, on one machine. tract's own kernels
-//! follow the CPU whatever the level, or tract's `TRACT_CPU_ISA`, which
-//! [`Level::tract_cpu_isa`] spells for the same level: both set, a
-//! process runs the whole plan as a CPU of that level would.
+//! CPU's best, so that every path runs, and is tested, on one machine.
+//! tract's own kernels follow the CPU whatever the level, or tract's
+//! `TRACT_CPU_ISA`, which [`Level::tract_cpu_isa`] spells for the same
+//! level: both set, a process runs the whole plan as a CPU of that level
+//! would.
 
 use std::fmt;
 
@@ -28,8 +28,9 @@ pub enum Level {
     Portable,
     /// x86-64 with AVX2 and FMA.
     Avx2,
-    /// x86-64 at `Avx2` with AVX-VNNI, the VEX form of `vpdpbusd`, and no
-    /// AVX-512 (Intel's Gracemont cores: N100 class boards).
+    /// x86-64 at `Avx2` with AVX-VNNI, the VEX form of `vpdpbusd`, and
+    /// no AVX-512 instructions (Intel's Gracemont cores, which have none:
+    /// N100 class boards).
     AvxVnni,
     /// x86-64 with AVX-512F as well as AVX2 and FMA.
     Avx512,
@@ -199,7 +200,7 @@ impl Isa {
         )
     }
 
-    /// AVX-VNNI with AVX2 and FMA, no AVX-512.
+    /// At `avxvnni`: AVX-VNNI with AVX2 and FMA, no AVX-512.
     pub fn avx_vnni(self) -> bool {
         self.0 == Level::AvxVnni
     }

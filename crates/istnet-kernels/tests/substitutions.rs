@@ -303,22 +303,23 @@ fn exported_graphs() {
     assert!(wrong.is_empty(), "{}", wrong.join("\n"));
 }
 
-/// The shipped int8 graph (every convolution int8): at every level each
-/// of its int8 products is either the crate's `ProductK4` or tract's own,
-/// at `dotprod` and `avx512vnni` (where tract's kernels, which follow the
-/// CPU or `TRACT_CPU_ISA`, pack the panels `ProductK4` reads) at most the
-/// matrix-vector ones (one output column, which tract's matrix-vector
-/// kernels may take) are tract's, and elsewhere all are, and there some
-/// of PointNet++'s maxima over the neighbours are left out of the plan
-/// (pooled into the product before them); every float-to-uint8 border is
+/// The shipped int8 graph (every convolution int8): at every level each of
+/// its int8 products is either the crate's `ProductK4` or tract's own, at
+/// `dotprod`, `avxvnni` and `avx512vnni` none whose panels (packed by
+/// tract's kernels, which follow the CPU or `TRACT_CPU_ISA`) the level's
+/// tiles read is tract's, and where they read all of tract's panels at most
+/// the matrix-vector ones (one output column, which tract's matrix-vector
+/// kernels may take) are, and elsewhere all are, and there some of
+/// PointNet++'s maxima over the neighbours are left out of the plan (pooled
+/// into the product before them); every float-to-uint8 border is
 /// `QuantizeU8` or, after the sum of a dequantization and another value,
 /// `RequantizedSum`, or, after PointNet++'s differences, their
-/// `SubRepeated`, every other uint8-to-float one `DequantizeU8`, the
-/// PReLUs after the dequantizations (their clips) taken into it; no
-/// `PackK4` of a `ProductK4`'s output read by nothing else (the product
-/// writes the panels); tract's offsets of
-/// uint8 values into int8 run only where the node before them is not the
-/// crate's `ProductK4` or `QuantizeU8`, or feeds others too.
+/// `SubRepeated`, every other uint8-to-float one `DequantizeU8`, the PReLUs
+/// after the dequantizations (their clips) taken into it; no `PackK4` of a
+/// `ProductK4`'s output read by nothing else (the product writes the
+/// panels); tract's offsets of uint8 values into int8 run only where the
+/// node before them is not the crate's `ProductK4` or `QuantizeU8`, or
+/// feeds others too.
 #[test]
 fn shipped_int8_graph_runs_its_products_on_integer_kernels() {
     use istnet_kernels::{Activation, DequantizeU8, SubRepeated};
