@@ -59,6 +59,24 @@ fn found(onnx: &Path, isa: Isa) -> TractResult<BTreeMap<&'static str, usize>> {
     Ok(counts)
 }
 
+/// The widths of the panels tract packs for `onnx`'s int8 products, one
+/// per product, at the most portable level (where tract runs every
+/// product): its kernels' choice, which follows the CPU or
+/// `TRACT_CPU_ISA`, whatever the level.
+fn tract_panel_widths(onnx: &Path) -> TractResult<Vec<usize>> {
+    use tract_onnx::tract_core::ops::matmul::optimized::OptMatMul;
+    let v = vectors::Vectors::read(&onnx.with_extension("vectors"))?;
+    let facts = vectors::facts(v.inputs.iter().map(|n| &n.tensor));
+    let (portable, _) = optimise_with_kernels(onnx, &facts, Isa::supported()[0])?;
+    Ok(portable
+        .nodes()
+        .iter()
+        .filter_map(|node| node.op_as::<OptMatMul>())
+        .filter(|op| op.c_fact.datum_type == DatumType::U8)
+        .filter_map(k4_width)
+        .collect())
+}
+
 /// The names of the outputs of the ONNX graph's `op_type` nodes.
 fn onnx_outputs(onnx: &Path, op_type: &str) -> TractResult<Vec<String>> {
     let proto = tract_onnx::onnx().proto_model_for_path(onnx)?;
@@ -207,7 +225,18 @@ fn wanted(onnx: &Path, isa: Isa) -> TractResult<BTreeMap<&'static str, usize>> {
         wanted.insert("PackK4", int8_convolutions);
     }
     if isa.int8_products() && int8_convolutions > 0 && tract_reads_k4_panels() {
-        wanted.insert("ProductK4", int8_convolutions);
+        // Those whose panels the level's tiles read: all where they read
+        // every width tract packs.
+        let widths = tract_panel_widths(onnx)?;
+        let tiled = widths
+            .iter()
+            .filter(|r| tile_widths(isa).contains(r))
+            .count();
+        let products = match tiled == widths.len() {
+            true => int8_convolutions,
+            false => tiled,
+        };
+        wanted.insert("ProductK4", products);
     }
     Ok(wanted)
 }
@@ -346,16 +375,7 @@ fn shipped_int8_graph_runs_its_products_on_integer_kernels() {
     );
     let v = vectors::Vectors::read(&onnx.with_extension("vectors")).expect("vectors");
     let facts = vectors::facts(v.inputs.iter().map(|n| &n.tensor));
-    // The widths of tract's panels, at the most portable level (where
-    // tract runs every product): its kernels' choice, whatever the level.
-    let (portable, _) =
-        optimise_with_kernels(&onnx, &facts, Isa::supported()[0]).expect("the plan");
-    let tract_widths: Vec<usize> = portable
-        .nodes()
-        .iter()
-        .filter_map(|node| node.op_as::<OptMatMul>())
-        .filter_map(k4_width)
-        .collect();
+    let tract_widths = tract_panel_widths(&onnx).expect("the plan");
     for isa in Isa::supported() {
         let (model, _) = optimise_with_kernels(&onnx, &facts, isa).expect("the plan");
         let tiled = tile_widths(isa);
