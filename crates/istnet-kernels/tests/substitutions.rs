@@ -22,6 +22,7 @@ use anyhow::Context;
 use istnet_kernels::{optimise_with_kernels, Isa};
 use tract_onnx::pb::NodeProto;
 use tract_onnx::prelude::*;
+use tract_onnx::tract_core::ops::matmul::optimized::OptMatMul;
 
 #[path = "support/vectors.rs"]
 #[allow(dead_code)]
@@ -64,7 +65,6 @@ fn found(onnx: &Path, isa: Isa) -> TractResult<BTreeMap<&'static str, usize>> {
 /// product): its kernels' choice, which follows the CPU or
 /// `TRACT_CPU_ISA`, whatever the level.
 fn tract_panel_widths(onnx: &Path) -> TractResult<Vec<usize>> {
-    use tract_onnx::tract_core::ops::matmul::optimized::OptMatMul;
     let v = vectors::Vectors::read(&onnx.with_extension("vectors"))?;
     let facts = vectors::facts(v.inputs.iter().map(|n| &n.tensor));
     let (portable, _) = optimise_with_kernels(onnx, &facts, Isa::supported()[0])?;
@@ -228,13 +228,12 @@ fn wanted(onnx: &Path, isa: Isa) -> TractResult<BTreeMap<&'static str, usize>> {
         // Those whose panels the level's tiles read: all where they read
         // every width tract packs.
         let widths = tract_panel_widths(onnx)?;
-        let tiled = widths
-            .iter()
-            .filter(|r| tile_widths(isa).contains(r))
-            .count();
-        let products = match tiled == widths.len() {
+        let products = match tiles_read_every(&widths, isa) {
             true => int8_convolutions,
-            false => tiled,
+            false => widths
+                .iter()
+                .filter(|r| tile_widths(isa).contains(r))
+                .count(),
         };
         wanted.insert("ProductK4", products);
     }
@@ -253,9 +252,14 @@ fn tile_widths(isa: Isa) -> &'static [usize] {
     }
 }
 
+/// Whether the level's tiles read panels of each of tract's `widths`.
+fn tiles_read_every(widths: &[usize], isa: Isa) -> bool {
+    widths.iter().all(|r| tile_widths(isa).contains(r))
+}
+
 /// The width of the `PackedI8K4` panels tract's kernel reads in `op`,
 /// where it reads such panels of both operands.
-fn k4_width(op: &tract_onnx::tract_core::ops::matmul::optimized::OptMatMul) -> Option<usize> {
+fn k4_width(op: &OptMatMul) -> Option<usize> {
     use tract_linalg::mmm::MMMInputFormat;
     use tract_linalg::pack::PackedI8K4;
     let r = |f: &dyn MMMInputFormat| f.downcast_ref::<PackedI8K4>().map(|f| f.r);
@@ -354,7 +358,6 @@ fn shipped_int8_graph_runs_its_products_on_integer_kernels() {
     use istnet_kernels::{Activation, DequantizeU8, SubRepeated};
     use tract_onnx::tract_core::internal::DimLike;
     use tract_onnx::tract_core::ops::element_wise::ElementWiseOp;
-    use tract_onnx::tract_core::ops::matmul::optimized::OptMatMul;
     use tract_onnx::tract_core::ops::matmul::pack::DynPackedExoticFact;
     let onnx = vectors::in_workspace("models/istnet-edge-int8.onnx");
     let products = onnx_nodes(&onnx, |n| n.op_type == "QLinearConv").expect("the int8 graph");
@@ -506,7 +509,7 @@ fn shipped_int8_graph_runs_its_products_on_integer_kernels() {
         if isa.int8_products() && tract_reads_k4_panels() {
             assert_eq!(tiled_by_tract, 0, "{at}: of panels the level's tiles read");
             assert!(matvec_by_tract <= 3, "{at}");
-            if tract_widths.iter().all(|r| tiled.contains(r)) {
+            if tiles_read_every(&tract_widths, isa) {
                 assert_eq!(matrices_by_tract, 0, "{at}");
                 assert!(pooled > 0, "{at}");
             } else {
