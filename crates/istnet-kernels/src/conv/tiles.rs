@@ -144,7 +144,7 @@ const AVX512: TileKernel = TileKernel {
 
 #[cfg(target_arch = "x86_64")]
 const AVX2: TileKernel = TileKernel {
-    tile: 3 * 8,
+    tile: 2 * 8,
     lanes: 8,
     run: |tile| {
         // SAFETY: an `Isa` at avx2 or avx512 exists only where the CPU has

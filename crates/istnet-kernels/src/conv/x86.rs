@@ -1,10 +1,13 @@
 //! The tiles in AVX-512 (eight channels by three vectors of 16
-//! positions) and AVX2 (four channels by three vectors of 8, twice):
-//! 24 and 12 sums in registers, one broadcast weight per channel and
-//! one unaligned load per vector for each input channel and tap, the
-//! taps left and right of the centre and the lanes past a 1x1
-//! convolution's positions masked (zeroing masked loads, which read
-//! nothing in the masked lanes).
+//! positions) and AVX2 (four channels by two vectors of 8, twice): 24
+//! and 8 sums in registers, one broadcast weight per channel and one
+//! unaligned load per vector for each input channel and tap, the taps
+//! left and right of the centre and the lanes past a 1x1 convolution's
+//! positions masked (zeroing masked loads, which read nothing in the
+//! masked lanes). AVX2 has 16 vector registers: a tile of three vectors
+//! (12 sums, 3 loads and the weight) took every one, and the compiler
+//! spilled sums to the stack in the inner loop; two vectors leave five
+//! free, and the eight sums are as many as two FMA units' latency asks.
 
 use super::{
     column_of, row_of, Activation, DirectConv, Part, Runs, Tile, TileKernel, BLOCK, MAX_TAPS,
@@ -149,7 +152,7 @@ pub(super) unsafe fn max_runs_avx512(
 
 macro_rules! tile {
     ($name:ident, $masked_tile:ident, $body:ident, $feature:literal, $vector:ty, $lanes:literal, $channels:literal,
-     $vectors:literal, $splat:ident, $load:ident, $fmadd:ident, $store:ident,
+     $vectors:literal, [$(($read_from:literal, $read_to:literal)),*], $splat:ident, $load:ident, $fmadd:ident, $store:ident,
      $mask:ty, $mask_of:expr, $masked_load:expr) => {
         /// The block's channels `$channels` at a time, 1x1 tiles with
         /// plain loads, 3x3 ones with the tile's column masks; a
@@ -298,25 +301,14 @@ macro_rules! tile {
                         for tap in taps.clone() {
                             let offset = geometry.offsets[tap];
                             let read = &read[tap];
+                            // One arm per run of the tile's vectors a
+                            // tap can read (every nonempty one).
                             match (read.start, read.end) {
-                                (0, $vectors) => {
-                                    by_channels!(0, $vectors, tap, offset);
-                                }
-                                (0, 2) => {
-                                    by_channels!(0, 2, tap, offset);
-                                }
-                                (1, $vectors) => {
-                                    by_channels!(1, $vectors, tap, offset);
-                                }
-                                (0, 1) => {
-                                    by_channels!(0, 1, tap, offset);
-                                }
-                                (1, 2) => {
-                                    by_channels!(1, 2, tap, offset);
-                                }
-                                (2, $vectors) => {
-                                    by_channels!(2, $vectors, tap, offset);
-                                }
+                                $(
+                                    ($read_from, $read_to) => {
+                                        by_channels!($read_from, $read_to, tap, offset);
+                                    }
+                                )*
                                 _ => {}
                             }
                         }
@@ -365,6 +357,7 @@ tile!(
     16,
     8,
     3,
+    [(0, 3), (0, 2), (1, 3), (0, 1), (1, 2), (2, 3)],
     _mm512_set1_ps,
     _mm512_loadu_ps,
     _mm512_fmadd_ps,
@@ -381,7 +374,8 @@ tile!(
     __m256,
     8,
     4,
-    3,
+    2,
+    [(0, 2), (0, 1), (1, 2)],
     _mm256_set1_ps,
     _mm256_loadu_ps,
     _mm256_fmadd_ps,
