@@ -11,6 +11,9 @@
 #                                     the model against its vectors) under qemu
 #
 #   FEATURES=std cross/build.sh armv7  only these features (default: the crate's defaults)
+#   CROSS_CARGO_CONFIG=KEY=VALUE cross/build.sh ...
+#                                     one more cargo --config setting (.ci/run:
+#                                     tract-core's opt-level for the aarch64 suite)
 #
 #   cross/build.sh --board NAME       the bundle for boards/NAME.toml in dist/NAME/
 #                                     (docs/BOARDS.md): its target, target-cpu and
@@ -55,7 +58,8 @@ cargo_cross() {
     local sub="$1"
     shift
     RUSTC=/usr/bin/rustc RUSTDOC=/usr/bin/rustdoc /usr/bin/cargo "$sub" \
-        --config cross/config.toml --target-dir "${target_dir:-target/cross}" "$@"
+        --config cross/config.toml ${CROSS_CARGO_CONFIG:+--config "$CROSS_CARGO_CONFIG"} \
+        --target-dir "${target_dir:-target/cross}" "$@"
 }
 
 features=()

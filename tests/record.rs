@@ -107,13 +107,14 @@ fn recording_for_a_duration() {
         "--out",
         out_dir.to_str().unwrap(),
         "--seconds",
-        "1",
+        "3",
     ]);
     assert!(ok, "{err}");
     let frames = Recording::open(&out_dir).expect("reads back").len();
-    // Paced at 30 fps: at least one frame (a slow machine or qemu renders
-    // fewer), at most the 30 the clock allows plus the pool's 4 in flight.
-    assert!((1..=35).contains(&frames), "{frames} frames\n{out}");
+    // Paced at 30 fps: at least one frame (qemu, on a loaded machine,
+    // has taken over a second to render the first), at most the 90 the
+    // clock allows plus the pool's 4 in flight.
+    assert!((1..=94).contains(&frames), "{frames} frames\n{out}");
 }
 
 #[test]
