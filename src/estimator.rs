@@ -435,22 +435,22 @@ pub fn shipped_int8_model() -> PathBuf {
 }
 
 /// The shipped model `istnet run` takes without `--model`, and why: the
-/// int8 one where the kernels run integer dot products (`ProductK4`:
-/// aarch64 with the dot-product instructions, x86 with AVX-512 VNNI or
-/// AVX-VNNI), the float one elsewhere (x86 without VNNI, where the
-/// crate's float kernels outrun tract's int8 products, and the
-/// Cortex-A72, which has no dot product). Both keep the same accuracy
-/// (models/MODEL_CARD.md, "int8").
+/// int8 one where the kernels' integer products outrun the float ones
+/// (`Isa::int8_products`: aarch64 with the dot-product instructions, x86
+/// with AVX-512 VNNI, AVX-VNNI or AVX2 alone), the float one elsewhere
+/// (x86 with AVX-512 and no VNNI, whose float tiles are twice as wide,
+/// and the Cortex-A72, which has no dot product). Both keep the same
+/// accuracy (models/MODEL_CARD.md, "int8").
 pub fn default_model(isa: Isa) -> (PathBuf, &'static str) {
     if isa.int8_products() {
         (
             shipped_int8_model(),
-            "int8: the kernels run integer dot products on this CPU",
+            "int8: the kernels' integer products outrun float ones on this CPU",
         )
     } else {
         (
             shipped_model(),
-            "float: no integer dot-product kernels at this level",
+            "float: the kernels' integer products do not outrun float ones at this level",
         )
     }
 }

@@ -619,8 +619,8 @@ struct RunArgs {
     #[arg(long)]
     fps: Option<u32>,
     /// An ONNX model training/ exported, float or int8 (default: the
-    /// board's, else the shipped edge model, int8 where the CPU has
-    /// integer dot products).
+    /// board's, else the shipped edge model, int8 where the kernels'
+    /// integer products outrun float ones).
     #[arg(long)]
     model: Option<PathBuf>,
     /// `jsonl[:FILE]` (one JSON object per pose), `serial:PORT[@BAUD][,OPTION...]`
@@ -809,8 +809,8 @@ fn run_pipeline(args: RunArgs) -> Result<()> {
     }
     if info.precision == "int8" && !options.isa.int8_products() {
         eprintln!(
-            "istnet run: warning: an int8 model on a CPU without the kernels' integer dot \
-             products runs slower than the float one (docs/MODEL.md, \"int8\")"
+            "istnet run: warning: an int8 model at a level where the kernels' integer \
+             products do not outrun float ones runs slower than the float one (docs/MODEL.md, \"int8\")"
         );
     }
     eprintln!(

@@ -80,7 +80,7 @@ fn bad_arguments_are_reported_with_what_and_where() {
 }
 
 #[test]
-fn pipeline_run_warns_of_an_int8_model_where_the_kernels_lack_dot_products() {
+fn pipeline_run_warns_of_an_int8_model_where_the_float_one_is_faster() {
     let int8 = concat!(env!("CARGO_MANIFEST_DIR"), "/models/istnet-edge-int8.onnx");
     let (ok, _, stderr) = common::run(&[
         "run",
@@ -95,7 +95,9 @@ fn pipeline_run_warns_of_an_int8_model_where_the_kernels_lack_dot_products() {
     ]);
     assert!(ok, "{stderr}");
     assert!(stderr.contains("(edge int8,"), "{stderr}");
-    let integer = stderr.contains("kernels at Dotprod") || stderr.contains("kernels at Avx512Vnni");
+    let integer = ["Dotprod", "AvxVnni", "Avx512Vnni", "Avx2"]
+        .iter()
+        .any(|level| stderr.contains(&format!("kernels at {level}\n")));
     assert_eq!(
         stderr.contains("runs slower than the float one"),
         !integer,
@@ -376,13 +378,18 @@ fn replay_poses_streams_every_ground_truth_pose_in_order() {
 #[test]
 fn pipeline_ctrl_c_ends_a_live_run_with_its_summary() {
     let mut child = common::istnet()
-        .args(["run", "--source", "sim:3", "--output", "jsonl:/dev/null"])
-        .stdout(std::process::Stdio::null())
+        .args(["run", "--source", "sim:3", "--output", "jsonl"])
+        .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())
         .spawn()
         .expect("istnet run");
-    // Long enough to load the model and run some frames.
-    std::thread::sleep(std::time::Duration::from_secs(4));
+    // Running once the first frame's poses are out, however long the
+    // model took to load.
+    let mut stdout = std::io::BufReader::new(child.stdout.take().expect("stdout"));
+    let mut first = String::new();
+    std::io::BufRead::read_line(&mut stdout, &mut first).expect("the first poses");
+    assert!(first.starts_with('{'), "{first}");
+    let drain = std::thread::spawn(move || std::io::copy(&mut stdout, &mut std::io::sink()));
     let pid = i32::try_from(child.id()).expect("a pid");
     // SAFETY: kill only sends a signal to the child started above.
     assert_eq!(unsafe { libc::kill(pid, libc::SIGINT) }, 0);
@@ -401,6 +408,7 @@ fn pipeline_ctrl_c_ends_a_live_run_with_its_summary() {
     std::io::Read::read_to_string(&mut child.stderr.take().expect("stderr"), &mut stderr)
         .expect("stderr");
     assert!(status.success(), "{stderr}");
+    assert!(drain.join().is_ok_and(|copied| copied.is_ok()));
     assert!(
         stderr.contains("frames in") && stderr.contains("frame in to poses out"),
         "{stderr}"

@@ -236,11 +236,21 @@ impl Isa {
         self.0 == Level::Dotprod
     }
 
-    /// Whether the kernels run int8 products here (`ProductK4`: SDOT at
-    /// `dotprod`, `vpdpbusd` at `avxvnni` and `avx512vnni`), where an
-    /// int8 model outruns the float one.
+    /// x86-64 with AVX2 and no VNNI of either kind (at `avx2` or
+    /// `avx512`): int8 products as 16-bit ones (`vpmaddwd`), on the
+    /// dot-product panels the crate packs itself, as tract's kernels here
+    /// read other ones.
+    pub fn widened_int8(self) -> bool {
+        matches!(self.0, Level::Avx2 | Level::Avx512)
+    }
+
+    /// Whether the kernels run int8 products here where an int8 model
+    /// outruns the float one (`ProductK4`: SDOT at `dotprod`, `vpdpbusd`
+    /// at `avxvnni` and `avx512vnni`, AVX2's 16-bit products at `avx2`).
+    /// At `avx512` the float tiles are twice as wide as the widened int8
+    /// ones (which are AVX2's): not counted.
     pub fn int8_products(self) -> bool {
-        self.dotprod() || self.avx_vnni() || self.avx512_vnni()
+        self.dotprod() || self.avx_vnni() || self.avx512_vnni() || self.0 == Level::Avx2
     }
 }
 

@@ -116,15 +116,21 @@
 //!   code where no tie can occur (the `requant` module); tract rounds
 //!   ties to even, which costs three times the instructions on aarch64.
 //! - [`ProductK4`] for those products that end in uint8, on aarch64 with
-//!   the dot-product instructions and on x86 with AVX-512 VNNI or
-//!   AVX-VNNI: tract
+//!   the dot-product instructions and on x86 with AVX-512 VNNI,
+//!   AVX-VNNI or AVX2: tract
 //!   matches every fused operation to every 8 x 8 (or 16 x 16) tile and
 //!   stores tiles a byte at a time; here the per-channel constants are
 //!   summed once per product and each tile is one SDOT or `vpdpbusd`
-//!   loop followed by one epilogue in vector registers and whole-row
+//!   loop (with AVX2 alone, `vpmaddwd` of the bytes sign-extended)
+//!   followed by one epilogue in vector registers and whole-row
 //!   stores (the `product` module); where the next int8 product packs the
 //!   output alone, the tiles' words go straight into its panels instead
-//!   (tract's pack between them leaves the plan).
+//!   (tract's pack between them leaves the plan). With AVX2 alone tract's
+//!   products read plain int8 panels (one row of 8 bytes per k), and its
+//!   kernel for them takes some fifty times the float graph's time:
+//!   there the packs, patches and constant weights they read are written
+//!   as `PackedI8K4` panels instead, where every reader is a product the
+//!   tiles run ([`substitute`]'s first pass).
 //! - [`ConvK4`] for a [`PatchesK4`] and the [`ProductK4`] that reads it
 //!   alone, where the convolution keeps the image's size (stride 1, the
 //!   padding half the dilated kernel) on x86 with AVX-512 VNNI: the
@@ -238,6 +244,7 @@ pub use small::{
 pub use tract_onnx;
 
 use std::cell::Cell;
+use std::collections::HashMap;
 use std::ops::Range;
 
 use helper::Helper;
@@ -250,13 +257,16 @@ use tract_onnx::tract_core::ops::cnn::conv::Im2Col;
 use tract_onnx::tract_core::ops::cnn::OptMaxPool;
 use tract_onnx::tract_core::ops::einsum::EinSum;
 use tract_onnx::tract_core::ops::element_wise::ElementWiseOp;
+use tract_onnx::tract_core::ops::konst::Const;
 use tract_onnx::tract_core::ops::math::{add, Add};
-use tract_onnx::tract_core::ops::matmul::optimized::OptMatMul;
+use tract_onnx::tract_core::ops::matmul::optimized::{MatMulOperand, OptMatMul, ProtoFusedSpec};
 use tract_onnx::tract_core::ops::matmul::pack::OptMatMulPack;
 use tract_onnx::tract_core::ops::nn::{Reduce, Reducer};
 use tract_onnx::tract_core::ops::quant::{DequantizeLinearF32, OffsetU8asI8, QuantizeLinearU8};
 
-/// Puts the crate's kernels in place of the tract operators they replace,
+/// Puts the crate's kernels in place of the tract operators they replace:
+/// first, at the widened int8 levels, the products of tract's plain int8
+/// panels and the nodes that write them ([`panels_retargeted`]); then
 /// where they apply (f32 input for [`QuantizeU8`] and [`MeanOverAxis`],
 /// uint8 input for [`DequantizeU8`],
 /// f32 data for [`ElementGather`] and [`RowGather`] (rows of two values
@@ -264,7 +274,7 @@ use tract_onnx::tract_core::ops::quant::{DequantizeLinearF32, OffsetU8asI8, Quan
 /// window over the whole last axis for [`MaxOverLastAxis`], dot-product
 /// panels for
 /// [`PatchesK4`] and [`PackK4`], one repeated axis for [`SubRepeated`],
-/// no possible tie for the requantization rule, and then SDOT on this CPU
+/// no possible tie for the requantization rule, and then the level's int8 tiles
 /// and a uint8 output for [`ProductK4`]), and skips integer round
 /// trips through `TDim`; then makes each [`ProductK4`] and the
 /// [`MaxOverLastAxis`] after it one product ([`pool_products`]), and
@@ -279,7 +289,7 @@ use tract_onnx::tract_core::ops::quant::{DequantizeLinearF32, OffsetU8asI8, Quan
 /// consumer that cannot be rewired keeps reading the cast, with the same
 /// values; a pooled product counts once more).
 pub fn substitute(model: &mut TypedModel, isa: Isa) -> usize {
-    let mut changed = 0;
+    let mut changed = panels_retargeted(model, isa);
     for id in 0..model.nodes().len() {
         if let Some(op) = replacement(model, model.node(id), isa) {
             model.node_mut(id).op = op;
@@ -312,6 +322,106 @@ pub fn substitute(model: &mut TypedModel, isa: Isa) -> usize {
     #[cfg(target_arch = "x86_64")]
     let offsets = offsets + implicit::patches_taken_in(model, isa);
     changed + pooled + offsets + concats_through_tables(model, isa)
+}
+
+/// Where `isa` runs widened int8 products ([`Isa::widened_int8`]),
+/// tract's products read its plain int8 panels, which the tiles do not.
+/// Puts a [`ProductK4`] in place of each product that it would replace
+/// were its inputs `PackedI8K4` panels ([`ProductK4::retargeted`]), where
+/// each input's node is an `OptMatMulPack`, an `Im2Col` or a `Const` that
+/// the crate writes in those panels instead ([`retargeted_producer`]) and
+/// that only such products read; puts those nodes' replacements in their
+/// place, with their output facts. Returns how many nodes changed.
+fn panels_retargeted(model: &mut TypedModel, isa: Isa) -> usize {
+    if !isa.widened_int8() {
+        return 0;
+    }
+    // Each product's replacement and its inputs' nodes.
+    let mut products: HashMap<usize, (ProductK4, Vec<usize>)> = HashMap::new();
+    for node in model.nodes() {
+        let Some(product) = node.op_as::<OptMatMul>() else {
+            continue;
+        };
+        let ties_up = requant::tie_free_by(model, node, product, RoundingPolicy::PlusInf);
+        let op = ties_up.as_ref().unwrap_or(product);
+        let Some(replacement) = ProductK4::retargeted(model, node, op, isa) else {
+            continue;
+        };
+        let slots = product.micro_ops.iter().flat_map(|spec| match spec {
+            ProtoFusedSpec::AddMatMul { a, b, .. } => [a, b]
+                .into_iter()
+                .filter_map(|operand| match operand {
+                    MatMulOperand::Input(slot) => node.inputs.get(*slot).map(|i| i.node),
+                    MatMulOperand::Const(_) => None,
+                })
+                .collect(),
+            _ => vec![],
+        });
+        products.insert(node.id, (replacement, slots.collect()));
+    }
+    let mut producers = HashMap::new();
+    for &id in products.values().flat_map(|(_, inputs)| inputs) {
+        if let Some(replacement) = retargeted_producer(model, id, isa) {
+            producers.insert(id, replacement);
+        }
+    }
+    // Drop the products with an input whose node stays, and the nodes
+    // read by a node that is no such product, until none changes.
+    loop {
+        let feeds_others = |id: &usize| {
+            model.node(*id).outputs[0]
+                .successors
+                .iter()
+                .any(|s| !products.contains_key(&s.node))
+        };
+        let before = (producers.len(), products.len());
+        producers.retain(|id, _| !feeds_others(id));
+        products.retain(|_, (_, inputs)| inputs.iter().all(|i| producers.contains_key(i)));
+        if (producers.len(), products.len()) == before {
+            break;
+        }
+    }
+    let changed = producers.len() + products.len();
+    for (id, (op, fact)) in producers {
+        let node = model.node_mut(id);
+        node.op = op;
+        node.outputs[0].fact = fact;
+    }
+    for (id, (product, _)) in products {
+        model.node_mut(id).op = Box::new(product);
+    }
+    changed
+}
+
+/// The node `id` with the [`PackK4`] or [`PatchesK4`] that writes
+/// `PackedI8K4` panels in place of its tract's plain ones (or, for a
+/// `Const` of them, the `Const` of them packed again), and its output
+/// fact; none where it is an output of `model`.
+fn retargeted_producer(
+    model: &TypedModel,
+    id: usize,
+    isa: Isa,
+) -> Option<(Box<dyn TypedOp>, TypedFact)> {
+    let node = model.node(id);
+    let [output] = node.outputs.as_slice() else {
+        return None;
+    };
+    if model.outputs.contains(&OutletId::new(id, 0)) {
+        return None;
+    }
+    let inputs = model.node_input_facts(id).ok()?;
+    let input = inputs.first();
+    let op: Box<dyn TypedOp> = if let Some(pack) = node.op_as::<OptMatMulPack>() {
+        Box::new(PackK4::retargeted(pack, input?, &output.fact, isa)?)
+    } else if let Some(im2col) = node.op_as::<Im2Col>() {
+        Box::new(PatchesK4::retargeted(im2col, input?, &output.fact, isa)?)
+    } else if node.op_is::<Const>() {
+        Box::new(product::constant_packed_again(&output.fact, isa)?)
+    } else {
+        return None;
+    };
+    let fact = op.output_facts(&inputs).ok()?.into_iter().next()?;
+    Some((op, fact))
 }
 
 /// Puts a [`TableConcat`] in place of each [`QuantizeU8`] of a

@@ -17,7 +17,9 @@
 
 use std::ops::Range;
 
-use tract_linalg::mmm::{EagerPackedInput, MMMInputValue, PackedExoticFact, PackedMatrixStorage};
+use tract_linalg::mmm::{
+    EagerPackedInput, MMMInputFormat, MMMInputValue, PackedExoticFact, PackedMatrixStorage,
+};
 use tract_linalg::pack::PackedI8K4;
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::cnn::conv::Im2Col;
@@ -697,18 +699,45 @@ impl PatchesK4 {
         output: &TypedFact,
         isa: Isa,
     ) -> Option<PatchesK4> {
-        let shape = input.shape.as_concrete()?;
+        let k4 = |format: &dyn MMMInputFormat| format.downcast_ref::<PackedI8K4>().cloned();
+        PatchesK4::writing(im2col, input, output, k4, isa)
+    }
+
+    /// The same for an `im2col` that writes tract's plain int8 panels,
+    /// writing `PackedI8K4` ones in their place where `isa` runs widened
+    /// products ([`crate::product::retargeted`]): its readers must read
+    /// those.
+    pub fn retargeted(
+        im2col: &Im2Col,
+        input: &TypedFact,
+        output: &TypedFact,
+        isa: Isa,
+    ) -> Option<PatchesK4> {
+        let k4 = |format: &dyn MMMInputFormat| crate::product::retargeted(format, isa);
+        PatchesK4::writing(im2col, input, output, k4, isa)
+    }
+
+    /// The kernel for `im2col`, writing the panels `k4` makes of its
+    /// output's format.
+    fn writing(
+        im2col: &Im2Col,
+        input: &TypedFact,
+        output: &TypedFact,
+        k4: impl Fn(&dyn MMMInputFormat) -> Option<PackedI8K4>,
+        isa: Isa,
+    ) -> Option<PatchesK4> {
         let packed = output.exotic_fact()?.downcast_ref::<PackedExoticFact>()?;
-        let format = packed.format.downcast_ref::<PackedI8K4>()?;
+        let format = k4(&*packed.format)?;
+        let shape = input.shape.as_concrete()?;
         let geometry = Geometry::of(&im2col.pool_spec, im2col.group, shape)?;
         (input.datum_type.size_of() == 1
             && geometry.k() == packed.k
             && packed.mn.to_usize().ok() == Some(geometry.mn())
             && geometry.mn() > 0)
             .then(|| PatchesK4 {
-                permutes: permutes_of(&geometry, format, isa),
+                permutes: permutes_of(&geometry, &format, isa),
                 geometry,
-                format: format.clone(),
+                format,
             })
     }
 
@@ -896,22 +925,48 @@ impl PackK4 {
         output: &TypedFact,
         isa: Isa,
     ) -> Option<PackK4> {
-        let shape = input.shape.as_concrete()?;
+        let k4 = |format: &dyn MMMInputFormat| format.downcast_ref::<PackedI8K4>().cloned();
+        PackK4::writing(pack, input, output, k4, isa)
+    }
+
+    /// The same for a `pack` into tract's plain int8 panels, writing
+    /// `PackedI8K4` ones in their place where `isa` runs widened products
+    /// ([`crate::product::retargeted`]): its readers must read those.
+    pub fn retargeted(
+        pack: &OptMatMulPack,
+        input: &TypedFact,
+        output: &TypedFact,
+        isa: Isa,
+    ) -> Option<PackK4> {
+        let k4 = |format: &dyn MMMInputFormat| crate::product::retargeted(format, isa);
+        PackK4::writing(pack, input, output, k4, isa)
+    }
+
+    /// The kernel for `pack`, writing the panels `k4` makes of its
+    /// output's format.
+    fn writing(
+        pack: &OptMatMulPack,
+        input: &TypedFact,
+        output: &TypedFact,
+        k4: impl Fn(&dyn MMMInputFormat) -> Option<PackedI8K4>,
+        isa: Isa,
+    ) -> Option<PackK4> {
         let packed = output
             .exotic_fact()?
             .downcast_ref::<DynPackedExoticFact>()?;
         let [format] = packed.packers.as_slice() else {
             return None;
         };
-        let format = format.downcast_ref::<PackedI8K4>()?;
+        let format = k4(&**format)?;
+        let shape = input.shape.as_concrete()?;
         let (k, mn) = (packed.k.to_usize().ok()?, packed.mn.to_usize().ok()?);
         let (k_axis, mn_axis) = stated_axes(pack)?;
         let kernel = PackK4 {
-            format: format.clone(),
+            gathers: isa.avx512() && format.r == 16 && k.is_multiple_of(4),
+            format,
             shape: shape.into(),
             k_axis,
             mn_axis,
-            gathers: isa.avx512() && format.r == 16 && k.is_multiple_of(4),
         };
         let fits = k_axis != mn_axis
             && shape.get(k_axis) == Some(&k)

@@ -25,7 +25,12 @@
 //! column sums taken back out) in zmm registers for 16-column panels and
 //! ymm for 8-column ones, with the same requantization in 64-bit lanes;
 //! with AVX-VNNI and no AVX-512 (the N100 class), the 8-column tiles in
-//! the instruction's VEX form, the bytes made by AVX2's packs.
+//! the instruction's VEX form, the bytes made by AVX2's packs. With AVX2
+//! and no VNNI (`avx2`, and `avx512` without it), the 8-column tiles'
+//! bytes sign-extended to 16 bits and multiplied in pairs (`vpmaddwd`,
+//! exact, where `vpmaddubsw` would saturate), twice a float FMA's
+//! products an instruction; tract's products there read plain int8
+//! panels, which [`retargeted`] names the `PackedI8K4` ones for.
 //!
 //! Where the product's one consumer is the maximum over its last axis, a
 //! batch axis (the grouped points' max pool over their neighbours:
@@ -39,15 +44,17 @@ use std::marker::PhantomData;
 use std::ops::Range;
 
 use tract_linalg::mmm::{
-    EagerPackedInput, MMMInputFormat, MMMInputValue, OutputStoreSpec, PackedMatrixStorage,
-    RoundingPolicy,
+    EagerPackedInput, MMMInputFormat, MMMInputValue, OutputStoreSpec, PackedExoticFact,
+    PackedMatrixStorage, RoundingPolicy,
 };
-use tract_linalg::pack::PackedI8K4;
+use tract_linalg::pack::{PackedFormat, PackedI8K4};
 use tract_linalg::BinOp;
 use tract_onnx::tract_core::internal::*;
+use tract_onnx::tract_core::ops::konst::Const;
 use tract_onnx::tract_core::ops::matmul::optimized::{
     MapOutputAxisToInput, MatMulOperand, OptMatMul, ProtoFusedSpec,
 };
+use tract_onnx::tract_core::ops::matmul::pack::DynPackedExoticFact;
 use tract_onnx::tract_core::ops::matmul::ModePicker;
 use tract_onnx::tract_core::{as_op, op_as_typed_op, op_out_of_plan};
 
@@ -67,7 +74,7 @@ const fn block(r: usize) -> usize {
 /// is for the tests: it runs, slowly, on every CPU).
 fn has_tiles(isa: Isa, r: usize) -> bool {
     match r {
-        8 => isa.int8_products(),
+        8 => isa.int8_products() || isa.widened_int8(),
         16 => isa.avx512_vnni(),
         _ => false,
     }
@@ -240,6 +247,32 @@ impl ProductK4 {
         op: &OptMatMul,
         isa: Isa,
     ) -> Option<ProductK4> {
+        ProductK4::replacing_where(model, node, op, isa, false)
+    }
+
+    /// The replacement for `op` once the producers of its inputs in
+    /// tract's plain int8 panels ([`retargeted`]) write `PackedI8K4`
+    /// ones: the caller puts those in their place.
+    pub(crate) fn retargeted(
+        model: &TypedModel,
+        node: &TypedNode,
+        op: &OptMatMul,
+        isa: Isa,
+    ) -> Option<ProductK4> {
+        ProductK4::replacing_where(model, node, op, isa, true)
+    }
+
+    /// The replacement, where an input in tract's plain panels is read
+    /// from a producer that writes `PackedI8K4` ones (its fact says so,
+    /// or `retargeting`: the caller makes it) and a constant in them is
+    /// packed again.
+    fn replacing_where(
+        model: &TypedModel,
+        node: &TypedNode,
+        op: &OptMatMul,
+        isa: Isa,
+        retargeting: bool,
+    ) -> Option<ProductK4> {
         let c_shape: TVec<usize> = op.c_fact.shape.as_concrete()?.into();
         let (m_axis, n_axis) = (op.c_m_axis?, op.c_n_axis?);
         if op.c_fact.datum_type != DatumType::U8
@@ -264,7 +297,11 @@ impl ProductK4 {
             return None;
         };
         let (a_format, b_format) = op.mmm[0].packings().get(*packing)?;
-        let width = |f: &dyn MMMInputFormat| f.downcast_ref::<PackedI8K4>().map(|f| f.r);
+        let width = |f: &dyn MMMInputFormat| {
+            f.downcast_ref::<PackedI8K4>()
+                .map(|f| f.r)
+                .or_else(|| retargeted(f, isa).map(|f| f.r))
+        };
         let r = width(&**a_format)?;
         let k = geo.k.to_usize().ok()?;
         if width(&**b_format) != Some(r) || !has_tiles(isa, r) || k == 0 {
@@ -345,9 +382,21 @@ impl ProductK4 {
         if specs.next().is_some() || (*sm, *sn) != (m_axis, n_axis) {
             return None;
         }
+        let in_k4 = |operand: Operand, format: &dyn MMMInputFormat| {
+            if format.downcast_ref::<PackedI8K4>().is_some() {
+                return Some(operand);
+            }
+            match operand {
+                Operand::Const(value) => Some(Operand::Const(packed_again(&value)?)),
+                Operand::Input { slot, .. } => {
+                    let fact = model.outlet_fact(*node.inputs.get(slot)?).ok()?;
+                    (retargeting || writes_k4(fact, r)).then_some(operand)
+                }
+            }
+        };
         let (a, b) = (
-            Operand::of(a, &geo.c_to_a_axis_mapping)?,
-            Operand::of(b, &geo.c_to_b_axis_mapping)?,
+            in_k4(Operand::of(a, &geo.c_to_a_axis_mapping)?, &**a_format)?,
+            in_k4(Operand::of(b, &geo.c_to_b_axis_mapping)?, &**b_format)?,
         );
         let fold = |operand: &Operand, offsets: &[i32]| {
             let value = operand.constant(model, node)?;
@@ -706,6 +755,82 @@ fn next_coords(coords: &mut [usize], axes: &[usize], shape: &[usize]) {
         }
         coords[axis] = 0;
     }
+}
+
+/// The `PackedI8K4` panels the crate writes in place of `format`,
+/// tract's plain int8 panels of 8 columns (k rows of 8 bytes), where
+/// `isa` runs widened products ([`Isa::widened_int8`]): tract's products
+/// read those there, its kernel for them being far slower than the tiles.
+pub(crate) fn retargeted(format: &dyn MMMInputFormat, isa: Isa) -> Option<PackedI8K4> {
+    let plain = format.downcast_ref::<PackedFormat>()?;
+    (isa.widened_int8() && plain.dt == DatumType::I8 && plain.r == 8)
+        .then(|| PackedI8K4::new(plain.r))
+}
+
+/// Whether `fact` is of `PackedI8K4` panels of `r` columns (a pack's or
+/// an im2col's output).
+fn writes_k4(fact: &TypedFact, r: usize) -> bool {
+    let Some(exotic) = fact.exotic_fact() else {
+        return false;
+    };
+    let k4 = |f: &dyn MMMInputFormat| f.downcast_ref::<PackedI8K4>().is_some_and(|f| f.r == r);
+    if let Some(packed) = exotic.downcast_ref::<DynPackedExoticFact>() {
+        return matches!(packed.packers.as_slice(), [format] if k4(&**format));
+    }
+    exotic
+        .downcast_ref::<PackedExoticFact>()
+        .is_some_and(|packed| k4(&*packed.format))
+}
+
+/// A constant in tract's plain int8 panels ([`retargeted`]) as
+/// `PackedI8K4` panels of as many columns.
+fn packed_again(value: &EagerPackedInput) -> Option<EagerPackedInput> {
+    let plain = value.fact.format.downcast_ref::<PackedFormat>()?;
+    let (k, mn, r) = (value.fact.k, value.mn, plain.r);
+    let bytes = value.packed.as_bytes();
+    let mut values = vec![0i8; k * mn];
+    for (row, values) in values.chunks_exact_mut(mn.max(1)).enumerate() {
+        for (column, v) in values.iter_mut().enumerate() {
+            let at = (column / r) * value.panel_bytes + row * r + column % r;
+            *v = *bytes.get(at)? as i8;
+        }
+    }
+    let matrix = tract_ndarray::Array2::from_shape_vec((k, mn), values).ok()?;
+    let packed = PackedI8K4::new(r)
+        .prepare_one(&matrix.into_tensor(), 0, 1)
+        .ok()?;
+    packed.downcast_ref::<EagerPackedInput>().cloned()
+}
+
+/// A constant of tract's plain int8 panels ([`retargeted`]) as one of
+/// `PackedI8K4` panels, from the fact of the `Const` that holds it.
+pub(crate) fn constant_packed_again(fact: &TypedFact, isa: Isa) -> Option<Const> {
+    let packed = fact.exotic_fact()?.downcast_ref::<DynPackedExoticFact>()?;
+    let [format] = packed.packers.as_slice() else {
+        return None;
+    };
+    let format = retargeted(&**format, isa)?;
+    let storage = fact
+        .konst
+        .as_ref()?
+        .try_storage_as::<PackedMatrixStorage>()
+        .ok()?;
+    let values = storage
+        .values()
+        .iter()
+        .map(|value| {
+            let value = packed_again(value.downcast_ref::<EagerPackedInput>()?)?;
+            Some(Box::new(value) as Box<dyn MMMInputValue>)
+        })
+        .collect::<Option<TVec<_>>>()?;
+    let tensor = PackedMatrixStorage::new_batched(storage.batch_shape(), values)
+        .into_tensor(fact.datum_type);
+    let fact = DynPackedExoticFact {
+        k: packed.k.clone(),
+        mn: packed.mn.clone(),
+        packers: vec![Box::new(format)],
+    };
+    Const::new_with_exotic_fact(tensor.into_arc_tensor(), Box::new(fact)).ok()
 }
 
 /// `offsets` (one per column of `value`, padded to whole panels) less 128
@@ -1276,8 +1401,8 @@ macro_rules! x86_tiles {
 }
 
 /// 8 x 8 tiles: SDOT and NEON at `dotprod`, ymm VNNI at `avx512vnni`
-/// and (VEX-encoded, AVX2's narrowings) at `avxvnni`, else
-/// [`portable_tile`].
+/// and (VEX-encoded, AVX2's narrowings) at `avxvnni`, AVX2's 16-bit
+/// products at `avx2` and `avx512`, else [`portable_tile`].
 #[cfg_attr(
     not(any(target_arch = "aarch64", target_arch = "x86_64")),
     allow(unused_variables)
@@ -1308,6 +1433,14 @@ fn tiles_8(isa: Isa) -> Tiles<8> {
     if isa.avx_vnni() {
         // The CPU has AVX2 and AVX-VNNI.
         return x86_tiles!(w8_vex, transpose);
+    }
+    #[cfg(target_arch = "x86_64")]
+    if isa.widened_int8() {
+        // The CPU has AVX2; the sums are exact, nothing folded out.
+        return Tiles {
+            folded: None,
+            ..x86_tiles!(w8_avx2, transpose)
+        };
     }
     Tiles {
         kernel: portable_tile,
@@ -1844,13 +1977,11 @@ mod x86 {
         }
     }
 
-    /// ymm registers with AVX-VNNI alone (no AVX-512: Intel's Gracemont
-    /// cores, the N100): `vpdpbusd` in its VEX form, and the narrowings as
-    /// AVX2's saturating packs, to 16 bits and then to bytes (each 128-bit
-    /// half of the register packs its own four lanes).
-    mod ymm_avxvnni {
+    /// ymm registers with AVX2 alone: the narrowings as AVX2's saturating
+    /// packs, to 16 bits and then to bytes (each 128-bit half of the
+    /// register packs its own four lanes).
+    mod ymm_packs {
         pub(super) use super::ymm::*;
-        pub(super) use std::arch::x86_64::_mm256_dpbusd_avx_epi32 as dpbusd;
         use std::arch::x86_64::*;
 
         /// The four bytes at the start of each 128-bit half of `bytes`,
@@ -1889,14 +2020,103 @@ mod x86 {
         }
     }
 
+    /// ymm registers with AVX-VNNI alone (no AVX-512: Intel's Gracemont
+    /// cores, the N100): `vpdpbusd` in its VEX form, AVX2's narrowings.
+    mod ymm_avxvnni {
+        pub(super) use super::ymm_packs::*;
+        pub(super) use std::arch::x86_64::_mm256_dpbusd_avx_epi32 as dpbusd;
+    }
+
+    /// The sums of a tile's blocks of `$lanes` and `$across`, as the
+    /// first token says:
+    /// `vnni`, per block the lanes' bytes, their sign bits flipped (each
+    /// `l + 128`, unsigned), one `vpdpbusd` per row against its column's
+    /// four bytes broadcast, and one of ones against the rows' block for
+    /// each column's sum, so that 128 times the sums can be taken back
+    /// out with the constants; `widened` (AVX2 alone, 8 columns), per
+    /// block the lanes' and the rows' bytes sign-extended to 16 bits, the
+    /// even ones (bytes 0 and 2 of each column's four) and the odd ones
+    /// apart, and per row its column's two pairs of words broadcast
+    /// and multiplied by the lanes' and added in pairs
+    /// (`vpmaddwd`): the exact sums, where `vpmaddubsw`'s pairs would
+    /// saturate, and no column sums. The rows' words are made a chunk of
+    /// blocks at a time into memory, from which each is broadcast by a
+    /// load (from registers the compiler broadcasts them by shuffles,
+    /// which take the ports the products need).
+    macro_rules! block_sums {
+        (vnni, $lanes:expr, $across:expr) => {{
+            let (lanes, across): (&[u8], &[u8]) = ($lanes, $across);
+            let (flip, ones) = (set1_epi8(-128), set1_epi8(1));
+            let mut sums: [Vector; R] = [setzero(); R];
+            let mut column_sums = setzero();
+            for (l, a) in lanes
+                .chunks_exact(block(R))
+                .zip(across.chunks_exact(block(R)))
+            {
+                // SAFETY: each chunk is one register's bytes.
+                let (l, rows) = unsafe { (loadu(l.as_ptr().cast()), loadu(a.as_ptr().cast())) };
+                let l = xor(l, flip);
+                if SUMS {
+                    column_sums = dpbusd(column_sums, ones, rows);
+                }
+                for (sum, column) in sums.iter_mut().zip(a.chunks_exact(4)) {
+                    let column = i32::from_le_bytes([column[0], column[1], column[2], column[3]]);
+                    *sum = dpbusd(*sum, l, set1_epi32(column));
+                }
+            }
+            let mut column_totals = [0i32; R];
+            // SAFETY: R i32 are one register's bytes.
+            unsafe { storeu(column_totals.as_mut_ptr().cast(), column_sums) };
+            (sums, column_totals)
+        }};
+        (widened, $lanes:expr, $across:expr) => {{
+            use std::arch::x86_64::{
+                _mm256_madd_epi16 as madd, _mm256_slli_epi16 as slli_epi16,
+                _mm256_srai_epi16 as srai_epi16,
+            };
+            /// Blocks whose rows' words are made at once.
+            const CHUNK: usize = 32;
+            let (lanes, across): (&[u8], &[u8]) = ($lanes, $across);
+            let even = |v: Vector| srai_epi16::<8>(slli_epi16::<8>(v));
+            let odd = |v: Vector| srai_epi16::<8>(v);
+            let mut sums: [Vector; R] = [setzero(); R];
+            // Per block, the even words' pairs of the R columns, then the
+            // odd ones'.
+            let mut words = [[0i32; 2 * R]; CHUNK];
+            for (lanes, across) in lanes
+                .chunks(CHUNK * block(R))
+                .zip(across.chunks(CHUNK * block(R)))
+            {
+                for (w, a) in words.iter_mut().zip(across.chunks_exact(block(R))) {
+                    // SAFETY: `a` is one register's bytes, `w` two.
+                    unsafe {
+                        let rows = loadu(a.as_ptr().cast());
+                        storeu(w.as_mut_ptr().cast(), even(rows));
+                        storeu(w.as_mut_ptr().add(R).cast(), odd(rows));
+                    }
+                }
+                for (w, l) in words.iter().zip(lanes.chunks_exact(block(R))) {
+                    // SAFETY: `l` is one register's bytes.
+                    let l = unsafe { loadu(l.as_ptr().cast()) };
+                    let (l_even, l_odd) = (even(l), odd(l));
+                    for (j, sum) in sums.iter_mut().enumerate() {
+                        let products = add_epi32(
+                            madd(l_even, set1_epi32(w[j])),
+                            madd(l_odd, set1_epi32(w[R + j])),
+                        );
+                        *sum = add_epi32(*sum, products);
+                    }
+                }
+            }
+            (sums, [0; R])
+        }};
+    }
+
     /// Defines, in a module of its own, the tile kernels
     /// ([`super::TileKernel`], [`super::MaxTileKernel`]) for panels of
     /// `$r` columns in the registers of module `$w`, compiled for the
-    /// CPU features `$features`. Per block: the lanes' bytes, their
-    /// sign bits flipped (each `l + 128`, unsigned), one `vpdpbusd` per
-    /// row against its column's four bytes broadcast, and one of ones
-    /// against the rows' block for each column's sum, so that 128 times
-    /// the sums can be taken back out with the constants. Then tract's
+    /// CPU features `$features`, the sums of each block as `$sums` says
+    /// ([`block_sums`]). Then tract's
     /// requantization, `(2·v·mult + 2^(shift − 1)) >> shift`, as
     /// `(v·mult + 2^(shift − 2)) >> (shift − 1)` (the same floor) in
     /// 64-bit lanes, even and odd ones apart, the zero point in the
@@ -1905,8 +2125,8 @@ mod x86 {
     /// high halves move down to their own places, the odd lanes' are
     /// blended in, and one 32-bit arithmetic shift makes all; the
     /// clamps and the bytes as [`super::Narrowing`] says.
-    macro_rules! vnni_tiles {
-        ($module:ident, $r:literal, $w:ident, $features:literal) => {
+    macro_rules! tiles {
+        ($module:ident, $r:literal, $w:ident, $features:literal, $sums:ident) => {
             pub(super) mod $module {
                 use super::super::{block, Requant};
                 use super::$w::*;
@@ -1914,9 +2134,9 @@ mod x86 {
 
                 const R: usize = $r;
 
-                /// The tile's sums of the flipped lanes (row j's in
-                /// `sums[j]`: 128 times its column's sum too much) and,
-                /// where `SUMS`, the rows' column sums (else zeros).
+                /// The tile's sums (row j's in `sums[j]`) and the rows'
+                /// column sums where the lanes' sums need them taken out
+                /// (`vnni` where `SUMS`; else zeros): [`block_sums`].
                 #[inline]
                 #[target_feature(enable = $features)]
                 fn dot<const SUMS: bool>(
@@ -1925,31 +2145,7 @@ mod x86 {
                     blocks: usize,
                 ) -> ([Vector; R], [i32; R]) {
                     let len = blocks * block(R);
-                    let (lanes, across) = (&lanes[..len], &across[..len]);
-                    let (flip, ones) = (set1_epi8(-128), set1_epi8(1));
-                    let mut sums: [Vector; R] = [setzero(); R];
-                    let mut column_sums = setzero();
-                    for (l, a) in lanes
-                        .chunks_exact(block(R))
-                        .zip(across.chunks_exact(block(R)))
-                    {
-                        // SAFETY: each chunk is one register's bytes.
-                        let (l, rows) =
-                            unsafe { (loadu(l.as_ptr().cast()), loadu(a.as_ptr().cast())) };
-                        let l = xor(l, flip);
-                        if SUMS {
-                            column_sums = dpbusd(column_sums, ones, rows);
-                        }
-                        for (sum, column) in sums.iter_mut().zip(a.chunks_exact(4)) {
-                            let column =
-                                i32::from_le_bytes([column[0], column[1], column[2], column[3]]);
-                            *sum = dpbusd(*sum, l, set1_epi32(column));
-                        }
-                    }
-                    let mut column_totals = [0i32; R];
-                    // SAFETY: R i32 are one register's bytes.
-                    unsafe { storeu(column_totals.as_mut_ptr().cast(), column_sums) };
-                    (sums, column_totals)
+                    block_sums!($sums, &lanes[..len], &across[..len])
                 }
 
                 /// Row j of `out`: `v[j]` plus the lanes' constants and
@@ -2049,14 +2245,22 @@ mod x86 {
         };
     }
 
-    vnni_tiles!(w16, 16, zmm, "avx2,avx512f,avx512bw,avx512vl,avx512vnni");
-    vnni_tiles!(
+    tiles!(
+        w16,
+        16,
+        zmm,
+        "avx2,avx512f,avx512bw,avx512vl,avx512vnni",
+        vnni
+    );
+    tiles!(
         w8,
         8,
         ymm_avx512,
-        "avx2,avx512f,avx512bw,avx512vl,avx512vnni"
+        "avx2,avx512f,avx512bw,avx512vl,avx512vnni",
+        vnni
     );
-    vnni_tiles!(w8_vex, 8, ymm_avxvnni, "avx2,avxvnni");
+    tiles!(w8_vex, 8, ymm_avxvnni, "avx2,avxvnni", vnni);
+    tiles!(w8_avx2, 8, ymm_packs, "avx2", widened);
 
     /// [`crate::ConvK4`]'s tile of 16 positions by 16 output channels:
     /// per group of four input channels and tap, the positions' 16 words
@@ -2566,6 +2770,31 @@ pub(crate) mod tests {
             panel_bytes: blocks * block(r),
             mn,
         })
+    }
+
+    /// tract's plain int8 panels (its AVX2 kernel's: alignment and a
+    /// padding record) packed again are the bytes tract's `PackedI8K4`
+    /// packs of the same matrix: depths and widths no multiples of a
+    /// block or a panel.
+    #[test]
+    fn packs_plain_panels_again_as_tract_packs_k4() -> TractResult<()> {
+        let plain = PackedFormat::new(DatumType::I8, R, 256).with_end_padding_record(1);
+        for (k, mn) in [(3, 5), (13, 20), (36, 17), (8, 8)] {
+            let values: Vec<i8> = bytes(k * mn, 7).into_iter().map(|b| b as i8).collect();
+            let matrix = tract_ndarray::Array2::from_shape_vec((k, mn), values)?.into_tensor();
+            let ours = plain.prepare_one(&matrix, 0, 1)?;
+            let ours = ours.downcast_ref::<EagerPackedInput>().context("eager")?;
+            let again = packed_again(ours).context("packed again")?;
+            let want = PackedI8K4::new(R).prepare_one(&matrix, 0, 1)?;
+            let want = want.downcast_ref::<EagerPackedInput>().context("eager")?;
+            assert_eq!(
+                again.packed.as_bytes(),
+                want.packed.as_bytes(),
+                "{k} x {mn}"
+            );
+            assert_eq!((again.panel_bytes, again.mn), (want.panel_bytes, want.mn));
+        }
+        Ok(())
     }
 
     /// Products built by hand (constant a, a batched input b) of 8- and

@@ -221,10 +221,10 @@ fn wanted(onnx: &Path, isa: Isa) -> TractResult<BTreeMap<&'static str, usize>> {
     // quantized 1x1 convolution), where tract's int8 kernels read panels
     // of four rows: those of the dot-product and VNNI instructions
     // (tract's, which follow the CPU or `TRACT_CPU_ISA`, not the level).
-    if int8_convolutions > 0 && tract_reads_k4_panels() {
+    if int8_convolutions > 0 && (tract_reads_k4_panels() || isa.widened_int8()) {
         wanted.insert("PackK4", int8_convolutions);
     }
-    if isa.int8_products() && int8_convolutions > 0 && tract_reads_k4_panels() {
+    if int8_convolutions > 0 && tiles_read_tracts_panels(isa) {
         // Those whose panels the level's tiles read: all where they read
         // every width tract packs.
         let widths = tract_panel_widths(onnx)?;
@@ -241,15 +241,24 @@ fn wanted(onnx: &Path, isa: Isa) -> TractResult<BTreeMap<&'static str, usize>> {
 }
 
 /// The widths of the panels the crate's int8 tiles read at `isa`
-/// (docs/MODEL.md, "Kernels"): 8 columns with SDOT and with AVX-VNNI's
-/// ymm registers, 8 and 16 with AVX-512 VNNI; none elsewhere.
+/// (docs/MODEL.md, "Kernels"): 8 columns with SDOT, with AVX-VNNI's ymm
+/// registers and with AVX2's 16-bit products, 8 and 16 with AVX-512
+/// VNNI; none elsewhere.
 fn tile_widths(isa: Isa) -> &'static [usize] {
     use istnet_kernels::Level;
     match isa.level() {
-        Level::Dotprod | Level::AvxVnni => &[8],
+        Level::Dotprod | Level::AvxVnni | Level::Avx2 | Level::Avx512 => &[8],
         Level::Avx512Vnni => &[8, 16],
         _ => &[],
     }
+}
+
+/// Whether the level's tiles read the panels of tract's int8 kernels on
+/// this CPU: `PackedI8K4` ones (its dot-product and VNNI kernels), or at
+/// the widened levels its plain ones, which the crate writes as
+/// `PackedI8K4` instead.
+fn tiles_read_tracts_panels(isa: Isa) -> bool {
+    !tile_widths(isa).is_empty() && (tract_reads_k4_panels() || isa.widened_int8())
 }
 
 /// Whether the level's tiles read panels of each of tract's `widths`.
@@ -338,8 +347,9 @@ fn exported_graphs() {
 
 /// The shipped int8 graph (every convolution int8): at every level each of
 /// its int8 products is either the crate's `ProductK4` or tract's own, at
-/// `dotprod`, `avxvnni` and `avx512vnni` none whose panels (packed by
-/// tract's kernels, which follow the CPU or `TRACT_CPU_ISA`) the level's
+/// `dotprod`, `avxvnni` and `avx512vnni`, and at `avx2` and `avx512` (which
+/// read tract's plain panels too, packed again), none whose panels (packed
+/// by tract's kernels, which follow the CPU or `TRACT_CPU_ISA`) the level's
 /// tiles read is tract's, and where they read all of tract's panels at most
 /// the matrix-vector ones (one output column, which tract's matrix-vector
 /// kernels may take) are, and elsewhere all are, and there some of
@@ -506,7 +516,7 @@ fn shipped_int8_graph_runs_its_products_on_integer_kernels() {
             narrow, 0,
             "{at}: packs of under 16 columns, several an image"
         );
-        if isa.int8_products() && tract_reads_k4_panels() {
+        if tiles_read_tracts_panels(isa) {
             assert_eq!(tiled_by_tract, 0, "{at}: of panels the level's tiles read");
             assert!(matvec_by_tract <= 3, "{at}");
             if tiles_read_every(&tract_widths, isa) {
