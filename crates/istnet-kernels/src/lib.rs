@@ -259,7 +259,7 @@ use tract_onnx::tract_core::ops::einsum::EinSum;
 use tract_onnx::tract_core::ops::element_wise::ElementWiseOp;
 use tract_onnx::tract_core::ops::konst::Const;
 use tract_onnx::tract_core::ops::math::{add, Add};
-use tract_onnx::tract_core::ops::matmul::optimized::{MatMulOperand, OptMatMul, ProtoFusedSpec};
+use tract_onnx::tract_core::ops::matmul::optimized::OptMatMul;
 use tract_onnx::tract_core::ops::matmul::pack::OptMatMulPack;
 use tract_onnx::tract_core::ops::nn::{Reduce, Reducer};
 use tract_onnx::tract_core::ops::quant::{DequantizeLinearF32, OffsetU8asI8, QuantizeLinearU8};
@@ -347,17 +347,11 @@ fn panels_retargeted(model: &mut TypedModel, isa: Isa) -> usize {
         let Some(replacement) = ProductK4::retargeted(model, node, op, isa) else {
             continue;
         };
-        let slots = product.micro_ops.iter().flat_map(|spec| match spec {
-            ProtoFusedSpec::AddMatMul { a, b, .. } => [a, b]
-                .into_iter()
-                .filter_map(|operand| match operand {
-                    MatMulOperand::Input(slot) => node.inputs.get(*slot).map(|i| i.node),
-                    MatMulOperand::Const(_) => None,
-                })
-                .collect(),
-            _ => vec![],
-        });
-        products.insert(node.id, (replacement, slots.collect()));
+        let inputs = replacement
+            .input_slots()
+            .filter_map(|slot| node.inputs.get(slot));
+        let inputs = inputs.map(|input| input.node).collect();
+        products.insert(node.id, (replacement, inputs));
     }
     let mut producers = HashMap::new();
     for &id in products.values().flat_map(|(_, inputs)| inputs) {

@@ -707,7 +707,7 @@ impl PatchesK4 {
     /// writing `PackedI8K4` ones in their place where `isa` runs widened
     /// products ([`crate::product::retargeted`]): its readers must read
     /// those.
-    pub fn retargeted(
+    pub(crate) fn retargeted(
         im2col: &Im2Col,
         input: &TypedFact,
         output: &TypedFact,
@@ -932,7 +932,7 @@ impl PackK4 {
     /// The same for a `pack` into tract's plain int8 panels, writing
     /// `PackedI8K4` ones in their place where `isa` runs widened products
     /// ([`crate::product::retargeted`]): its readers must read those.
-    pub fn retargeted(
+    pub(crate) fn retargeted(
         pack: &OptMatMulPack,
         input: &TypedFact,
         output: &TypedFact,

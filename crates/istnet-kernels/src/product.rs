@@ -44,8 +44,8 @@ use std::marker::PhantomData;
 use std::ops::Range;
 
 use tract_linalg::mmm::{
-    EagerPackedInput, MMMInputFormat, MMMInputValue, OutputStoreSpec, PackedExoticFact,
-    PackedMatrixStorage, RoundingPolicy,
+    EagerPackedInput, MMMInputFormat, MMMInputValue, OutputStoreSpec, PackedMatrixStorage,
+    RoundingPolicy,
 };
 use tract_linalg::pack::{PackedFormat, PackedI8K4};
 use tract_linalg::BinOp;
@@ -74,7 +74,7 @@ const fn block(r: usize) -> usize {
 /// is for the tests: it runs, slowly, on every CPU).
 fn has_tiles(isa: Isa, r: usize) -> bool {
     match r {
-        8 => isa.int8_products() || isa.widened_int8(),
+        8 => isa.dotprod() || isa.avx_vnni() || isa.avx512_vnni() || isa.widened_int8(),
         16 => isa.avx512_vnni(),
         _ => false,
     }
@@ -262,10 +262,9 @@ impl ProductK4 {
         ProductK4::replacing_where(model, node, op, isa, true)
     }
 
-    /// The replacement, where an input in tract's plain panels is read
-    /// from a producer that writes `PackedI8K4` ones (its fact says so,
-    /// or `retargeting`: the caller makes it) and a constant in them is
-    /// packed again.
+    /// The replacement; where `retargeting`, operands in tract's plain
+    /// panels too ([`retargeted`]): a constant packed again, an input
+    /// read from the producer the caller makes write `PackedI8K4` ones.
     fn replacing_where(
         model: &TypedModel,
         node: &TypedNode,
@@ -300,7 +299,7 @@ impl ProductK4 {
         let width = |f: &dyn MMMInputFormat| {
             f.downcast_ref::<PackedI8K4>()
                 .map(|f| f.r)
-                .or_else(|| retargeted(f, isa).map(|f| f.r))
+                .or_else(|| retargeted(f, isa).filter(|_| retargeting).map(|f| f.r))
         };
         let r = width(&**a_format)?;
         let k = geo.k.to_usize().ok()?;
@@ -388,10 +387,7 @@ impl ProductK4 {
             }
             match operand {
                 Operand::Const(value) => Some(Operand::Const(packed_again(&value)?)),
-                Operand::Input { slot, .. } => {
-                    let fact = model.outlet_fact(*node.inputs.get(slot)?).ok()?;
-                    (retargeting || writes_k4(fact, r)).then_some(operand)
-                }
+                input => Some(input),
             }
         };
         let (a, b) = (
@@ -426,6 +422,16 @@ impl ProductK4 {
             max_over: None,
             packed: None,
         })
+    }
+
+    /// The node's inputs the operands read (none for a constant one).
+    pub(crate) fn input_slots(&self) -> impl Iterator<Item = usize> + '_ {
+        [&self.a, &self.b]
+            .into_iter()
+            .filter_map(|operand| match operand {
+                Operand::Input { slot, .. } => Some(*slot),
+                Operand::Const(_) => None,
+            })
     }
 
     /// This product with its bytes offset by −128 into int8 (each
@@ -765,21 +771,6 @@ pub(crate) fn retargeted(format: &dyn MMMInputFormat, isa: Isa) -> Option<Packed
     let plain = format.downcast_ref::<PackedFormat>()?;
     (isa.widened_int8() && plain.dt == DatumType::I8 && plain.r == 8)
         .then(|| PackedI8K4::new(plain.r))
-}
-
-/// Whether `fact` is of `PackedI8K4` panels of `r` columns (a pack's or
-/// an im2col's output).
-fn writes_k4(fact: &TypedFact, r: usize) -> bool {
-    let Some(exotic) = fact.exotic_fact() else {
-        return false;
-    };
-    let k4 = |f: &dyn MMMInputFormat| f.downcast_ref::<PackedI8K4>().is_some_and(|f| f.r == r);
-    if let Some(packed) = exotic.downcast_ref::<DynPackedExoticFact>() {
-        return matches!(packed.packers.as_slice(), [format] if k4(&**format));
-    }
-    exotic
-        .downcast_ref::<PackedExoticFact>()
-        .is_some_and(|packed| k4(&*packed.format))
 }
 
 /// A constant in tract's plain int8 panels ([`retargeted`]) as
